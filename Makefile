@@ -1,0 +1,37 @@
+# One-command entry points. `make test` and `make demo` set everything up first.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+ENV := source $(VENV)/bin/activate && source install/setup.bash
+
+.PHONY: setup build demo test lint bags bench clean
+
+setup: $(STAMP) build
+
+$(STAMP): requirements.txt constraints.txt
+	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
+	$(VENV)/bin/pip install -q -r requirements.txt -c constraints.txt
+	touch $(STAMP)
+
+build: $(STAMP)
+	source $(VENV)/bin/activate && colcon --log-base log build --base-paths . --packages-select virtual_gyro --event-handlers console_direct- >/dev/null
+	@echo "installed: install/virtual_gyro/lib/virtual_gyro/"
+
+demo: setup
+	$(ENV) && bash tools/demo.sh
+
+test: setup
+	$(ENV) && python -m pytest -q test
+
+lint: setup
+	$(VENV)/bin/ruff check virtual_gyro test bench
+
+bags: setup
+	$(ENV) && bash tools/make_bags.sh
+
+bench: setup
+	$(ENV) && bash tools/bench.sh
+
+clean:
+	rm -rf build install log

@@ -1,0 +1,50 @@
+"""Atomic outputs: write to a temporary sibling, then rename into place."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from virtual_gyro.errors import UserError
+
+
+def _check_parent(path: Path) -> None:
+    parent = path.parent
+    if not parent.is_dir():
+        raise UserError(f'{path}: output directory {parent} does not exist')
+    if not os.access(parent, os.W_OK):
+        raise UserError(f'{path}: output directory {parent} is not writable')
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike[str], *, overwrite: bool = True) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success rename it to ``path``.
+
+    Works for files and for directories (a rosbag2 is a directory). On any
+    exception the temporary is removed, so no half-written output is left behind.
+    """
+    final = Path(path).absolute()
+    _check_parent(final)
+    if final.exists() and not overwrite:
+        raise UserError(f'{final}: already exists')
+    tmpdir = Path(tempfile.mkdtemp(prefix=f'.{final.name}.', suffix='.tmp', dir=final.parent))
+    tmp = tmpdir / final.name
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise RuntimeError(f'{final}: nothing was written')
+        if final.is_dir() and not final.is_symlink():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)

@@ -1,0 +1,278 @@
+"""The calibration document (``format: virtual_gyro/calibration``, version 1).
+
+The schema lives here and only here: the calibration node writes it, fusion reads it.
+SI units, lists per axis [x, y, z]. See the README's "Calibration file" section.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from virtual_gyro.atomic import write_text_atomic
+from virtual_gyro.errors import UserError
+
+FORMAT = 'virtual_gyro/calibration'
+VERSION = 1
+AXES = ('x', 'y', 'z')
+#: the IEEE Std 952 terms, in the order of the Allan model (plus the mean bias)
+TERMS = ('quantization', 'noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
+
+
+@dataclass
+class NoiseTerms:
+    """Per-axis noise terms of one sensor (gyro: rad, rad/s, ...; accel: m/s-based).
+
+    ``interval_95[term]`` is a (3, 2) array of [lo, hi]; lo == 0 marks an upper bound.
+    """
+
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quantization: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    noise_density: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bias_instability: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    random_walk: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rate_ramp: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    interval_95: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def upper_bound(self, term: str) -> np.ndarray:
+        """Boolean per axis: True where ``term`` is only an upper bound."""
+        iv = self.interval_95.get(term)
+        if iv is None:
+            return np.zeros(3, dtype=bool)
+        return iv[:, 0] <= 0.0
+
+
+@dataclass
+class SensorCalibration:
+    """One IMU of the array. ``rotation`` [w, x, y, z]: body -> sensor, ω_body = R(q)·y_sensor.
+
+    ``time_offset_s``: add it to the header stamp to get the stamp on the body clock.
+    """
+
+    name: str
+    topic: str
+    rate_hz: float
+    rotation: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    time_offset_s: float = 0.0
+    gyro: NoiseTerms = field(default_factory=NoiseTerms)
+    accel: NoiseTerms = field(default_factory=NoiseTerms)
+
+
+@dataclass
+class Calibration:
+    """The whole document. Correlations are (3, N, N): one N×N matrix per axis."""
+
+    sensors: list[SensorCalibration]
+    gyro_random_walk_correlation: np.ndarray
+    gyro_white_correlation: np.ndarray
+    source: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.sensors)
+
+    def topics(self) -> list[str]:
+        return [s.topic for s in self.sensors]
+
+    @staticmethod
+    def identity_correlation(n: int) -> np.ndarray:
+        return np.broadcast_to(np.eye(n), (3, n, n)).copy()
+
+
+# ---------------------------------------------------------------------------- validation
+
+def _where(path: str | Path | None, key: str) -> str:
+    return f'{path}: key {key}' if path else f'key {key}'
+
+
+def _vector(value: Any, key: str, path: str | Path | None, size: int = 3,
+            nonneg: bool = False) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise UserError(f'{_where(path, key)}: expected {size} numbers, got {value!r}') from None
+    if arr.ndim == 0 and size == 3:
+        arr = np.full(3, float(arr))
+    if arr.shape != (size,):
+        raise UserError(f'{_where(path, key)}: expected {size} numbers, got shape {arr.shape}')
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f'{_where(path, key)}: values must be finite, got {arr.tolist()}')
+    if nonneg and np.any(arr < 0):
+        raise UserError(f'{_where(path, key)}: values must be >= 0, got {arr.tolist()}')
+    return arr
+
+
+def check_correlation(mat: np.ndarray, key: str, path: str | Path | None = None,
+                      tol: float = 1e-9) -> np.ndarray:
+    """Raise unless ``mat`` is a valid correlation matrix: symmetric, unit diagonal, PSD."""
+    if mat.ndim != 2 or mat.shape[0] != mat.shape[1]:
+        raise UserError(f'{_where(path, key)}: expected a square matrix, got shape {mat.shape}')
+    if not np.all(np.isfinite(mat)):
+        raise UserError(f'{_where(path, key)}: values must be finite')
+    if not np.allclose(mat, mat.T, atol=1e-9):
+        raise UserError(f'{_where(path, key)}: matrix is not symmetric')
+    if not np.allclose(np.diag(mat), 1.0, atol=1e-9):
+        raise UserError(f'{_where(path, key)}: diagonal must be 1')
+    if np.any(np.abs(mat) > 1.0 + 1e-9):
+        raise UserError(f'{_where(path, key)}: |rho| must be <= 1')
+    lam_min = float(np.linalg.eigvalsh(mat).min())
+    if lam_min < -tol:
+        raise UserError(f'{_where(path, key)}: matrix is not positive semidefinite '
+                        f'(smallest eigenvalue {lam_min:.3g})')
+    return mat
+
+
+def _noise_terms(d: Any, key: str, path: str | Path | None) -> NoiseTerms:
+    if d is None:
+        return NoiseTerms()
+    if not isinstance(d, dict):
+        raise UserError(f'{_where(path, key)}: expected a mapping')
+    out = NoiseTerms()
+    out.bias = _vector(d.get('bias', [0.0] * 3), f'{key}.bias', path)
+    for term in TERMS:
+        if term in d:
+            setattr(out, term, _vector(d[term], f'{key}.{term}', path, nonneg=True))
+    for term, iv in (d.get('interval_95') or {}).items():
+        if term not in TERMS:
+            raise UserError(f'{_where(path, f"{key}.interval_95.{term}")}: unknown term')
+        arr = np.asarray(iv, dtype=float)
+        if arr.shape != (3, 2):
+            raise UserError(f'{_where(path, f"{key}.interval_95.{term}")}: '
+                            f'expected 3 [lo, hi] pairs, got shape {arr.shape}')
+        out.interval_95[term] = arr
+    return out
+
+
+def _correlation(d: Any, key: str, n: int, path: str | Path | None) -> np.ndarray:
+    if d is None:
+        return Calibration.identity_correlation(n)
+    if not isinstance(d, dict):
+        raise UserError(f'{_where(path, key)}: expected a mapping with keys x, y, z')
+    out = np.empty((3, n, n))
+    for a, axis in enumerate(AXES):
+        if axis not in d:
+            raise UserError(f'{_where(path, f"{key}.{axis}")}: missing')
+        try:
+            mat = np.asarray(d[axis], dtype=float)
+        except (TypeError, ValueError):
+            raise UserError(f'{_where(path, f"{key}.{axis}")}: expected an {n}x{n} matrix') from None
+        if mat.shape != (n, n):
+            raise UserError(f'{_where(path, f"{key}.{axis}")}: expected a {n}x{n} matrix '
+                            f'(one row per sensor), got shape {mat.shape}')
+        out[a] = check_correlation(mat, f'{key}.{axis}', path)
+    return out
+
+
+def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibration:
+    """Validate a parsed document and build a :class:`Calibration`. Errors name the key."""
+    if not isinstance(doc, dict):
+        raise UserError(f'{path}: not a calibration document (expected a YAML mapping)')
+    if doc.get('format') != FORMAT:
+        raise UserError(f'{_where(path, "format")}: expected {FORMAT!r}, got {doc.get("format")!r}')
+    if doc.get('version') != VERSION:
+        raise UserError(f'{_where(path, "version")}: expected {VERSION}, got {doc.get("version")!r}')
+    sensors_doc = doc.get('sensors')
+    if not isinstance(sensors_doc, list) or not sensors_doc:
+        raise UserError(f'{_where(path, "sensors")}: missing or empty list')
+    sensors = []
+    for i, s in enumerate(sensors_doc):
+        key = f'sensors[{i}]'
+        if not isinstance(s, dict):
+            raise UserError(f'{_where(path, key)}: expected a mapping')
+        for req in ('name', 'topic', 'rate_hz', 'gyro'):
+            if req not in s:
+                raise UserError(f'{_where(path, f"{key}.{req}")}: missing')
+        rate = float(s['rate_hz'])
+        if not (math.isfinite(rate) and rate > 0):
+            raise UserError(f'{_where(path, f"{key}.rate_hz")}: must be > 0, got {s["rate_hz"]!r}')
+        q = _vector(s.get('rotation', [1, 0, 0, 0]), f'{key}.rotation', path, size=4)
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-3:
+            raise UserError(f'{_where(path, f"{key}.rotation")}: quaternion [w, x, y, z] '
+                            f'must have unit norm, got {norm:.6g}')
+        gyro = _noise_terms(s['gyro'], f'{key}.gyro', path)
+        if np.any(gyro.noise_density <= 0):
+            raise UserError(f'{_where(path, f"{key}.gyro.noise_density")}: must be > 0 on every axis')
+        sensors.append(SensorCalibration(
+            name=str(s['name']), topic=str(s['topic']), rate_hz=rate, rotation=q / norm,
+            time_offset_s=float(s.get('time_offset_s', 0.0)),
+            gyro=gyro, accel=_noise_terms(s.get('accel'), f'{key}.accel', path)))
+    topics = [s.topic for s in sensors]
+    if len(set(topics)) != len(topics):
+        raise UserError(f'{_where(path, "sensors")}: duplicate topic in {topics}')
+    n = len(sensors)
+    corr = doc.get('correlation') or {}
+    if not isinstance(corr, dict):
+        raise UserError(f'{_where(path, "correlation")}: expected a mapping')
+    known = {'format', 'version', 'source', 'sensors', 'correlation', 'notes'}
+    return Calibration(
+        sensors=sensors,
+        gyro_random_walk_correlation=_correlation(
+            corr.get('gyro_random_walk'), 'correlation.gyro_random_walk', n, path),
+        gyro_white_correlation=_correlation(corr.get('gyro_white'), 'correlation.gyro_white', n, path),
+        source=dict(doc.get('source') or {}),
+        notes=list(doc.get('notes') or []),
+        extra={k: v for k, v in doc.items() if k not in known})
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """Read and validate a calibration YAML; a problem is a one-line :class:`UserError`."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise UserError(f'{p}: calibration file not found') from None
+    except OSError as exc:
+        raise UserError(f'{p}: cannot read calibration file ({exc.strerror})') from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark else ''
+        raise UserError(f'{p}: not valid YAML{where}') from None
+    return calibration_from_dict(doc, p)
+
+
+# ---------------------------------------------------------------------------- writing
+
+def _list(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+def _terms_to_dict(t: NoiseTerms) -> dict[str, Any]:
+    d: dict[str, Any] = {'bias': _list(t.bias)}
+    for term in TERMS:
+        d[term] = _list(getattr(t, term))
+    if t.interval_95:
+        d['interval_95'] = {k: _list(v) for k, v in t.interval_95.items()}
+    return d
+
+
+def calibration_to_dict(cal: Calibration) -> dict[str, Any]:
+    doc: dict[str, Any] = {'format': FORMAT, 'version': VERSION, 'source': dict(cal.source)}
+    doc['sensors'] = [{
+        'name': s.name, 'topic': s.topic, 'rate_hz': float(s.rate_hz),
+        'rotation': _list(s.rotation), 'time_offset_s': float(s.time_offset_s),
+        'gyro': _terms_to_dict(s.gyro), 'accel': _terms_to_dict(s.accel),
+    } for s in cal.sensors]
+    doc['correlation'] = {
+        'gyro_random_walk': {ax: _list(cal.gyro_random_walk_correlation[a]) for a, ax in enumerate(AXES)},
+        'gyro_white': {ax: _list(cal.gyro_white_correlation[a]) for a, ax in enumerate(AXES)},
+    }
+    if cal.notes:
+        doc['notes'] = list(cal.notes)
+    doc.update(cal.extra)
+    return doc
+
+
+def save_calibration(cal: Calibration, path: str | Path) -> None:
+    """Write ``cal`` atomically (temp file, then rename)."""
+    text = yaml.safe_dump(calibration_to_dict(cal), sort_keys=False, default_flow_style=None, width=120)
+    write_text_atomic(path, text)

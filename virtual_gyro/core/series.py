@@ -64,3 +64,20 @@ class ImuSeries:
             gyro=self.gyro[sel], accel=self.accel[sel], recv_ns=self.recv_ns[sel],
             orientation=self.orientation[sel], orientation_cov=self.orientation_cov[sel],
             gyro_cov=self.gyro_cov[sel], accel_cov=self.accel_cov[sel])
+
+
+@dataclass
+class Vector3Series:
+    """A geometry_msgs/Vector3Stamped topic as arrays: ``stamp_ns`` (M,), ``vector`` (M, 3)."""
+
+    topic: str
+    frame_id: str
+    stamp_ns: np.ndarray
+    vector: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.stamp_ns = np.asarray(self.stamp_ns, dtype=np.int64)
+        self.vector = np.asarray(self.vector, dtype=np.float64).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])

@@ -11,11 +11,14 @@ setup: $(STAMP) build
 
 $(STAMP): requirements.txt constraints.txt
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
-	$(VENV)/bin/pip install -q -r requirements.txt -c constraints.txt
+	set -o pipefail; $(VENV)/bin/pip install -q -r requirements.txt -c constraints.txt 2>&1 \
+	  | { grep -v 'is ignored: it is neither a file nor a directory' || true; }
 	touch $(STAMP)
 
 build: $(STAMP)
-	source $(VENV)/bin/activate && colcon --log-base log build --base-paths . --packages-select virtual_gyro --event-handlers console_direct- >/dev/null
+	mkdir -p log
+	source $(VENV)/bin/activate && colcon --log-base log build --base-paths . --packages-select virtual_gyro --event-handlers console_direct- >/dev/null 2>log/colcon-build.err \
+	  || { cat log/colcon-build.err; exit 1; }
 	@echo "installed: install/virtual_gyro/lib/virtual_gyro/"
 
 demo: setup

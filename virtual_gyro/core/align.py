@@ -1,0 +1,226 @@
+"""Time alignment for the live node: a reorder buffer that releases samples in (body stamp, sensor) order.
+
+Pure Python/numpy, no ROS. The node pushes every message as it arrives; the aligner gives back
+ordered batches for ``FusionEngine.process(..., watermark_ns)``.
+
+- **Watermark** = min over *active* sensors of their latest body stamp: an epoch is released the
+  moment its last input arrives (each sensor's own messages are expected in stamp order, as one
+  publisher per topic gives them). It never lags the newest stamp seen by more than
+  ``max_latency_ns`` (a slow sensor is not waited for longer), and it never goes back.
+- **Late**: a message at or below the released watermark cannot be processed in order any more;
+  it is dropped and counted (``late``).
+- **Duplicate**: a (body stamp, sensor) already buffered or equal to the sensor's latest stamp is
+  dropped and counted.
+- **Invalid**: stamp ≤ 0 or a non-finite value: dropped and counted (nothing NaN reaches the filter).
+- **Stale**: a sensor with no message for ``sensor_timeout_ns`` on the caller's clock (the node
+  clock) is excluded: the watermark no longer waits for it. It is taken back with its next
+  in-order message. Exclusions and returns are queued in :attr:`Aligner.events`.
+- **Backwards jump**: a stamp more than ``time_jump_ns`` behind its sensor's latest stamp (a bag
+  restarting, a sim-time reset). :meth:`Aligner.push` returns :data:`JUMP` without taking the
+  sample; the caller flushes, resets the engine and the aligner, and pushes the sample again.
+
+Body stamp = header stamp + the sensor's calibrated time offset (``offsets_ns``), the same as
+``FusionEngine.body_stamp``; batches carry the *header* stamps, which is what ``process`` takes.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+#: results of :meth:`Aligner.push`
+ACCEPTED, LATE, DUPLICATE, INVALID, JUMP = 'accepted', 'late', 'duplicate', 'invalid', 'jump'
+
+_NEG = -(2 ** 63)
+
+
+@dataclass
+class Batch:
+    """Samples released in (body stamp, sensor) order, and the watermark that released them."""
+
+    sensor: np.ndarray      # (M,) int64
+    stamp_ns: np.ndarray    # (M,) int64 header stamps
+    gyro: np.ndarray        # (M, 3) rad/s, sensor frame
+    accel: np.ndarray       # (M, 3) m/s^2, sensor frame
+    watermark_ns: int
+
+    def __len__(self) -> int:
+        return int(self.sensor.shape[0])
+
+
+@dataclass
+class SensorStats:
+    """Counters and state of one input (what the node reports on /diagnostics)."""
+
+    received: int = 0
+    accepted: int = 0
+    late: int = 0
+    duplicate: int = 0
+    invalid: int = 0
+    jumps: int = 0
+    exclusions: int = 0
+    active: bool = True
+    seen: bool = False
+    last_stamp_ns: int = 0      # header stamp of the newest accepted message
+    last_arrival_ns: int = 0    # caller clock at the newest message of any kind
+
+    @property
+    def rejected(self) -> int:
+        return self.late + self.duplicate + self.invalid
+
+
+class Aligner:
+    """Reorder buffer keyed by (body stamp, sensor); see the module docstring for the rules."""
+
+    def __init__(self, n: int, offsets_ns: Sequence[int], max_latency_ns: int,
+                 sensor_timeout_ns: int, time_jump_ns: int | None = None) -> None:
+        if len(offsets_ns) != n:
+            raise ValueError(f'{len(offsets_ns)} offsets for {n} sensors')
+        self.n = n
+        self.offsets_ns = [int(o) for o in offsets_ns]
+        self.max_latency_ns = int(max_latency_ns)
+        self.sensor_timeout_ns = int(sensor_timeout_ns)
+        self.time_jump_ns = int(time_jump_ns if time_jump_ns is not None
+                                else max(10 * max_latency_ns, 1_000_000_000))
+        self.stats = [SensorStats() for _ in range(n)]
+        #: (kind, sensor, detail) tuples: ('excluded' | 'returned' | 'jump', i, text); the caller drains it
+        self.events: list[tuple[str, int, str]] = []
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the timeline (buffer, stamps, watermark); counters are kept."""
+        self._heap: list[tuple] = []
+        self._keys: set[tuple[int, int]] = set()
+        self._last_body = [_NEG] * self.n
+        self._max_body = _NEG
+        self._released = _NEG
+        self._started = False
+        self._next_check = 0
+        for s in self.stats:
+            s.active, s.seen = True, False
+
+    @property
+    def released_ns(self) -> int | None:
+        """The watermark of the last release (None before the first)."""
+        return None if self._released == _NEG else self._released
+
+    def pending(self) -> int:
+        """Samples waiting in the buffer."""
+        return len(self._heap)
+
+    def active(self) -> list[bool]:
+        return [s.active for s in self.stats]
+
+    def watermark(self) -> int:
+        """Current watermark: min over active sensors of their latest body stamp, floored at
+        newest − max_latency, never below the previous release. No active sensor: newest."""
+        w = None
+        for s, last in zip(self.stats, self._last_body, strict=True):
+            if s.active and (w is None or last < w):
+                w = last
+        if w is None:
+            w = self._max_body
+        floor = self._max_body - self.max_latency_ns if self._max_body != _NEG else _NEG
+        return max(w, floor, self._released)
+
+    # ------------------------------------------------------------------ input
+
+    def push(self, sensor: int, stamp_ns: int, gyro: Sequence[float], accel: Sequence[float],
+             now_ns: int) -> str:
+        """Offer one message (header stamp, sensor-frame values) that arrived at ``now_ns``.
+
+        Returns :data:`ACCEPTED`, :data:`LATE`, :data:`DUPLICATE`, :data:`INVALID` or :data:`JUMP`.
+        """
+        st = self.stats[sensor]
+        st.received += 1
+        st.last_arrival_ns = now_ns
+        if not self._started:
+            self._started = True
+            for s in self.stats:          # sensors never heard of time out from the first message
+                s.last_arrival_ns = now_ns
+        gx, gy, gz = gyro
+        ax, ay, az = accel
+        if stamp_ns <= 0 or not math.isfinite(gx + gy + gz + ax + ay + az):
+            st.invalid += 1
+            return INVALID
+        body = stamp_ns + self.offsets_ns[sensor]
+        last = self._last_body[sensor]
+        if last != _NEG and body < last - self.time_jump_ns:
+            st.jumps += 1
+            self.events.append(('jump', sensor, f'stamp jumped back {(last - body) * 1e-9:.3f} s'))
+            return JUMP
+        key = (body, sensor)
+        if body == last or key in self._keys:
+            st.duplicate += 1
+            return DUPLICATE
+        if body <= self._released:
+            st.late += 1
+            return LATE
+        self._keys.add(key)
+        heapq.heappush(self._heap, (body, sensor, stamp_ns, gx, gy, gz, ax, ay, az))
+        if body > last:
+            self._last_body[sensor] = body
+            st.last_stamp_ns = stamp_ns
+        if body > self._max_body:
+            self._max_body = body
+        st.accepted += 1
+        st.seen = True
+        if not st.active:
+            st.active = True
+            self.events.append(('returned', sensor, 'messages again'))
+        if now_ns >= self._next_check:
+            self.check_timeouts(now_ns)
+        return ACCEPTED
+
+    def check_timeouts(self, now_ns: int) -> None:
+        """Exclude every active sensor silent for more than the timeout (caller's clock)."""
+        self._next_check = now_ns + max(self.sensor_timeout_ns // 8, 1)
+        if not self._started:
+            return
+        for i, s in enumerate(self.stats):
+            if now_ns < s.last_arrival_ns:       # the clock went back (sim time restarted)
+                s.last_arrival_ns = now_ns
+            elif s.active and now_ns - s.last_arrival_ns > self.sensor_timeout_ns:
+                s.active = False
+                s.exclusions += 1
+                silent = (now_ns - s.last_arrival_ns) * 1e-9
+                self.events.append(('excluded', i, f'no message for {silent:.3f} s'))
+
+    # ------------------------------------------------------------------ output
+
+    def release(self) -> Batch | None:
+        """Pop every buffered sample at or below the watermark; None when the watermark did not move."""
+        w = self.watermark()
+        if w <= self._released:
+            return None
+        self._released = w
+        return self._pop_until(w)
+
+    def flush(self) -> Batch | None:
+        """Release everything buffered (end of stream, before a reset)."""
+        if not self._heap:
+            return None
+        w = max(self._max_body, self._released)
+        self._released = w
+        return self._pop_until(w)
+
+    def _pop_until(self, w: int) -> Batch:
+        heap, keys, out = self._heap, self._keys, []
+        while heap and heap[0][0] <= w:
+            e = heapq.heappop(heap)
+            keys.discard((e[0], e[1]))
+            out.append(e)
+        m = len(out)
+        if m == 0:
+            return Batch(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
+                         np.zeros((0, 3)), w)
+        sensor = np.fromiter((e[1] for e in out), np.int64, m)
+        stamp = np.fromiter((e[2] for e in out), np.int64, m)
+        vals = np.array([e[3:] for e in out], dtype=np.float64)
+        return Batch(sensor, stamp, vals[:, :3], vals[:, 3:], w)

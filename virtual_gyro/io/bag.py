@@ -1,0 +1,938 @@
+"""rosbag2 read/write for sensor_msgs/Imu (and Vector3Stamped) topics, MCAP or SQLite3, in bulk.
+
+Reading parses MCAP records directly: the summary's chunk indexes and the per-channel
+MessageIndex records give every message's offset in its (once-decompressed) chunk, and all
+payloads of one size decode through one numpy view (:mod:`virtual_gyro.io.imu_cdr`). Anything
+outside the fixed CDR layout goes to rosbags' generic deserializer. Writing builds MCAP chunks
+from structured arrays (no per-message Python) and a Jazzy-compatible ``metadata.yaml``.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import sqlite3
+import struct
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zstandard
+
+from virtual_gyro.atomic import atomic_path
+from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.errors import UserError
+from virtual_gyro.io import imu_cdr
+from virtual_gyro.io.imu_cdr import IMU_FIELDS, VECTOR3_FIELDS, Decoded, Fields
+
+IMU_TYPE = 'sensor_msgs/msg/Imu'
+VECTOR3_TYPE = 'geometry_msgs/msg/Vector3Stamped'
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+SQLITE_MAGIC = b'SQLite format 3\x00'
+_FIELDS = {IMU_TYPE: IMU_FIELDS, VECTOR3_TYPE: VECTOR3_FIELDS}
+
+
+class _Corrupt(Exception):
+    """Internal: malformed storage file (turned into a UserError naming the path)."""
+
+
+# ------------------------------------------------------------------------------------ generic fallback
+@cache
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _generic_decoder(msgtype: str) -> Callable[[bytes], tuple]:
+    """rosbags' generic CDR deserializer in the ``imu_cdr`` fallback form."""
+    ts = _typestore()
+
+    def decode(raw: bytes) -> tuple:
+        msg = ts.deserialize_cdr(raw, msgtype)
+        st = msg.header.stamp
+        if msgtype == IMU_TYPE:
+            q, w, a = msg.orientation, msg.angular_velocity, msg.linear_acceleration
+            vals = {'orientation': [q.x, q.y, q.z, q.w], 'orientation_cov': msg.orientation_covariance,
+                    'gyro': [w.x, w.y, w.z], 'gyro_cov': msg.angular_velocity_covariance,
+                    'accel': [a.x, a.y, a.z], 'accel_cov': msg.linear_acceleration_covariance}
+        else:
+            vals = {'vector': [msg.vector.x, msg.vector.y, msg.vector.z]}
+        return st.sec * 1_000_000_000 + st.nanosec, msg.header.frame_id, vals
+
+    return decode
+
+
+# ------------------------------------------------------------------------------------ storage discovery
+@dataclass
+class _Topic:
+    name: str
+    msgtype: str
+    count: int = 0
+
+
+@dataclass
+class _Bag:
+    path: Path
+    storage: str  # 'mcap' | 'sqlite3'
+    files: list[Path]
+    compression_mode: str = ''  # '', 'file', 'message'
+    topics: dict[str, _Topic] = field(default_factory=dict)
+
+
+def _sniff(p: Path) -> str | None:
+    try:
+        with open(p, 'rb') as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise UserError(f'{p}: cannot read ({exc.strerror})') from None
+    if head.startswith(MCAP_MAGIC):
+        return 'mcap'
+    if head.startswith(SQLITE_MAGIC):
+        return 'sqlite3'
+    if head.startswith(b'\x28\xb5\x2f\xfd'):
+        return 'zstd'
+    return None
+
+
+def _open_bag(path: str | os.PathLike[str]) -> _Bag:
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f'{p}: no such bag (file or directory not found)')
+    if p.is_dir():
+        meta_path = p / 'metadata.yaml'
+        if meta_path.is_file():
+            try:
+                meta = yaml.safe_load(meta_path.read_text())['rosbag2_bagfile_information']
+                rel = list(meta['relative_file_paths'])
+                ident = str(meta.get('storage_identifier', ''))
+                mode = str(meta.get('compression_mode', '') or '').lower()
+            except (yaml.YAMLError, KeyError, TypeError, UnicodeDecodeError) as exc:
+                raise UserError(f'{meta_path}: not a rosbag2 metadata file ({exc})') from None
+            files = [p / r for r in rel]
+            for f in files:
+                if not f.is_file():
+                    raise UserError(f'{p}: bag file {f.name} listed in metadata.yaml is missing')
+            if mode not in ('', 'none', 'file', 'message'):
+                raise UserError(f'{p}: unsupported compression mode {mode!r}')
+            mode = '' if mode == 'none' else mode
+        else:
+            files = sorted([*p.glob('*.mcap'), *p.glob('*.db3')])
+            ident, mode = '', ''
+        if not files:
+            raise UserError(f'{p}: not a rosbag2 (no metadata.yaml and no .mcap/.db3 files)')
+    else:
+        files, ident, mode = [p], '', ''
+    kinds = set()
+    for f in files:
+        kind = _sniff(f)
+        if kind == 'zstd':
+            mode = 'file'
+            kind = 'mcap' if '.mcap' in f.name else 'sqlite3' if '.db3' in f.name else ident or None
+        if kind is None:
+            raise UserError(f'{f}: not an MCAP or SQLite3 bag file')
+        kinds.add(kind)
+    if len(kinds) != 1:
+        raise UserError(f'{p}: mixes MCAP and SQLite3 files')
+    return _Bag(p, kinds.pop(), files, mode)
+
+
+@contextmanager
+def _file_bytes(f: Path, compressed: bool) -> Iterator[memoryview]:
+    """The bytes of a storage file (memory-mapped; decompressed in memory for file compression)."""
+    if compressed:
+        with open(f, 'rb') as fh:
+            try:
+                data = zstandard.ZstdDecompressor().stream_reader(fh).read()
+            except zstandard.ZstdError as exc:
+                raise UserError(f'{f}: corrupt zstd-compressed bag file ({exc})') from None
+        yield memoryview(data)
+        return
+    with open(f, 'rb') as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            raise UserError(f'{f}: empty file, not a bag')
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    mv = memoryview(mm)
+    try:
+        yield mv
+    finally:
+        mv.release()
+        mm.close()
+
+
+# ------------------------------------------------------------------------------------ MCAP parsing
+_U16 = struct.Struct('<H')
+_U32 = struct.Struct('<I')
+_U64 = struct.Struct('<Q')
+_REC = struct.Struct('<BQ')
+_MAP16_64 = np.dtype([('c', '<u2'), ('o', '<u8')])  # MCAP map<uint16, uint64> entry
+
+
+def _str(b: memoryview, pos: int) -> tuple[str, int]:
+    n = _U32.unpack_from(b, pos)[0]
+    return bytes(b[pos + 4:pos + 4 + n]).decode('utf-8', errors='replace'), pos + 4 + n
+
+
+def _records(b: memoryview, start: int, end: int) -> Iterator[tuple[int, int, int]]:
+    """(opcode, body start, body end) of the records in ``b[start:end]``."""
+    pos = start
+    while pos < end:
+        if pos + 9 > end:
+            raise _Corrupt(f'truncated record at offset {pos}')
+        op, n = _REC.unpack_from(b, pos)
+        body = pos + 9
+        if body + n > end:
+            raise _Corrupt(f'truncated record at offset {pos}')
+        yield op, body, body + n
+        pos = body + n
+
+
+@dataclass
+class _ChunkIdx:
+    start_time: int
+    end_time: int
+    offset: int
+    length: int
+    index_offsets: dict[int, int]
+    index_length: int
+
+
+@dataclass
+class _Mcap:
+    buf: memoryview
+    schemas: dict[int, tuple[str, str]] = field(default_factory=dict)  # id -> (name, encoding)
+    channels: dict[int, tuple[str, int, str]] = field(default_factory=dict)  # id -> (topic, schema, encoding)
+    chunks: list[_ChunkIdx] | None = None  # None: no summary, scan linearly
+    counts: dict[int, int] | None = None
+
+    def msgtype(self, cid: int) -> str:
+        topic, sid, enc = self.channels[cid]
+        name = self.schemas.get(sid, ('', ''))[0]
+        return name if enc == 'cdr' else f'{name} ({enc})'
+
+
+def _parse_schema(b: memoryview, s: int) -> tuple[int, str, str]:
+    sid = _U16.unpack_from(b, s)[0]
+    name, pos = _str(b, s + 2)
+    enc, pos = _str(b, pos)
+    return sid, name, enc
+
+
+def _parse_channel(b: memoryview, s: int) -> tuple[int, str, int, str]:
+    cid, sid = struct.unpack_from('<HH', b, s)
+    topic, pos = _str(b, s + 4)
+    enc, pos = _str(b, pos)
+    return cid, topic, sid, enc
+
+
+def _parse_mcap(b: memoryview) -> _Mcap:
+    n = len(b)
+    if n < 16 or bytes(b[:8]) != MCAP_MAGIC:
+        raise _Corrupt('not an MCAP file')
+    if bytes(b[n - 8:]) != MCAP_MAGIC or n < 8 + 29 + 8 or b[n - 8 - 29] != 0x02:
+        raise _Corrupt('truncated MCAP (no footer; the recording was cut short? try `ros2 bag reindex`)')
+    summary_start = _U64.unpack_from(b, n - 8 - 20)[0]
+    m = _Mcap(b)
+    if summary_start == 0:
+        return m
+    if summary_start >= n - 37:
+        raise _Corrupt('corrupt MCAP footer')
+    m.chunks = []
+    for op, s, _e in _records(b, summary_start, n - 8 - 29):
+        if op == 0x03:
+            sid, name, enc = _parse_schema(b, s)
+            m.schemas[sid] = (name, enc)
+        elif op == 0x04:
+            cid, topic, sid, enc = _parse_channel(b, s)
+            m.channels[cid] = (topic, sid, enc)
+        elif op == 0x08:
+            t0, t1, off, length = struct.unpack_from('<QQQQ', b, s)
+            mlen = _U32.unpack_from(b, s + 32)[0]
+            ent = np.frombuffer(b, dtype=_MAP16_64, count=mlen // 10, offset=s + 36)
+            idx_len = _U64.unpack_from(b, s + 36 + mlen)[0]
+            m.chunks.append(_ChunkIdx(t0, t1, off, length, dict(zip(ent['c'].tolist(), ent['o'].tolist(),
+                                                                    strict=True)), idx_len))
+        elif op == 0x0B:
+            mlen = _U32.unpack_from(b, s + 42)[0]
+            ent = np.frombuffer(b, dtype=_MAP16_64, count=mlen // 10, offset=s + 46)
+            m.counts = dict(zip(ent['c'].tolist(), ent['o'].tolist(), strict=True))
+    m.chunks.sort(key=lambda c: c.offset)
+    if not m.channels:  # summary without channel records: take them from the data section
+        _scan(m, want=set())
+    return m
+
+
+_DECOMP = zstandard.ZstdDecompressor()
+
+
+def _chunk_records(b: memoryview, off: int) -> np.ndarray:
+    """Decompressed records of the Chunk record at ``off`` as a uint8 array."""
+    if off + 9 > len(b) or b[off] != 0x06:
+        raise _Corrupt(f'no chunk record at offset {off}')
+    n = _U64.unpack_from(b, off + 1)[0]
+    s = off + 9
+    if s + n > len(b):
+        raise _Corrupt(f'truncated chunk at offset {off}')
+    usize = _U64.unpack_from(b, s + 16)[0]
+    comp, pos = _str(b, s + 28)
+    rlen = _U64.unpack_from(b, pos)[0]
+    data = b[pos + 8:pos + 8 + rlen]
+    try:
+        if comp == '':
+            out = data
+        elif comp == 'zstd':
+            out = _DECOMP.decompress(data, max_output_size=usize)
+        elif comp == 'lz4':
+            import lz4.frame
+            out = lz4.frame.decompress(data)
+        else:
+            raise _Corrupt(f'unsupported chunk compression {comp!r}')
+    except zstandard.ZstdError as exc:
+        raise _Corrupt(f'corrupt chunk at offset {off} ({exc})') from None
+    if len(out) != usize:
+        raise _Corrupt(f'corrupt chunk at offset {off} (size mismatch)')
+    return np.frombuffer(out, dtype=np.uint8)
+
+
+def _scan_records(b: memoryview | np.ndarray, start: int, end: int, m: _Mcap, want: set[int],
+                  sink: list) -> None:
+    """Linear scan (no index): schemas/channels into ``m``, wanted messages (cid, log, offset) to sink."""
+    mv = memoryview(b) if isinstance(b, np.ndarray) else b
+    for op, s, _e in _records(mv, start, end):
+        if op == 0x03:
+            sid, name, enc = _parse_schema(mv, s)
+            m.schemas[sid] = (name, enc)
+        elif op == 0x04:
+            cid, topic, sid, enc = _parse_channel(mv, s)
+            m.channels[cid] = (topic, sid, enc)
+        elif op == 0x05:
+            cid = _U16.unpack_from(mv, s)[0]
+            if cid in want:
+                sink.append((cid, _U64.unpack_from(mv, s + 6)[0], s - 9, b))
+        elif op == 0x06:
+            recs = _chunk_records(mv, s - 9)
+            inner: list = []
+            _scan_records(recs, 0, len(recs), m, want, inner)
+            sink.extend(inner)
+
+
+def _scan(m: _Mcap, want: set[int]) -> list:
+    sink: list = []
+    _scan_records(m.buf, 8, len(m.buf) - 8 - 29, m, want, sink)
+    return sink
+
+
+def _index_entries(b: memoryview, off: int, cid: int) -> np.ndarray:
+    if off + 15 > len(b) or b[off] != 0x07 or _U16.unpack_from(b, off + 9)[0] != cid:
+        raise _Corrupt(f'bad message index at offset {off}')
+    n = _U32.unpack_from(b, off + 11)[0]
+    if off + 15 + n > len(b):
+        raise _Corrupt(f'truncated message index at offset {off}')
+    return np.frombuffer(b, dtype='<u8', count=n // 8, offset=off + 15).reshape(-1, 2)
+
+
+def _gather8(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """uint64 little-endian values at byte offsets ``at`` (unaligned)."""
+    win = np.lib.stride_tricks.sliding_window_view(buf, 8)
+    return win[at].copy().view('<u8').ravel()
+
+
+@dataclass
+class _Acc:
+    """Decoded parts of one topic."""
+
+    parts: list[Decoded] = field(default_factory=list)
+    recv: list[np.ndarray] = field(default_factory=list)
+
+
+def _decode_in_chunk(buf: np.ndarray, cids: np.ndarray, logs: np.ndarray, offs: np.ndarray,
+                     fields_of: dict[int, Fields], decoders: dict[int, Callable],
+                     accs: dict[int, _Acc]) -> None:
+    """Decode messages at record offsets ``offs`` of a decompressed chunk (channel-contiguous)."""
+    k = offs.size
+    if k == 0:
+        return
+    if int(offs.max()) + 31 > buf.size:
+        raise _Corrupt('message index points outside its chunk')
+    ops = buf[offs]
+    lens = _gather8(buf, offs + 1)
+    if (ops != 0x05).any() or int((offs + 9 + lens).max()) > buf.size or (lens < 22).any():
+        raise _Corrupt('message index does not match chunk records')
+    sizes = (lens - 22).astype(np.int64)
+    starts = offs.astype(np.int64) + 31
+    # split into runs of equal (channel, size): usually one run per channel
+    brk = np.flatnonzero((cids[1:] != cids[:-1]) | (sizes[1:] != sizes[:-1])) + 1
+    bounds = np.concatenate([[0], brk, [k]]).tolist()
+    for a, z in zip(bounds[:-1], bounds[1:], strict=True):
+        cid = int(cids[a])
+        size = int(sizes[a])
+        fields = fields_of[cid]
+        nfloat = 8 * sum(c for _, c in fields)
+        st = starts[a:z]
+        body = size - nfloat
+        if body >= 16 and (body - 4) % 8 == 0:
+            rows = np.lib.stride_tricks.sliding_window_view(buf, size)[st]
+            dec, ok = imu_cdr.decode_rows(rows, fields)
+        else:
+            dec, ok = None, np.zeros(z - a, dtype=bool)
+        acc = accs[cid]
+        if dec is not None and len(dec):
+            acc.parts.append(dec)
+            acc.recv.append(logs[a:z][ok])
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
+            payloads = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
+            acc.parts.append(imu_cdr.decode_generic(payloads, decoders[cid], fields))
+            acc.recv.append(logs[a:z][bad])
+
+
+def _read_mcap_file(b: memoryview, f: Path, want_types: set[str], topics: set[str] | None,
+                    accs: dict[str, _Acc], progress: bool) -> None:
+    m = _parse_mcap(b)
+    want = {cid for cid, (t, _, _) in m.channels.items()
+            if m.msgtype(cid) in want_types and (topics is None or t in topics)}
+    fields_of = {cid: _FIELDS[m.msgtype(cid)] for cid in want}
+    decoders = {cid: _generic_decoder(m.msgtype(cid)) for cid in want}
+    by_cid = {cid: _Acc() for cid in want}
+    if not want:
+        return
+    if m.chunks is None or (m.chunks == [] and (m.counts or {})):
+        _read_scanned(m, want, fields_of, decoders, by_cid)
+    else:
+        total = len(m.chunks)
+        for i, ch in enumerate(m.chunks):
+            sel = [c for c in ch.index_offsets if c in want]
+            if not sel:
+                if not ch.index_offsets and ch.index_length == 0:  # a chunk without message index
+                    _read_scanned(m, want, fields_of, decoders, by_cid, only=ch.offset)
+                continue
+            ents = [_index_entries(b, ch.index_offsets[c], c) for c in sel]
+            buf = _chunk_records(b, ch.offset)
+            cids = np.repeat(np.array(sel, dtype=np.int64), [e.shape[0] for e in ents])
+            allent = np.concatenate(ents)
+            _decode_in_chunk(buf, cids, allent[:, 0].astype(np.int64), allent[:, 1].astype(np.int64),
+                             fields_of, decoders, by_cid)
+            if progress and (i + 1) % max(1, total // 10) == 0:
+                print(f'{f}: {100 * (i + 1) // total}%', file=sys.stderr)
+    for cid, acc in by_cid.items():
+        dst = accs.setdefault(m.channels[cid][0], _Acc())
+        dst.parts.extend(acc.parts)
+        dst.recv.extend(acc.recv)
+
+
+def _read_scanned(m: _Mcap, want: set[int], fields_of: dict, decoders: dict, accs: dict[int, _Acc],
+                  only: int | None = None) -> None:
+    """Decode messages found by a linear scan (files without summary or chunks without index)."""
+    sink: list = []
+    if only is None:
+        _scan_records(m.buf, 8, len(m.buf) - 8 - 29, m, want, sink)
+    else:
+        n = _U64.unpack_from(m.buf, only + 1)[0]
+        _scan_records(m.buf, only, only + 9 + n, m, want, sink)
+    # group by the buffer holding the record (a chunk or the file itself)
+    groups: dict[int, list] = {}
+    bufs: dict[int, np.ndarray] = {}
+    for cid, log, off, holder in sink:
+        key = id(holder)
+        bufs[key] = holder if isinstance(holder, np.ndarray) else np.frombuffer(holder, dtype=np.uint8)
+        groups.setdefault(key, []).append((cid, log, off))
+    for key, items in groups.items():
+        arr = np.array(items, dtype=np.int64).reshape(-1, 3)
+        order = np.argsort(arr[:, 0], kind='stable')
+        arr = arr[order]
+        _decode_in_chunk(bufs[key], arr[:, 0], arr[:, 1], arr[:, 2], fields_of, decoders, accs)
+
+
+def _mcap_topics(b: memoryview) -> dict[str, _Topic]:
+    m = _parse_mcap(b)
+    counts: dict[int, int] = {}
+    if m.counts is not None:
+        counts = dict(m.counts)
+    elif m.chunks:
+        for ch in m.chunks:
+            for c, off in ch.index_offsets.items():
+                counts[c] = counts.get(c, 0) + _index_entries(b, off, c).shape[0]
+    else:
+        for cid, _log, _off, _h in _scan(m, set(m.channels)):
+            counts[cid] = counts.get(cid, 0) + 1
+    out: dict[str, _Topic] = {}
+    for cid, (topic, _sid, _enc) in m.channels.items():
+        t = out.setdefault(topic, _Topic(topic, m.msgtype(cid)))
+        t.count += counts.get(cid, 0)
+    return out
+
+
+# ------------------------------------------------------------------------------------ SQLite3
+@contextmanager
+def _sqlite(f: Path, compressed: bool) -> Iterator[sqlite3.Connection]:
+    tmp = None
+    if compressed:
+        import tempfile
+        fd, tmp = tempfile.mkstemp(suffix='.db3')
+        with os.fdopen(fd, 'wb') as out, open(f, 'rb') as fh:
+            try:
+                zstandard.ZstdDecompressor().copy_stream(fh, out)
+            except zstandard.ZstdError as exc:
+                raise UserError(f'{f}: corrupt zstd-compressed bag file ({exc})') from None
+        src = Path(tmp)
+    else:
+        src = f
+    try:
+        conn = sqlite3.connect(f'file:{src.absolute()}?mode=ro&immutable=1', uri=True)
+        try:
+            yield conn
+        finally:
+            conn.close()
+    finally:
+        if tmp:
+            os.unlink(tmp)
+
+
+def _sqlite_topics(conn: sqlite3.Connection) -> tuple[dict[str, _Topic], dict[int, str]]:
+    rows = conn.execute('SELECT id, name, type FROM topics').fetchall()
+    counts = dict(conn.execute('SELECT topic_id, count(*) FROM messages GROUP BY topic_id').fetchall())
+    out: dict[str, _Topic] = {}
+    ids: dict[int, str] = {}
+    for tid, name, typ in rows:
+        t = out.setdefault(name, _Topic(name, typ))
+        t.count += counts.get(tid, 0)
+        ids[tid] = typ
+    return out, ids
+
+
+def _read_sqlite_file(conn: sqlite3.Connection, want_types: set[str], topics: set[str] | None,
+                      message_compressed: bool, accs: dict[str, _Acc]) -> None:
+    rows = conn.execute('SELECT id, name, type FROM topics').fetchall()
+    want = {tid: (name, typ) for tid, name, typ in rows
+            if typ in want_types and (topics is None or name in topics)}
+    if not want:
+        return
+    q = ','.join(str(int(t)) for t in want)
+    res = conn.execute(f'SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({q}) ORDER BY id')
+    fetched = res.fetchall()
+    if not fetched:
+        return
+    tids, stamps, datas = zip(*fetched, strict=True)
+    del fetched
+    tids_a = np.array(tids, dtype=np.int64)
+    stamps_a = np.array(stamps, dtype=np.int64)
+    if message_compressed:
+        d = zstandard.ZstdDecompressor()
+        datas = [d.decompress(x) for x in datas]
+    for tid, (name, typ) in want.items():
+        idx = np.flatnonzero(tids_a == tid)
+        if not idx.size:
+            continue
+        payloads = [datas[i] for i in idx.tolist()] if idx.size != len(datas) else datas
+        dec = imu_cdr.decode_batch(payloads, _FIELDS[typ], fallback=_generic_decoder(typ))
+        acc = accs.setdefault(name, _Acc())
+        acc.parts.append(dec)
+        acc.recv.append(stamps_a[idx])
+
+
+# ------------------------------------------------------------------------------------ public reading
+def _all_topics(bag: _Bag) -> dict[str, _Topic]:
+    out: dict[str, _Topic] = {}
+    for f in bag.files:
+        try:
+            if bag.storage == 'mcap':
+                with _file_bytes(f, bag.compression_mode == 'file') as b:
+                    found = _mcap_topics(b)
+            else:
+                with _sqlite(f, bag.compression_mode == 'file') as conn:
+                    found, _ = _sqlite_topics(conn)
+        except (_Corrupt, sqlite3.DatabaseError, struct.error, ValueError) as exc:
+            raise UserError(f'{f}: corrupt bag file ({exc})') from None
+        for name, t in found.items():
+            dst = out.setdefault(name, _Topic(name, t.msgtype))
+            dst.count += t.count
+    return out
+
+
+def list_imu_topics(path: str | os.PathLike[str]) -> dict[str, int]:
+    """Topic → message count for every sensor_msgs/msg/Imu topic of the bag (sorted by topic)."""
+    return _list_typed(_open_bag(path), IMU_TYPE)
+
+
+def _list_typed(bag: _Bag, msgtype: str) -> dict[str, int]:
+    return {n: t.count for n, t in sorted(_all_topics(bag).items()) if t.msgtype == msgtype}
+
+
+def _select(bag: _Bag, msgtype: str, topics: Sequence[str] | None) -> list[str]:
+    every = _all_topics(bag)
+    typed = sorted(n for n, t in every.items() if t.msgtype == msgtype)
+    if not typed:
+        others = ', '.join(f'{n} [{t.msgtype}]' for n, t in sorted(every.items())) or 'none'
+        raise UserError(f'{bag.path}: no {msgtype} topics in this bag (topics: {others})')
+    if topics is None:
+        return typed
+    if isinstance(topics, str):
+        topics = [topics]
+    for t in topics:
+        if t not in every:
+            raise UserError(f'{bag.path}: topic {t} not found (its {msgtype} topics: {", ".join(typed)})')
+        if every[t].msgtype != msgtype:
+            raise UserError(f'{bag.path}: topic {t} is {every[t].msgtype}, not {msgtype} '
+                            f'(its {msgtype} topics: {", ".join(typed)})')
+    return list(dict.fromkeys(topics))
+
+
+def _read(bag: _Bag, msgtype: str, names: list[str], progress: bool) -> dict[str, tuple[Decoded, np.ndarray]]:
+    accs: dict[str, _Acc] = {}
+    wanted = set(names)
+    for f in bag.files:
+        try:
+            if bag.storage == 'mcap':
+                with _file_bytes(f, bag.compression_mode == 'file') as b:
+                    _read_mcap_file(b, f, {msgtype}, wanted, accs, progress)
+            else:
+                with _sqlite(f, bag.compression_mode == 'file') as conn:
+                    _read_sqlite_file(conn, {msgtype}, wanted, bag.compression_mode == 'message', accs)
+        except (_Corrupt, sqlite3.DatabaseError, struct.error) as exc:
+            raise UserError(f'{f}: corrupt bag file ({exc})') from None
+        except Exception as exc:  # the generic deserializer failing on a payload
+            if isinstance(exc, UserError):
+                raise
+            raise UserError(f'{f}: cannot decode {msgtype} messages ({type(exc).__name__}: {exc})') from None
+    fields = _FIELDS[msgtype]
+    out = {}
+    for name in names:
+        acc = accs.get(name, _Acc())
+        dec = imu_cdr.concat_decoded(acc.parts, fields)
+        recv = np.concatenate(acc.recv) if acc.recv else np.zeros(0, np.int64)
+        if recv.size > 1 and (np.diff(recv) < 0).any():
+            order = np.argsort(recv, kind='stable')
+            dec = imu_cdr.take_decoded(dec, order)
+            recv = recv[order]
+        out[name] = (dec, recv)
+    return out
+
+
+def read_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = None, *,
+                 start_ns: int | None = None, end_ns: int | None = None,
+                 progress: bool = False) -> dict[str, ImuSeries]:
+    """Read sensor_msgs/Imu topics of a rosbag2 (directory, .mcap or .db3) into :class:`ImuSeries`.
+
+    ``topics`` None reads every Imu topic in sorted order, else the given ones in that order.
+    Messages are in log (receive) order; ``recv_ns`` is the bag's log time. ``start_ns``/``end_ns``
+    keep messages whose *header* stamp is in ``[start_ns, end_ns)``.
+    """
+    bag = _open_bag(path)
+    names = _select(bag, IMU_TYPE, topics)
+    out = {}
+    for name, (dec, recv) in _read(bag, IMU_TYPE, names, progress).items():
+        if start_ns is not None or end_ns is not None:
+            keep = np.ones(len(dec), dtype=bool)
+            if start_ns is not None:
+                keep &= dec.stamp_ns >= start_ns
+            if end_ns is not None:
+                keep &= dec.stamp_ns < end_ns
+            if not keep.all():
+                dec, recv = imu_cdr.take_decoded(dec, keep), recv[keep]
+        out[name] = imu_cdr.decoded_to_imu(dec, name, recv)
+    return out
+
+
+def read_vector3_bag(path: str | os.PathLike[str],
+                     topics: Sequence[str] | None = None) -> dict[str, Vector3Series]:
+    """Read geometry_msgs/Vector3Stamped topics into :class:`Vector3Series` (log order)."""
+    bag = _open_bag(path)
+    names = _select(bag, VECTOR3_TYPE, topics)
+    out = {}
+    for name, (dec, _recv) in _read(bag, VECTOR3_TYPE, names, False).items():
+        counts = np.bincount(dec.frame_index, minlength=len(dec.frame_ids)) if len(dec) else np.ones(1, int)
+        out[name] = Vector3Series(topic=name, frame_id=dec.frame_ids[int(np.argmax(counts))],
+                                  stamp_ns=dec.stamp_ns, vector=dec.values['vector'])
+    return out
+
+
+# ------------------------------------------------------------------------------------ writing
+_PREFIX = 31  # MCAP Message record: opcode u8, length u64, channel u16, sequence u32, log u64, publish u64
+
+
+def _record_dtype(size: int, fields: Fields) -> np.dtype:
+    d = imu_cdr.stamped_dtype(size, fields, offset=_PREFIX)
+    names = ['op', 'reclen', 'channel', 'seq', 'log', 'pub', *d.names]
+    formats = ['u1', '<u8', '<u2', '<u4', '<u8', '<u8'] + [d.fields[n][0] for n in d.names]
+    offsets = [0, 1, 9, 11, 15, 23] + [d.fields[n][1] for n in d.names]
+    return np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': d.itemsize})
+
+
+@dataclass
+class _Out:
+    """One topic to write: its records' dtype, field arrays and stamps."""
+
+    topic: str
+    msgtype: str
+    frame_id: str
+    stamp_ns: np.ndarray
+    recv_ns: np.ndarray
+    values: dict[str, np.ndarray]
+    fields: Fields
+
+    @property
+    def size(self) -> int:
+        return imu_cdr.payload_size(len(self.frame_id.encode('utf-8')) + 1, self.fields)
+
+
+def _outs(imu: Sequence[ImuSeries], vectors: Sequence[Vector3Series]) -> list[_Out]:
+    outs = []
+    for s in imu:
+        outs.append(_Out(s.topic, IMU_TYPE, s.frame_id, s.stamp_ns, s.recv_ns, imu_cdr.imu_values(s),
+                         IMU_FIELDS))
+    for v in vectors:
+        outs.append(_Out(v.topic, VECTOR3_TYPE, v.frame_id, v.stamp_ns, v.stamp_ns, {'vector': v.vector},
+                         VECTOR3_FIELDS))
+    seen = set()
+    for o in outs:
+        if not o.topic.startswith('/'):
+            raise UserError(f'topic {o.topic!r}: a topic name must start with /')
+        if o.topic in seen:
+            raise UserError(f'topic {o.topic}: given twice')
+        seen.add(o.topic)
+        for name, v in o.values.items():
+            if not np.isfinite(v).all():
+                raise UserError(f'topic {o.topic}: {name} holds NaN or infinite values; refusing to write')
+        try:
+            imu_cdr.split_stamp(o.stamp_ns)
+        except ValueError as exc:
+            raise UserError(f'topic {o.topic}: {exc}') from None
+        if o.recv_ns.size and o.recv_ns.min() < 0:
+            raise UserError(f'topic {o.topic}: negative receive time')
+    return outs
+
+
+def _merge_order(outs: list[_Out]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Global log-time order: (topic index, row index, log time) per message, stable across topics."""
+    recv = np.concatenate([o.recv_ns for o in outs]) if outs else np.zeros(0, np.int64)
+    tix = np.concatenate([np.full(len(o.recv_ns), i, dtype=np.int64) for i, o in enumerate(outs)]) \
+        if outs else np.zeros(0, np.int64)
+    rix = np.concatenate([np.arange(len(o.recv_ns)) for o in outs]) if outs else np.zeros(0, np.int64)
+    order = np.argsort(recv, kind='stable')
+    return tix[order], rix[order], recv[order]
+
+
+def _w_str(s: str) -> bytes:
+    b = s.encode('utf-8')
+    return _U32.pack(len(b)) + b
+
+
+def _w_rec(op: int, body: bytes) -> bytes:
+    return _REC.pack(op, len(body)) + body
+
+
+def _w_map_str(d: dict[str, str]) -> bytes:
+    body = b''.join(_w_str(k) + _w_str(v) for k, v in d.items())
+    return _U32.pack(len(body)) + body
+
+
+def _type_info(msgtype: str) -> tuple[str, str]:
+    ts = _typestore()
+    return ts.generate_msgdef(msgtype, ros_version=2)[0], ts.hash_rihs01(msgtype)
+
+
+def _write_mcap(dst: Path, outs: list[_Out], metadata_text: str, chunk_bytes: int, compression: str | None,
+                level: int = 1) -> None:
+    types = list(dict.fromkeys(o.msgtype for o in outs))
+    schema_recs = b''
+    for sid, t in enumerate(types, 1):
+        msgdef, _ = _type_info(t)
+        data = msgdef.encode()
+        schema_recs += _w_rec(0x03, _U16.pack(sid) + _w_str(t) + _w_str('ros2msg')
+                              + _U32.pack(len(data)) + data)
+    channel_recs = b''
+    for cid, o in enumerate(outs, 1):
+        meta = {'offered_qos_profiles': '[]', 'topic_type_hash': _type_info(o.msgtype)[1]}
+        channel_recs += _w_rec(0x04, struct.pack('<HH', cid, types.index(o.msgtype) + 1) + _w_str(o.topic)
+                               + _w_str('cdr') + _w_map_str(meta))
+    tix, rix, log = _merge_order(outs)
+    rsize = np.array([_PREFIX + o.size for o in outs], dtype=np.int64)
+    sizes = rsize[tix] if tix.size else np.zeros(0, np.int64)
+    ends = np.cumsum(sizes)
+    # chunk boundaries: cut whenever the running size passes a multiple of chunk_bytes
+    cuts = np.searchsorted(ends, np.arange(chunk_bytes, int(ends[-1]) if ends.size else 0, chunk_bytes),
+                           side='left') + 1 if ends.size else np.zeros(0, np.int64)
+    bounds = np.unique(np.concatenate([[0], cuts, [tix.size]])).tolist() if tix.size else [0]
+    dtypes = [_record_dtype(o.size, o.fields) for o in outs]
+    comp = zstandard.ZstdCompressor(level=level) if compression == 'zstd' else None
+    comp_name = 'zstd' if comp else ''
+    chunk_index = []
+    with open(dst, 'wb') as fh:
+        fh.write(MCAP_MAGIC)
+        fh.write(_w_rec(0x01, _w_str('ros2') + _w_str('virtual_gyro')))
+        fh.write(schema_recs + channel_recs)
+        for a, z in zip(bounds[:-1], bounds[1:], strict=True):
+            t_c, r_c, l_c = tix[a:z], rix[a:z], log[a:z]
+            pos = np.concatenate([[0], ends[a:z - 1] - (ends[a - 1] if a else 0)]).astype(np.int64)
+            usize = int(ends[z - 1] - (ends[a - 1] if a else 0))
+            buf = np.zeros(usize, dtype=np.uint8)
+            index_parts = []
+            for ti in np.unique(t_c).tolist():
+                o = outs[ti]
+                sel = np.flatnonzero(t_c == ti)
+                rows = r_c[sel]
+                rec = np.zeros(sel.size, dtype=dtypes[ti])
+                rec['op'] = 0x05
+                rec['reclen'] = rsize[ti] - 9
+                rec['channel'] = ti + 1
+                rec['seq'] = rows
+                rec['log'] = l_c[sel]
+                rec['pub'] = l_c[sel]
+                imu_cdr.fill_stamped(rec, o.stamp_ns[rows], o.frame_id,
+                                     {n: v[rows] for n, v in o.values.items()})
+                rb = rec.view(np.uint8).reshape(sel.size, int(rsize[ti]))
+                p = pos[sel]
+                if sel.size > 1 and (np.diff(p) == rsize[ti]).all():
+                    buf[p[0]:p[0] + rb.size] = rb.ravel()
+                else:
+                    rs = int(rsize[ti])
+                    win = np.lib.stride_tricks.as_strided(buf, shape=(usize - rs + 1, rs), strides=(1, 1))
+                    win[p] = rb
+                index_parts.append((ti + 1, np.stack([l_c[sel], p], axis=1).astype('<u8')))
+            raw = buf.tobytes()
+            data = comp.compress(raw) if comp else raw
+            t0, t1 = int(l_c.min()), int(l_c.max())
+            chunk_off = fh.tell()
+            body_head = struct.pack('<QQQI', t0, t1, usize, 0) + _w_str(comp_name) + _U64.pack(len(data))
+            fh.write(_REC.pack(0x06, len(body_head) + len(data)) + body_head)
+            fh.write(data)
+            chunk_len = fh.tell() - chunk_off
+            idx_offsets = {}
+            for cid, ent in index_parts:
+                idx_offsets[cid] = fh.tell()
+                eb = ent.astype('<u8').tobytes()
+                fh.write(_w_rec(0x07, _U16.pack(cid) + _U32.pack(len(eb)) + eb))
+            idx_len = fh.tell() - chunk_off - chunk_len
+            ent = b''.join(_U16.pack(c) + _U64.pack(v) for c, v in idx_offsets.items())
+            chunk_index.append(_w_rec(0x08, struct.pack('<QQQQ', t0, t1, chunk_off, chunk_len)
+                                      + _U32.pack(len(ent)) + ent + _U64.pack(idx_len) + _w_str(comp_name)
+                                      + _U64.pack(len(data)) + _U64.pack(usize)))
+        meta_start = fh.tell()
+        fh.write(_w_rec(0x0C, _w_str('rosbag2') + _w_map_str({'serialized_metadata': metadata_text})))
+        meta_len = fh.tell() - meta_start
+        fh.write(_w_rec(0x0F, _U32.pack(0)))
+        summary_start = fh.tell()
+        groups = []
+        for op, blob in ((0x03, schema_recs), (0x04, channel_recs), (0x08, b''.join(chunk_index))):
+            if blob:
+                groups.append((op, fh.tell(), len(blob)))
+                fh.write(blob)
+        mi_start = fh.tell()
+        fh.write(_w_rec(0x0D, _U64.pack(meta_start) + _U64.pack(meta_len) + _w_str('rosbag2')))
+        groups.append((0x0D, mi_start, fh.tell() - mi_start))
+        st_start = fh.tell()
+        counts = b''.join(_U16.pack(i + 1) + _U64.pack(len(o.recv_ns)) for i, o in enumerate(outs))
+        t0 = int(log.min()) if log.size else 0
+        t1 = int(log.max()) if log.size else 0
+        fh.write(_w_rec(0x0B, _U64.pack(int(tix.size)) + _U16.pack(len(types))
+                        + struct.pack('<IIII', len(outs), 0, 1, len(chunk_index)) + struct.pack('<QQ', t0, t1)
+                        + _U32.pack(len(counts)) + counts))
+        groups.append((0x0B, st_start, fh.tell() - st_start))
+        so_start = fh.tell()
+        for op, start, length in groups:
+            fh.write(_w_rec(0x0E, struct.pack('<BQQ', op, start, length)))
+        fh.write(_w_rec(0x02, struct.pack('<QQI', summary_start, so_start, 0)))
+        fh.write(MCAP_MAGIC)
+
+
+_SQLITE_SCHEMA = """
+CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
+CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL, metadata TEXT NOT NULL);
+CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+  serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL,
+  type_description_hash TEXT NOT NULL);
+CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT NOT NULL, encoding TEXT NOT NULL,
+  encoded_message_definition TEXT NOT NULL, type_description_hash TEXT NOT NULL);
+CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
+  data BLOB NOT NULL);
+INSERT INTO schema(schema_version, ros_distro) VALUES (4, 'jazzy');
+"""
+
+
+def _write_sqlite(dst: Path, outs: list[_Out], metadata_text: str) -> None:
+    conn = sqlite3.connect(str(dst))
+    try:
+        conn.execute('PRAGMA journal_mode=OFF')
+        conn.execute('PRAGMA synchronous=OFF')
+        conn.executescript(_SQLITE_SCHEMA)
+        for t in dict.fromkeys(o.msgtype for o in outs):
+            msgdef, h = _type_info(t)
+            conn.execute('INSERT INTO message_definitions (topic_type, encoding, encoded_message_definition, '
+                         'type_description_hash) VALUES (?, ?, ?, ?)', (t, 'ros2msg', msgdef, h))
+        for cid, o in enumerate(outs, 1):
+            conn.execute('INSERT INTO topics VALUES (?, ?, ?, ?, ?, ?)',
+                         (cid, o.topic, o.msgtype, 'cdr', '[]', _type_info(o.msgtype)[1]))
+        payloads = []
+        for o in outs:
+            arr = np.zeros(len(o.stamp_ns), dtype=imu_cdr.stamped_dtype(o.size, o.fields))
+            imu_cdr.fill_stamped(arr, o.stamp_ns, o.frame_id, o.values)
+            blob = arr.tobytes()
+            mv = memoryview(blob)
+            payloads.append([mv[i:i + o.size] for i in range(0, len(blob), o.size)])
+        tix, rix, log = _merge_order(outs)
+        rows = ((t + 1, ts, payloads[t][r]) for t, r, ts in zip(tix.tolist(), rix.tolist(), log.tolist(),
+                                                                  strict=True))
+        conn.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES (?, ?, ?)', rows)
+        conn.execute('CREATE INDEX timestamp_idx ON messages (timestamp ASC)')
+        conn.execute('INSERT INTO metadata (metadata_version, metadata) VALUES (?, ?)', (9, metadata_text))
+        conn.commit()
+    finally:
+        conn.close()
+
+
+def _metadata(outs: list[_Out], storage: str, rel: str) -> dict:
+    recv = [o.recv_ns for o in outs if o.recv_ns.size]
+    start = int(min(r.min() for r in recv)) if recv else 0
+    end = int(max(r.max() for r in recv)) if recv else 0
+    count = int(sum(len(o.recv_ns) for o in outs))
+    return {'rosbag2_bagfile_information': {
+        'version': 9,
+        'storage_identifier': storage,
+        'duration': {'nanoseconds': end - start},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': count,
+        'topics_with_message_count': [
+            {'topic_metadata': {'name': o.topic, 'type': o.msgtype, 'serialization_format': 'cdr',
+                                'offered_qos_profiles': [],
+                                'type_description_hash': _type_info(o.msgtype)[1]},
+             'message_count': len(o.recv_ns)} for o in outs],
+        'compression_format': '',
+        'compression_mode': '',
+        'relative_file_paths': [rel],
+        'files': [{'path': rel, 'starting_time': {'nanoseconds_since_epoch': start},
+                   'duration': {'nanoseconds': end - start}, 'message_count': count}],
+        'custom_data': {},
+        'ros_distro': 'jazzy',
+    }}
+
+
+def write_imu_bag(path: str | os.PathLike[str], imu: Sequence[ImuSeries], *,
+                  vectors: Sequence[Vector3Series] = (), storage: str = 'mcap',
+                  compression: str | None = 'zstd', chunk_bytes: int = 1 << 21) -> None:
+    """Write Imu (and Vector3Stamped) series as a rosbag2 directory, atomically.
+
+    Messages are interleaved across topics in log-time order (log time = ``recv_ns``; stable, so
+    ties keep the given topic order). MCAP chunks are zstd-compressed by default; ``storage`` may
+    be ``'sqlite3'`` (uncompressed). ``ros2 bag`` (Jazzy) and rosbags read the result.
+    """
+    if storage not in ('mcap', 'sqlite3'):
+        raise UserError(f'{path}: unknown storage {storage!r} (use mcap or sqlite3)')
+    if compression not in (None, '', 'zstd', 'none'):
+        raise UserError(f'{path}: unknown compression {compression!r} (use zstd or none)')
+    outs = _outs(imu, vectors)
+    final = Path(path)
+    with atomic_path(final) as tmp:
+        tmp.mkdir()
+        rel = f'{final.name}_0.{"mcap" if storage == "mcap" else "db3"}'
+        meta = _metadata(outs, storage, rel)
+        text = yaml.safe_dump(meta, sort_keys=False)
+        inner = yaml.safe_dump(meta['rosbag2_bagfile_information'], sort_keys=False)
+        if storage == 'mcap':
+            _write_mcap(tmp / rel, outs, inner, chunk_bytes, 'zstd' if compression == 'zstd' else None)
+        else:
+            _write_sqlite(tmp / rel, outs, inner)
+        (tmp / 'metadata.yaml').write_text(text)

@@ -1,0 +1,376 @@
+"""Fixed-layout CDR codec for sensor_msgs/Imu and geometry_msgs/Vector3Stamped (pure numpy).
+
+A ROS 2 message serialized as XCDR1 (plain CDR) starts with a 4-byte encapsulation header
+(``00 01`` little-endian, ``00 00`` big-endian, then 2 option bytes). Alignment is relative to the
+byte after that header. For a stamped message the body is::
+
+    int32 sec | uint32 nanosec | uint32 n | frame_id (n bytes, NUL included) | pad to 8 | float64 ...
+
+so once ``n`` is known the layout is fixed and many payloads decode through one numpy structured
+view. Payloads that do not fit the layout are handed to a caller-given ``fallback`` (the bag
+module passes rosbags' generic deserializer), keeping this module free of rosbags.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from virtual_gyro.core.series import ImuSeries, Vector3Series
+
+ENCAP_LE = b'\x00\x01\x00\x00'  # CDR_LE (XCDR1 little-endian)
+ENCAP_BE = b'\x00\x00\x00\x00'  # CDR_BE (XCDR1 big-endian)
+_ID_LE = 0x0100  # first two bytes 00 01 read as a little-endian uint16
+_ID_BE = 0x0000
+
+#: float64 fields after the header, in wire order: (name, count)
+IMU_FIELDS: tuple[tuple[str, int], ...] = (
+    ('orientation', 4), ('orientation_cov', 9), ('gyro', 3), ('gyro_cov', 9),
+    ('accel', 3), ('accel_cov', 9))
+VECTOR3_FIELDS: tuple[tuple[str, int], ...] = (('vector', 3),)
+
+Fields = Sequence[tuple[str, int]]
+_HEAD = 4 + 12  # encapsulation + sec + nanosec + string length
+
+
+def _align8(x: int) -> int:
+    return (x + 7) & ~7
+
+
+def _body_start(strlen: int) -> int:
+    """Offset (from payload start) of the first float64 for a frame_id length field ``strlen``."""
+    return 4 + _align8(12 + strlen)
+
+
+def payload_size(strlen: int, fields: Fields = IMU_FIELDS) -> int:
+    """Payload size in bytes for a frame_id length field ``strlen`` (NUL included)."""
+    return _body_start(strlen) + 8 * sum(c for _, c in fields)
+
+
+def stamped_dtype(size: int, fields: Fields = IMU_FIELDS, *, big_endian: bool = False,
+                  offset: int = 0, itemsize: int | None = None) -> np.dtype:
+    """Structured dtype of a ``size``-byte stamped payload placed ``offset`` bytes into an item.
+
+    ``frame`` covers the string bytes plus the alignment padding (uint8). ``itemsize``
+    defaults to ``offset + size`` (lets a writer prepend e.g. an MCAP record header).
+    """
+    e = '>' if big_endian else '<'
+    body = size - 8 * sum(c for _, c in fields)
+    if body < _HEAD or (body - 4) % 8:
+        raise ValueError(f'{size}-byte payload does not fit the stamped layout')
+    names = ['encap', 'sec', 'nanosec', 'strlen', 'frame']
+    formats: list = [('u1', (4,)), e + 'i4', e + 'u4', e + 'u4', ('u1', (body - _HEAD,))]
+    offsets = [0, 4, 8, 12, 16]
+    pos = body
+    for name, count in fields:
+        names.append(name)
+        formats.append((e + 'f8', (count,)))
+        offsets.append(pos)
+        pos += 8 * count
+    return np.dtype({'names': names, 'formats': formats, 'offsets': [offset + o for o in offsets],
+                     'itemsize': itemsize if itemsize is not None else offset + size})
+
+
+@dataclass
+class Decoded:
+    """Fields of a batch of stamped messages, in input order.
+
+    ``frame_ids`` holds the distinct frame ids and ``frame_index`` (M,) indexes into it.
+    ``values`` maps each float64 field name (e.g. ``gyro``) to an (M, count) array.
+    """
+
+    stamp_ns: np.ndarray
+    frame_ids: list[str]
+    frame_index: np.ndarray
+    values: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+def _decode_strings(frames: np.ndarray, strlen: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Distinct frame ids and per-row index from (k, w) uint8 string regions."""
+    k, w = frames.shape
+    if w == 0 or k == 0:
+        return [''], np.zeros(k, dtype=np.intp)
+    n = strlen.astype(np.int64) - 1  # characters before the NUL
+    masked = np.where(np.arange(w)[None, :] < n[:, None], frames, 0).astype(np.uint8)
+    as_bytes = np.ascontiguousarray(masked).view(f'S{w}').ravel()
+    uniq, inverse = np.unique(as_bytes, return_inverse=True)
+    return [u.decode('utf-8', errors='replace') for u in uniq.tolist()], inverse.ravel()
+
+
+def _layout_of(dt: np.dtype, fields: Fields) -> tuple[int, int, int]:
+    """(offset, payload size, body start) of a :func:`stamped_dtype`."""
+    off = dt.fields['encap'][1]
+    last, count = fields[-1]
+    size = dt.fields[last][1] + 8 * count - off
+    return off, size, dt.fields[fields[0][0]][1] - off
+
+
+def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
+    """Decode a 1-D array viewed with a little-endian :func:`stamped_dtype` (any offset/itemsize).
+
+    Big-endian rows (encapsulation ``00 00``) are re-read through the byte-swapped dtype. Returns the
+    rows that fit the fixed layout and their boolean mask (False rows need the generic decoder).
+    """
+    dt_le = view_le.dtype
+    off, size, body = _layout_of(dt_le, fields)
+    encap = view_le['encap']
+    little = (encap[:, 0] == 0) & (encap[:, 1] == 1)
+    big = (encap[:, 0] == 0) & (encap[:, 1] == 0)
+    k = view_le.shape[0]
+    if little.all():
+        parts = [(None, view_le)]
+    else:
+        view_be = view_le.view(stamped_dtype(size, fields, big_endian=True, offset=off,
+                                             itemsize=dt_le.itemsize))
+        parts = [(little, view_le), (big, view_be)]
+    stamp = np.empty(k, dtype=np.int64)
+    strlen = np.empty(k, dtype=np.int64)
+    out = {name: np.empty((k, c)) for name, c in fields}
+    for sel, view in parts:
+        if sel is None:
+            part, sel = view, slice(None)
+        elif not sel.any():
+            continue
+        else:
+            part = view[sel]
+        stamp[sel] = part['sec'].astype(np.int64) * 1_000_000_000 + part['nanosec'].astype(np.int64)
+        strlen[sel] = part['strlen']
+        for name, _ in fields:
+            out[name][sel] = part[name]
+    ok = little | big
+    # the string length must give exactly this body offset (else the layout is different)
+    ok &= ((12 + strlen + 7) & ~7) + 4 == body
+    frames = view_le['frame']
+    if not ok.all():
+        keep = np.flatnonzero(ok)
+        stamp, strlen, frames = stamp[keep], strlen[keep], frames[keep]
+        out = {n: v[keep] for n, v in out.items()}
+    names, index = _decode_strings(frames, strlen)
+    return Decoded(stamp, names, index, out), ok
+
+
+def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
+    """Decode a (k, size) uint8 array holding one payload per row; see :func:`decode_view`."""
+    rows = np.ascontiguousarray(rows)
+    return decode_view(rows.view(stamped_dtype(rows.shape[1], fields)).reshape(rows.shape[0]), fields)
+
+
+def decode_generic(payloads: Sequence[bytes], fallback: Callable[[bytes], tuple] | None,
+                   fields: Fields = IMU_FIELDS) -> Decoded:
+    """Decode payloads one by one with ``fallback(raw) -> (stamp_ns, frame_id, {field: values})``."""
+    if fallback is None:
+        raise ValueError('payload does not fit the fixed CDR layout and no fallback decoder was given')
+    k = len(payloads)
+    stamp = np.empty(k, dtype=np.int64)
+    out = {name: np.empty((k, c)) for name, c in fields}
+    frame_list: list[str] = []
+    for i, raw in enumerate(payloads):
+        st, frame, vals = fallback(raw)
+        stamp[i] = st
+        frame_list.append(frame)
+        for name, _ in fields:
+            out[name][i] = vals[name]
+    names = sorted(set(frame_list))
+    lookup = {n: i for i, n in enumerate(names)}
+    index = np.array([lookup[f] for f in frame_list], dtype=np.intp)
+    return Decoded(stamp, names or [''], index, out)
+
+
+def concat_decoded(parts: Sequence[Decoded], fields: Fields = IMU_FIELDS) -> Decoded:
+    """Concatenate decoded batches (frame-id tables merged)."""
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return Decoded(np.zeros(0, np.int64), [''], np.zeros(0, np.intp),
+                       {n: np.zeros((0, c)) for n, c in fields})
+    if len(parts) == 1:
+        return parts[0]
+    names = sorted({n for p in parts for n in p.frame_ids})
+    lookup = {n: i for i, n in enumerate(names)}
+    index = np.concatenate([np.array([lookup[n] for n in p.frame_ids], dtype=np.intp)[p.frame_index]
+                            for p in parts])
+    return Decoded(np.concatenate([p.stamp_ns for p in parts]), names, index,
+                   {n: np.concatenate([p.values[n] for p in parts]) for n, _ in fields})
+
+
+def take_decoded(d: Decoded, sel: np.ndarray) -> Decoded:
+    """Rows ``sel`` of a decoded batch (index array or mask)."""
+    return Decoded(d.stamp_ns[sel], d.frame_ids, d.frame_index[sel], {n: v[sel] for n, v in d.values.items()})
+
+
+def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FIELDS, *,
+                 fallback: Callable[[bytes], tuple] | None = None) -> Decoded:
+    """Decode many stamped payloads: group by size, one numpy view per group, fallback for the rest."""
+    k = len(payloads)
+    sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=k)
+    if k == 0:
+        return concat_decoded([], fields)
+    order_parts: list[np.ndarray] = []
+    parts: list[Decoded] = []
+    nfloat = 8 * sum(c for _, c in fields)
+    for size in np.unique(sizes).tolist():
+        idx = np.flatnonzero(sizes == size)
+        body = size - nfloat
+        if body >= _HEAD and (body - 4) % 8 == 0:
+            if idx.size == k:
+                blob = b''.join(payloads)
+            else:
+                blob = b''.join([payloads[i] for i in idx.tolist()])
+            rows = np.frombuffer(blob, dtype=np.uint8).reshape(idx.size, size)
+            dec, ok = decode_rows(rows, fields)
+            parts.append(dec)
+            order_parts.append(idx[ok])
+            bad = idx[~ok]
+        else:
+            bad = idx
+        if bad.size:
+            parts.append(decode_generic([bytes(payloads[i]) for i in bad.tolist()], fallback, fields))
+            order_parts.append(bad)
+    merged = concat_decoded(parts, fields)
+    order = np.concatenate(order_parts)
+    if np.array_equal(order, np.arange(k)):
+        return merged
+    inv = np.empty(k, dtype=np.intp)
+    inv[order] = np.arange(k)
+    return take_decoded(merged, inv)
+
+
+def decoded_to_imu(d: Decoded, topic: str, recv_ns: np.ndarray | None = None) -> ImuSeries:
+    """An :class:`ImuSeries` from decoded Imu fields."""
+    counts = np.bincount(d.frame_index, minlength=len(d.frame_ids)) if len(d) else np.ones(1, int)
+    frame_id = d.frame_ids[int(np.argmax(counts))]
+    frame_ids = None
+    if len(d) and (counts > 0).sum() > 1:
+        frame_ids = [d.frame_ids[i] for i in d.frame_index.tolist()]
+    v = d.values
+    s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=d.stamp_ns, gyro=v['gyro'], accel=v['accel'],
+                  recv_ns=recv_ns, orientation=v['orientation'], orientation_cov=v['orientation_cov'],
+                  gyro_cov=v['gyro_cov'], accel_cov=v['accel_cov'])
+    s.frame_ids = frame_ids
+    return s
+
+
+def decode_imu_batch(payloads: Sequence[bytes | memoryview], *, topic: str = '',
+                     recv_ns: np.ndarray | None = None,
+                     fallback: Callable[[bytes], tuple] | None = None) -> ImuSeries:
+    """Decode sensor_msgs/Imu CDR payloads into an :class:`ImuSeries` (input order kept).
+
+    ``fallback(raw) -> (stamp_ns, frame_id, {field: values})`` decodes payloads outside the fixed layout.
+    """
+    return decoded_to_imu(decode_batch(payloads, IMU_FIELDS, fallback=fallback), topic, recv_ns)
+
+
+def decode_vector3_batch(payloads: Sequence[bytes | memoryview], *, topic: str = '',
+                         fallback: Callable[[bytes], tuple] | None = None) -> Vector3Series:
+    """Decode geometry_msgs/Vector3Stamped CDR payloads into a :class:`Vector3Series`."""
+    d = decode_batch(payloads, VECTOR3_FIELDS, fallback=fallback)
+    counts = np.bincount(d.frame_index, minlength=len(d.frame_ids)) if len(d) else np.ones(1, int)
+    return Vector3Series(topic=topic, frame_id=d.frame_ids[int(np.argmax(counts))], stamp_ns=d.stamp_ns,
+                         vector=d.values['vector'])
+
+
+# ----------------------------------------------------------------------------------------- single message
+_LE_CACHE: dict[tuple[int, bool], np.dtype] = {}
+
+
+def _cached_dtype(size: int, big: bool) -> np.dtype:
+    key = (size, big)
+    dt = _LE_CACHE.get(key)
+    if dt is None:
+        dt = _LE_CACHE[key] = stamped_dtype(size, IMU_FIELDS, big_endian=big)
+    return dt
+
+
+def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.ndarray]:
+    """Decode one sensor_msgs/Imu CDR payload: ``(stamp_ns, frame_id, gyro(3), accel(3))``.
+
+    Raises ValueError if the payload is not plain CDR or does not match the Imu layout.
+    """
+    raw = bytes(raw)
+    size = len(raw)
+    if size < _HEAD + 296 or raw[0] != 0 or raw[1] > 1:
+        raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
+    big = raw[1] == 0
+    order = 'big' if big else 'little'
+    strlen = int.from_bytes(raw[12:16], order)
+    if payload_size(strlen) != size:
+        raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
+    rec = np.frombuffer(raw, dtype=_cached_dtype(size, big), count=1)[0]
+    sec = int.from_bytes(raw[4:8], order, signed=True)
+    nsec = int.from_bytes(raw[8:12], order)
+    frame = raw[16:16 + max(strlen - 1, 0)].decode('utf-8', errors='replace')
+    return sec * 1_000_000_000 + nsec, frame, rec['gyro'].astype(np.float64), rec['accel'].astype(np.float64)
+
+
+# ----------------------------------------------------------------------------------------- encoding
+def split_stamp(stamp_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """builtin_interfaces/Time (sec int32, nanosec uint32) from int64 ns; ValueError if out of range."""
+    stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
+    sec, nsec = np.divmod(stamp_ns, 1_000_000_000)
+    if sec.size and (sec.min() < -2**31 or sec.max() >= 2**31):
+        raise ValueError('stamp does not fit builtin_interfaces/Time (int32 seconds)')
+    return sec, nsec
+
+
+def fill_stamped(arr: np.ndarray, stamp_ns: np.ndarray, frame_id: str, values: dict[str, np.ndarray]) -> None:
+    """Fill a structured array of :func:`stamped_dtype` (little-endian) with one frame_id."""
+    fb = frame_id.encode('utf-8')
+    w = arr.dtype.fields['frame'][0].shape[0]
+    if len(fb) + 1 > w:
+        raise ValueError(f'frame_id {frame_id!r} does not fit this layout')
+    arr['encap'] = np.frombuffer(ENCAP_LE, dtype=np.uint8)
+    sec, nsec = split_stamp(stamp_ns)
+    arr['sec'] = sec
+    arr['nanosec'] = nsec
+    arr['strlen'] = len(fb) + 1
+    region = np.zeros(w, dtype=np.uint8)
+    region[:len(fb)] = np.frombuffer(fb, dtype=np.uint8)
+    arr['frame'] = region
+    for name, v in values.items():
+        arr[name] = v
+
+
+def imu_values(series: ImuSeries) -> dict[str, np.ndarray]:
+    """The float64 fields of an :class:`ImuSeries` keyed as in :data:`IMU_FIELDS`."""
+    return {'orientation': series.orientation, 'orientation_cov': series.orientation_cov, 'gyro': series.gyro,
+            'gyro_cov': series.gyro_cov, 'accel': series.accel, 'accel_cov': series.accel_cov}
+
+
+def _split(buf: bytes, size: int, k: int) -> list[bytes]:
+    mv = memoryview(buf)
+    return [bytes(mv[i:i + size]) for i in range(0, k * size, size)]
+
+
+def encode_imu_batch(series: ImuSeries) -> list[bytes]:
+    """Little-endian CDR payloads of every message of ``series`` (frame_id = ``series.frame_id``)."""
+    size = payload_size(len(series.frame_id.encode('utf-8')) + 1)
+    arr = np.zeros(len(series), dtype=stamped_dtype(size, IMU_FIELDS))
+    fill_stamped(arr, series.stamp_ns, series.frame_id, imu_values(series))
+    return _split(arr.tobytes(), size, len(series))
+
+
+def encode_vector3_batch(series: Vector3Series) -> list[bytes]:
+    """Little-endian CDR payloads of a geometry_msgs/Vector3Stamped series."""
+    size = payload_size(len(series.frame_id.encode('utf-8')) + 1, VECTOR3_FIELDS)
+    arr = np.zeros(len(series), dtype=stamped_dtype(size, VECTOR3_FIELDS))
+    fill_stamped(arr, series.stamp_ns, series.frame_id, {'vector': series.vector})
+    return _split(arr.tobytes(), size, len(series))
+
+
+def encode_imu_one(stamp_ns: int, frame_id: str, gyro: np.ndarray, accel: np.ndarray,
+                   gyro_cov: np.ndarray | None = None, accel_cov: np.ndarray | None = None,
+                   orientation_cov0: float = -1.0) -> bytes:
+    """One little-endian CDR sensor_msgs/Imu payload (orientation identity, REP 145 cov[0] = −1)."""
+    size = payload_size(len(frame_id.encode('utf-8')) + 1)
+    arr = np.zeros(1, dtype=_cached_dtype(size, False))
+    ocov = np.zeros(9)
+    ocov[0] = orientation_cov0
+    fill_stamped(arr, np.array([stamp_ns]), frame_id, {
+        'orientation': np.array([0.0, 0.0, 0.0, 1.0]), 'orientation_cov': ocov, 'gyro': gyro,
+        'gyro_cov': np.zeros(9) if gyro_cov is None else np.ravel(gyro_cov),
+        'accel': accel, 'accel_cov': np.zeros(9) if accel_cov is None else np.ravel(accel_cov)})
+    return arr.tobytes()

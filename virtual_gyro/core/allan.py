@@ -1,0 +1,512 @@
+"""Allan variance: OADEV, EDF and χ² intervals, the weighted IEEE Std 952 fit, Allan covariance.
+
+Conventions: rates ``y`` sampled every ``dt`` seconds; the angle ``θ_k = dt·Σ_{i<k} y_i`` is the
+phase; the overlapping Allan variance at cluster size ``m`` (τ = m·dt) is
+``σ²(τ) = <(θ_{k+2m} − 2θ_{k+m} + θ_k)²> / (2τ²)`` (IEEE Std 952 Annex C), computed from the
+cumulative sum, O(n) per τ. The Allan covariance of two channels replaces the square by the
+product of their second differences (Vaccaro & Zaki 2017).
+
+The IEEE Std 952 model, linear in the squared coefficients ``c = [Q², N², B², K², R²]``::
+
+    σ²(τ) = 3Q²/τ² + N²/τ + (2 ln2/π) B² + K² τ/3 + R² τ²/2
+
+is fitted by weighted non-negative least squares on σ², the weights being the model variance of
+each estimate (2σ⁴/EDF, iterated); parameter covariances come from a sandwich estimate that
+accounts for the correlation between estimates at neighbouring τ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, special, stats
+
+#: the IEEE Std 952 terms, in the order of the model
+TERM_KEYS = ('Q', 'N', 'B', 'K', 'R')
+TERM_NAMES = ('quantization', 'noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
+#: power-law noise type of each term (the α of S_y ∝ f^α): white PM, white FM, flicker FM,
+#: random-walk FM; the rate ramp is treated like random-walk FM for EDF and correlation
+_ALPHA = (2, 0, -1, -2, -2)
+#: decay of the correlation between σ² estimates at τ1 < τ2, (τ1/τ2)^β, per term
+#: (measured on simulated white, flicker and random-walk rate noise with 10 points a decade)
+_BETA = (3.0, 0.9, 0.55, 0.2, 0.2)
+_FLOOR = 2.0 * math.log(2.0) / math.pi  # 0.4413: (0.664)² for the flicker floor
+#: cluster sizes at or above this use a phase decimated by a power of two (partial overlap)
+_FULL_OVERLAP_MAX = 32
+_Z95 = 1.959963984540054
+
+
+def basis(tau: np.ndarray) -> np.ndarray:
+    """(T, 5) columns of the IEEE Std 952 model: σ²(τ) = basis(τ) @ [Q², N², B², K², R²]."""
+    tau = np.asarray(tau, dtype=float)
+    return np.stack([3.0 / tau**2, 1.0 / tau, np.full_like(tau, _FLOOR), tau / 3.0, tau**2 / 2.0], axis=-1)
+
+
+def parse_terms(spec: str | Sequence[str] | None) -> tuple[str, ...]:
+    """'N,K' or ['N', 'K'] -> ('N', 'K') in model order; None -> all five terms."""
+    if spec is None:
+        return TERM_KEYS
+    items = spec.replace(' ', '').split(',') if isinstance(spec, str) else list(spec)
+    items = [s.upper() for s in items if s]
+    bad = [s for s in items if s not in TERM_KEYS]
+    if bad or not items:
+        raise ValueError(f'unknown Allan term(s) {bad or items}; choose from {",".join(TERM_KEYS)}')
+    return tuple(k for k in TERM_KEYS if k in items)
+
+
+# ---------------------------------------------------------------------------- the τ grid
+
+def _stride(m: int) -> int:
+    """Phase decimation for cluster size m: 1 below 32, else the power of two ≤ m/16."""
+    if m < _FULL_OVERLAP_MAX:
+        return 1
+    return 1 << int(math.floor(math.log2(m / 16.0)))
+
+
+def cluster_sizes(n: int, per_decade: int = 10, max_fraction: float = 0.25) -> np.ndarray:
+    """Cluster sizes m = 1 … max_fraction·n: every integer up to 10, then log-spaced with
+    ``per_decade`` points a decade. Large m are rounded to a multiple of their decimation stride
+    (≤ 1/32 relative change)."""
+    m_max = int(max_fraction * n)
+    if m_max < 1:
+        return np.zeros(0, dtype=np.int64)
+    dense = np.arange(1, min(m_max, 10) + 1)
+    if m_max > 10:
+        k = int(math.ceil(per_decade * math.log10(m_max / 10.0))) + 1
+        dense = np.concatenate([dense, np.round(np.logspace(1.0, math.log10(m_max), k))])
+    out = set()
+    for m in np.unique(dense.astype(np.int64)):
+        s = _stride(int(m))
+        out.add(int(s * round(m / s)))
+    return np.asarray(sorted(m for m in out if 1 <= m <= m_max), dtype=np.int64)
+
+
+# ---------------------------------------------------------------------------- estimation
+
+def _phases(y: np.ndarray, dt: float, mean: np.ndarray) -> np.ndarray:
+    """(C, n+1) phase θ from (n, C) rates, the mean removed (for precision)."""
+    n, c = y.shape
+    th = np.empty((c, n + 1))
+    th[:, 0] = 0.0
+    np.cumsum((y - mean).T, axis=1, out=th[:, 1:])
+    th *= dt
+    return th
+
+
+@dataclass
+class AllanCovariance:
+    """Overlapping Allan (co)variance of C channels on a τ grid.
+
+    ``cov`` is (T, C, C) (the diagonal holds σ²) or (T, C) when only variances were asked;
+    ``count[k]`` is the number of second differences summed at ``tau[k]``; ``seg_n`` are the
+    segment lengths (samples), from which the EDF is computed.
+    """
+
+    tau: np.ndarray
+    m: np.ndarray
+    dt: float
+    cov: np.ndarray
+    count: np.ndarray
+    seg_n: tuple[int, ...]
+
+    @property
+    def avar(self) -> np.ndarray:
+        """(T, C) Allan variances."""
+        return np.einsum('tcc->tc', self.cov) if self.cov.ndim == 3 else self.cov
+
+    @property
+    def adev(self) -> np.ndarray:
+        return np.sqrt(self.avar)
+
+    def channel(self, c: int) -> np.ndarray:
+        return self.avar[:, c]
+
+
+def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | None = None,
+                     cross: bool = True, progress=None) -> AllanCovariance:
+    """Overlapping Allan variance (and, if ``cross``, covariance) of uniformly sampled rates.
+
+    ``segments``: arrays (n_i, C) of rates, each uniformly sampled at ``dt``; the sums of
+    squared second differences and their counts are pooled over segments. For m ≥ 32 the
+    phase is decimated by a power of two s ≤ m/16 (k stepped by s: ≥ 16 overlapping starts per
+    cluster), which leaves the estimate unbiased and its variance within about 1% of the full
+    overlap, for a cost O(n/s).
+    """
+    segs = [np.asarray(s, dtype=float).reshape(len(s), -1) for s in segments if len(s) >= 3]
+    if not segs:
+        raise ValueError('no segment long enough for an Allan variance')
+    c = segs[0].shape[1]
+    n_max = max(len(s) for s in segs)
+    if m is None:
+        m = cluster_sizes(n_max)
+    m = np.asarray(m, dtype=np.int64)
+    total = sum(len(s) for s in segs)
+    mean = sum(s.sum(axis=0) for s in segs) / total
+    out = np.zeros((len(m), c, c)) if cross else np.zeros((len(m), c))
+    count = np.zeros(len(m), dtype=np.int64)
+    for seg in segs:
+        th = _phases(seg, dt, mean)
+        pyramid = {1: th}
+        for k, mk in enumerate(m):
+            mk = int(mk)
+            if 2 * mk > len(seg):
+                continue
+            s = _stride(mk)
+            while mk % s:
+                s //= 2
+            if s not in pyramid:
+                prev = max(p for p in pyramid if p < s and s % p == 0)
+                pyramid[s] = np.ascontiguousarray(pyramid[prev][:, :: s // prev])
+            t = pyramid[s]
+            q = mk // s
+            d = t[:, 2 * q:] - t[:, q:-q]
+            d -= t[:, q:-q]
+            d += t[:, : -2 * q]
+            if cross:
+                out[k] += d @ d.T
+            else:
+                out[k] += np.einsum('ij,ij->i', d, d)
+            count[k] += d.shape[1]
+            if progress is not None:
+                progress(1)
+    keep = count > 0
+    tau = m[keep] * dt
+    norm = 2.0 * tau**2 * count[keep]
+    cov = out[keep] / (norm[:, None, None] if cross else norm[:, None])
+    return AllanCovariance(tau=tau, m=m[keep], dt=dt, cov=cov, count=count[keep],
+                           seg_n=tuple(len(s) for s in segs))
+
+
+def oadev(y: np.ndarray, dt: float, m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Overlapping Allan deviation of one rate series: (τ, σ(τ))."""
+    res = allan_covariance([np.asarray(y, dtype=float).reshape(-1, 1)], dt, m, cross=False)
+    return res.tau, res.adev[:, 0]
+
+
+# ---------------------------------------------------------------------------- EDF and intervals
+
+def edf_oavar(n_phase: np.ndarray | float, m: np.ndarray | float, alpha: int) -> np.ndarray:
+    """Equivalent degrees of freedom of the overlapping Allan variance (NIST SP 1065, §5.3).
+
+    ``n_phase`` phase points (samples + 1), cluster size ``m``, power-law noise type ``alpha``.
+    """
+    big_n = np.asarray(n_phase, dtype=float)
+    m = np.asarray(m, dtype=float)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        if alpha == 2:
+            edf = (big_n + 1) * (big_n - 2 * m) / (2 * (big_n - m))
+        elif alpha == 1:
+            edf = np.exp(np.sqrt(np.maximum(np.log((big_n - 1) / (2 * m)), 0)
+                                 * np.log((2 * m + 1) * (big_n - 1) / 4)))
+        elif alpha == 0:
+            edf = (3 * (big_n - 1) / (2 * m) - 2 * (big_n - 2) / big_n) * 4 * m**2 / (4 * m**2 + 5)
+        elif alpha == -1:
+            edf = np.where(m == 1, 2 * (big_n - 2) / (2.3 * big_n - 4.9),
+                           5 * big_n**2 / (4 * m * (big_n + 3 * m)))
+        elif alpha == -2:
+            edf = ((big_n - 2) / m * ((big_n - 1) ** 2 - 3 * m * (big_n - 1) + 4 * m**2)
+                   / (big_n - 3) ** 2)
+        else:
+            raise ValueError(f'no EDF for alpha={alpha}')
+    return np.where(2 * m < big_n, np.maximum(np.nan_to_num(edf, nan=1.0), 1.0), 0.0)
+
+
+def term_edf(ac: AllanCovariance) -> np.ndarray:
+    """(T, 5) EDF of each pure-term σ² estimate, summed over the segments."""
+    out = np.zeros((len(ac.m), len(TERM_KEYS)))
+    for n in ac.seg_n:
+        for t, alpha in enumerate(_ALPHA):
+            out[:, t] += edf_oavar(n + 1, ac.m, alpha)
+    return np.maximum(out, 1.0)
+
+
+def _mix(parts: np.ndarray, edf_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """EDF of a sum of independent terms (parts (T, 5) of σ²) and normalized weights g (T, 5).
+
+    Var(σ̂²) ≈ 2σ⁴ (Σ_t f_t/√EDF_t)², f_t the share of term t in σ².
+    """
+    tot = parts.sum(axis=1, keepdims=True)
+    f = np.where(tot > 0, parts / np.where(tot > 0, tot, 1.0), 0.2)
+    a = f / np.sqrt(edf_t)
+    s = a.sum(axis=1)
+    return 1.0 / s**2, a / s[:, None]
+
+
+def _kernel(tau: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """(T, T) model correlation between σ² estimates (a PSD mixture of exponential kernels)."""
+    lr = np.abs(np.log(tau)[:, None] - np.log(tau)[None, :])
+    out = np.zeros_like(lr)
+    for t, beta in enumerate(_BETA):
+        k = np.exp(-beta * lr)
+        if _ALPHA[t] == 2:  # white PM: estimates share the Σx² term (corr ≈ 0.5 at any τ ratio)
+            k = 0.5 + 0.5 * k
+        r = np.sqrt(g[:, t])
+        out += r[:, None] * r[None, :] * k
+    return out
+
+
+def chi2_interval(avar: np.ndarray, edf: np.ndarray, level: float = 0.95) -> np.ndarray:
+    """(T, 2) χ² confidence interval of σ² from its EDF: [σ²·ν/χ²_hi, σ²·ν/χ²_lo]."""
+    a = (1.0 - level) / 2.0
+    lo = avar * edf / stats.chi2.ppf(1 - a, edf)
+    hi = avar * edf / stats.chi2.ppf(a, edf)
+    return np.stack([lo, hi], axis=-1)
+
+
+# ---------------------------------------------------------------------------- the fit
+
+@dataclass
+class AllanFit:
+    """Result of the weighted IEEE Std 952 fit of one channel (SI units).
+
+    ``coef`` [Q², N², B², K², R²] (0 for excluded terms), ``coef_cov`` its (5, 5) sandwich
+    covariance; ``value`` the reported coefficient (the upper bound where not supported),
+    ``interval`` (5, 2) 95% intervals ([0, ub] for upper bounds), ``supported`` (5,) bool.
+    ``edf`` and ``ci`` are the per-τ EDF and 95% χ² interval of σ².
+    """
+
+    terms: tuple[str, ...]
+    tau: np.ndarray
+    avar: np.ndarray
+    coef: np.ndarray
+    coef_cov: np.ndarray
+    value: np.ndarray
+    interval: np.ndarray
+    supported: np.ndarray
+    edf: np.ndarray
+    ci: np.ndarray
+    weights_g: np.ndarray = field(repr=False, default=None)
+
+    def model(self, tau: np.ndarray) -> np.ndarray:
+        """Fitted σ²(τ)."""
+        return basis(tau) @ self.coef
+
+    def model_band(self, tau: np.ndarray, level: float = 0.95) -> np.ndarray:
+        """(T, 2) pointwise interval of the fitted σ²(τ) from the coefficient covariance."""
+        a = basis(tau)
+        mu = a @ self.coef
+        sd = np.sqrt(np.maximum(np.einsum('ti,ij,tj->t', a, self.coef_cov, a), 0.0))
+        z = stats.norm.ppf(0.5 + level / 2.0)
+        return np.stack([np.maximum(mu - z * sd, 0.0), mu + z * sd], axis=-1)
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in zip(TERM_KEYS, self.value, strict=True)}
+
+
+def _wnnls(a: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted NNLS, columns scaled for conditioning."""
+    sw = np.sqrt(w)
+    aw = a * sw[:, None]
+    scale = np.linalg.norm(aw, axis=0)
+    scale[scale == 0] = 1.0
+    x, _ = optimize.nnls(aw / scale, y * sw, maxiter=50 * a.shape[1])
+    return x / scale
+
+
+def _sandwich(a: np.ndarray, w: np.ndarray, var: np.ndarray, corr: np.ndarray) -> np.ndarray:
+    """Covariance of the WLS estimate with weights w when the data covariance is D·corr·D."""
+    aw = a * w[:, None]
+    bread = aw.T @ a
+    scale = np.sqrt(np.maximum(np.diag(bread), 1e-300))
+    binv = np.linalg.pinv(bread / np.outer(scale, scale)) / np.outer(scale, scale)
+    sd = np.sqrt(var)
+    meat = aw.T @ (corr * np.outer(sd, sd)) @ aw
+    return binv @ meat @ binv
+
+
+def _log_refine(a: np.ndarray, y: np.ndarray, coef: np.ndarray, edf_t: np.ndarray,
+                iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Refine ``coef`` ≥ 0 by weighted least squares on log σ²: each point de-biased by
+    E[log χ²_ν/ν] = ψ(ν/2) − log(ν/2) and weighted by 1/Var[log χ²_ν/ν] = 1/ψ'(ν/2)."""
+    y = np.maximum(y, 1e-300)
+    scale = y.max() / np.maximum(a.max(axis=0), 1e-300)
+    for _ in range(iterations):
+        edf, g = _mix(a * coef, edf_t)
+        z = np.log(y) - (special.digamma(edf / 2) - np.log(edf / 2))
+        sw = 1.0 / np.sqrt(special.polygamma(1, edf / 2))
+        asc = a * scale
+
+        def res(u, asc=asc, z=z, sw=sw):
+            return sw * (np.log(np.maximum(asc @ u, 1e-300)) - z)
+
+        def jac(u, asc=asc, sw=sw):
+            return sw[:, None] * asc / np.maximum(asc @ u, 1e-300)[:, None]
+
+        u0 = np.maximum(coef / scale, 1e-12)
+        sol = optimize.least_squares(res, u0, jac=jac, bounds=(0.0, np.inf), method='trf',
+                                     x_scale='jac', xtol=1e-12, ftol=1e-12)
+        coef = sol.x * scale
+    edf, g = _mix(a * coef, edf_t)
+    return coef, edf, g, special.polygamma(1, edf / 2)
+
+
+def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str | None = None,
+              iterations: int = 8, avar: np.ndarray | None = None, domain: str = 'log') -> AllanFit:
+    """Joint weighted least-squares fit of the 5 IEEE Std 952 terms to one channel's σ²(τ).
+
+    First on σ², with weights 1/Var(σ̂²) = EDF/(2σ⁴), σ² from the current model (iteratively
+    reweighted, so that low-fluctuating points are not favoured): this is the χ² maximum
+    likelihood, mean-unbiased. Then (``domain='log'``, the default) on log σ², de-biased and
+    weighted by the χ² width of each point, which removes the downward median bias that the
+    skewed χ² of the long-τ points gives the linear fit. Coefficients are kept ≥ 0. A term whose
+    95% interval on its squared coefficient reaches 0 is not supported: its value is then the
+    upper bound of that interval.
+    """
+    keys = parse_terms(terms)
+    sel = np.array([k in keys for k in TERM_KEYS])
+    tau = ac.tau
+    y = ac.avar[:, channel] if avar is None else np.asarray(avar, dtype=float)
+    a_full = basis(tau)
+    a = a_full[:, sel]
+    edf_t = term_edf(ac)
+    # first pass: weights from the data assuming white FM, then from the model
+    w = edf_t[:, 1] / np.maximum(y, 1e-300) ** 2
+    coef = np.zeros(5)
+    for _ in range(iterations):
+        x = _wnnls(a, y, w)
+        new = np.zeros(5)
+        new[sel] = x
+        model = a_full @ new
+        edf, g = _mix(a_full * new, edf_t)
+        var = 2.0 * np.maximum(model, 1e-300) ** 2 / edf
+        w = 1.0 / var
+        done = np.allclose(new, coef, rtol=1e-6, atol=0)
+        coef = new
+        if done:
+            break
+    cov = np.zeros((5, 5))
+    if domain == 'log':
+        x, edf, g, var_log = _log_refine(a, y, coef[sel], edf_t[:, sel])
+        coef = np.zeros(5)
+        coef[sel] = x
+        jac = a / np.maximum(a @ x, 1e-300)[:, None]
+        cov[np.ix_(sel, sel)] = _sandwich(jac, 1.0 / var_log, var_log, _kernel(tau, _pad(g, sel)))
+        edf, g = _mix(a_full * coef, edf_t)
+    elif domain == 'linear':
+        cov[np.ix_(sel, sel)] = _sandwich(a, w, var, _kernel(tau, g))
+    else:
+        raise ValueError(f'domain must be log or linear, got {domain!r}')
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    lo_c = coef - _Z95 * sd
+    hi_c = coef + _Z95 * sd
+    supported = sel & (lo_c > 0)
+    value = np.where(supported, np.sqrt(coef), np.sqrt(np.maximum(hi_c, 0.0)))
+    interval = np.stack([np.where(supported, np.sqrt(np.maximum(lo_c, 0.0)), 0.0),
+                         np.sqrt(np.maximum(hi_c, 0.0))], axis=1)
+    value[~sel] = 0.0
+    interval[~sel] = 0.0
+    return AllanFit(terms=keys, tau=tau, avar=y, coef=coef, coef_cov=cov, value=value,
+                    interval=interval, supported=supported, edf=edf, ci=chi2_interval(y, edf),
+                    weights_g=g)
+
+
+def _pad(g: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    out = np.zeros((g.shape[0], 5))
+    out[:, sel] = g
+    return out
+
+
+# ---------------------------------------------------------------------------- cross-sensor
+
+@dataclass
+class CrossFit:
+    """Correlation of each IEEE Std 952 term between two channels, from their Allan covariance.
+
+    ``rho`` (5,) and ``rho_sd`` (5,): NaN where the term is not in both channels' fits.
+    """
+
+    rho: np.ndarray
+    rho_sd: np.ndarray
+    coef: np.ndarray
+
+
+def fit_cross(ac: AllanCovariance, i: int, j: int, fit_i: AllanFit, fit_j: AllanFit,
+              iterations: int = 3) -> CrossFit:
+    """Fit the Allan covariance σ_ij²(τ) = Σ_t ρ_t X_i,t X_j,t f_t(τ) (Vaccaro & Zaki 2017).
+
+    Uses the terms present (non-zero) in both channels' fits, weights from
+    Var(σ̂_ij²) ≈ (σ_i²σ_j² + σ_ij⁴)/EDF with model values, and the same sandwich covariance as
+    :func:`fit_allan`. ``ρ_t = c_ij,t / √(c_i,t c_j,t)``.
+    """
+    y = ac.cov[:, i, j]
+    sel = (fit_i.coef > 0) & (fit_j.coef > 0)
+    rho = np.full(5, np.nan)
+    rho_sd = np.full(5, np.nan)
+    coef = np.zeros(5)
+    if not sel.any():
+        return CrossFit(rho, rho_sd, coef)
+    a_full = basis(ac.tau)
+    a = a_full[:, sel]
+    vi = fit_i.model(ac.tau)
+    vj = fit_j.model(ac.tau)
+    edf = np.sqrt(fit_i.edf * fit_j.edf)
+    g = 0.5 * (fit_i.weights_g + fit_j.weights_g)
+    cij = np.zeros(len(ac.tau))
+    for _ in range(iterations):
+        var = (vi * vj + cij**2) / edf
+        w = 1.0 / var
+        aw = a * w[:, None]
+        bread = aw.T @ a
+        x = np.linalg.lstsq(bread, aw.T @ y, rcond=None)[0]
+        coef = np.zeros(5)
+        coef[sel] = x
+        cij = a_full @ coef
+    cov = _sandwich(a, w, var, _kernel(ac.tau, g))
+    norm = np.sqrt(fit_i.coef[sel] * fit_j.coef[sel])
+    rho[sel] = x / norm
+    rho_sd[sel] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / norm
+    return CrossFit(rho, rho_sd, coef)
+
+
+def nearest_correlation(mat: np.ndarray, iterations: int = 100, tol: float = 1e-10) -> np.ndarray:
+    """Nearest valid correlation matrix (symmetric, unit diagonal, PSD): Higham (2002)
+    alternating projections with Dykstra's correction, then an exact PSD clean-up."""
+    a = 0.5 * (np.asarray(mat, dtype=float) + np.asarray(mat, dtype=float).T)
+    a = np.nan_to_num(a, nan=0.0)
+    np.fill_diagonal(a, 1.0)
+    y = a.copy()
+    ds = np.zeros_like(a)
+    for _ in range(iterations):
+        r = y - ds
+        lam, v = np.linalg.eigh(r)
+        x = (v * np.maximum(lam, 0.0)) @ v.T
+        ds = x - r
+        y_new = x.copy()
+        np.fill_diagonal(y_new, 1.0)
+        if np.linalg.norm(y_new - y) < tol:
+            y = y_new
+            break
+        y = y_new
+    lam, v = np.linalg.eigh(0.5 * (y + y.T))
+    x = (v * np.maximum(lam, 0.0)) @ v.T
+    d = np.sqrt(np.maximum(np.diag(x), 1e-300))
+    x = x / np.outer(d, d)
+    x = 0.5 * (x + x.T)
+    np.fill_diagonal(x, 1.0)
+    return np.clip(x, -1.0, 1.0)
+
+
+# ---------------------------------------------------------------------------- bias stability
+
+def bias_stability(segments: Sequence[np.ndarray], dt: float, window_s: float) -> np.ndarray:
+    """The paper's "bias stability": std of the rate averaged over windows of ``window_s``.
+
+    Non-overlapping windows of max(1, round(window_s/dt)) samples, pooled over segments;
+    returns one value per channel (NaN when fewer than 2 windows fit).
+    """
+    k = max(1, int(round(window_s / dt)))
+    means = []
+    for seg in segments:
+        seg = np.asarray(seg, dtype=float).reshape(len(seg), -1)
+        nw = len(seg) // k
+        if nw:
+            means.append(seg[: nw * k].reshape(nw, k, -1).mean(axis=1))
+    if not means:
+        return np.full(np.asarray(segments[0]).reshape(len(segments[0]), -1).shape[1], np.nan)
+    allm = np.concatenate(means, axis=0)
+    if len(allm) < 2:
+        return np.full(allm.shape[1], np.nan)
+    return allm.std(axis=0, ddof=1)

@@ -160,3 +160,26 @@ def test_any_arrival_order_within_the_latency_gives_the_sorted_sequence(data):
     # watermarks never go back
     wm = [b.watermark_ns for b in got]
     assert wm == sorted(wm)
+
+
+def test_excluded_sensor_in_step_with_the_others_is_taken_back():
+    """The returning sensor's first message arrives after its epoch was released: it is late, but
+    the sensor is waited for again from its next message (else it could never come back)."""
+    al = make(2, max_latency=50 * MS, timeout=100 * MS)
+    al.push(0, 10 * MS, G, A, 0)
+    al.push(1, 10 * MS, G, A, 0)
+    al.release()
+    for k in range(2, 30):                  # sensor 1 silent for 280 ms
+        al.push(0, k * 10 * MS, G, A, now_ns=k * 10 * MS)
+        al.release()
+    assert not al.stats[1].active
+    # epoch 30: sensor 0 arrives first and is released at once, sensor 1 just after
+    al.push(0, 300 * MS, G, A, now_ns=300 * MS)
+    assert al.release().watermark_ns == 300 * MS
+    assert al.push(1, 300 * MS, G, A, now_ns=300 * MS) == LATE
+    assert al.stats[1].active
+    al.push(0, 310 * MS, G, A, now_ns=310 * MS)
+    b = al.release()
+    assert b is None or len(b) == 0         # waiting for sensor 1 again
+    al.push(1, 310 * MS, G, A, now_ns=310 * MS)
+    assert al.release().sensor.tolist() == [0, 1]

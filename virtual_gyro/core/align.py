@@ -14,7 +14,9 @@ ordered batches for ``FusionEngine.process(..., watermark_ns)``.
 - **Invalid**: stamp ≤ 0 or a non-finite value: dropped and counted (nothing NaN reaches the filter).
 - **Stale**: a sensor with no message for ``sensor_timeout_ns`` on the caller's clock (the node
   clock) is excluded: the watermark no longer waits for it. It is taken back with its next
-  in-order message. Exclusions and returns are queued in :attr:`Aligner.events`.
+  message that is in order, or late by less than ``max_latency_ns`` (a sensor in step with the
+  others arrives just after the epoch it missed was released: that one sample is dropped).
+  Exclusions and returns are queued in :attr:`Aligner.events`.
 - **Backwards jump**: a stamp more than ``time_jump_ns`` behind its sensor's latest stamp (a bag
   restarting, a sim-time reset). :meth:`Aligner.push` returns :data:`JUMP` without taking the
   sample; the caller flushes, resets the engine and the aligner, and pushes the sample again.
@@ -161,6 +163,9 @@ class Aligner:
             return DUPLICATE
         if body <= self._released:
             st.late += 1
+            if not st.active and body > self._released - self.max_latency_ns:
+                # back in step with the others: wait for it again from its next message on
+                self._take_back(sensor, st, body)
             return LATE
         self._keys.add(key)
         heapq.heappush(self._heap, (body, sensor, stamp_ns, gx, gy, gz, ax, ay, az))
@@ -172,11 +177,16 @@ class Aligner:
         st.accepted += 1
         st.seen = True
         if not st.active:
-            st.active = True
-            self.events.append(('returned', sensor, 'messages again'))
+            self._take_back(sensor, st, body)
         if now_ns >= self._next_check:
             self.check_timeouts(now_ns)
         return ACCEPTED
+
+    def _take_back(self, sensor: int, st: SensorStats, body: int) -> None:
+        st.active = True
+        if body > self._last_body[sensor]:
+            self._last_body[sensor] = body
+        self.events.append(('returned', sensor, 'messages again'))
 
     def check_timeouts(self, now_ns: int) -> None:
         """Exclude every active sensor silent for more than the timeout (caller's clock)."""

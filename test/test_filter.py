@@ -1,0 +1,230 @@
+"""The filter mechanics against references: filterpy, the batch update of eqs. 9-11, the exact path.
+
+Equalities here are numerical identities (same mathematics, different order of rounding), so the
+tolerances are rounding-level: 1e-9 rad/s where many thousands of updates accumulate, 1e-12
+where the brief asks for an exact identity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+from filterpy.kalman import KalmanFilter
+
+from virtual_gyro.core.filter import affine_scan, update
+from virtual_gyro.core.fusion import FusionEngine, FusionParams
+from virtual_gyro.core.model import build_model, calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+
+
+def merged(sim, engine):
+    """All samples of a simulation sorted by (body stamp, sensor), as the engine wants them."""
+    s = np.concatenate([np.full(len(x), i) for i, x in enumerate(sim.sensors)])
+    st = np.concatenate([x.stamp_ns for x in sim.sensors])
+    g = np.concatenate([x.gyro for x in sim.sensors])
+    a = np.concatenate([x.accel for x in sim.sensors])
+    o = np.lexsort((s, engine.body_stamp(s, st)))
+    return s[o], st[o], g[o], a[o]
+
+
+def async_sim(duration=8.0, seed=3):
+    cfg = SimulationConfig.from_dict({
+        'duration_s': duration, 'sensor_count': 3, 'profile': 'dynamic',
+        'sensors': [
+            {'rate_hz': 100.0, 'jitter_s': 2e-4},
+            {'rate_hz': 50.0, 'phase_s': 0.003, 'rotation': [0.5, 0.5, 0.5, 0.5], 'time_offset_s': 0.002},
+            {'rate_hz': 200.0, 'phase_s': 0.001, 'drop_probability': 0.02,
+             'rotation': [0.0, 1.0, 0.0, 0.0]},
+        ]})
+    return simulate_array(cfg, seed=seed)
+
+
+def filterpy_reference(model, engine, s, st, g):
+    """A plain per-sample filterpy loop on the same matrices; x after each sample."""
+    kf = KalmanFilter(dim_x=model.dim, dim_z=3)
+    kf.x = np.zeros((model.dim, 1))
+    kf.P = model.P0.copy()
+    kf.F = np.eye(model.dim)
+    body = engine.body_stamp(s, st)
+    y = g - engine.gyro_bias[s]
+    xs = np.empty((s.size, model.dim))
+    t_last = body[0]
+    for k in range(s.size):
+        dt = (body[k] - t_last) * 1e-9
+        if dt > 0:
+            kf.Q = model.Qc * dt
+            kf.predict()
+        t_last = body[k]
+        kf.update(y[k].reshape(3, 1), R=model.R[s[k]], H=model.H[s[k]])
+        xs[k] = kf.x[:, 0]
+    return body, xs
+
+
+@pytest.mark.parametrize('mode', ['reduced', 'paper'])
+def test_engine_matches_filterpy_async(mode):
+    """Mixed rates, phases, jitter, drops, rotations, time offsets: same ω as filterpy to 1e-9 rad/s."""
+    sim = async_sim()
+    cal = calibration_from_simulation(sim)
+    eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False))
+    s, st, g, a = merged(sim, eng)
+    out = eng.process(s, st, g, a)
+    body, xs = filterpy_reference(eng.model, eng, s, st, g)
+    # reference-mode outputs: the state after the last sample with body stamp <= t
+    idx = np.searchsorted(body, out.stamp_ns, side='right') - 1
+    assert len(out) == np.count_nonzero(s == 0)
+    err = np.abs(out.omega - xs[idx][:, eng.model.omega]).max()
+    assert err < 1e-9, err
+
+
+def sync_cal(n=4, seed=0):
+    cfg = SimulationConfig.from_dict({'duration_s': 2.0, 'sensor_count': n, 'profile': 'dynamic'})
+    sim = simulate_array(cfg, seed=seed)
+    return sim, calibration_from_simulation(sim)
+
+
+def test_sequential_equals_batch_eqs_9_11():
+    """Synchronous sensors: one-by-one updates == the stacked update with H = [I_N 1_N] (to 1e-12)."""
+    sim, cal = sync_cal()
+    # paper mode, identity mountings: the paper's per-axis H = [I_N 1_N] is the stacked H
+    m = build_model(cal, 0.1, mode='paper')
+    n = cal.n
+    Hb = np.vstack([m.H[i] for i in range(n)])
+    for a in range(3):
+        rows = np.arange(n) * 3 + a
+        cols = list(np.arange(n) * 3 + a) + [3 * n + a]
+        assert np.array_equal(Hb[np.ix_(rows, cols)], np.hstack([np.eye(n), np.ones((n, 1))]))
+    Rb = scipy.linalg.block_diag(*m.R)
+    rng = np.random.default_rng(1)
+    x, P = np.zeros(m.dim), m.P0.copy()
+    xb, Pb = x.copy(), P.copy()
+    for _ in range(50):
+        P = P + m.Qc * 0.01
+        Pb = Pb + m.Qc * 0.01
+        y = rng.normal(0, 1e-3, 3 * n)
+        for i in range(n):
+            x, P, *_ = update(x, P, m.H[i], m.R[i], y[3 * i:3 * i + 3])
+        xb, Pb, *_ = update(xb, Pb, Hb, Rb, y)
+    assert np.abs(x - xb).max() < 1e-12
+    assert np.abs(P - Pb).max() < 1e-12 * np.abs(Pb).max()
+    # and the engine: batch_synchronous on/off agree to 1e-12 rad/s
+    outs = []
+    for batch in (True, False):
+        eng = FusionEngine(cal, FusionParams(batch_synchronous=batch))
+        outs.append(eng.process(*merged(sim, eng)))
+    assert np.abs(outs[0].omega - outs[1].omega).max() < 1e-12
+
+
+def fast_sim(duration=60.0, drop=0.0, seed=5):
+    """4 sensors at 100 Hz with strong drift, so P converges in seconds (τ_c = N/K ≈ 1 s)."""
+    cfg = SimulationConfig.from_dict({
+        'duration_s': duration, 'sensor_count': 4, 'profile': 'dynamic',
+        'defaults': {'gyro': {'random_walk_deg_per_h_per_sqrt_h': 1500.0, 'bias_instability': 0.0,
+                              'rate_ramp': 0.0}, 'drop_probability': drop}})
+    return simulate_array(cfg, seed=seed)
+
+
+@pytest.mark.parametrize('drop', [0.0, 1e-4])
+def test_fast_path_equals_exact(drop):
+    """The frozen periodic gains (entered at 1e-12 convergence, left at each dropout) == exact path."""
+    sim = fast_sim(drop=drop)
+    cal = calibration_from_simulation(sim)
+    res = []
+    for fast in (True, False):
+        eng = FusionEngine(cal, FusionParams(fast_path=fast))
+        res.append((eng.process(*merged(sim, eng)), eng.health()['filter']))
+    (o1, h1), (o2, h2) = res
+    # no drops: converged after ~16 bias time constants (~1400 epochs), then frozen to the end;
+    # with drops the exact path re-converges after each one before freezing again
+    share = h1['fast_epochs'] / (h1['fast_epochs'] + h1['exact_epochs'])
+    assert share > (0.6 if drop == 0 else 0.05), share
+    assert h2['fast_epochs'] == 0
+    assert np.array_equal(o1.stamp_ns, o2.stamp_ns)
+    assert np.abs(o1.omega - o2.omega).max() < 1e-9
+    assert np.abs(o1.omega_cov - o2.omega_cov).max() < 1e-9 * np.abs(o2.omega_cov).max()
+    assert np.abs(o1.biases - o2.biases).max() < 1e-9
+
+
+def test_chunked_equals_one_call():
+    """Message by message (random chunks, watermark = last stamp) == one call, to 1e-9 rad/s."""
+    sim = fast_sim(duration=30.0, drop=2e-4)
+    cal = calibration_from_simulation(sim)
+    eng = FusionEngine(cal, FusionParams())
+    s, st, g, a = merged(sim, eng)
+    whole = eng.process(s, st, g, a)
+    eng2 = FusionEngine(cal, FusionParams())
+    body = eng2.body_stamp(s, st)
+    # cut only between epochs (the aligner releases complete epochs)
+    cuts = np.flatnonzero(np.diff(body) != 0) + 1
+    rng = np.random.default_rng(0)
+    cuts = np.sort(rng.choice(cuts, size=cuts.size // 7, replace=False))
+    parts = [eng2.process(s[i:j], st[i:j], g[i:j], a[i:j])
+             for i, j in zip(np.r_[0, cuts], np.r_[cuts, s.size], strict=True)]
+    chunked = type(whole).concat(parts)
+    assert np.array_equal(whole.stamp_ns, chunked.stamp_ns)
+    assert np.abs(whole.omega - chunked.omega).max() < 1e-9
+    assert np.abs(whole.accel - chunked.accel).max() < 1e-12
+
+
+def test_affine_scan_matches_loop():
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(5, 5))
+    A *= 0.95 / np.max(np.abs(np.linalg.eigvals(A)))
+    u = rng.normal(size=(1300, 5))
+    x = rng.normal(size=5)
+    ref = np.empty_like(u)
+    for m in range(u.shape[0]):
+        x = A @ x + u[m]
+        ref[m] = x
+    out = affine_scan(A, u, ref[0] * 0 + (np.linalg.solve(A, ref[0] - u[0])), block=256)
+    assert np.abs(out - ref).max() < 1e-10
+
+
+def _sda(A, G, Hq, steps_log2):
+    """Doubling of X' = Q + A X (I + G X)^-1 Aᵀ: after k doublings, X_{2^k} = H_k + A_k X_0 (...)."""
+    d = A.shape[0]
+    eye = np.eye(d)
+    Ak, Gk, Hk = A.copy(), G.copy(), Hq.copy()
+    for _ in range(steps_log2):
+        W = np.linalg.inv(eye + Gk @ Hk)
+        Ak, Gk, Hk = Ak @ W @ Ak, Gk + Ak @ W @ Gk @ Ak.T, Hk + Ak.T @ Hk @ W @ Ak
+    return Ak, Gk, Hk
+
+
+def test_covariance_bounded_1e7_steps():
+    """P stays symmetric PD and bounded over 2^24 ≈ 1.7e7 steps (reduced model); the paper's grows.
+
+    The filter's predicted-covariance recursion is X' = Qc·dt + X (I + M X)^-1 with M = Σ HᵢᵀRᵢ⁻¹Hᵢ
+    (synchronous sensors, Φ = I). Structure-preserving doubling composes it 2^k times exactly, so
+    2^24 steps cost 24 iterations. Checked against the direct recursion for 2^10 steps.
+    """
+    sim, cal = sync_cal(n=3)
+    dt = 0.01
+    for mode in ('reduced', 'paper'):
+        m = build_model(cal, 0.1, mode=mode)
+        M = sum(m.H[i].T @ np.linalg.inv(m.R[i]) @ m.H[i] for i in range(cal.n))
+        Q = m.Qc * dt
+        X = m.P0.copy()
+        for _ in range(1 << 10):
+            X = Q + X @ np.linalg.inv(np.eye(m.dim) + M @ X)
+        Ak, Gk, Hk = _sda(np.eye(m.dim), M, Q, 10)
+        X10 = Hk + Ak.T @ m.P0 @ np.linalg.inv(np.eye(m.dim) + Gk @ m.P0) @ Ak
+        assert np.abs(X10 - X).max() < 1e-6 * np.abs(X).max()
+        post = {}
+        for k in (20, 24):
+            Ak, Gk, Hk = _sda(np.eye(m.dim), M, Q, k)
+            Xk = Hk + Ak.T @ m.P0 @ np.linalg.inv(np.eye(m.dim) + Gk @ m.P0) @ Ak
+            Xp = Xk @ np.linalg.inv(np.eye(m.dim) + M @ Xk)
+            assert np.abs(Xp - Xp.T).max() < 1e-12 * np.abs(Xp).max()
+            post[k] = 0.5 * (Xp + Xp.T)
+        sw = {k: np.sqrt(post[k][m.omega, m.omega].diagonal()) for k in post}
+        if mode == 'reduced':
+            assert np.linalg.eigvalsh(post[24]).min() > 0
+            # bounded and converged: 2^20 and 2^24 steps give the same P
+            assert np.abs(post[24] - post[20]).max() < 1e-9 * np.abs(post[24]).max()
+            # ν std = the white-noise limit of 3 sensors per sample, N/sqrt(dt·3) (within 2%)
+            white = cal.sensors[0].gyro.noise_density / np.sqrt(dt * cal.n)
+            assert np.allclose(sw[24], white, rtol=0.02)
+        else:
+            # the common mode is unobservable: the paper's ω variance keeps growing
+            assert np.all(sw[24] > 1.1 * sw[20])

@@ -1,0 +1,232 @@
+"""Kalman-filter mechanics for Φ = I models: exact updates, the periodic steady-state fast path, RTS.
+
+- :func:`update`: one (batch or single-sensor) measurement update, Joseph form (paper eqs. 9-11).
+  Samples sharing a stamp may be stacked: that is the same estimate as updating them one by one.
+- :class:`Periodic`: the converged gains of a repeating pattern of epochs. Once P has converged
+  (:class:`ConvergenceMonitor`), the filter is linear time-invariant per period,
+  x_{m+1} = A x_m + u_m, and :func:`run_periodic` evaluates it for many periods at once
+  (a Hillis-Steele scan of the affine recursion, in blocks). It is an exact-to-rounding
+  replacement of the time-varying filter because it is entered only when P is within ~1e-12
+  (relative) of its periodic fixed point.
+- :func:`rts_smooth`: Rauch-Tung-Striebel smoother for Φ = I (offline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement update; returns x⁺, P⁺ (Joseph form, symmetrized), gain K, innovation, S."""
+    PHt = P @ H.T
+    S = H @ PHt + R
+    S = 0.5 * (S + S.T)
+    K = np.linalg.solve(S, PHt.T).T
+    innov = y - H @ x
+    x = x + K @ innov
+    F = np.eye(P.shape[0]) - K @ H
+    P = F @ P @ F.T + K @ R @ K.T
+    return x, 0.5 * (P + P.T), K, innov, S
+
+
+@dataclass
+class Periodic:
+    """Frozen gains of one period of p epochs (phase j: gain K_j, F_j = I - K_j H_j, P⁺_j, ...)."""
+
+    keys: list[tuple[int, int]]     # (Δt ns, sensor mask) per phase
+    masks: list[tuple[int, ...]]    # sensors of each phase, in update order
+    K: list[np.ndarray]
+    F: list[np.ndarray]
+    H: list[np.ndarray]
+    S_inv_blocks: list[np.ndarray]  # per phase (s_j, 3, 3): inverse of each sensor's S block
+    P_post: list[np.ndarray]
+
+    @property
+    def p(self) -> int:
+        return len(self.keys)
+
+    def period_matrix(self) -> np.ndarray:
+        A = np.eye(self.F[0].shape[0])
+        for F in self.F:
+            A = F @ A
+        return A
+
+
+def affine_scan(A: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = 512) -> np.ndarray:
+    """x_{m+1} = A x_m + u_m for m = 0..M-1; returns x_1..x_M (M, d). Blocked Hillis-Steele scan."""
+    M, d = u.shape
+    out = np.empty((M, d))
+    powers = [A]
+    while (1 << len(powers)) < min(block, M):
+        powers.append(powers[-1] @ powers[-1])
+    x = np.asarray(x0, dtype=float)
+    for s0 in range(0, M, block):
+        v = u[s0:s0 + block].copy()
+        v[0] += A @ x
+        s, k = 1, 0
+        while s < v.shape[0]:
+            v[s:] = v[s:] + v[:-s] @ powers[k].T
+            s *= 2
+            k += 1
+        out[s0:s0 + v.shape[0]] = v
+        x = v[-1]
+    return out
+
+
+def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, starts: np.ndarray,
+                 n_sensors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run the frozen periodic filter over E = len(starts) epochs starting at ``phase0``.
+
+    Epoch e's samples are rows ``starts[e] : starts[e] + s_e`` of ``gyro`` (sensor frame, calibrated
+    bias removed, in the phase's sensor order). Returns the posterior states (E, d) and, per sensor,
+    the sum and count of the normalized innovation squared (NIS).
+    """
+    E = starts.shape[0]
+    p = per.p
+    d = x0.shape[0]
+    X = np.empty((E, d))
+    nis_sum = np.zeros(n_sensors)
+    nis_cnt = np.zeros(n_sensors, dtype=np.int64)
+    sizes = [len(m) for m in per.masks]
+
+    def one(e: int, x: np.ndarray) -> np.ndarray:
+        j = (phase0 + e) % p
+        y = gyro[starts[e]:starts[e] + sizes[j]].reshape(-1)
+        nu = y - per.H[j] @ x
+        x = x + per.K[j] @ nu
+        v = nu.reshape(-1, 3)
+        np.add.at(nis_sum, list(per.masks[j]), np.einsum('ka,kab,kb->k', v, per.S_inv_blocks[j], v))
+        nis_cnt[list(per.masks[j])] += 1
+        X[e] = x
+        return x
+
+    x = np.asarray(x0, dtype=float)
+    e = 0
+    while e < E and (phase0 + e) % p != 0:
+        x = one(e, x)
+        e += 1
+    n_per = (E - e) // p
+    if n_per >= 2:
+        rows = sum(sizes)
+        block = gyro[starts[e]:starts[e] + n_per * rows].reshape(n_per, rows * 3)
+        offs = np.concatenate([[0], np.cumsum(sizes)]) * 3
+        Y = [block[:, offs[j]:offs[j + 1]] for j in range(p)]
+        u = np.zeros((n_per, d))
+        for j in range(p):
+            u = u @ per.F[j].T + Y[j] @ per.K[j].T
+        ends = affine_scan(per.period_matrix(), u, x)
+        Xs = np.vstack([x[None, :], ends[:-1]])
+        for j in range(p):
+            nu = Y[j] - Xs @ per.H[j].T
+            Xs = Xs + nu @ per.K[j].T
+            X[e + j:e + n_per * p:p] = Xs
+            v = nu.reshape(n_per, sizes[j], 3)
+            nis_sum[list(per.masks[j])] += np.einsum('mka,kab,mkb->k', v, per.S_inv_blocks[j], v)
+            nis_cnt[list(per.masks[j])] += n_per
+        x = X[e + n_per * p - 1]
+        e += n_per * p
+    while e < E:
+        x = one(e, x)
+        e += 1
+    return X, nis_sum, nis_cnt
+
+
+class ConvergenceMonitor:
+    """Decides, causally and deterministically, when P has reached its periodic fixed point.
+
+    It tracks the keys (Δt ns, sensor mask) of the epochs; when the last 4p + 8 keys repeat with the
+    smallest period p ≤ ``max_period``, it compares P at phase-aligned snapshots C periods apart,
+    with C ≈ the slowest closed-loop time constant, and bounds the distance to the fixed point by
+    the contraction ρ = λ_max(A)^{2C}: dist ≤ 10·δ·ρ/(1-ρ). It fires when dist < ``tol``.
+    """
+
+    def __init__(self, max_period: int = 64, tol: float = 1e-12, history: int = 1024) -> None:
+        self.max_period = max_period
+        self.tol = tol
+        self.history = history
+        self.reset()
+
+    def reset(self) -> None:
+        self.keys: list[tuple[int, int]] = []
+        self.recent: list[tuple] = []   # per epoch (mask tuple, K, F, H, S_inv_blocks, P_post)
+        self.p = 0
+        self.streak = 0
+        self.snap: np.ndarray | None = None
+        self.snap_streak = 0
+        self.interval = 0
+
+    def _find_period(self) -> int:
+        k = self.keys
+        for p in range(1, min(self.max_period, len(k) - 1) + 1):
+            if k[-1] == k[-1 - p]:
+                return p
+        return 0
+
+    def push(self, key: tuple[int, int], item: tuple, P: np.ndarray) -> Periodic | None:
+        """Record one exact epoch; returns the frozen :class:`Periodic` when converged."""
+        self.keys.append(key)
+        self.recent.append(item)
+        if len(self.keys) > self.history:
+            del self.keys[: len(self.keys) - self.history]
+            del self.recent[: len(self.recent) - self.history]
+        if self.p and len(self.keys) > self.p and key == self.keys[-1 - self.p]:
+            self.streak += 1
+        else:
+            self.p = self._find_period()
+            self.streak = 0
+            self.snap = None
+            return None
+        p = self.p
+        if self.streak < 4 * p + 8 or self.streak % p:
+            return None
+        scale = np.sqrt(np.outer(np.diag(P), np.diag(P))) + 1e-300
+        if self.snap is None or self.streak - self.snap_streak < self.interval:
+            if self.snap is None:
+                self.snap, self.snap_streak = P.copy(), self.streak
+                self.interval = self._interval()
+            return None
+        delta = float(np.max(np.abs(P - self.snap) / scale))
+        lam = self._radius()
+        rho = lam ** (2 * (self.streak - self.snap_streak) // p)
+        dist = 10.0 * delta * rho / max(1.0 - rho, 1e-300)
+        self.snap, self.snap_streak = P.copy(), self.streak
+        self.interval = self._interval(lam)
+        if dist < self.tol and rho < 0.9:
+            items = self.recent[-p:]
+            return Periodic(keys=list(self.keys[-p:]), masks=[it[0] for it in items],
+                            K=[it[1] for it in items], F=[it[2] for it in items],
+                            H=[it[3] for it in items], S_inv_blocks=[it[4] for it in items],
+                            P_post=[it[5] for it in items])
+        return None
+
+    def _radius(self) -> float:
+        A = np.eye(self.recent[-1][2].shape[0])
+        for it in self.recent[-self.p:]:
+            A = it[2] @ A
+        return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+    def _interval(self, lam: float | None = None) -> int:
+        """Snapshot spacing in epochs: about one slowest time constant (ρ ≈ e⁻²), at least 8p."""
+        lam = self._radius() if lam is None else lam
+        periods = int(min(1e6, np.ceil(1.0 / max(1.0 - lam, 1e-7))))
+        return self.p * max(8, periods)
+
+
+def rts_smooth(X_post: np.ndarray, P_post: np.ndarray, Qc: np.ndarray, dt_s: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """RTS smoother for Φ = I: epochs k with posteriors (E, d), (E, d, d); dt_s[k] = t_{k+1} - t_k.
+
+    C_k = P_k P_{k+1|k}⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - x_k), P̂_k = P_k + C_k (P̂_{k+1} - P_{k+1|k}) C_kᵀ.
+    """
+    E = X_post.shape[0]
+    Xs = X_post.copy()
+    Ps = P_post.copy()
+    for k in range(E - 2, -1, -1):
+        Pp = P_post[k] + Qc * dt_s[k]
+        C = np.linalg.solve(Pp, P_post[k]).T
+        Xs[k] = X_post[k] + C @ (Xs[k + 1] - X_post[k])
+        Ps[k] = P_post[k] + C @ (Ps[k + 1] - Pp) @ C.T
+    return Xs, Ps

@@ -1,0 +1,482 @@
+"""The fusion engine shared by ``fuse_bag`` (offline) and ``fusion_node`` (live). Pure numpy.
+
+Samples are processed in (body stamp, sensor) order, each at its own stamp: predict P += Qc·Δt
+(Φ = I), then update with that sample (paper eqs. 9-11; see :mod:`virtual_gyro.core.model`).
+Samples sharing one body stamp form one stacked ("batch") update, which is the same estimate as
+updating them one after the other. Once the measurement pattern repeats and P has converged, the
+engine switches to the frozen periodic gains (:mod:`virtual_gyro.core.filter`), an
+exact-to-rounding replacement; it switches back to the exact filter wherever the pattern changes
+(a dropout, a new rate phase, jitter). The switch depends only on the sequence of (Δt, sensors),
+so feeding the same samples in one call or message by message gives the same numbers.
+
+Published quantities (see the README's "What the covariance means"):
+
+- ``omega``: ν = ω + c, the virtual gyro's rate. c, the minimum-variance common-mode bias of the
+  array, is unobservable without an external reference (reduced model) and is part of the output.
+- ``omega_cov`` = P_νν + σ_c²·I, σ_c = ``common_mode_bias_stddev`` (default: the virtual gyro's
+  predicted bias instability from the calibration). Use 0 for a downstream estimator that has its
+  own gyro-bias state (e.g. robot_localization's IMU bias in a 15-state filter).
+- ``accel``: inverse-variance weighted mean of the latest accelerometer sample of each sensor,
+  rotated to the body frame, calibrated bias removed; lever-arm effects are ignored.
+- ``biases``: per sensor, in its own frame, its calibrated turn-on bias plus its estimated
+  deviation from the common mode: y_i - R_iᵀ·omega ≈ biases[i] + noise.
+
+Calibrated turn-on biases (``gyro.bias``) are subtracted before the filter as they are. A static
+calibration recording's mean also contains the Earth rate (up to 15 °/h); it is subtracted with
+the rest, so keep the array's orientation or take that into account.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from virtual_gyro.core.calibration import Calibration
+from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update
+from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev
+from virtual_gyro.core.units import split_unit_key, to_si
+from virtual_gyro.errors import UserError
+
+#: used for a sensor whose calibration gives no accelerometer noise density (a typical MEMS value)
+DEFAULT_ACCEL_NOISE_DENSITY = 2e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Fusion parameters (SI). The same names in the params YAML, ``fuse_bag --params`` and the node.
+
+    - ``omega_noise_density`` (rad/s²/√Hz): ω process noise, an angular-acceleration noise density.
+      Larger: wider bandwidth, less lag, less smoothing (see :mod:`virtual_gyro.core.predict`).
+    - ``output_mode``: 'reference' (one estimate per sample of ``reference_sensor``) or 'rate'
+      (estimates on the grid k/``output_rate_hz`` of the body clock).
+    - ``common_mode_bias_stddev`` (rad/s): the allowance for the unobservable common-mode bias in
+      the published covariance; None = derived from the calibration.
+    - ``model_mode``: 'reduced' (observable state, default) or 'paper' (the paper's un-reduced state;
+      its covariance grows without bound along the common mode).
+    - ``initial_bias_stddev`` (rad/s), ``initial_rate_stddev`` (rad/s): the prior of P.
+    - ``fold_bias_instability``: fold B and rate ramp into the bias random walk (model.py).
+    - ``accel_noise_density`` (m/s²/√Hz): used where the calibration has none; None = 2e-3.
+    - ``fast_path``: use the frozen periodic gains once converged (tolerance ``fast_path_tol``).
+    - ``batch_synchronous``: samples with the same body stamp form one stacked update.
+    """
+
+    omega_noise_density: float = 0.1
+    output_mode: str = 'reference'
+    reference_sensor: int = 0
+    output_rate_hz: float = 100.0
+    common_mode_bias_stddev: float | None = None
+    model_mode: str = 'reduced'
+    initial_bias_stddev: float = 0.01
+    initial_rate_stddev: float = 1.0
+    fold_bias_instability: bool = True
+    accel_noise_density: float | None = None
+    fast_path: bool = True
+    fast_path_tol: float = 1e-12
+    batch_synchronous: bool = True
+
+    @classmethod
+    def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
+        """Validate a mapping; keys may carry a unit suffix (``_deg_per_h``). Errors name the key."""
+        if d is None:
+            return cls()
+        if not isinstance(d, Mapping):
+            raise UserError(f'{source}: expected a mapping of fusion parameters')
+        names = {f.name: f for f in fields(cls)}
+        vals: dict = {}
+        for key, value in d.items():
+            base, unit = split_unit_key(str(key))
+            if base not in names:
+                base, unit = str(key), None
+            if base not in names:
+                raise UserError(f'{source}: key {key}: unknown parameter (known: {", ".join(names)})')
+            if unit is not None and value is not None:
+                try:
+                    value = to_si(float(value), unit)
+                except (TypeError, ValueError):
+                    raise UserError(f'{source}: key {key}: expected a number, got {value!r}') from None
+            vals[base] = value
+        out = cls(**{k: _coerce(k, v, names[k].type, source) for k, v in vals.items()})
+        out.validate(source)
+        return out
+
+    def validate(self, source: str = 'params') -> None:
+        def bad(key: str, why: str) -> UserError:
+            return UserError(f'{source}: key {key}: {why}')
+        if not (math.isfinite(self.omega_noise_density) and self.omega_noise_density > 0):
+            raise bad('omega_noise_density', f'must be > 0, got {self.omega_noise_density!r}')
+        if self.output_mode not in ('reference', 'rate'):
+            raise bad('output_mode', f"expected 'reference' or 'rate', got {self.output_mode!r}")
+        if self.reference_sensor < 0:
+            raise bad('reference_sensor', f'must be >= 0, got {self.reference_sensor}')
+        if not (math.isfinite(self.output_rate_hz) and self.output_rate_hz > 0):
+            raise bad('output_rate_hz', f'must be > 0, got {self.output_rate_hz!r}')
+        if self.common_mode_bias_stddev is not None and not (
+                math.isfinite(self.common_mode_bias_stddev) and self.common_mode_bias_stddev >= 0):
+            raise bad('common_mode_bias_stddev', f'must be >= 0, got {self.common_mode_bias_stddev!r}')
+        if self.model_mode not in ('reduced', 'paper'):
+            raise bad('model_mode', f"expected 'reduced' or 'paper', got {self.model_mode!r}")
+        for k in ('initial_bias_stddev', 'initial_rate_stddev'):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise bad(k, f'must be > 0, got {v!r}')
+        if self.accel_noise_density is not None and not (
+                math.isfinite(self.accel_noise_density) and self.accel_noise_density > 0):
+            raise bad('accel_noise_density', f'must be > 0, got {self.accel_noise_density!r}')
+        if not (self.fast_path_tol > 0):
+            raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
+
+    def check_calibration(self, cal: Calibration, source: str = 'params') -> None:
+        """Raise if the parameters do not fit the calibration (e.g. the reference sensor index)."""
+        if cal.n < 2:
+            raise UserError(f'calibration: key sensors: fusion needs at least 2 sensors, got {cal.n}')
+        if self.reference_sensor >= cal.n:
+            raise UserError(f'{source}: key reference_sensor: {self.reference_sensor} but the '
+                            f'calibration has {cal.n} sensors')
+
+
+def _coerce(key: str, value, typ, source: str):
+    t = str(typ)
+    try:
+        if t.startswith('bool'):
+            if not isinstance(value, bool):
+                raise TypeError
+            return value
+        if t.startswith('int'):
+            if isinstance(value, bool) or int(value) != value:
+                raise TypeError
+            return int(value)
+        if t.startswith('str'):
+            if not isinstance(value, str):
+                raise TypeError
+            return value
+        if 'None' in t and value is None:
+            return None
+        if isinstance(value, bool):
+            raise TypeError
+        return float(value)
+    except (TypeError, ValueError):
+        raise UserError(f'{source}: key {key}: expected {t.replace(" | None", " or null")}, '
+                        f'got {value!r}') from None
+
+
+@dataclass
+class EstimateBatch:
+    """K estimates: body-clock stamps, ν (rad/s), its covariance, accel, per-sensor biases."""
+
+    stamp_ns: np.ndarray    # (K,) int64
+    omega: np.ndarray       # (K, 3) rad/s, body frame
+    omega_cov: np.ndarray   # (K, 3, 3)
+    accel: np.ndarray       # (K, 3) m/s², body frame
+    accel_cov: np.ndarray   # (K, 3, 3)
+    biases: np.ndarray      # (K, N, 3) rad/s, each sensor's own frame (see the module docstring)
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+    @staticmethod
+    def empty(n: int) -> EstimateBatch:
+        return EstimateBatch(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                             np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, n, 3)))
+
+    @staticmethod
+    def concat(batches: Sequence[EstimateBatch]) -> EstimateBatch:
+        batches = list(batches)
+        if not batches:
+            raise ValueError('concat needs at least one batch')
+        return EstimateBatch(*[np.concatenate([getattr(b, f.name) for b in batches])
+                               for f in fields(EstimateBatch)])
+
+
+class FusionEngine:
+    """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
+
+    def __init__(self, calibration: Calibration, params: FusionParams) -> None:
+        params.validate()
+        params.check_calibration(calibration)
+        self.cal = calibration
+        self.params = params
+        self.model: Model = build_model(
+            calibration, params.omega_noise_density, mode=params.model_mode,
+            initial_bias_stddev=params.initial_bias_stddev,
+            initial_rate_stddev=params.initial_rate_stddev,
+            fold_bias_instability=params.fold_bias_instability)
+        m = self.model
+        n = calibration.n
+        self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
+                                   dtype=np.int64)
+        self.gyro_bias = np.array([s.gyro.bias for s in calibration.sensors])
+        self.accel_bias = np.array([s.accel.bias for s in calibration.sensors])
+        dens = params.accel_noise_density or DEFAULT_ACCEL_NOISE_DENSITY
+        self.accel_info = np.empty((n, 3, 3))
+        for i, s in enumerate(calibration.sensors):
+            nd = np.where(s.accel.noise_density > 0, s.accel.noise_density, dens)
+            cov = m.rot[i] @ np.diag(nd ** 2 * s.rate_hz) @ m.rot[i].T
+            self.accel_info[i] = np.linalg.inv(cov)
+        self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
+                        else default_common_mode_bias_stddev(calibration, m))
+        self.bias_full = m.bias_map.reshape(n, 3, m.dim)
+        self._H: dict[int, tuple] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------ contract
+
+    @property
+    def n(self) -> int:
+        return self.cal.n
+
+    def body_stamp(self, sensor: np.ndarray, stamp_ns: np.ndarray) -> np.ndarray:
+        """Header stamp + the sensor's calibrated time offset, int64 ns."""
+        return np.asarray(stamp_ns, dtype=np.int64) + self.offsets_ns[np.asarray(sensor, dtype=np.int64)]
+
+    def reset(self) -> None:
+        n = self.n
+        self.x = np.zeros(self.model.dim)
+        self.P = self.model.P0.copy()
+        self.t_last: int | None = None        # body stamp of the last epoch
+        self.last_emitted: int | None = None
+        self.accel_last = np.zeros((n, 3))
+        self.accel_seen = np.zeros(n, dtype=bool)
+        self.monitor = ConvergenceMonitor(tol=self.params.fast_path_tol)
+        self.periodic: Periodic | None = None
+        self.phase = 0
+        self.samples_used = np.zeros(n, dtype=np.int64)
+        self.dropped = np.zeros(n, dtype=np.int64)
+        self.last_stamp = np.full(n, -1, dtype=np.int64)
+        self.nis_sum = np.zeros(n)
+        self.nis_cnt = np.zeros(n, dtype=np.int64)
+        self.exact_epochs = 0
+        self.fast_epochs = 0
+        self.next_grid: int | None = None
+
+    def health(self) -> dict:
+        """Per-sensor counters and mean NIS (≈ 1 when consistent); filter P trace, σ_ω, fast path."""
+        m = self.model
+        sensors = []
+        for i, s in enumerate(self.cal.sensors):
+            sensors.append({'name': s.name, 'topic': s.topic, 'samples_used': int(self.samples_used[i]),
+                            'dropped': int(self.dropped[i]),
+                            'last_stamp_ns': int(self.last_stamp[i]),
+                            'nis': float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i]
+                            else float('nan')})
+        Pw = self.P[m.omega, m.omega]
+        return {'sensors': sensors, 'filter': {
+            'p_trace': float(np.trace(self.P)), 'omega_stddev': np.sqrt(np.diag(Pw)).tolist(),
+            'common_mode_bias_stddev': float(self.sigma_c), 'steady_state': self.periodic is not None,
+            'period_epochs': self.periodic.p if self.periodic else 0,
+            'exact_epochs': int(self.exact_epochs), 'fast_epochs': int(self.fast_epochs),
+            'model_mode': m.mode, 'weights_from': m.weights_from}}
+
+    # ------------------------------------------------------------------ processing
+
+    def _hr(self, mask: int, sensors: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        hr = self._H.get(mask)
+        if hr is None:
+            m = self.model
+            H = np.vstack([m.H[i] for i in sensors])
+            R = np.zeros((3 * len(sensors), 3 * len(sensors)))
+            for k, i in enumerate(sensors):
+                R[3 * k:3 * k + 3, 3 * k:3 * k + 3] = m.R[i]
+            hr = self._H[mask] = (H, R)
+        return hr
+
+    def process(self, sensor: np.ndarray, stamp_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                watermark_ns: int | None = None) -> EstimateBatch:
+        """Feed samples sorted by (body stamp, sensor); emit every output time ≤ the watermark."""
+        sensor = np.asarray(sensor, dtype=np.int64).reshape(-1)
+        body = self.body_stamp(sensor, stamp_ns).reshape(-1)
+        gyro = np.asarray(gyro, dtype=float).reshape(-1, 3)
+        accel = np.asarray(accel, dtype=float).reshape(-1, 3)
+        if sensor.size and (sensor.min() < 0 or sensor.max() >= self.n):
+            raise ValueError(f'sensor index out of range 0..{self.n - 1}')
+        t_prev = self.t_last
+        keep = self._order_filter(sensor, body, gyro, accel)
+        sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
+        np.add.at(self.samples_used, sensor, 1)
+        if sensor.size:
+            self.last_stamp[sensor] = np.maximum(self.last_stamp[sensor], body)
+        y = gyro - self.gyro_bias[sensor]
+        acc_body = np.einsum('kab,kb->ka', self.model.rot[sensor], accel - self.accel_bias[sensor])
+
+        # epochs: runs of equal body stamp (or single samples)
+        M = sensor.size
+        if M:
+            if self.params.batch_synchronous:
+                brk = np.flatnonzero(np.diff(body) != 0) + 1
+            else:
+                brk = np.arange(1, M)
+            starts = np.concatenate([[0], brk]).astype(np.int64)
+        else:
+            starts = np.zeros(0, np.int64)
+        E = starts.size
+        ep_stamp = body[starts]
+        ep_mask = np.bitwise_or.reduceat(np.left_shift(1, sensor), starts) if E else np.zeros(0, np.int64)
+        ep_size = np.diff(np.append(starts, M))
+        prev = np.empty(E, dtype=np.int64)
+        if E:
+            prev[0] = self.t_last if self.t_last is not None else ep_stamp[0]
+            prev[1:] = ep_stamp[:-1]
+        ep_dt = ep_stamp - prev
+
+        # records: index 0 = the state before this call (if any), then one per epoch
+        d = self.model.dim
+        Xr = np.empty((E + 1, d))
+        Pr = np.empty((E + 1, 3, 3))
+        Xr[0] = self.x
+        Pr[0] = self.P[self.model.omega, self.model.omega]
+        om = self.model.omega
+        Qc = self.model.Qc
+        e = 0
+        while e < E:
+            if self.periodic is not None:
+                run = self._run_length(e, ep_dt, ep_mask)
+                if run:
+                    X, ns, nc = run_periodic(self.periodic, self.x, self.phase, y, starts[e:e + run], self.n)
+                    Xr[e + 1:e + 1 + run] = X
+                    p = self.periodic.p
+                    Pww = np.stack([P[om, om] for P in self.periodic.P_post])
+                    Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
+                    self.nis_sum += ns
+                    self.nis_cnt += nc
+                    self.phase = (self.phase + run) % p
+                    self.x = X[-1].copy()
+                    self.P = self.periodic.P_post[(self.phase - 1) % p].copy()
+                    self.fast_epochs += run
+                    e += run
+                    self.t_last = int(ep_stamp[e - 1])
+                    continue
+                self.periodic = None
+                self.monitor.reset()
+            # exact epoch
+            s0, sz = starts[e], ep_size[e]
+            sens = tuple(int(v) for v in sensor[s0:s0 + sz])
+            H, R = self._hr(int(ep_mask[e]), sens)
+            if ep_dt[e]:
+                self.P = self.P + Qc * (ep_dt[e] * 1e-9)
+            self.x, self.P, K, nu, S = update(self.x, self.P, H, R, y[s0:s0 + sz].reshape(-1))
+            blocks = np.linalg.inv(np.stack([S[3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(sz)]))
+            v = nu.reshape(-1, 3)
+            self.nis_sum[list(sens)] += np.einsum('ka,kab,kb->k', v, blocks, v)
+            self.nis_cnt[list(sens)] += 1
+            Xr[e + 1] = self.x
+            Pr[e + 1] = self.P[om, om]
+            self.t_last = int(ep_stamp[e])
+            self.exact_epochs += 1
+            if self.params.fast_path and self.n < 63:
+                F = np.eye(d) - K @ H
+                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])),
+                                        (sens, K, F, H, blocks, self.P.copy()), self.P)
+                if per is not None:
+                    self.periodic = per
+                    self.phase = 0
+            e += 1
+        return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body)
+
+    def _order_filter(self, sensor, body, gyro, accel) -> np.ndarray:
+        """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
+        M = sensor.size
+        keep = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
+        if M:
+            order_ok = np.ones(M, dtype=bool)
+            order_ok[1:] = (body[1:] > body[:-1]) | ((body[1:] == body[:-1]) & (sensor[1:] > sensor[:-1]))
+            if not order_ok.all():
+                raise ValueError('samples must be sorted by (body stamp, sensor) without duplicates; '
+                                 'sort them with FusionEngine.body_stamp first')
+            lo = self.t_last
+            if lo is not None:
+                keep &= body >= lo
+                # a sensor already updated at the last epoch's stamp cannot be updated there again
+                keep &= ~((body == lo) & self._in_last_epoch(sensor))
+            if self.last_emitted is not None:
+                keep &= body > self.last_emitted
+        np.add.at(self.dropped, sensor[~keep], 1)
+        return keep
+
+    def _in_last_epoch(self, sensor: np.ndarray) -> np.ndarray:
+        return self.last_stamp[sensor] == self.t_last
+
+    def _run_length(self, e: int, ep_dt: np.ndarray, ep_mask: np.ndarray) -> int:
+        per = self.periodic
+        p = per.p
+        ph = (self.phase + np.arange(ep_dt.size - e)) % p
+        kdt = np.array([k[0] for k in per.keys], dtype=np.int64)
+        kmask = np.array([k[1] for k in per.keys], dtype=np.int64)
+        ok = (ep_dt[e:] == kdt[ph]) & (ep_mask[e:] == kmask[ph])
+        bad = np.flatnonzero(~ok)
+        return int(bad[0]) if bad.size else int(ok.size)
+
+    def _emit(self, watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body
+              ) -> EstimateBatch:
+        """Outputs at every pending time ≤ watermark, from the records (state after each epoch)."""
+        n = self.n
+        E = starts.size
+        if self.t_last is None:
+            return EstimateBatch.empty(n)
+        wm = self.t_last if watermark_ns is None else max(int(watermark_ns), self.t_last)
+        if self.params.output_mode == 'reference':
+            ref = self.params.reference_sensor
+            out_t = ep_stamp[(ep_mask >> ref) & 1 == 1]
+            if self.last_emitted is not None:
+                out_t = out_t[out_t > self.last_emitted]
+        else:
+            step = 1e9 / self.params.output_rate_hz
+            if self.next_grid is None:
+                self.next_grid = math.ceil(int(ep_stamp[0]) / step - 1e-9)
+            k1 = math.floor(wm / step + 1e-9)
+            ks = np.arange(self.next_grid, k1 + 1, dtype=np.int64)
+            out_t = np.round(ks * step).astype(np.int64)
+            if ks.size:
+                self.next_grid = int(ks[-1]) + 1
+        out_t = out_t[out_t <= wm]
+        K = out_t.size
+        # accel carry state -> per-epoch latest sample of each sensor
+        acc_prev, seen_prev = self.accel_last.copy(), self.accel_seen.copy()
+        ep_of_sample = np.repeat(np.arange(E), np.diff(np.append(starts, sensor.size))) if E \
+            else np.zeros(0, np.int64)
+        if sensor.size:
+            for i in range(n):
+                sel = np.flatnonzero(sensor == i)
+                if sel.size:
+                    self.accel_last[i] = acc_body[sel[-1]]
+                    self.accel_seen[i] = True
+        if K == 0:
+            return EstimateBatch.empty(n)
+        rec = np.searchsorted(ep_stamp, out_t, side='right')   # record index: 0 = before this call
+        rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
+        dtp = (out_t - rec_stamp[rec]) * 1e-9
+        Xo = Xr[rec]
+        m = self.model
+        om = m.omega
+        omega = Xo[:, om]
+        cov = Pr[rec] + m.Qc[om, om][None] * dtp[:, None, None] + (self.sigma_c ** 2) * np.eye(3)[None]
+        biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
+        # accel: latest sample of each sensor as of each output's epoch
+        lat = np.broadcast_to(acc_prev, (K, n, 3)).copy()
+        have = np.broadcast_to(seen_prev, (K, n)).copy()
+        for i in range(n):
+            sel = np.flatnonzero(sensor == i)
+            if sel.size:
+                pos = np.searchsorted(ep_of_sample[sel], rec - 1, side='right') - 1
+                okp = pos >= 0
+                lat[okp, i] = acc_body[sel[pos[okp]]]
+                have[okp, i] = True
+        info = self.accel_info
+        acc = np.zeros((K, 3))
+        acov = np.zeros((K, 3, 3))
+        patterns = [np.ones(n, dtype=bool)] if have.all() else np.unique(have, axis=0)
+        for pattern in patterns:
+            rows = np.flatnonzero((have == pattern).all(axis=1))
+            if not pattern.any():
+                acov[rows] = np.eye(3) * 1e6    # no accelerometer sample yet: unknown
+                continue
+            L = info[pattern].sum(axis=0)
+            C = np.linalg.inv(L)
+            Wt = np.einsum('ab,ibc->iac', C, info[pattern])            # (n_used, 3, 3)
+            used = np.flatnonzero(pattern)
+            acc[rows] = lat[rows][:, used].reshape(rows.size, -1) @ Wt.transpose(1, 0, 2).reshape(3, -1).T
+            acov[rows] = C
+        self.last_emitted = int(out_t[-1])
+        return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
+                             accel=acc, accel_cov=acov, biases=biases)

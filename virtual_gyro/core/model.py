@@ -1,0 +1,231 @@
+"""Calibration + parameters -> the matrices of the virtual-gyro Kalman filter.
+
+**The paper's model** (Zhang et al. 2022, eqs. 9-13), per axis: state [b_1 … b_N, ω], Φ = I,
+Γ = T·I, H = [I_N 1_N], Q (eq. 13) = K_i K_j ρ_ij T, R (eq. 12) = diag(N_i²/T).
+
+**Generalized** to 3 axes and mountings. Sensor i reads, in its own frame,
+
+    y_i = R_iᵀ ω_body + b_i + n_i,        R_i = R(q_i) (TF body -> sensor: ω_body = R_i y_i),
+
+with b_i (3,) in the sensor frame. The paper's state is x = [b_1 … b_N, ω] (3N+3). Bias drift per
+second: Cov(ḃ_ia, ḃ_ja) = ρ^a_ij K_ia K_ja (``gyro_random_walk_correlation[a]``); ω is a random
+walk of density ``omega_noise_density`` (rad/s²/√Hz). The measurement of sensor i at its own
+stamp is H_i = [0 … I_3 … 0, R_iᵀ] with noise R_i = diag(N_ia²/dt_i), dt_i = 1/rate_hz
+(the nominal sample period). Continuous process noise ``Qc``: ``P += Qc·Δt`` between stamps.
+
+**Common-mode bias.** With H = [I 1] the direction (b_i += R_iᵀc, ω -= c) is unobservable: in
+``mode='paper'`` P grows without bound along it (kept only for comparison). ``mode='reduced'``
+(the default) reparametrizes into the observable subspace. With body-frame biases β_i = R_i b_i,
+the minimum-variance combination of their drift (Vaccaro & Zaki 2017, 3-axis form of w ∝ Q⁻¹1)
+
+    W = (Eᵀ Q_β⁻¹ E)⁻¹ Eᵀ Q_β⁻¹,   E = [I_3; …; I_3],   c = W β  (the virtual gyro's own bias)
+
+and the filter state is z = T x = [U ᵀ(β - E c) (3N-3 deviations), ν = ω + c]. T is full rank on
+the observable part, Qc' = T Qc Tᵀ and H' with H = H' T. The filter estimates ν, the virtual
+gyro's rate including its minimum-variance common-mode bias; P stays bounded, and the long-τ drift
+of ν is the optimum (Eᵀ Q_β⁻¹ E)⁻¹ per second. If Q_β is singular (no or degenerate drift terms) W
+falls back to the inverse-variance weights of the white noise, W ∝ Σ(R_i N_i⁻² R_iᵀ).
+
+**Bias instability.** The state has no flicker state. With ``fold_bias_instability`` (default) the
+calibrated B and rate ramp R are folded into each sensor's bias random walk so that its Allan
+variance matches at the filter's own bias time constant τ_c = N/K_eff (IEEE Std 952 terms):
+K_eff² = K² + 3·(2 ln2/π)·B²/τ_c + (3/2)·R²·τ_c (the extra part is uncorrelated across sensors).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from virtual_gyro.core.calibration import Calibration
+from virtual_gyro.core.quaternion import rotation_matrix
+
+FLICKER = 2.0 * math.log(2.0) / math.pi
+MODES = ('reduced', 'paper')
+
+
+@dataclass(frozen=True)
+class Model:
+    """The filter's matrices. ``dim`` = 3N (reduced) or 3N+3 (paper); ν (or ω) is the last 3."""
+
+    n: int
+    mode: str
+    dim: int
+    rot: np.ndarray          # (N, 3, 3) R_i: sensor -> body
+    Qc: np.ndarray           # (dim, dim) process noise per second: P += Qc·Δt
+    H: np.ndarray            # (N, 3, dim) measurement matrix of each sensor (sensor-frame reading)
+    R: np.ndarray            # (N, 3, 3) measurement noise of one sample of each sensor
+    T: np.ndarray            # (dim, 3N+3) paper state x = [b (sensor frames); ω] -> filter state
+    bias_map: np.ndarray     # (3N, dim) filter state -> per-sensor biases, sensor frames
+    W: np.ndarray            # (3, 3N) common-mode weights on the body-frame biases β
+    common_mode_rrw: np.ndarray  # (3, 3) drift of c per second (rad²/s³): (Eᵀ Q_β⁻¹ E)⁻¹
+    weights_from: str        # 'random_walk' or 'white' (the fallback)
+    P0: np.ndarray           # (dim, dim) initial covariance
+    K_eff: np.ndarray        # (N, 3) the bias random walk used in Q (rad/s/√s)
+
+    @property
+    def omega(self) -> slice:
+        return slice(self.dim - 3, self.dim)
+
+
+def effective_random_walk(N: np.ndarray, K: np.ndarray, B: np.ndarray, Rr: np.ndarray,
+                          iterations: int = 20) -> np.ndarray:
+    """K_eff² = K² + 3·(2 ln2/π)·B²/τ_c + 1.5·R²·τ_c, τ_c = N/K_eff (B, R folded into RRW)."""
+    N, K, B, Rr = (np.asarray(a, dtype=float) for a in (N, K, B, Rr))
+    keff = np.maximum(K, 1e-30)
+    if not (np.any(B > 0) or np.any(Rr > 0)):
+        return K.copy()
+    for _ in range(iterations):
+        tau = N / np.maximum(keff, 1e-30)
+        tau = np.minimum(tau, 1e7)
+        keff = np.sqrt(K ** 2 + 3.0 * FLICKER * B ** 2 / tau + 1.5 * Rr ** 2 * tau)
+    return np.where((K > 0) | (B > 0) | (Rr > 0), keff, 0.0)
+
+
+def _min_variance_weights(info: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """W = (Eᵀ A E)⁻¹ Eᵀ A and (Eᵀ A E)⁻¹ for an information matrix A (3N×3N)."""
+    E = np.tile(np.eye(3), (n, 1))
+    S = E.T @ info @ E
+    S = 0.5 * (S + S.T)
+    W = np.linalg.solve(S, E.T @ info)
+    return W, np.linalg.inv(S)
+
+
+def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 'reduced',
+                initial_bias_stddev: float = 0.01, initial_rate_stddev: float = 1.0,
+                fold_bias_instability: bool = True) -> Model:
+    """Build the paper's (``mode='paper'``) or the observable reduced (default) filter model."""
+    if mode not in MODES:
+        raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    n = cal.n
+    rot = np.array([rotation_matrix(s.rotation) for s in cal.sensors])
+    Nd = np.array([s.gyro.noise_density for s in cal.sensors])          # (N, 3)
+    K = np.array([s.gyro.random_walk for s in cal.sensors])
+    if fold_bias_instability:
+        B = np.array([s.gyro.bias_instability for s in cal.sensors])
+        Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
+        Keff = effective_random_walk(Nd, K, B, Rr)
+    else:
+        Keff = K.copy()
+    rho = cal.gyro_random_walk_correlation                              # (3, N, N)
+    nb = 3 * n
+    # Q_b in the sensor frames, index 3i+a: ρ^a_ij K_ia K_ja + (K_eff² - K²) on the diagonal
+    Qb = np.zeros((nb, nb))
+    for a in range(3):
+        idx = np.arange(n) * 3 + a
+        Qb[np.ix_(idx, idx)] = rho[a] * np.outer(K[:, a], K[:, a])
+    Qb[np.diag_indices(nb)] += (Keff ** 2 - K ** 2).reshape(-1)
+    Rblk = scipy.linalg.block_diag(*rot)                                 # b -> β (body frame)
+    Qbeta = Rblk @ Qb @ Rblk.T
+    Qbeta = 0.5 * (Qbeta + Qbeta.T)
+    Qx = scipy.linalg.block_diag(Qb, float(omega_noise_density) ** 2 * np.eye(3))
+    Rm = np.array([np.diag(Nd[i] ** 2 * cal.sensors[i].rate_hz) for i in range(n)])
+    # the common-mode weights: minimum-variance drift, or inverse-variance white noise
+    lam = np.linalg.eigvalsh(Qbeta) if nb else np.zeros(1)
+    if lam.max() > 0 and lam.min() > 1e-10 * lam.max():
+        W, cm = _min_variance_weights(np.linalg.inv(Qbeta), n)
+        weights_from = 'random_walk'
+    else:
+        info = scipy.linalg.block_diag(*[rot[i] @ np.diag(1.0 / Nd[i] ** 2) @ rot[i].T for i in range(n)])
+        W, _ = _min_variance_weights(info, n)
+        cm = W @ Qbeta @ W.T
+        weights_from = 'white'
+    Hx = np.zeros((n, 3, nb + 3))
+    for i in range(n):
+        Hx[i, :, 3 * i:3 * i + 3] = np.eye(3)
+        Hx[i, :, nb:] = rot[i].T
+    P0x = scipy.linalg.block_diag(initial_bias_stddev ** 2 * np.eye(nb), initial_rate_stddev ** 2 * np.eye(3))
+    if mode == 'paper':
+        T = np.eye(nb + 3)
+        H = Hx
+        bias_map = np.hstack([np.eye(nb), np.zeros((nb, 3))])
+    else:
+        # U: orthonormal basis of {δ : W δ = 0} (3N-3 dims); D = I - E W maps β to deviations
+        E = np.tile(np.eye(3), (n, 1))
+        U = scipy.linalg.null_space(W)
+        D = np.eye(nb) - E @ W
+        T = np.zeros((nb, nb + 3))
+        T[:nb - 3, :nb] = U.T @ D @ Rblk
+        T[nb - 3:, :nb] = W @ Rblk
+        T[nb - 3:, nb:] = np.eye(3)
+        H = np.zeros((n, 3, nb))
+        for i in range(n):
+            H[i, :, :nb - 3] = rot[i].T @ U[3 * i:3 * i + 3]
+            H[i, :, nb - 3:] = rot[i].T
+        bias_map = np.zeros((nb, nb))
+        bias_map[:, :nb - 3] = Rblk.T @ U
+    Qc = T @ Qx @ T.T
+    P0 = T @ P0x @ T.T
+    return Model(n=n, mode=mode, dim=T.shape[0], rot=rot, Qc=0.5 * (Qc + Qc.T), H=H, R=Rm, T=T,
+                 bias_map=bias_map, W=W, common_mode_rrw=0.5 * (cm + cm.T), weights_from=weights_from,
+                 P0=0.5 * (P0 + P0.T), K_eff=Keff)
+
+
+def common_mode_drift(cal: Calibration, model: Model) -> dict[str, np.ndarray]:
+    """The virtual gyro's own drift terms per body axis (IEEE Std 952): B_c, K_c, R_c.
+
+    B_c and R_c combine the sensors' B and R with the weights W (independent across sensors);
+    K_c² = diag((Eᵀ Q_β⁻¹ E)⁻¹) with the calibrated K only (not the folded K_eff).
+    """
+    n = cal.n
+    W = model.W.reshape(3, n, 3)
+    B = np.zeros(3)
+    Rr = np.zeros(3)
+    for i, s in enumerate(cal.sensors):
+        Wi = W[:, i, :] @ model.rot[i]          # sensor-frame term -> c
+        B = B + (Wi ** 2) @ (s.gyro.bias_instability ** 2)
+        Rr = Rr + (Wi ** 2) @ (s.gyro.rate_ramp ** 2)
+    # K_c with the calibrated K only
+    K = np.array([s.gyro.random_walk for s in cal.sensors])
+    rho = cal.gyro_random_walk_correlation
+    Qb = np.zeros((3 * n, 3 * n))
+    for a in range(3):
+        idx = np.arange(n) * 3 + a
+        Qb[np.ix_(idx, idx)] = rho[a] * np.outer(K[:, a], K[:, a])
+    Rblk = scipy.linalg.block_diag(*model.rot)
+    Kc2 = np.diag(model.W @ Rblk @ Qb @ Rblk.T @ model.W.T)
+    return {'bias_instability': np.sqrt(B), 'random_walk': np.sqrt(np.maximum(Kc2, 0.0)),
+            'rate_ramp': np.sqrt(Rr)}
+
+
+def default_common_mode_bias_stddev(cal: Calibration, model: Model) -> float:
+    """The virtual gyro's predicted bias instability: min over τ of its drift's Allan deviation.
+
+    σ²(τ) = (2 ln2/π) B_c² + K_c² τ/3 + R_c² τ²/2 (IEEE Std 952), largest over the 3 axes.
+    With no drift terms in the calibration this is 0.
+    """
+    d = common_mode_drift(cal, model)
+    tau = np.logspace(-2, 6, 801)[:, None]
+    var = (FLICKER * d['bias_instability'] ** 2 + d['random_walk'] ** 2 * tau / 3
+           + d['rate_ramp'] ** 2 * tau ** 2 / 2)
+    return float(np.sqrt(var.min(axis=0)).max())
+
+
+def calibration_from_simulation(sim) -> Calibration:
+    """A calibration document from a :class:`~virtual_gyro.core.noise.SimulatedArray`'s truth.
+
+    Uses the exact drawn parameters (noise terms, mounting, time offset, turn-on biases) and the
+    configured rate-random-walk correlation; the white-noise correlation is the identity.
+    """
+    from virtual_gyro.core.calibration import NoiseTerms, SensorCalibration
+    sensors = []
+    for p in sim.params:
+        c = p.config
+        g = c.gyro
+        sensors.append(SensorCalibration(
+            name=p.name, topic=p.topic, rate_hz=float(c.rate_hz), rotation=np.asarray(c.rotation, float),
+            time_offset_s=float(c.time_offset_s),
+            gyro=NoiseTerms(bias=np.asarray(p.gyro_turn_on_bias, float), quantization=g.quantization.copy(),
+                            noise_density=g.noise_density.copy(), bias_instability=g.bias_instability.copy(),
+                            random_walk=g.random_walk.copy(), rate_ramp=g.rate_ramp.copy()),
+            accel=NoiseTerms(bias=np.asarray(p.accel_turn_on_bias, float),
+                             noise_density=c.accel.noise_density.copy(),
+                             random_walk=c.accel.random_walk.copy())))
+    n = len(sensors)
+    return Calibration(sensors=sensors,
+                       gyro_random_walk_correlation=np.array(sim.config.random_walk_correlation, float),
+                       gyro_white_correlation=Calibration.identity_correlation(n),
+                       source={'simulation_seed': int(sim.seed)})

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, special, stats
+from scipy import optimize, stats
 
 #: the IEEE Std 952 terms, in the order of the model
 TERM_KEYS = ('Q', 'N', 'B', 'K', 'R')
@@ -317,43 +317,16 @@ def _sandwich(a: np.ndarray, w: np.ndarray, var: np.ndarray, corr: np.ndarray) -
     return binv @ meat @ binv
 
 
-def _log_refine(a: np.ndarray, y: np.ndarray, coef: np.ndarray, edf_t: np.ndarray,
-                iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Refine ``coef`` ≥ 0 by weighted least squares on log σ²: each point de-biased by
-    E[log χ²_ν/ν] = ψ(ν/2) − log(ν/2) and weighted by 1/Var[log χ²_ν/ν] = 1/ψ'(ν/2)."""
-    y = np.maximum(y, 1e-300)
-    scale = y.max() / np.maximum(a.max(axis=0), 1e-300)
-    for _ in range(iterations):
-        edf, g = _mix(a * coef, edf_t)
-        z = np.log(y) - (special.digamma(edf / 2) - np.log(edf / 2))
-        sw = 1.0 / np.sqrt(special.polygamma(1, edf / 2))
-        asc = a * scale
-
-        def res(u, asc=asc, z=z, sw=sw):
-            return sw * (np.log(np.maximum(asc @ u, 1e-300)) - z)
-
-        def jac(u, asc=asc, sw=sw):
-            return sw[:, None] * asc / np.maximum(asc @ u, 1e-300)[:, None]
-
-        u0 = np.maximum(coef / scale, 1e-12)
-        sol = optimize.least_squares(res, u0, jac=jac, bounds=(0.0, np.inf), method='trf',
-                                     x_scale='jac', xtol=1e-12, ftol=1e-12)
-        coef = sol.x * scale
-    edf, g = _mix(a * coef, edf_t)
-    return coef, edf, g, special.polygamma(1, edf / 2)
-
-
 def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str | None = None,
-              iterations: int = 8, avar: np.ndarray | None = None, domain: str = 'log') -> AllanFit:
+              iterations: int = 8, avar: np.ndarray | None = None) -> AllanFit:
     """Joint weighted least-squares fit of the 5 IEEE Std 952 terms to one channel's σ²(τ).
 
-    First on σ², with weights 1/Var(σ̂²) = EDF/(2σ⁴), σ² from the current model (iteratively
-    reweighted, so that low-fluctuating points are not favoured): this is the χ² maximum
-    likelihood, mean-unbiased. Then (``domain='log'``, the default) on log σ², de-biased and
-    weighted by the χ² width of each point, which removes the downward median bias that the
-    skewed χ² of the long-τ points gives the linear fit. Coefficients are kept ≥ 0. A term whose
-    95% interval on its squared coefficient reaches 0 is not supported: its value is then the
-    upper bound of that interval.
+    Weights are 1/Var(σ̂²) = EDF/(2σ⁴) with σ² and the EDF's noise mix from the current model
+    (iteratively reweighted, so that points that happen to fluctuate low are not favoured): the
+    χ² maximum-likelihood estimate, mean-unbiased. Coefficients are kept ≥ 0 (NNLS). Their
+    covariance is a sandwich estimate with the correlation of σ̂² between neighbouring τ
+    (:func:`_kernel`). A term whose 95% interval on its squared coefficient reaches 0 is not
+    supported: its value is then the upper bound of that interval.
     """
     keys = parse_terms(terms)
     sel = np.array([k in keys for k in TERM_KEYS])
@@ -378,17 +351,7 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
         if done:
             break
     cov = np.zeros((5, 5))
-    if domain == 'log':
-        x, edf, g, var_log = _log_refine(a, y, coef[sel], edf_t[:, sel])
-        coef = np.zeros(5)
-        coef[sel] = x
-        jac = a / np.maximum(a @ x, 1e-300)[:, None]
-        cov[np.ix_(sel, sel)] = _sandwich(jac, 1.0 / var_log, var_log, _kernel(tau, _pad(g, sel)))
-        edf, g = _mix(a_full * coef, edf_t)
-    elif domain == 'linear':
-        cov[np.ix_(sel, sel)] = _sandwich(a, w, var, _kernel(tau, g))
-    else:
-        raise ValueError(f'domain must be log or linear, got {domain!r}')
+    cov[np.ix_(sel, sel)] = _sandwich(a, w, var, _kernel(tau, g))
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     lo_c = coef - _Z95 * sd
     hi_c = coef + _Z95 * sd
@@ -401,12 +364,6 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     return AllanFit(terms=keys, tau=tau, avar=y, coef=coef, coef_cov=cov, value=value,
                     interval=interval, supported=supported, edf=edf, ci=chi2_interval(y, edf),
                     weights_g=g)
-
-
-def _pad(g: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    out = np.zeros((g.shape[0], 5))
-    out[:, sel] = g
-    return out
 
 
 # ---------------------------------------------------------------------------- cross-sensor

@@ -14,10 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import optimize
 from scipy.spatial.transform import Rotation
 
-#: motion needed: the 2nd largest principal std of ω_0 over this many noise stds
-MIN_EXCITATION = 20.0
+#: motion needed: the 2nd principal std of ω_0 over this many times the Kabsch residual rms
+MIN_EXCITATION = 10.0
 MIN_MOTION_SAMPLES = 50
 
 
@@ -36,11 +37,15 @@ class MountingEstimate:
     reason: str = ''
 
 
-def noise_std(gyro: np.ndarray) -> float:
-    """Per-sample white-noise std from first differences (robust: MAD), averaged over axes."""
+def noise_std(gyro: np.ndarray, block: int = 64) -> float:
+    """Per-sample white-noise std from first differences in the quietest blocks (10th
+    percentile of the per-block std over ``block`` samples), averaged over axes."""
     d = np.diff(np.asarray(gyro, dtype=float), axis=0)
-    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0) * 1.4826 / np.sqrt(2.0)
-    return float(np.mean(mad))
+    nb = len(d) // block
+    if nb < 1:
+        return float(np.mean(np.std(d, axis=0)) / np.sqrt(2.0))
+    sd = d[: nb * block].reshape(nb, block, -1).std(axis=1)
+    return float(np.mean(np.percentile(sd, 10, axis=0)) / np.sqrt(2.0))
 
 
 def _unclipped(g: np.ndarray) -> np.ndarray:
@@ -52,15 +57,6 @@ def _unclipped(g: np.ndarray) -> np.ndarray:
         if top[c] > 0 and np.count_nonzero(a[:, c] >= 0.999 * top[c]) > 5:
             ok &= a[:, c] < 0.98 * top[c]
     return ok
-
-
-def excitation(gyro: np.ndarray, sigma: float | None = None) -> float:
-    """2nd principal std of the rate over the per-sample noise std: ≥ 2 axes must move."""
-    g = np.asarray(gyro, dtype=float)
-    if sigma is None:
-        sigma = noise_std(g)
-    lam = np.linalg.eigvalsh(np.cov(g.T))
-    return float(np.sqrt(max(lam[-2], 0.0)) / max(sigma, 1e-12))
 
 
 def time_offset(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np.ndarray,
@@ -121,25 +117,42 @@ def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np
     sig = max(noise_std(g_ref), noise_std(g), 1e-9)
     if len(g_ref) < MIN_MOTION_SAMPLES or len(g) < MIN_MOTION_SAMPLES:
         return MountingEstimate(False, ident, 0.0, reason='too few samples')
-    exc = excitation(g_ref, sig)
-    if exc < MIN_EXCITATION:
-        return MountingEstimate(False, ident, 0.0,
-                                reason=f'no motion (excitation {exc:.1f} x noise, need '
-                                       f'{MIN_EXCITATION:g}): rotation and time offset not estimable')
+    mag = np.linalg.norm(g_ref - np.median(g_ref, axis=0), axis=1)
+    moving = mag > 10.0 * sig
+    if moving.sum() < MIN_MOTION_SAMPLES:
+        return MountingEstimate(False, ident, 0.0, n_samples=int(moving.sum()),
+                                reason='no motion: rotation and time offset not estimable')
     off = time_offset(t_ref, g_ref, t, g, max_offset_s)
     # sensor's samples at the reference instants: stamp t + off = t_ref
     gi = np.stack([np.interp(t_ref - off, t, g[:, c]) for c in range(3)], axis=1)
     inside = (t_ref - off >= t[0]) & (t_ref - off <= t[-1])
-    mag = np.linalg.norm(g_ref - np.median(g_ref, axis=0), axis=1)
-    use = inside & (mag > 10.0 * sig) & _unclipped(g_ref) & _unclipped(gi)
+    use = inside & moving & _unclipped(g_ref) & _unclipped(gi)
     if use.sum() < MIN_MOTION_SAMPLES:
         return MountingEstimate(False, ident, 0.0, n_samples=int(use.sum()),
-                                reason='too few samples with motion')
+                                reason='too few samples with motion: rotation and time offset not estimable')
+    r = kabsch(gi[use], g_ref[use])
+    # refine the offset on the full vectors (rotation held), then the rotation again
+    dt = float(np.median(np.diff(t_ref)))
+
+    def cost(o: float) -> float:
+        yi = np.stack([np.interp(t_ref[use] - o, t, g[:, c]) for c in range(3)], axis=1)
+        e = (g_ref[use] - g_ref[use].mean(axis=0)) - (yi - yi.mean(axis=0)) @ r.T
+        return float(np.sum(e * e))
+
+    off = float(optimize.minimize_scalar(cost, bounds=(off - dt, off + dt), method='bounded',
+                                         options={'xatol': dt * 1e-3}).x)
+    gi = np.stack([np.interp(t_ref - off, t, g[:, c]) for c in range(3)], axis=1)
     r = kabsch(gi[use], g_ref[use])
     yc = gi[use] - gi[use].mean(axis=0)
     wc = g_ref[use] - g_ref[use].mean(axis=0)
     res = wc - yc @ r.T
     rms_res = float(np.sqrt(np.mean(np.sum(res**2, axis=1)) / 3.0))
+    lam = np.linalg.eigvalsh(wc.T @ wc / len(wc))
+    exc = float(np.sqrt(max(lam[-2], 0.0)) / max(rms_res, 1e-12))
+    if exc < MIN_EXCITATION:
+        return MountingEstimate(False, ident, 0.0, n_samples=int(use.sum()), residual_rad_s=rms_res,
+                                reason=f'motion too weak (2nd principal rate {exc:.1f} x the fit '
+                                       f'residual, need {MIN_EXCITATION:g}): not estimable')
     # small-angle sd: residual per axis over the rms rate, over √samples
     rms_sig = float(np.sqrt(np.mean(np.sum(wc**2, axis=1)) / 3.0))
     sd = np.degrees(rms_res / max(rms_sig, 1e-12) / np.sqrt(use.sum()))

@@ -238,9 +238,11 @@ def test_rotation_convention_on_noise_free_dynamic_run() -> None:
     # a hand case: turned 90° about z, a body rate about x reads as -y in the sensor
     sim = simulate_array(noise_free({'type': 'static', 'rate': [1.0, 0, 0]}, duration=1.0), 0)
     assert np.allclose(sim.sensors[1].gyro, [0.0, -1.0, 0.0], atol=1e-15)
-    # level at t = 0 (the body then turns about x, so gravity moves in the body frame)
-    assert np.allclose(sim.sensors[0].accel[0], [0.0, 0.0, g])
-    assert np.allclose(sim.sensors[2].accel[0], [0.0, 0.0, -g])  # upside down (180° about x)
+    assert np.allclose(sim.sensors[0].accel[0], [0.0, 0.0, g])  # level at t = 0
+    # the body turns about x at 1 rad/s: f_body = g [0, sin t, cos t]; sensor 2 is upside down
+    t2 = (sim.sample_time_ns[2] - sim.sample_time_ns[0][0]) * 1e-9
+    expect = g * np.stack([0 * t2, np.sin(t2), np.cos(t2)], axis=1)
+    assert np.allclose(sim.sensors[2].accel, expect * [1, -1, -1], atol=1e-6)
 
 
 def test_truth_specific_force_follows_attitude() -> None:

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 N_SENSORS = 16
 RATE_HZ = 400.0
@@ -59,8 +60,10 @@ def role_publisher(a: argparse.Namespace) -> None:
     rclpy, ctx = _ros(a.domain)
     node = Node('bench_pub', context=ctx)
     pubs = [node.create_publisher(Imu, t, qos_profile_sensor_data) for t in topics(a.n)]
-    end = time.monotonic() + 15
-    while any(p.get_subscription_count() < a.subs for p in pubs) and time.monotonic() < end:
+    end = time.monotonic() + 20
+    while any(p.get_subscription_count() < 1 for p in pubs[:a.match]):
+        if time.monotonic() > end:
+            raise SystemExit('publisher: subscribers did not match')
         time.sleep(0.05)
     time.sleep(0.5)
     rng = np.random.default_rng(0)
@@ -70,6 +73,7 @@ def role_publisher(a: argparse.Namespace) -> None:
     n_epochs = int(a.duration * a.rate)
     log = np.zeros((n_epochs, 2), dtype=np.int64)
     t_start = time.monotonic_ns() + 20_000_000
+    Path(a.out + '.started').touch()
     k = 0
     while k < n_epochs:
         m = min(chunk, n_epochs - k)
@@ -92,13 +96,16 @@ def role_publisher(a: argparse.Namespace) -> None:
     rclpy.try_shutdown(context=ctx)
 
 
-def _spin_for(rclpy, ctx, node, seconds: float) -> None:
+def _spin_until_stop(ctx, node, stop: Path) -> None:
     from rclpy.executors import SingleThreadedExecutor
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    k = 0
+    while True:
         ex.spin_once(timeout_sec=0.1)
+        k += 1
+        if k % 64 == 0 and stop.exists():
+            return
 
 
 def role_bare(a: argparse.Namespace) -> None:
@@ -113,7 +120,7 @@ def role_bare(a: argparse.Namespace) -> None:
         count[0] += 1
     for t in topics(a.n):
         node.create_subscription(Imu, t, cb, qos_profile_sensor_data, raw=True)
-    _spin_for(rclpy, ctx, node, a.duration)
+    _spin_until_stop(ctx, node, Path(a.stop))
     Path(a.out).write_text(json.dumps({'received': count[0]}))
 
 
@@ -125,7 +132,7 @@ def role_relay(a: argparse.Namespace) -> None:
     node = rclpy.create_node('bench_relay', context=ctx)
     pub = node.create_publisher(Imu, '/bench/relay', qos_profile_sensor_data)
     node.create_subscription(Imu, topics(a.n)[0], pub.publish, qos_profile_sensor_data, raw=True)
-    _spin_for(rclpy, ctx, node, a.duration)
+    _spin_until_stop(ctx, node, Path(a.stop))
 
 
 def role_recorder(a: argparse.Namespace) -> None:
@@ -145,7 +152,7 @@ def role_recorder(a: argparse.Namespace) -> None:
         rec.append((decode_imu_one(raw)[0], t))
     node.create_subscription(Imu, a.topic, cb, qos_profile_sensor_data, raw=True)
     node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diag.append(m), 10)
-    _spin_for(rclpy, ctx, node, a.duration)
+    _spin_until_stop(ctx, node, Path(a.stop))
     np.save(a.out, np.array(rec, dtype=np.int64).reshape(-1, 2))
     last = {}
     if diag:
@@ -189,51 +196,57 @@ def child(role: str, a: argparse.Namespace, out: Path, **extra) -> subprocess.Po
     return subprocess.Popen(cmd)
 
 
+def _publishing(pub: subprocess.Popen, started: Path) -> bool:
+    """True once the publisher has matched its subscribers and started publishing."""
+    if pub.poll() is not None:
+        raise SystemExit('publisher exited early')
+    return started.exists()
+
+
 def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     """One phase: start the subject (+ recorder), publish for a.duration, measure CPU and latency."""
-    total = a.duration + WARMUP_S + 6
+    stop = tmp / f'{subject}.stop'
     procs = []
     rec_out = tmp / f'{subject}_rec.npy'
+    match = a.n
     if subject == 'bare':
-        subj = child('bare', a, tmp / 'bare.json', duration=total)
-        n_subs = 1
+        subj = child('bare', a, tmp / 'bare.json', stop=stop)
     elif subject == 'relay':
-        subj = child('relay', a, tmp / 'relay.out', duration=total)
-        procs.append(child('recorder', a, rec_out, duration=total, topic='/bench/relay'))
-        n_subs = 1
+        subj = child('relay', a, tmp / 'relay.out', stop=stop)
+        procs.append(child('recorder', a, rec_out, stop=stop, topic='/bench/relay'))
+        match = 1
     else:
         params = tmp / 'params.yaml'
-        import yaml
         params.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
             'calibration_file': str(tmp / 'cal.yaml'), 'input_topics': topics(a.n),
             'qos': 'sensor_data', 'frame_id': 'base_link'}}}))
         env = dict(os.environ, ROS_DOMAIN_ID=str(a.domain))
         subj = subprocess.Popen([fusion_exe(), '--ros-args', '--params-file', str(params)], env=env)
-        procs.append(child('recorder', a, rec_out, duration=total, topic='/virtual_gyro/imu'))
-        n_subs = 1
-    time.sleep(2.0)
+        procs.append(child('recorder', a, rec_out, stop=stop, topic='/virtual_gyro/imu'))
     pub_out = tmp / f'{subject}_pub.npy'
-    pub = child('publisher', a, pub_out, duration=a.duration + WARMUP_S, subs=n_subs)
-    time.sleep(1.5 + WARMUP_S)              # discovery + warm-up
+    pub = child('publisher', a, pub_out, duration=a.duration + WARMUP_S, match=match)
+    while not _publishing(pub, Path(str(pub_out) + '.started')):
+        time.sleep(0.05)
+    time.sleep(WARMUP_S)
     c0, w0 = cpu_seconds(subj.pid), time.monotonic()
     time.sleep(a.duration - 0.5)
     c1, w1 = cpu_seconds(subj.pid), time.monotonic()
-    pub.wait()
+    if pub.wait() != 0:
+        raise SystemExit(f'{subject}: the publisher failed')
+    time.sleep(0.5)
+    stop.touch()
     for p in procs:
         p.wait()
     if subject == 'fusion':
         subj.send_signal(2)
         rc = subj.wait(timeout=10)
     else:
-        subj.wait()
-        rc = 0
+        rc = subj.wait()
     res = {'cpu': (c1 - c0) / (w1 - w0), 'rc': rc}
     if subject == 'bare':
         return res
     log = np.load(pub_out)
     rec = np.load(rec_out)
-    if subject == 'relay':
-        log = log                       # relay forwards topic 0, whose publish time precedes the epoch end
     warm = int(WARMUP_S * a.rate)
     sent = log[warm:]
     got = dict(zip(rec[:, 0].tolist(), rec[:, 1].tolist(), strict=True))
@@ -255,7 +268,8 @@ def main() -> int:
     ap.add_argument('--domain', type=int, default=150 + os.getpid() % 50)
     ap.add_argument('--role', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--out', default=None, help=argparse.SUPPRESS)
-    ap.add_argument('--subs', type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument('--match', type=int, default=N_SENSORS, help=argparse.SUPPRESS)
+    ap.add_argument('--stop', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--topic', default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.role:

@@ -21,6 +21,7 @@ Parameters: see ``config/virtual_gyro.yaml``. The filter's own parameters are th
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import re
@@ -48,6 +49,7 @@ from virtual_gyro.cli import run
 from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner
 from virtual_gyro.core.calibration import Calibration, load_calibration, save_calibration
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams
+from virtual_gyro.core.units import split_unit_key
 from virtual_gyro.errors import UserError
 from virtual_gyro.io.imu_cdr import decode_imu_one, encode_imu_one
 
@@ -212,6 +214,7 @@ class FusionNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('fusion_node', **kwargs)
+        self._unit_keys: list[str] = []
         for name, (default, desc) in NODE_PARAMS.items():
             self.declare_parameter(name, default, ParameterDescriptor(
                 description=desc, read_only=name in READ_ONLY))
@@ -219,6 +222,13 @@ class FusionNode(Node):
             default = f.default if f.default is not dataclasses.MISSING else None
             self.declare_parameter(f.name, default, ParameterDescriptor(
                 description=f'filter parameter (see FusionParams.{f.name})', dynamic_typing=True))
+        filter_names = {f.name for f in _filter_fields()}
+        for key in self._parameter_overrides:   # e.g. common_mode_bias_stddev_deg_per_h
+            base, unit = split_unit_key(key)
+            if unit is not None and base in filter_names and not self.has_parameter(key):
+                self.declare_parameter(key, None, ParameterDescriptor(
+                    description=f'filter parameter {base} in {unit}', dynamic_typing=True))
+                self._unit_keys.append(key)
         unknown = sorted(k for k in self._parameter_overrides
                          if not self.has_parameter(k) and not k.startswith('qos_overrides.'))
         if unknown:
@@ -230,7 +240,7 @@ class FusionNode(Node):
             raise UserError('parameter calibration_file: not set (give the calibration YAML)')
         self.cal_path = str(Path(cal_path).expanduser())
         self.cal = load_calibration(self.cal_path)
-        self.params = FusionParams.from_dict(self._filter_values(values), source='parameters')
+        self.params = self._fusion_params(values)
         self.topics = match_topics(self.cal, values['input_topics'], self.cal_path)
         self.names = [s.name for s in self.cal.sensors]
         self.engine = FusionEngine(self.cal, self.params)
@@ -268,12 +278,17 @@ class FusionNode(Node):
     # ------------------------------------------------------------------ parameters
 
     def _values(self) -> dict[str, Any]:
-        names = list(NODE_PARAMS) + [f.name for f in _filter_fields()]
+        names = list(NODE_PARAMS) + [f.name for f in _filter_fields()] + self._unit_keys
         return {p.name: p.value for p in self.get_parameters(names)}
 
-    @staticmethod
-    def _filter_values(values: dict[str, Any]) -> dict[str, Any]:
-        return {f.name: values[f.name] for f in _filter_fields() if values.get(f.name) is not None}
+    def _filter_values(self, values: dict[str, Any]) -> dict[str, Any]:
+        keys = [f.name for f in _filter_fields()] + self._unit_keys
+        return {k: values[k] for k in keys if values.get(k) is not None}
+
+    def _fusion_params(self, values: dict[str, Any]) -> FusionParams:
+        params = FusionParams.from_dict(self._filter_values(values), source='parameters')
+        params.check_calibration(self.cal, source='parameters')
+        return params
 
     def _make_aligner(self, s: Settings) -> Aligner:
         old = getattr(self, 'aligner', None)
@@ -292,7 +307,7 @@ class FusionNode(Node):
             values[p.name] = p.value
         try:
             settings = node_settings(values)
-            params = FusionParams.from_dict(self._filter_values(values), source='parameters')
+            params = self._fusion_params(values)
         except UserError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if params != self.params:
@@ -483,18 +498,38 @@ class FusionNode(Node):
     def _srv_save_bias(self, _req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
         est = self._last_est
         if est is None:
-            resp.success, resp.message = False, 'no estimate yet'
+            resp.success, resp.message = False, 'no estimate yet: nothing to save'
             return resp
+        cal = calibration_with_bias(self.cal, est.biases[-1], self.engine.model.rot, self.zero.offset)
         try:
-            cal = self.zero.calibration_with_bias(self.cal, self.engine, est.biases[-1])
             save_calibration(cal, self.cal_path)
         except (UserError, OSError) as exc:
-            resp.success, resp.message = False, str(exc)
+            resp.success, resp.message = False, f'{self.cal_path}: not written ({exc})'
             return resp
-        resp.success, resp.message = True, f'biases written to {self.cal_path}'
+        note = ('' if self.zero.offset is not None
+                else ' (differential part only: no zero-rate update yet, the common mode stays)')
+        resp.success, resp.message = True, f'gyro biases written to {self.cal_path}{note}'
         self.get_logger().info(resp.message)
         return resp
 
+
+def calibration_with_bias(cal: Calibration, biases: np.ndarray, rot: np.ndarray,
+                          common_mode: np.ndarray | None) -> Calibration:
+    """A copy of ``cal`` whose gyro.bias are the filter's estimates (sensor frames).
+
+    ``biases[i]`` (the engine's: calibrated turn-on bias + estimated deviation from the common
+    mode) plus, when known from a zero-rate update, the common-mode bias c seen in sensor i's
+    frame, R_iᵀ·c (``rot[i]`` = R_i, sensor -> body).
+    """
+    out = copy.deepcopy(cal)
+    for i, s in enumerate(out.sensors):
+        b = np.asarray(biases[i], dtype=float).copy()
+        if common_mode is not None:
+            b += rot[i].T @ common_mode
+        s.gyro.bias = b
+    out.notes = [*out.notes, 'gyro.bias: written by fusion_node ~/save_bias'
+                 + (' (with the zero-rate common mode)' if common_mode is not None else '')]
+    return out
 
 def _per_sensor_health(health: dict, n: int) -> list[dict]:
     """The engine's per-sensor health entries as flat dicts of scalars (whatever keys it has)."""
@@ -503,8 +538,8 @@ def _per_sensor_health(health: dict, n: int) -> list[dict]:
     if isinstance(sensors, list) and len(sensors) == n:
         for i, d in enumerate(sensors):
             if isinstance(d, dict):
-                out[i] = {k: v for k, v in d.items() if not isinstance(v, list | dict | np.ndarray)
-                          or np.size(v) <= 3}
+                out[i] = {k: v for k, v in d.items() if k not in ('name', 'topic')
+                          and (not isinstance(v, list | dict | np.ndarray) or np.size(v) <= 3)}
     return out
 
 

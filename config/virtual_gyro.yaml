@@ -1,0 +1,37 @@
+# fusion_node parameters (ros2 run virtual_gyro fusion_node --ros-args --params-file THIS_FILE).
+# '/**' applies them to the node whatever its name or namespace. SI units unless a key says otherwise.
+# The filter parameters (second block) have the same names as in fuse_bag's --params file
+# (FusionParams in virtual_gyro/core/fusion.py); they may also be given with a unit suffix from
+# virtual_gyro/core/units.py, e.g. common_mode_bias_stddev_deg_per_h: 0.5.
+/**:
+  ros__parameters:
+    # ---- inputs and outputs (read-only once the node runs)
+    calibration_file: ''            # calibration YAML from calibration_node (noise, mounting, time offsets); required
+    input_topics: ['']              # sensor_msgs/Imu topics, one per calibration sensor, matched by name; [''] = the calibration's topics
+    qos: sensor_data                # input and output QoS: sensor_data (best effort, REP 2003) or reliable (bag replay without loss)
+    qos_depth: 50                   # history depth of each input subscription (messages)
+    frame_id: base_link             # header.frame_id of virtual_gyro/imu: the body frame the calibration rotations refer to
+    # ---- time alignment
+    max_latency_s: 0.05             # s of stamp time the reorder buffer waits for a slow sensor; a message later than that is dropped and counted
+    sensor_timeout_s: 0.5           # s on the node clock without a message before a sensor is excluded (stale); it is taken back when it returns
+    time_jump_s: 1.0                # s: a stamp this far behind its sensor's latest is a backwards time jump: the filter resets (must be > max_latency_s)
+    # ---- outputs
+    bias_publish_rate_hz: 10.0      # Hz (stamp time) of virtual_gyro/bias/<sensor name> (Vector3Stamped, rad/s, sensor frame); 0 = with every estimate
+    # ---- zero-rate update (common-mode bias; see the services ~/zero_rate_update and ~/save_bias)
+    zero_rate_window_s: 2.0         # s of fused output averaged when ~/zero_rate_update is called (the platform must be still over it)
+    zero_rate_auto: false           # true: re-estimate the common-mode bias every second whenever the last window looks still
+    zero_rate_still_threshold_rad_s: 0.005  # rad/s: the window counts as still if the std of the fused rate is below this on every axis
+    # ---- the filter (FusionParams; validated by FusionParams.from_dict; a change at runtime restarts the filter)
+    omega_noise_density: 0.1        # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state (larger = wider bandwidth, less lag, less smoothing)
+    output_mode: reference          # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
+    reference_sensor: 0             # index into the calibration's sensors (output_mode: reference)
+    output_rate_hz: 100.0           # Hz (output_mode: rate)
+    # common_mode_bias_stddev: 0.0  # rad/s added to the published covariance for the unobservable common-mode bias; unset = from the calibration
+    model_mode: reduced             # reduced = observable state (default); paper = the paper's state (covariance grows along the common mode)
+    initial_bias_stddev: 0.01       # rad/s: prior standard deviation of each bias state
+    initial_rate_stddev: 1.0        # rad/s: prior standard deviation of the rate state
+    fold_bias_instability: true     # fold bias instability B and rate ramp R into each bias random walk (see core/model.py)
+    # accel_noise_density: 0.002    # m/s^2/sqrt(Hz) for sensors whose calibration has none; unset = 2e-3
+    fast_path: true                 # use the frozen periodic gains once P has converged (exact to rounding)
+    fast_path_tol: 1.0e-12          # relative convergence of P before the fast path is entered
+    batch_synchronous: true         # samples with the same body stamp form one stacked update

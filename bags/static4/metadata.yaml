@@ -1,0 +1,57 @@
+rosbag2_bagfile_information:
+  version: 9
+  storage_identifier: mcap
+  duration:
+    nanoseconds: 599980000000
+  starting_time:
+    nanoseconds_since_epoch: 1700000000000000000
+  message_count: 126000
+  topics_with_message_count:
+  - topic_metadata:
+      name: /imu0/data
+      type: sensor_msgs/msg/Imu
+      serialization_format: cdr
+      offered_qos_profiles: []
+      type_description_hash: RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+    message_count: 30000
+  - topic_metadata:
+      name: /imu1/data
+      type: sensor_msgs/msg/Imu
+      serialization_format: cdr
+      offered_qos_profiles: []
+      type_description_hash: RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+    message_count: 30000
+  - topic_metadata:
+      name: /imu2/data
+      type: sensor_msgs/msg/Imu
+      serialization_format: cdr
+      offered_qos_profiles: []
+      type_description_hash: RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+    message_count: 30000
+  - topic_metadata:
+      name: /imu3/data
+      type: sensor_msgs/msg/Imu
+      serialization_format: cdr
+      offered_qos_profiles: []
+      type_description_hash: RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+    message_count: 30000
+  - topic_metadata:
+      name: /truth/imu
+      type: sensor_msgs/msg/Imu
+      serialization_format: cdr
+      offered_qos_profiles: []
+      type_description_hash: RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+    message_count: 6000
+  compression_format: ''
+  compression_mode: ''
+  relative_file_paths:
+  - static4_0.mcap
+  files:
+  - path: static4_0.mcap
+    starting_time:
+      nanoseconds_since_epoch: 1700000000000000000
+    duration:
+      nanoseconds: 599980000000
+    message_count: 126000
+  custom_data: {}
+  ros_distro: jazzy

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, stats
+from scipy import special
 
 #: the IEEE Std 952 terms, in the order of the model
 TERM_KEYS = ('Q', 'N', 'B', 'K', 'R')
@@ -251,8 +251,8 @@ def _kernel(tau: np.ndarray, g: np.ndarray) -> np.ndarray:
 def chi2_interval(avar: np.ndarray, edf: np.ndarray, level: float = 0.95) -> np.ndarray:
     """(T, 2) χ² confidence interval of σ² from its EDF: [σ²·ν/χ²_hi, σ²·ν/χ²_lo]."""
     a = (1.0 - level) / 2.0
-    lo = avar * edf / stats.chi2.ppf(1 - a, edf)
-    hi = avar * edf / stats.chi2.ppf(a, edf)
+    lo = avar * edf / special.chdtri(edf, a)      # χ² quantile 1 − a
+    hi = avar * edf / special.chdtri(edf, 1 - a)  # χ² quantile a
     return np.stack([lo, hi], axis=-1)
 
 
@@ -289,11 +289,30 @@ class AllanFit:
         a = basis(tau)
         mu = a @ self.coef
         sd = np.sqrt(np.maximum(np.einsum('ti,ij,tj->t', a, self.coef_cov, a), 0.0))
-        z = stats.norm.ppf(0.5 + level / 2.0)
+        z = special.ndtri(0.5 + level / 2.0)
         return np.stack([np.maximum(mu - z * sd, 0.0), mu + z * sd], axis=-1)
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in zip(TERM_KEYS, self.value, strict=True)}
+
+
+def _nnls(a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Non-negative least squares for a handful of columns: the best feasible solution over
+    every subset of active columns (exact; 2^p − 1 small solves, p ≤ 5)."""
+    p = a.shape[1]
+    best, best_r = np.zeros(p), float(np.dot(y, y))
+    for mask in range(1, 1 << p):
+        cols = [k for k in range(p) if mask >> k & 1]
+        x = np.linalg.lstsq(a[:, cols], y, rcond=None)[0]
+        if np.any(x < 0):
+            continue
+        r = y - a[:, cols] @ x
+        rr = float(np.dot(r, r))
+        if rr < best_r:
+            best = np.zeros(p)
+            best[cols] = x
+            best_r = rr
+    return best
 
 
 def _wnnls(a: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -302,8 +321,7 @@ def _wnnls(a: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
     aw = a * sw[:, None]
     scale = np.linalg.norm(aw, axis=0)
     scale[scale == 0] = 1.0
-    x, _ = optimize.nnls(aw / scale, y * sw, maxiter=50 * a.shape[1])
-    return x / scale
+    return _nnls(aw / scale, y * sw) / scale
 
 
 def _sandwich(a: np.ndarray, w: np.ndarray, var: np.ndarray, corr: np.ndarray) -> np.ndarray:
@@ -331,20 +349,23 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     keys = parse_terms(terms)
     sel = np.array([k in keys for k in TERM_KEYS])
     tau = ac.tau
-    y = ac.avar[:, channel] if avar is None else np.asarray(avar, dtype=float)
+    y_si = ac.avar[:, channel] if avar is None else np.asarray(avar, dtype=float)
+    ys = float(np.max(y_si)) if np.max(y_si) > 0 else 1.0
+    y = y_si / ys  # fit in units of the largest σ² (no under/overflow in the weights)
+    floor = 1e-12
     a_full = basis(tau)
     a = a_full[:, sel]
     edf_t = term_edf(ac)
     # first pass: weights from the data assuming white FM, then from the model
-    w = edf_t[:, 1] / np.maximum(y, 1e-300) ** 2
+    w = edf_t[:, 1] / np.maximum(y, floor) ** 2
     coef = np.zeros(5)
     for _ in range(iterations):
         x = _wnnls(a, y, w)
         new = np.zeros(5)
         new[sel] = x
-        model = a_full @ new
+        model = np.maximum(a_full @ new, floor)
         edf, g = _mix(a_full * new, edf_t)
-        var = 2.0 * np.maximum(model, 1e-300) ** 2 / edf
+        var = 2.0 * model**2 / edf
         w = 1.0 / var
         done = np.allclose(new, coef, rtol=1e-6, atol=0)
         coef = new
@@ -352,6 +373,9 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
             break
     cov = np.zeros((5, 5))
     cov[np.ix_(sel, sel)] = _sandwich(a, w, var, _kernel(tau, g))
+    coef = coef * ys
+    cov = cov * ys**2
+    y = y_si
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     lo_c = coef - _Z95 * sd
     hi_c = coef + _Z95 * sd
@@ -386,9 +410,9 @@ def fit_cross(ac: AllanCovariance, i: int, j: int, fit_i: AllanFit, fit_j: Allan
 
     Uses the terms present (non-zero) in both channels' fits, weights from
     Var(σ̂_ij²) ≈ (σ_i²σ_j² + σ_ij⁴)/EDF with model values, and the same sandwich covariance as
-    :func:`fit_allan`. ``ρ_t = c_ij,t / √(c_i,t c_j,t)``.
+    :func:`fit_allan`. ``ρ_t = c_ij,t / √(c_i,t c_j,t)``, reported only for terms supported in
+    both channels (NaN otherwise).
     """
-    y = ac.cov[:, i, j]
     sel = (fit_i.coef > 0) & (fit_j.coef > 0)
     rho = np.full(5, np.nan)
     rho_sd = np.full(5, np.nan)
@@ -399,6 +423,9 @@ def fit_cross(ac: AllanCovariance, i: int, j: int, fit_i: AllanFit, fit_j: Allan
     a = a_full[:, sel]
     vi = fit_i.model(ac.tau)
     vj = fit_j.model(ac.tau)
+    ys = math.sqrt(vi.max() * vj.max())  # work in units of the typical σ²
+    vi, vj = vi / ys, vj / ys
+    y = ac.cov[:, i, j] / ys
     edf = np.sqrt(fit_i.edf * fit_j.edf)
     g = 0.5 * (fit_i.weights_g + fit_j.weights_g)
     cij = np.zeros(len(ac.tau))
@@ -412,9 +439,13 @@ def fit_cross(ac: AllanCovariance, i: int, j: int, fit_i: AllanFit, fit_j: Allan
         coef[sel] = x
         cij = a_full @ coef
     cov = _sandwich(a, w, var, _kernel(ac.tau, g))
-    norm = np.sqrt(fit_i.coef[sel] * fit_j.coef[sel])
+    norm = np.sqrt(fit_i.coef[sel] * fit_j.coef[sel]) / ys
+    coef = coef * ys
     rho[sel] = x / norm
     rho_sd[sel] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / norm
+    weak = ~(fit_i.supported & fit_j.supported)
+    rho[weak] = np.nan
+    rho_sd[weak] = np.nan
     return CrossFit(rho, rho_sd, coef)
 
 

@@ -14,8 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
-from scipy.spatial.transform import Rotation
 
 #: motion needed: the 2nd principal std of ω_0 over this many times the Kabsch residual rms
 MIN_EXCITATION = 10.0
@@ -98,10 +96,51 @@ def kabsch(y: np.ndarray, w_ref: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """[w, x, y, z] of a rotation matrix, w ≥ 0."""
-    q = Rotation.from_matrix(r).as_quat()  # x, y, z, w
-    q = np.roll(q, 1)
+    """[w, x, y, z] of a rotation matrix (Shepperd's method), w ≥ 0."""
+    m = np.asarray(r, dtype=float)
+    tr = np.trace(m)
+    cands = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
+    k = int(np.argmax(cands))
+    if k == 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = np.array([s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
+    else:
+        i = k - 1
+        j, k2 = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k2, k2], 1e-300))
+        q = np.zeros(4)
+        q[0] = (m[k2, j] - m[j, k2]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k2] = (m[k2, i] + m[i, k2]) / s
+    q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a [w, x, y, z] quaternion."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _golden(f, lo: float, hi: float, tol: float) -> float:
+    """Minimum of a unimodal f on [lo, hi] by golden-section search."""
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = lo, hi
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = f(d)
+    return 0.5 * (a + b)
 
 
 def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np.ndarray,
@@ -139,8 +178,7 @@ def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np
         e = (g_ref[use] - g_ref[use].mean(axis=0)) - (yi - yi.mean(axis=0)) @ r.T
         return float(np.sum(e * e))
 
-    off = float(optimize.minimize_scalar(cost, bounds=(off - dt, off + dt), method='bounded',
-                                         options={'xatol': dt * 1e-3}).x)
+    off = _golden(cost, off - dt, off + dt, dt * 1e-3)
     gi = np.stack([np.interp(t_ref - off, t, g[:, c]) for c in range(3)], axis=1)
     r = kabsch(gi[use], g_ref[use])
     yc = gi[use] - gi[use].mean(axis=0)

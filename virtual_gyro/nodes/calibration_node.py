@@ -47,6 +47,8 @@ MIN_SAMPLES = 200
 BS_WINDOWS_S = (0.01, 1.0)
 #: |ρ_white| above this, and significant, contradicts the paper's diagonal R
 WHITE_RHO_NOTE = 0.05
+#: Imu topics under this prefix are ground truth (``simulate``), not sensors
+TRUTH_PREFIX = '/truth/'
 
 
 @dataclass
@@ -101,13 +103,6 @@ def _noise_terms(fits: list[allan.AllanFit], bias: np.ndarray) -> NoiseTerms:
         setattr(t, name, np.array([f.value[k] for f in fits]))
         t.interval_95[name] = np.array([f.interval[k] for f in fits])
     return t
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None = None,
@@ -213,7 +208,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         starts = [[t + r.mount.time_offset_s for t in st] for st, r in zip(starts_all, results, strict=True)]
         body = []
         for r, segs in zip(results, segs_all, strict=True):
-            rot = _quat_matrix(r.mount.rotation) if r.mount.estimable else np.eye(3)
+            rot = mounting.quat_to_matrix(r.mount.rotation) if r.mount.estimable else np.eye(3)
             body.append([x[:, :3] @ rot.T for x in segs])
         grid = timing.common_grid(starts, body, [r.timing.dt_s for r in results])
         if not grid:
@@ -454,7 +449,15 @@ def _main(argv: Sequence[str] | None) -> int:
     total = sum(counts.values()) if args.topics is None else sum(counts.get(t, 0) for t in args.topics)
     show = args.progress or (sys.stderr.isatty() and total > 300_000)
     data = read_imu_bag(args.bag, args.topics, progress=show)
-    series = [s for s in data.values()]
+    series = list(data.values())
+    if args.topics is None:
+        truth = [s.topic for s in series if s.topic.startswith(TRUTH_PREFIX)]
+        series = [s for s in series if not s.topic.startswith(TRUTH_PREFIX)]
+        for t in truth:
+            print(f'{PROG}: note: {t}: ground truth topic, not a sensor; skipped (name it in --topics '
+                  'to analyse it)', file=sys.stderr)
+        if not series:
+            raise UserError(f'{args.bag}: the only Imu topics are ground truth ({", ".join(truth)})')
     empty = [s.topic for s in series if len(s) == 0]
     series = [s for s in series if len(s)]
     for t in empty:

@@ -44,10 +44,11 @@ def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
         ax.set_xlabel('τ [s]')
     handles, labels = axes[0][0].get_legend_handles_labels()
     if handles:
-        fig.legend(handles, labels, loc='upper center', ncol=min(len(labels), 8), fontsize=8, frameon=False)
+        fig.legend(handles, labels, loc='upper center', bbox_to_anchor=(0.5, 0.965), ncol=min(len(labels), 8),
+                   fontsize=8, frameon=False, markerscale=3)
     fig.suptitle('overlapping Allan deviation (dots, 95% χ² band) and the fitted IEEE Std 952 model (lines)',
                  y=0.995, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.22, hspace=0.18)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format='png')
     plt.close(fig)

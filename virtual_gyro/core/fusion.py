@@ -74,7 +74,7 @@ class FusionParams:
     fold_bias_instability: bool = True
     accel_noise_density: float | None = None
     fast_path: bool = True
-    fast_path_tol: float = 1e-12
+    fast_path_tol: float = 1e-10
     batch_synchronous: bool = True
 
     @classmethod
@@ -219,6 +219,8 @@ class FusionEngine:
                         else default_common_mode_bias_stddev(calibration, m))
         self.bias_full = m.bias_map.reshape(n, 3, m.dim)
         self._H: dict[int, tuple] = {}
+        #: offline smoothing: when a list, process() appends (epoch stamps, posteriors, P references)
+        self.recorder: list | None = None
         self.reset()
 
     # ------------------------------------------------------------------ contract
@@ -328,6 +330,7 @@ class FusionEngine:
         Pr[0] = self.P[self.model.omega, self.model.omega]
         om = self.model.omega
         Qc = self.model.Qc
+        Plist: list[np.ndarray] = []
         e = 0
         while e < E:
             if self.periodic is not None:
@@ -340,6 +343,8 @@ class FusionEngine:
                     Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
                     self.nis_sum += ns
                     self.nis_cnt += nc
+                    if self.recorder is not None:
+                        Plist.extend(self.periodic.P_post[(self.phase + r) % p] for r in range(run))
                     self.phase = (self.phase + run) % p
                     self.x = X[-1].copy()
                     self.P = self.periodic.P_post[(self.phase - 1) % p].copy()
@@ -362,6 +367,8 @@ class FusionEngine:
             self.nis_cnt[list(sens)] += 1
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
+            if self.recorder is not None:
+                Plist.append(self.P)
             self.t_last = int(ep_stamp[e])
             self.exact_epochs += 1
             if self.params.fast_path and self.n < 63:
@@ -372,6 +379,8 @@ class FusionEngine:
                     self.periodic = per
                     self.phase = 0
             e += 1
+        if self.recorder is not None and E:
+            self.recorder.append((ep_stamp.copy(), Xr[1:].copy(), Plist))
         return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body)
 
     def _order_filter(self, sensor, body, gyro, accel) -> np.ndarray:
@@ -480,3 +489,106 @@ class FusionEngine:
         self.last_emitted = int(out_t[-1])
         return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
                              accel=acc, accel_cov=acov, biases=biases)
+
+
+def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, ...]:
+    """Concatenate N ImuSeries (sensor i = series[i]) and sort by (body stamp, sensor).
+
+    Returns (sensor, header stamp, gyro, accel, body stamp), ready for :meth:`FusionEngine.process`.
+    Duplicate (body stamp, sensor) samples are kept once (the first in log order).
+    """
+    if len(series) != engine.n:
+        raise ValueError(f'expected {engine.n} series, got {len(series)}')
+    s = np.concatenate([np.full(len(x), i, dtype=np.int64) for i, x in enumerate(series)])
+    st = np.concatenate([x.stamp_ns for x in series]).astype(np.int64)
+    g = np.concatenate([x.gyro for x in series])
+    a = np.concatenate([x.accel for x in series])
+    body = engine.body_stamp(s, st)
+    o = np.lexsort((s, body))
+    s, st, g, a, body = s[o], st[o], g[o], a[o], body[o]
+    if s.size > 1:
+        dup = np.zeros(s.size, dtype=bool)
+        dup[1:] = (body[1:] == body[:-1]) & (s[1:] == s[:-1])
+        if dup.any():
+            keep = ~dup
+            s, st, g, a, body = s[keep], st[keep], g[keep], a[keep], body[keep]
+    return s, st, g, a, body
+
+
+def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000,
+             progress=None) -> EstimateBatch:
+    """Offline: feed all samples in order, in chunks cut between epochs; ``progress(done, total)``."""
+    s, st, g, a, body = merge_samples(engine, series)
+    M = s.size
+    if M == 0:
+        return EstimateBatch.empty(engine.n)
+    cuts = np.flatnonzero(np.diff(body) != 0) + 1
+    bounds = np.r_[0, cuts[chunk_epochs - 1::chunk_epochs], M]
+    bounds = np.unique(bounds)
+    parts = []
+    for i, j in zip(bounds[:-1], bounds[1:], strict=True):
+        parts.append(engine.process(s[i:j], st[i:j], g[i:j], a[i:j]))
+        if progress is not None:
+            progress(int(j), int(M))
+    return EstimateBatch.concat(parts)
+
+
+def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> EstimateBatch:
+    """Offline Rauch-Tung-Striebel smoothing (Φ = I) of the whole record; same output times.
+
+    Runs the causal filter with a recorder, then the backward pass over the epochs:
+    C_k = P_k (P_k + Qc·Δ_k)⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - x_k), P̂_k = P_k + C_k (P̂_{k+1} - P⁻_{k+1}) C_kᵀ.
+    In the steady state P_k repeats per phase, so C_k is computed once per (phase, Δ). Output
+    between epochs (rate mode) uses the same formula for the intermediate time.
+    """
+    eng = FusionEngine(cal, params)
+    eng.recorder = []
+    causal = fuse_all(eng, series)
+    if not eng.recorder or len(causal) == 0:
+        return causal
+    stamps = np.concatenate([r[0] for r in eng.recorder])
+    X = np.concatenate([r[1] for r in eng.recorder])
+    Ps = [P for r in eng.recorder for P in r[2]]
+    E = stamps.size
+    m = eng.model
+    Qc = m.Qc
+    om = m.omega
+    Xs = X.copy()
+    Pss = np.empty((E, 3, 3))
+    Pcur = Ps[-1]
+    Pss[-1] = Pcur[om, om]
+    cache: dict = {}
+    for k in range(E - 2, -1, -1):
+        dt = (stamps[k + 1] - stamps[k]) * 1e-9
+        key = (id(Ps[k]), id(Ps[k + 1]), stamps[k + 1] - stamps[k])
+        cp = cache.get(key)
+        if cp is None:
+            Pp = Ps[k] + Qc * dt
+            C = np.linalg.solve(Pp, Ps[k]).T
+            cp = (C, Pp)
+            if len(cache) > 4096:
+                cache.clear()
+            cache[key] = cp
+        C, Pp = cp
+        Xs[k] = X[k] + C @ (Xs[k + 1] - X[k])
+        Pcur = Ps[k] + C @ (Pcur - Pp) @ C.T
+        Pss[k] = Pcur[om, om]
+    # outputs at the causal output times
+    e = np.searchsorted(stamps, causal.stamp_ns, side='right') - 1
+    omega = Xs[e][:, om].copy()
+    cov = Pss[e].copy()
+    d1 = (causal.stamp_ns - stamps[e]) * 1e-9
+    for k in np.flatnonzero((d1 > 0) & (e < E - 1)):
+        j = e[k]
+        d2 = (stamps[j + 1] - stamps[j]) * 1e-9
+        Pt = Ps[j] + Qc * d1[k]
+        C = np.linalg.solve(Ps[j] + Qc * d2, Pt).T
+        xt = X[j] + C @ (Xs[j + 1] - X[j])
+        omega[k] = xt[om]
+        # bounded by the nearer smoothed epoch's covariance plus the random walk of ν meanwhile
+        cov[k] = np.maximum(Pss[j], Pss[j + 1]) + Qc[om, om] * min(d1[k], d2 - d1[k])
+    cov = cov + (eng.sigma_c ** 2) * np.eye(3)[None]
+    biases = (Xs[e] @ eng.bias_full.reshape(3 * eng.n, -1).T).reshape(len(e), eng.n, 3) + eng.gyro_bias[None]
+    return EstimateBatch(stamp_ns=causal.stamp_ns, omega=omega, omega_cov=cov, accel=causal.accel,
+                         accel_cov=causal.accel_cov, biases=biases)
+

@@ -1,0 +1,184 @@
+"""Expected noise of the virtual gyro before building the array: steady-state Riccati -> Allan curve.
+
+The array is N synchronous sensors at the reference sensor's rate (1/T). The steady-state filter
+(discrete Riccati, prior P⁻, posterior P⁺, gain K, F = I - K·H) is an LTI filter of the sensors'
+noises, and the prediction treats the output ν̂ that way:
+
+- **white part** (angle random walk N): ν̂_k = C x_k, x_k = F x_{k-1} + K v_k. Its autocovariance is
+  R(l) = C F^l Σ Cᵀ with Σ = F Σ Fᵀ + K R Kᵀ; F = P⁺(P⁻)⁻¹ is diagonalizable with real eigenvalues
+  λ_j in (0, 1), so R(l) = Σ_j a_j λ_j^l and the overlapping Allan variance of m-sample averages is
+  exact in closed form: AVAR(m) = (1/m²) Σ_j a_j [D(m, λ_j) - X(m, λ_j)],
+  D = m(1+λ)/(1-λ) - 2λ(1-λ^m)/(1-λ)², X = λ(1-λ^m)²/(1-λ)².
+- **drift part** (B, K, R of IEEE Std 952) through the DC gain of the filter, which is the
+  common-mode weights W (model.py): (2 ln2/π)·B_c² + K_c²·τ/3 + R_c²·τ²/2.
+
+The paper's "bias stability" over a window w on a record of length D adds the drift seen about the
+record mean: K_c²·D/6 + R_c²·D²/12 + (2 ln2/π)·B_c².
+
+Bandwidth and lag, from the same steady-state filter: G(z) = C (I - F z⁻¹)⁻¹ K H_ω is the transfer
+from the true rate to ν̂; its -3 dB frequency is the output bandwidth, and its impulse response's
+first moment T·Σ k g_k is the lag behind a ramp (ramp error = angular acceleration × lag). A small
+``omega_noise_density`` (the paper's choice) gives a narrow bandwidth and a long lag in motion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg
+
+from virtual_gyro.core.calibration import Calibration, SensorCalibration
+from virtual_gyro.core.model import FLICKER, Model, build_model, common_mode_drift
+
+DEFAULT_TAUS = np.logspace(-2, 3, 26)
+
+
+@dataclass
+class Prediction:
+    """Predicted behaviour of the virtual gyro (SI; per body axis where shaped (…, 3))."""
+
+    n_sensors: int
+    rate_hz: float
+    omega_noise_density: float
+    tau: np.ndarray                 # (T,) s
+    adev: np.ndarray                # (T, 3) rad/s
+    adev_white: np.ndarray          # (T, 3) rad/s
+    bias_stability: dict[float, np.ndarray]   # window s -> (3,) rad/s
+    duration_s: float
+    bandwidth_hz: np.ndarray        # (3,) -3 dB frequency (inf: beyond Nyquist)
+    lag_s: np.ndarray               # (3,)
+    white_density: np.ndarray       # (3,) rad/s/√Hz: the fused N at long τ (DC gain)
+    drift: dict[str, np.ndarray]    # common-mode B_c, K_c, R_c
+    omega_stddev: np.ndarray        # (3,) rad/s: steady-state posterior σ of ν
+
+
+def array_calibration(cal: Calibration, n: int | None) -> Calibration:
+    """An array of ``n`` sensors like the calibration's (cycled); ρ: per axis the mean off-diagonal.
+
+    With n equal to the calibration's count, the calibration itself. All sensors take the reference
+    (first) sensor's rate and zero time offset: the prediction is for a synchronous array.
+    """
+    if n is None or n == cal.n:
+        base = cal
+        sensors = list(cal.sensors)
+        rho = cal.gyro_random_walk_correlation.copy()
+    else:
+        if n < 2:
+            raise ValueError('an array needs at least 2 sensors')
+        sensors = [replace(cal.sensors[i % cal.n], name=f'imu{i}', topic=f'/imu{i}/data') for i in range(n)]
+        rho = np.empty((3, n, n))
+        for a in range(3):
+            m = cal.gyro_random_walk_correlation[a]
+            off = m[~np.eye(cal.n, dtype=bool)]
+            r = float(np.clip(off.mean(), 0.0, 1.0)) if off.size else 0.0
+            rho[a] = np.full((n, n), r) + (1 - r) * np.eye(n)
+        base = cal
+    rate = sensors[0].rate_hz
+    sensors = [SensorCalibration(name=s.name, topic=s.topic, rate_hz=rate, rotation=s.rotation,
+                                 time_offset_s=0.0, gyro=s.gyro, accel=s.accel) for s in sensors]
+    return Calibration(sensors=sensors, gyro_random_walk_correlation=rho,
+                       gyro_white_correlation=Calibration.identity_correlation(len(sensors)),
+                       source=dict(base.source))
+
+
+def steady_state(model: Model, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Synchronous steady state: prior P⁻ (DARE), posterior P⁺, gain K, stacked H and R."""
+    n = model.n
+    H = np.vstack([model.H[i] for i in range(n)])
+    R = scipy.linalg.block_diag(*model.R)
+    Pm = scipy.linalg.solve_discrete_are(np.eye(model.dim), H.T, model.Qc * T, R)
+    Pm = 0.5 * (Pm + Pm.T)
+    S = H @ Pm @ H.T + R
+    K = np.linalg.solve(S, H @ Pm).T
+    Pp = Pm - K @ S @ K.T
+    return Pm, 0.5 * (Pp + Pp.T), K, H, R
+
+
+def _modal(F_sym_half: np.ndarray, Pm: np.ndarray, Pp: np.ndarray):
+    """F = P⁺ (P⁻)⁻¹ = L M L⁻¹ with M = L⁻¹ P⁺ L⁻ᵀ symmetric (L = chol(P⁻)): eigen-decomposition."""
+    L = np.linalg.cholesky(Pm)
+    Linv = np.linalg.inv(L)
+    M = Linv @ Pp @ Linv.T
+    lam, U = np.linalg.eigh(0.5 * (M + M.T))
+    V = L @ U            # F = V diag(lam) V⁻¹, V⁻¹ = Uᵀ L⁻¹
+    Vinv = U.T @ Linv
+    return np.clip(lam, 0.0, 1.0 - 1e-15), V, Vinv
+
+
+def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(1/m²) Σ_j a_j [D(m, λ_j) - X(m, λ_j)] for cluster sizes m (M,), weights a (J, 3)."""
+    m = np.asarray(m, dtype=float)[:, None]
+    lam = lam[None, :]
+    eps = 1.0 - lam
+    lm = np.exp(m * np.log(np.maximum(lam, 1e-300)))
+    one_m = -np.expm1(m * np.log(np.maximum(lam, 1e-300)))   # 1 - λ^m
+    D = m * (1 + lam) / eps - 2 * lam * one_m / eps ** 2
+    X = lam * one_m ** 2 / eps ** 2
+    del lm
+    return ((D - X) @ a) / m ** 2
+
+
+def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
+            tau: np.ndarray | None = None, duration_s: float = 3600.0, **model_kw) -> Prediction:
+    """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro."""
+    arr = array_calibration(cal, n_sensors)
+    model = build_model(arr, omega_noise_density, **model_kw)
+    T = 1.0 / arr.sensors[0].rate_hz
+    Pm, Pp, K, H, R = steady_state(model, T)
+    F = np.eye(model.dim) - K @ H
+    om = model.omega
+    C = np.zeros((3, model.dim))
+    C[:, om] = np.eye(3)
+    Sigma = scipy.linalg.solve_discrete_lyapunov(F, K @ R @ K.T)
+    lam, V, Vinv = _modal(F, Pm, Pp)
+    CV = C @ V                                 # (3, d)
+    B = Vinv @ Sigma @ C.T                     # (d, 3)
+    a = (CV.T * B)                             # (d, 3): a_j per axis (diagonal of R(l))
+    tau = DEFAULT_TAUS if tau is None else np.asarray(tau, dtype=float)
+    m = np.maximum(1, np.round(tau / T))
+    tau = m * T
+    av_w = np.maximum(_avar_white(m, lam, a), 0.0)
+    drift = common_mode_drift(arr, model)
+    t = tau[:, None]
+    av_d = FLICKER * drift['bias_instability'] ** 2 + drift['random_walk'] ** 2 * t / 3 \
+        + drift['rate_ramp'] ** 2 * t ** 2 / 2
+    # bias stability: std of w-averages = Var(ȳ_m) (white) + drift about the record mean
+    bs = {}
+    for w in (0.01, 1.0):
+        mw = max(1.0, round(w / T))
+        mm = np.array([mw])[:, None]
+        lam_ = lam[None, :]
+        eps = 1.0 - lam_
+        one_m = -np.expm1(mm * np.log(np.maximum(lam_, 1e-300)))
+        D = mm * (1 + lam_) / eps - 2 * lam_ * one_m / eps ** 2
+        var_w = (D @ a)[0] / mw ** 2
+        var_d = (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
+                 + FLICKER * drift['bias_instability'] ** 2)
+        bs[w] = np.sqrt(np.maximum(var_w, 0) + var_d)
+    # transfer from the true rate: G(z) = C (I - F z⁻¹)⁻¹ K H_ω
+    Hw = H[:, om]
+    KHw = Vinv @ K @ Hw                         # modal input (d, 3)
+    dc = np.einsum('aj,ja->a', CV, KHw / (1 - lam)[:, None])
+    first = np.einsum('aj,ja->a', CV, KHw * (lam / (1 - lam) ** 2)[:, None])
+    lag = T * first / dc
+    f = np.logspace(-3, math.log10(0.5 / T), 400)
+    z1 = np.exp(-2j * np.pi * f * T)            # z⁻¹
+    G = np.einsum('aj,fj,ja->fa', CV, 1.0 / (1 - lam[None, :] * z1[:, None]), KHw)
+    mag = np.abs(G) / np.abs(dc)[None, :]
+    bw = np.full(3, np.inf)
+    for ax in range(3):
+        below = np.flatnonzero(mag[:, ax] < 1 / math.sqrt(2))
+        if below.size:
+            bw[ax] = f[below[0]]
+    # fused white density at DC: N_c² = W diag(N²) Wᵀ (body axes)
+    Wm = model.W.reshape(3, arr.n, 3)
+    Nc2 = np.zeros(3)
+    for i, s in enumerate(arr.sensors):
+        Wi = Wm[:, i, :] @ model.rot[i]
+        Nc2 += (Wi ** 2) @ (s.gyro.noise_density ** 2)
+    return Prediction(n_sensors=arr.n, rate_hz=1.0 / T, omega_noise_density=omega_noise_density, tau=tau,
+                      adev=np.sqrt(av_w + av_d), adev_white=np.sqrt(av_w), bias_stability=bs,
+                      duration_s=duration_s, bandwidth_hz=bw, lag_s=lag, white_density=np.sqrt(Nc2),
+                      drift=drift, omega_stddev=np.sqrt(np.diag(Pp[om, om])))

@@ -1,0 +1,338 @@
+"""``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.fusion).
+
+    fuse_bag IN OUT --calibration cal.yaml [--params fusion.yaml] [--topics T ...]
+             [--output-topic /virtual_gyro/imu] [--smooth] [--report report.md] [--plot fused.png]
+    fuse_bag predict --calibration cal.yaml [--sensors N] [--omega-noise-density Q]
+
+OUT is a rosbag2 with:
+
+- ``--output-topic`` (default ``/virtual_gyro/imu``): sensor_msgs/Imu, one message per estimate,
+  header.stamp = the estimate's body-clock time, frame_id ``--frame-id`` (default base_link);
+  angular_velocity_covariance = P_νν + σ_c²·I, linear_acceleration (inverse-variance weighted mean)
+  with its covariance, orientation_covariance[0] = -1 (REP 145: no orientation).
+- ``/virtual_gyro/bias/<sensor name>``: geometry_msgs/Vector3Stamped per sensor, in the sensor's
+  own frame (frame_id = the input's), rad/s: its calibrated turn-on bias plus its estimated
+  deviation from the common mode (y_i - R_iᵀ·ω_fused ≈ bias + noise), one per estimate.
+
+With ``--smooth`` the fused topic carries the Rauch-Tung-Striebel smoothed estimates (offline
+only, non-causal) and the table shows both. The table: paper style, per input (body frame) and
+fused. ``predict`` prints the expected Allan deviation of the virtual gyro from the calibration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from virtual_gyro.atomic import write_text_atomic
+from virtual_gyro.cli import run
+from virtual_gyro.core.calibration import Calibration, load_calibration
+from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.errors import UserError
+
+PROG = 'fuse_bag'
+TRUTH_TOPIC = '/truth/imu'
+BIAS_PREFIX = '/virtual_gyro/bias/'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=PROG, description='Fuse the gyros of a recorded IMU array into one virtual gyro '
+                               '(the redundant-gyro Kalman filter), offline.',
+        epilog='Subcommand: "fuse_bag predict --calibration cal.yaml [--sensors N] '
+               '[--omega-noise-density Q]" prints the expected Allan deviation of the virtual gyro.')
+    ap.add_argument('inp', metavar='IN', help='input rosbag2 (directory, .mcap or .db3)')
+    ap.add_argument('out', metavar='OUT', help='output rosbag2 directory')
+    ap.add_argument('--calibration', required=True, metavar='CAL.yaml',
+                    help='calibration document (calibration_node output)')
+    ap.add_argument('--params', metavar='FUSION.yaml', help='fusion parameters (see config/fusion.yaml)')
+    ap.add_argument('--topics', nargs='+', metavar='T',
+                    help='input Imu topics, one per calibration sensor in its order '
+                         '(default: the calibration\'s topics)')
+    ap.add_argument('--output-topic', default='/virtual_gyro/imu', help='fused Imu topic')
+    ap.add_argument('--frame-id', default='base_link', help='frame_id of the fused Imu')
+    ap.add_argument('--smooth', action='store_true', help='RTS smoother (offline, non-causal)')
+    ap.add_argument('--report', metavar='REPORT.md', help='write the table and health as Markdown')
+    ap.add_argument('--plot', metavar='FUSED.png', help='write the Allan / time-series plot')
+    ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap', help='OUT storage')
+    ap.add_argument('--no-progress', action='store_true', help='no progress bar')
+    ap.add_argument('--quiet', action='store_true', help='do not print the table')
+    return ap
+
+
+def load_params(path: str | Path | None) -> FusionParams:
+    """Read a fusion params YAML: a plain mapping, or ROS style ``node: {ros__parameters: {...}}``.
+
+    In the ROS style only the fusion parameters are taken (the node's own keys are ignored).
+    """
+    if path is None:
+        return FusionParams()
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise UserError(f'{p}: params file not found') from None
+    except OSError as exc:
+        raise UserError(f'{p}: cannot read params file ({exc.strerror})') from None
+    except yaml.YAMLError:
+        raise UserError(f'{p}: not valid YAML') from None
+    if doc is None:
+        return FusionParams()
+    if not isinstance(doc, dict):
+        raise UserError(f'{p}: expected a mapping of fusion parameters')
+    ros = [v['ros__parameters'] for v in doc.values()
+           if isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)]
+    if ros:
+        from dataclasses import fields
+
+        from virtual_gyro.core.units import split_unit_key
+        names = {f.name for f in fields(FusionParams)}
+        doc = {k: v for k, v in ros[0].items() if split_unit_key(k)[0] in names or k in names}
+    return FusionParams.from_dict(doc, str(p))
+
+
+class Progress:
+    """A one-line progress bar on stderr, for long bags."""
+
+    def __init__(self, label: str, enabled: bool) -> None:
+        self.label = label
+        self.enabled = enabled
+        self.t0 = time.monotonic()
+        self.last = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        pct = int(100 * done / total)
+        if pct == self.last and done < total:
+            return
+        self.last = pct
+        bar = '#' * (pct // 4)
+        sys.stderr.write(f'\r{self.label} [{bar:<25}] {pct:3d}% {time.monotonic() - self.t0:6.1f} s')
+        if done >= total:
+            sys.stderr.write('\n')
+        sys.stderr.flush()
+
+
+def _check_output_parent(path: str | Path, what: str) -> None:
+    parent = Path(path).absolute().parent
+    if not parent.is_dir():
+        raise UserError(f'{path}: {what} directory {parent} does not exist')
+
+
+def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequence[str] | None,
+                   inp: str) -> list[str]:
+    """The input topic of each calibration sensor; errors name the topic / key."""
+    if topics is not None:
+        if len(topics) != cal.n:
+            raise UserError(f'--topics: {len(topics)} topics given, but the calibration (key sensors) '
+                            f'has {cal.n} sensors')
+        names = list(topics)
+    else:
+        names = cal.topics()
+    for i, t in enumerate(names):
+        if t not in bag_topics:
+            avail = ', '.join(sorted(bag_topics)) or 'none'
+            where = '--topics' if topics is not None else f'calibration key sensors[{i}].topic'
+            raise UserError(f'{inp}: topic {t} ({where}) is not an Imu topic of the bag '
+                            f'(Imu topics: {avail})')
+        if bag_topics[t] == 0:
+            raise UserError(f'{inp}: topic {t} has no messages')
+    return names
+
+
+def fused_series(out: EstimateBatch, topic: str, frame_id: str) -> ImuSeries:
+    """The fused estimates as an Imu topic (REP 145: orientation_covariance[0] = -1)."""
+    k = len(out)
+    return ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=out.stamp_ns, gyro=out.omega,
+                     accel=out.accel, recv_ns=out.stamp_ns, gyro_cov=out.omega_cov.reshape(k, 9),
+                     accel_cov=out.accel_cov.reshape(k, 9))
+
+
+def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str]) -> list[Vector3Series]:
+    return [Vector3Series(topic=BIAS_PREFIX + s.name, frame_id=frames[i], stamp_ns=out.stamp_ns,
+                          vector=out.biases[:, i, :]) for i, s in enumerate(cal.sensors)]
+
+
+def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
+    t = (truth.stamp_ns - truth.stamp_ns[0]).astype(float)
+    q = (np.asarray(stamps) - truth.stamp_ns[0]).astype(float)
+    return np.stack([np.interp(q, t, truth.gyro[:, a]) for a in range(3)], axis=1)
+
+
+def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[str, EstimateBatch],
+                truth: ImuSeries | None):
+    """Table rows: each input in the body frame (bias removed), then each fused output."""
+    from virtual_gyro.tools.fusion_report import series_stats
+    cal = engine.cal
+    rows = []
+    for i, s in enumerate(series):
+        yb = (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T
+        body = engine.body_stamp(np.full(len(s), i), s.stamp_ns)
+        err = yb - interp_truth(truth, body) if truth is not None else None
+        rows.append(series_stats(cal.sensors[i].name, yb, 1.0 / cal.sensors[i].rate_hz, err))
+    frows = []
+    p = engine.params
+    dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
+    for name, out in fused.items():
+        err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
+        frows.append(series_stats(name, out.omega, dt, err))
+    return rows, frows
+
+
+def covariance_coverage(out: EstimateBatch, truth: ImuSeries) -> float:
+    """Share of (sample, axis) with |error| > 3σ (σ from the published covariance)."""
+    err = out.omega - interp_truth(truth, out.stamp_ns)
+    sig = np.sqrt(np.einsum('kaa->ka', out.omega_cov))
+    return float(np.mean(np.abs(err) > 3 * sig))
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == 'predict':
+        return _predict_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    cal = load_calibration(args.calibration)
+    params = load_params(args.params)
+    params.check_calibration(cal, args.params or 'params')
+    if not Path(args.inp).exists():
+        raise UserError(f'{args.inp}: input bag not found')
+    if Path(args.out).absolute() == Path(args.inp).absolute():
+        raise UserError(f'{args.out}: output must differ from the input bag')
+    _check_output_parent(args.out, 'output')
+    for opt, what in ((args.report, 'report'), (args.plot, 'plot')):
+        if opt:
+            _check_output_parent(opt, what)
+    from virtual_gyro.io.bag import list_imu_topics, read_imu_bag, write_imu_bag
+
+    bag_topics = list_imu_topics(args.inp)
+    topics = resolve_topics(cal, bag_topics, args.topics, args.inp)
+    want = topics + ([TRUTH_TOPIC] if TRUTH_TOPIC in bag_topics and TRUTH_TOPIC not in topics else [])
+    total = sum(bag_topics[t] for t in want)
+    show = not args.no_progress and total > 200_000
+    data = read_imu_bag(args.inp, want, progress=show)
+    series = [data[t] for t in topics]
+    truth = data.get(TRUTH_TOPIC)
+    engine = FusionEngine(cal, params)
+    t0 = time.monotonic()
+    out = fuse_all(engine, series, progress=Progress('fuse', show))
+    if len(out) == 0:
+        raise UserError(f'{args.inp}: no fused estimate (no sample of the reference sensor '
+                        f'{cal.sensors[params.reference_sensor].topic})')
+    fused = {'fused': out}
+    final = out
+    if args.smooth:
+        from virtual_gyro.core.fusion import smooth_all
+        final = smooth_all(cal, params, series)
+        fused['fused+smooth'] = final
+    elapsed = time.monotonic() - t0
+    if not (np.isfinite(final.omega).all() and np.isfinite(final.omega_cov).all()):
+        raise UserError(f'{args.inp}: the filter produced non-finite values; check the calibration')
+    frames = [s.frame_id for s in series]
+    write_imu_bag(args.out, [fused_series(final, args.output_topic, args.frame_id)],
+                  vectors=bias_series(final, cal, frames), storage=args.storage)
+    from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
+    rows, frows = report_rows(engine, series, fused, truth)
+    text = table_text(rows + frows)
+    extra = [improvement_line(rows, frows[-1])]
+    h = engine.health()['filter']
+    extra.append(f'{len(final)} estimates on {args.output_topic} -> {args.out}; filter {elapsed:.2f} s '
+                 f'({h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the '
+                 f'steady-state fast path); common-mode allowance σ_c = '
+                 f'{engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
+    if truth is not None:
+        for name, o in fused.items():
+            extra.append(f'{name}: |error| > 3σ in {100 * covariance_coverage(o, truth):.2f}% of samples')
+    if not args.quiet:
+        print(text)
+        print('\n'.join(e for e in extra if e))
+    if args.report:
+        from virtual_gyro.tools.fusion_report import table_text as tt
+        md = [f'# fuse_bag report: {args.inp}', '', tt(rows + frows, markdown=True), '']
+        md += [f'- {e}' for e in extra if e]
+        md += ['', '## Health', '', '```', yaml.safe_dump(engine.health(), sort_keys=False), '```', '']
+        write_text_atomic(args.report, '\n'.join(md))
+    if args.plot:
+        ref = params.reference_sensor
+        s0 = series[ref]
+        yb = (s0.gyro - engine.gyro_bias[ref]) @ engine.model.rot[ref].T
+        tb = (engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns) - final.stamp_ns[0]) * 1e-9
+        to = (final.stamp_ns - final.stamp_ns[0]) * 1e-9
+        tt_, yt, err = None, None, None
+        if truth is not None:
+            tt_ = (truth.stamp_ns - final.stamp_ns[0]) * 1e-9
+            yt = truth.gyro
+            err = final.omega - interp_truth(truth, final.stamp_ns)
+        plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err)
+    return 0
+
+
+def build_predict_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=f'{PROG} predict',
+        description='Expected Allan deviation and bias stability of the virtual gyro, from the '
+                    'steady-state Riccati solution (before building the array).')
+    ap.add_argument('--calibration', required=True, metavar='CAL.yaml')
+    ap.add_argument('--sensors', type=int, metavar='N',
+                    help='array size (default: the calibration\'s; others are cycled)')
+    ap.add_argument('--omega-noise-density', type=float, metavar='Q',
+                    help='ω process noise, rad/s^2/sqrt(Hz) (default: --params, else 0.1)')
+    ap.add_argument('--params', metavar='FUSION.yaml', help='fusion parameters')
+    ap.add_argument('--duration', type=float, default=3600.0, metavar='S',
+                    help='record length for the bias stability (default 3600 s)')
+    return ap
+
+
+def _predict_main(argv: Sequence[str]) -> int:
+    from virtual_gyro.core.predict import predict
+    from virtual_gyro.core.units import from_si
+    args = build_predict_parser().parse_args(argv)
+    cal = load_calibration(args.calibration)
+    params = load_params(args.params)
+    q = params.omega_noise_density if args.omega_noise_density is None else args.omega_noise_density
+    if not (math.isfinite(q) and q > 0):
+        raise UserError(f'--omega-noise-density must be > 0, got {q:g}')
+    if args.sensors is not None and args.sensors < 2:
+        raise UserError(f'--sensors must be >= 2, got {args.sensors}')
+    if not args.duration > 0:
+        raise UserError(f'--duration must be > 0, got {args.duration:g}')
+    pr = predict(cal, q, args.sensors, duration_s=args.duration, mode=params.model_mode,
+                 fold_bias_instability=params.fold_bias_instability)
+    dh = lambda v: np.asarray(from_si(v, 'deg_per_h'))  # noqa: E731
+    print(f'virtual gyro of {pr.n_sensors} sensors at {pr.rate_hz:g} Hz, omega_noise_density = {q:g} '
+          f'rad/s^2/sqrt(Hz) (steady-state Riccati; values per body axis x/y/z, °/h)')
+    print(f'{"tau s":>10}{"ADEV x":>12}{"ADEV y":>12}{"ADEV z":>12}{"white only":>12}')
+    for k, t in enumerate(pr.tau):
+        a = dh(pr.adev[k])
+        print(f'{t:>10.4g}{a[0]:>12.4g}{a[1]:>12.4g}{a[2]:>12.4g}{dh(pr.adev_white[k]).mean():>12.4g}')
+    for w, v in pr.bias_stability.items():
+        b = dh(v)
+        print(f'bias stability ({w:g} s windows, {pr.duration_s:g} s record): '
+              f'{b[0]:.4g} / {b[1]:.4g} / {b[2]:.4g} °/h')
+    nd = np.asarray(from_si(pr.white_density, 'deg_per_sqrt_h'))
+    kc = np.asarray(from_si(pr.drift['random_walk'], 'deg_per_h_per_sqrt_h'))
+    print(f'fused N = {nd.mean():.4g} °/√h, common-mode K_c = {kc.mean():.4g} °/h/√h, '
+          f'B_c = {dh(pr.drift["bias_instability"]).mean():.4g} °/h')
+    bw = pr.bandwidth_hz[0]
+    bw_txt = f'{bw:.4g} Hz' if math.isfinite(bw) else f'beyond Nyquist ({pr.rate_hz / 2:g} Hz)'
+    print(f'output bandwidth (-3 dB): {bw_txt}; lag behind a ramp: {pr.lag_s.mean() * 1e3:.4g} ms '
+          f'(ramp error = angular acceleration x lag); steady-state σ_ν = '
+          f'{dh(pr.omega_stddev).mean():.4g} °/h')
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``fuse_bag``: one-line errors (exit 2), no tracebacks."""
+    return run(_main, PROG, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

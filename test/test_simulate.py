@@ -13,6 +13,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.tools.simulate import SIDECAR_NAME
+from virtual_gyro.tools.simulate import main as simulate_main
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -104,7 +105,8 @@ def test_bad_config_key_is_one_line_error(exe, tmp_path) -> None:
     assert not (tmp_path / 'x').exists()
 
 
-def test_bad_values_and_outputs_are_one_line_errors(exe, tmp_path) -> None:
+def test_bad_values_and_outputs_are_one_line_errors(tmp_path, capsys) -> None:
+    # in-process through the console script's main (the same cli.run wrapper), to save start-ups
     cfg = tmp_path / 'neg.yaml'
     cfg.write_text('defaults: {gyro: {random_walk: -1}}\n')
     (tmp_path / 'afile').write_text('keep me')
@@ -120,10 +122,24 @@ def test_bad_values_and_outputs_are_one_line_errors(exe, tmp_path) -> None:
         ([str(tmp_path / 'x'), '--profile', str(tmp_path / 'none.csv')], 'none.csv'),
     ]
     for args, match in cases:
-        p = sim(exe, *args, '--duration', '2')
-        assert p.returncode == 2, (args, p.stderr)
-        assert len(p.stderr.strip().splitlines()) == 1 and match in p.stderr, (args, p.stderr)
+        rc = simulate_main([*args, '--duration', '2'])
+        err = capsys.readouterr().err
+        assert rc == 2, (args, err)
+        assert len(err.strip().splitlines()) == 1 and match in err, (args, err)
+        assert err.startswith('simulate: error: ')
     assert (tmp_path / 'afile').read_text() == 'keep me'
     assert (tmp_path / 'notabag' / 'precious.txt').read_text() == 'keep me'
     assert not (tmp_path / 'x').exists()
     assert not [f for f in tmp_path.iterdir() if f.name.startswith('.')]  # no temporaries left
+
+
+def test_example_configs_parse_and_table1_is_the_default() -> None:
+    from virtual_gyro.tools.simulate import load_config_file
+
+    root = Path(__file__).resolve().parents[1] / 'config'
+    table1 = SimulationConfig.from_dict(load_config_file(root / 'simulate_table1.yaml'),
+                                        root / 'simulate_table1.yaml')
+    assert table1.to_dict() == SimulationConfig.from_dict({}).to_dict()
+    for name in ('simulate_static4.yaml', 'simulate_dynamic4.yaml'):
+        cfg = SimulationConfig.from_dict(load_config_file(root / name), root / name)
+        assert cfg.n == 4

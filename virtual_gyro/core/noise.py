@@ -103,19 +103,27 @@ def flicker_rate_noise(n: int, dt: float, B: ArrayLike, rng: np.random.Generator
     return np.ascontiguousarray(x.T)
 
 
-def brownian_motion(t: np.ndarray, K: np.ndarray, corr: np.ndarray,
-                    rng: np.random.Generator) -> np.ndarray:
+def brownian_motion(t: np.ndarray, K: np.ndarray, corr: np.ndarray, rng: np.random.Generator, *,
+                    t0: float | None = None, b0: np.ndarray | None = None) -> np.ndarray:
     """Rate random walk: N correlated Brownian motions of intensities K (rad/s²/√Hz) at times t (s).
 
-    ``corr`` is the N×N correlation matrix of the drivers (the paper's eq. 13); b(t[0]) = 0.
-    Returns (len(t), N).
+    ``corr`` is the N×N correlation matrix of the drivers (the paper's eq. 13). The motion starts
+    at ``b0`` (default 0) at time ``t0`` (default ``t[0]``), so a long record can be drawn in
+    consecutive pieces. Returns (len(t), N).
     """
     lam, vec = np.linalg.eigh(corr)
     root = vec * np.sqrt(np.clip(lam, 0.0, None))  # root @ root.T == corr, also when singular
-    dt = np.diff(t, prepend=t[0])
+    dt = np.diff(t, prepend=t[0] if t0 is None else t0)
     z = rng.standard_normal((t.size, K.size))
     inc = (z @ root.T) * np.sqrt(dt)[:, None] * K[None, :]
-    return np.cumsum(inc, axis=0)
+    b = np.cumsum(inc, axis=0)
+    if b0 is not None:
+        b += b0
+    return b
+
+
+#: union instants per piece of the correlated rate random walk (bounds its memory to ~N·8 MB)
+_RRW_PIECE = 1 << 20
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -689,12 +697,22 @@ def simulate_array(cfg: SimulationConfig, seed: int | None = None, *,
     if np.any(K > 0):
         same = all(t.size == t_ns[0].size and np.array_equal(t, t_ns[0]) for t in t_ns)
         union = t_ns[0] if same else np.unique(np.concatenate(t_ns))
-        idx = [slice(None) if same else np.searchsorted(union, t) for t in t_ns]
+        idx = [np.searchsorted(union, t) for t in t_ns] if not same else []
         shared = np.random.default_rng(shared_ss)
+        union_s = union * 1e-9
         for a in range(3):
-            b = brownian_motion(union * 1e-9, K[:, a], cfg.random_walk_correlation[a], shared)
-            for i in range(n):
-                rrw[i][:, a] = b[idx[i], i]
+            b = None
+            for lo in range(0, union.size, _RRW_PIECE):
+                hi = min(lo + _RRW_PIECE, union.size)
+                b = brownian_motion(union_s[lo:hi], K[:, a], cfg.random_walk_correlation[a], shared,
+                                    t0=None if lo == 0 else union_s[lo - 1],
+                                    b0=None if b is None else b[-1])
+                for i in range(n):
+                    if same:
+                        rrw[i][lo:hi, a] = b[:, i]
+                    else:
+                        j0, j1 = np.searchsorted(idx[i], [lo, hi])
+                        rrw[i][j0:j1, a] = b[idx[i][j0:j1] - lo, i]
 
     series, params, times, comps = [], [], [], []
     for i, sc in enumerate(configs):

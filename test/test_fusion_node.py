@@ -1,0 +1,288 @@
+"""The installed ``fusion_node`` in a real ROS graph (issue 5).
+
+The node runs as a separate process (as ``ros2 run`` starts it), each test on its own
+ROS_DOMAIN_ID; a player publishes bag messages with real rclpy publishers and a recorder
+subscribes to the node's outputs. See test/rosgraph.py.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rosgraph import Graph, NodeProcess, Player, Recorder, reliable, write_params
+from sensor_msgs.msg import Imu
+from std_srvs.srv import Trigger
+
+from virtual_gyro.core.calibration import (
+    Calibration,
+    NoiseTerms,
+    SensorCalibration,
+    load_calibration,
+    save_calibration,
+)
+from virtual_gyro.core.fusion import FusionEngine, FusionParams, merge_samples
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.series import ImuSeries
+from virtual_gyro.io.bag import read_imu_bag, write_imu_bag
+from virtual_gyro.tools.simulate import SIDECAR_NAME, load_config_file
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAY_S = 6.0          # seconds of the dynamic bag played into the node
+SPEED = 2.0           # playback speed (x real time)
+
+
+def stamps_of(msgs) -> np.ndarray:
+    return np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in msgs], np.int64)
+
+
+def omega_of(msgs) -> np.ndarray:
+    return np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in msgs])
+
+
+def level(status) -> int:
+    return status.level[0] if isinstance(status.level, bytes) else int(status.level)
+
+
+@pytest.fixture(scope='module')
+def dynamic(exe, tmp_path_factory):
+    """The dynamic 4-gyro fixture bag (bags/dynamic4, else simulated here) and its truth calibration."""
+    bag = ROOT / 'bags' / 'dynamic4'
+    if not (bag / SIDECAR_NAME).exists():
+        bag = tmp_path_factory.mktemp('dyn') / 'dynamic4'
+        config = ROOT / 'config' / 'simulate_dynamic4.yaml'
+        subprocess.run([exe('simulate'), str(bag), '--config', str(config), '--duration', str(PLAY_S + 2),
+                        '--quiet'], check=True, timeout=120)
+    # the calibration from the simulation's exact truth (re-simulated from its sidecar)
+    sim = simulate_array(SimulationConfig.from_dict(load_config_file(bag / SIDECAR_NAME)))
+    cal = calibration_from_simulation(sim)
+    d = tmp_path_factory.mktemp('dyncal')
+    save_calibration(cal, d / 'cal.yaml')
+    t0 = min(int(s.stamp_ns[0]) for s in sim.sensors)
+    end = t0 + int(PLAY_S * 1e9)
+    series = read_imu_bag(bag, cal.topics(), end_ns=end)
+    truth = read_imu_bag(bag, ['/truth/imu'])['/truth/imu']
+    return {'bag': bag, 'cal': cal, 'cal_path': d / 'cal.yaml', 'series': [series[t] for t in cal.topics()],
+            'truth': truth, 'dir': d}
+
+
+def test_bad_parameters_refused_at_start(exe, tmp_path, ros_domain):
+    """Each bad start: exit code 2 and one line naming the file, key or topic; no traceback."""
+    save_calibration(simple_calibration(2, 100.0, 1e-3), tmp_path / 'cal.yaml')
+    cal = str(tmp_path / 'cal.yaml')
+    cases = {
+        'missing': ({'calibration_file': str(tmp_path / 'nope.yaml')},
+                    'nope.yaml: calibration file not found'),
+        'topics': ({'calibration_file': cal, 'input_topics': ['/imu0/data', '/imuX/data']},
+                   'input_topics: topic /imuX/data is not in calibration file'),
+        'filter': ({'calibration_file': cal, 'omega_noise_density': -1.0},
+                   'omega_noise_density: must be > 0'),
+        'reference': ({'calibration_file': cal, 'reference_sensor': 5},
+                      'reference_sensor: 5 but the calibration has 2 sensors'),
+        'node': ({'calibration_file': cal, 'qos': 'fast'}, "key qos: expected 'sensor_data'"),
+    }
+    procs = {k: NodeProcess(exe('fusion_node'), write_params(tmp_path / f'{k}.yaml', p), domain=ros_domain)
+             for k, (p, _) in cases.items()}
+    for k, (_, want) in cases.items():
+        rc = procs[k].wait(timeout=30)
+        err = procs[k].stderr.strip()
+        assert rc == 2, (k, err)
+        assert want in err, (k, err)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith('fusion_node: error: '), (k, err)
+        assert 'Traceback' not in err
+
+
+def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path):
+    """Play the bag into the node without loss: the same fused values as the engine offline
+    (and fuse_bag) to 1e-9 rad/s; accurate against the truth; runtime bad params refused; SIGINT
+    exits cleanly."""
+    filt = {'omega_noise_density': 0.03}
+    params = write_params(tmp_path / 'p.yaml', {
+        'calibration_file': str(dynamic['cal_path']), 'qos': 'reliable', 'qos_depth': 5000,
+        'max_latency_s': 2.0, 'time_jump_s': 5.0, 'sensor_timeout_s': 0.5, 'frame_id': 'body', **filt})
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    with node, Graph(ros_domain) as g:
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/virtual_gyro/bias/imu1': Vector3Stamped},
+                       reliable(20000))
+        player = Player(g, dynamic['series'])
+        player.wait_matched(timeout=30)
+        end = time.monotonic() + 10
+        while rec.subs[0].get_publisher_count() < 1 and time.monotonic() < end:
+            time.sleep(0.02)
+        sent = player.play(speed=SPEED)
+        # all sensors time out after the last message: the node flushes the reorder buffer
+        rec.wait_quiet('/virtual_gyro/imu', quiet_s=1.0, timeout=30)
+        live = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+
+        # runtime parameter changes are validated; a bad one is refused with the reason
+        client = AsyncParameterClient(g.node, '/fusion_node')
+        assert client.wait_for_services(timeout_sec=10)
+        res = g.call(client.set_parameters([Parameter('omega_noise_density', value=-2.0),
+                                            Parameter('max_latency_s', value=0.0)]))
+        assert [r.successful for r in res.results] == [False, False]
+        assert 'omega_noise_density' in res.results[0].reason and 'must be > 0' in res.results[0].reason
+        assert 'max_latency_s' in res.results[1].reason
+        res = g.call(client.set_parameters([Parameter('calibration_file', value='/tmp/other.yaml')]))
+        assert not res.results[0].successful
+        # the node is still alive and running with its parameters
+        got = g.call(client.get_parameters(['omega_noise_density']))
+        assert got.values[0].double_value == 0.03
+        bias_msgs = [m for _, m in rec.msgs['/virtual_gyro/bias/imu1']]
+        rc = node.interrupt()
+    assert rc == 0, node.stderr
+    assert 'Traceback' not in node.stderr + node.stdout
+    assert sent == sum(len(s) for s in dynamic['series'])
+
+    # offline: the same engine calls on the sorted samples, in one call
+    engine = FusionEngine(dynamic['cal'], FusionParams.from_dict(filt))
+    s, st, gy, ac, _ = merge_samples(engine, dynamic['series'])
+    off = engine.process(s, st, gy, ac)
+    t_live = stamps_of(live)
+    assert len(live) == len(off), 'every estimate of the offline run is published once (no drop)'
+    assert np.array_equal(t_live, off.stamp_ns)
+    np.testing.assert_allclose(omega_of(live), off.omega, rtol=0, atol=1e-9)
+    cov = np.array([m.angular_velocity_covariance for m in live]).reshape(-1, 3, 3)
+    np.testing.assert_allclose(cov, off.omega_cov, rtol=1e-9, atol=0)
+    assert all(m.orientation_covariance[0] == -1.0 and m.header.frame_id == 'body' for m in live)
+    assert len(bias_msgs) >= PLAY_S * 10 * 0.8      # ~10 Hz of stamp time
+    assert all(np.isfinite([b.vector.x, b.vector.y, b.vector.z]).all() for b in bias_msgs)
+
+    # fuse_bag on the same messages: the same values
+    fuse_bag = shutil.which('fuse_bag') or exe('fuse_bag')
+    prefix = tmp_path / 'prefix'
+    write_imu_bag(prefix, dynamic['series'])
+    out = tmp_path / 'fused'
+    p = subprocess.run([fuse_bag, str(prefix), str(out), '--calibration', str(dynamic['cal_path']),
+                        '--params', str(write_filter_params(tmp_path / 'fusion.yaml', filt))],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    fb = read_imu_bag(out, ['/virtual_gyro/imu'])['/virtual_gyro/imu']
+    assert np.array_equal(fb.stamp_ns, t_live)
+    np.testing.assert_allclose(omega_of(live), fb.gyro, rtol=0, atol=1e-9)
+
+    # accuracy against the truth (body rate at the estimate's stamp, linear interpolation)
+    tr = dynamic['truth']
+    w_true = np.stack([np.interp(t_live, tr.stamp_ns, tr.gyro[:, a]) for a in range(3)], axis=1)
+    err = omega_of(live) - w_true
+    ref = dynamic['series'][0]          # imu0 is mounted in the body frame (identity rotation)
+    raw_err = ref.gyro - np.stack([np.interp(ref.stamp_ns, tr.stamp_ns, tr.gyro[:, a]) for a in range(3)], 1)
+    raw_err -= dynamic['cal'].sensors[0].gyro.bias
+    rms, raw_rms = np.sqrt((err ** 2).mean(axis=0)), np.sqrt((raw_err ** 2).mean(axis=0))
+    # In motion the rate state (a random walk of density omega_noise_density) must track up to
+    # ~0.7 rad/s² of angular acceleration from 4 asynchronous sensors, so the gain over one sensor
+    # is small: the engine gives 0.83-0.89 of imu0's RMS here. 0.95 leaves the sampling error of a
+    # 6-s RMS (~600 correlated estimates, a few %) as margin; it fails if the fusion adds error.
+    assert np.all(rms < 0.95 * raw_rms), (rms, raw_rms)
+    # and the filter's own covariance (P_νν + σ_c², per axis) is consistent with the error:
+    # the RMS error lies within [0.5, 1.5] x the predicted standard deviation
+    sd = np.sqrt(np.mean(cov[:, [0, 1, 2], [0, 1, 2]], axis=0))
+    assert np.all((rms > 0.5 * sd) & (rms < 1.5 * sd)), (rms, sd)
+
+
+def write_filter_params(path: Path, filt: dict) -> Path:
+    """fuse_bag's --params file: the filter keys, flat."""
+    import yaml
+    path.write_text(yaml.safe_dump(filt))
+    return path
+
+
+def simple_calibration(n: int, rate: float, nd: float, rw: float = 0.0) -> Calibration:
+    """n identical sensors, identity mountings, white noise density nd (and bias random walk rw)."""
+    eye = Calibration.identity_correlation(n)
+    return Calibration([SensorCalibration(name=f'imu{i}', topic=f'/imu{i}/data', rate_hz=rate,
+                                          gyro=NoiseTerms(noise_density=np.full(3, nd),
+                                                          random_walk=np.full(3, rw)))
+                        for i in range(n)], eye, eye.copy())
+
+
+def static_series(n: int, seconds: float, rate: float, bias: np.ndarray, nd: float, seed: int = 0
+                  ) -> list[ImuSeries]:
+    """n static sensors (identity mounting) with a common bias and white noise of density nd."""
+    rng = np.random.default_rng(seed)
+    m = int(seconds * rate)
+    t0 = 1_800_000_000_000_000_000
+    stamps = t0 + np.arange(m, dtype=np.int64) * round(1e9 / rate)
+    return [ImuSeries(topic=f'/imu{i}/data', frame_id=f'imu{i}', stamp_ns=stamps,
+                      gyro=bias + rng.normal(0, nd * np.sqrt(rate), (m, 3)),
+                      accel=np.array([0, 0, 9.81]) + rng.normal(0, 0.01, (m, 3))) for i in range(n)]
+
+
+def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
+    """A sensor that goes silent turns stale/excluded on /diagnostics, then OK when it returns;
+    the zero-rate update estimates the common-mode bias and save_bias writes it back."""
+    n, rate, nd = 3, 100.0, 1e-3
+    bias = np.array([0.01, -0.02, 0.005])      # common to all sensors: unobservable without ZUPT
+    save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
+    params = write_params(tmp_path / 'p.yaml', {
+        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'sensor_timeout_s': 0.3,
+        'zero_rate_window_s': 1.0, 'zero_rate_still_threshold_rad_s': 0.02})
+    series = static_series(n, 7.0, rate, bias, nd)
+    t0 = int(series[0].stamp_ns[0])
+    silent = (t0 + int(2.0e9), t0 + int(4.0e9))      # imu2 says nothing for 2 s of stamp time
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    with node, Graph(ros_domain) as g:
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray})
+        player = Player(g, series)
+        player.wait_matched(timeout=30)
+        marks = {}
+
+        def on_publish(i, st, mono):
+            if st >= t0 + int(1.5e9) and 'zupt' not in marks:
+                marks['zupt'] = True
+                # the platform has been still for > 1 s: estimate the common-mode bias
+                fut = g.node.create_client(Trigger, '/fusion_node/zero_rate_update').call_async(
+                    Trigger.Request())
+                marks['fut'] = fut
+                marks['after'] = len(rec.msgs['/virtual_gyro/imu'])
+        player.play(speed=1.0, skip=lambda i, st: i == 2 and silent[0] <= st < silent[1],
+                    on_publish=on_publish)
+        zr = g.call(marks['fut'])
+        diags = list(rec.msgs['/diagnostics'])     # while the data flowed (they all go stale after)
+        saved = g.service(Trigger, '/fusion_node/save_bias')
+        out = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+        rc = node.interrupt()
+    assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+
+    def status(msg, suffix):
+        return next(s for s in msg.status if s.name.endswith(suffix))
+    levels = [level(status(m, ': imu2')) for _, m in diags]
+    assert DiagnosticStatus.STALE[0] in levels, levels
+    first_stale = levels.index(DiagnosticStatus.STALE[0])
+    stale_msg = status(diags[first_stale][1], ': imu2')
+    assert 'excluded' in stale_msg.message
+    kv = {v.key: v.value for v in stale_msg.values}
+    assert kv['active'] == 'False' and float(kv['rate_hz']) < rate / 2
+    # the others stay OK meanwhile, and the filter reports 2 of 3 sensors
+    assert level(status(diags[first_stale][1], ': imu0')) == 0
+    assert 'OK: 2/3' in status(diags[first_stale][1], ': filter').message
+    # back: a later status is OK (or WARN for the one sample dropped as late on its return) with its rate
+    back = [status(m, ': imu2') for _, m in diags[first_stale + 1:]]
+    assert any(level(s) == 0 for s in back), [s.message for s in back]
+    last = {v.key: v.value for v in back[-1].values}
+    assert last['active'] == 'True' and abs(float(last['rate_hz']) - rate) < 0.2 * rate
+    # the rates of the healthy sensors are right (±20%: the 1-s window holds 100 ± a few samples)
+    imu0 = {v.key: v.value for v in status(diags[-1][1], ': imu0').values}
+    assert abs(float(imu0['rate_hz']) - rate) < 0.2 * rate
+
+    # zero-rate update: c = the mean fused rate over the 1-s still window ≈ the common bias.
+    # Fused white noise over 1 s: 1e-3/sqrt(3) rad/s/√Hz / sqrt(1 s) ≈ 6e-4 rad/s; 3e-3 is 5 σ.
+    assert zr.success, zr.message
+    after = omega_of(out[marks['after'] + 50:])
+    np.testing.assert_allclose(after.mean(axis=0), 0.0, atol=3e-3)
+    before = omega_of(out[:marks['after']][-100:])
+    np.testing.assert_allclose(before.mean(axis=0), bias, atol=3e-3)
+    # save_bias: each sensor's gyro.bias now holds the common bias (identity mountings)
+    assert saved.success, saved.message
+    back_cal = load_calibration(tmp_path / 'cal.yaml')
+    for s in back_cal.sensors:
+        np.testing.assert_allclose(s.gyro.bias, bias, atol=3e-3)

@@ -89,11 +89,16 @@ def flicker_rate_noise(n: int, dt: float, B: ArrayLike, rng: np.random.Generator
 
     White Gaussian noise is shaped by 1/√f in the frequency domain over a record twice as long
     as needed (so the circular wrap-around falls outside the kept samples); the DC bin is zero.
+    The white noise is drawn directly as its spectrum (independent complex Gaussian bins).
     """
     B = np.atleast_1d(np.asarray(B, dtype=float))
     length = sfft.next_fast_len(2 * n, real=True)
-    w = rng.standard_normal((B.size, length))
-    spec = sfft.rfft(w, axis=-1, overwrite_x=True)
+    nf = length // 2 + 1
+    # the rfft of `length` unit-variance white samples: E|X_k|² = length, real DC and Nyquist bins
+    spec = rng.standard_normal((B.size, nf, 2)).view(np.complex128)[..., 0]
+    spec *= math.sqrt(length / 2.0)
+    if length % 2 == 0:
+        spec[:, -1] = spec[:, -1].real * math.sqrt(2.0)
     f = sfft.rfftfreq(length, dt)
     gain = np.zeros_like(f)
     # white noise of unit variance has one-sided PSD 2T; the gain turns it into 1/(π f)
@@ -111,12 +116,18 @@ def brownian_motion(t: np.ndarray, K: np.ndarray, corr: np.ndarray, rng: np.rand
     at ``b0`` (default 0) at time ``t0`` (default ``t[0]``), so a long record can be drawn in
     consecutive pieces. Returns (len(t), N).
     """
-    lam, vec = np.linalg.eigh(corr)
-    root = vec * np.sqrt(np.clip(lam, 0.0, None))  # root @ root.T == corr, also when singular
-    dt = np.diff(t, prepend=t[0] if t0 is None else t0)
-    z = rng.standard_normal((t.size, K.size))
-    inc = (z @ root.T) * np.sqrt(dt)[:, None] * K[None, :]
-    b = np.cumsum(inc, axis=0)
+    inc = rng.standard_normal((t.size, K.size))
+    if not np.array_equal(corr, np.eye(K.size)):
+        lam, vec = np.linalg.eigh(corr)
+        root = vec * np.sqrt(np.clip(lam, 0.0, None))  # root @ root.T == corr, also when singular
+        inc = inc @ root.T
+    sdt = np.sqrt(np.diff(t, prepend=t[0] if t0 is None else t0))
+    if sdt.size > 2 and np.all(sdt[2:] == sdt[1]):  # a uniform grid: one scale for all rows
+        inc[1:] *= sdt[1] * K
+        inc[0] *= sdt[0] * K
+    else:
+        inc *= sdt[:, None] * K[None, :]
+    b = np.cumsum(inc, axis=0, out=inc)
     if b0 is not None:
         b += b0
     return b

@@ -16,6 +16,7 @@ import argparse
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,8 +140,10 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             _warn(note, warnings, echo)
         usable.append((s2, rep))
     if not usable:
-        raise UserError('no usable Imu topic (see the warnings above)' if warnings
-                        else 'no Imu messages to analyse')
+        if not warnings:
+            raise UserError('no Imu messages to analyse')
+        more = f' (and {len(warnings) - 1} more warnings)' if len(warnings) > 1 else ''
+        raise UserError(f'no usable Imu topic: {warnings[0]}{more}')
 
     epoch = min(int(s.stamp_ns[0]) for s, _ in usable)
     n = len(usable)
@@ -392,6 +395,7 @@ def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
 # ---------------------------------------------------------------------------- command line
 
 def _writable(path: str | None, what: str) -> None:
+    """Fail before the analysis when ``path`` cannot be written (probes with a temp file)."""
     if path is None:
         return
     p = Path(path).absolute()
@@ -400,8 +404,12 @@ def _writable(path: str | None, what: str) -> None:
     parent = p if what == 'directory' and p.is_dir() else p.parent
     if not parent.is_dir():
         raise UserError(f'{p}: directory {parent} does not exist')
-    if not os.access(parent, os.W_OK):
-        raise UserError(f'{p}: directory {parent} is not writable')
+    try:
+        fd, probe = tempfile.mkstemp(prefix='.probe.', dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UserError(f'{p}: cannot write the {what} in {parent} ({exc.strerror})') from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -499,14 +507,17 @@ def _main(argv: Sequence[str] | None) -> int:
     cr = calibrate(series, terms=terms, source=source, echo=True, progress=step if bar else None)
     if bar is not None:
         bar.close()
-    if args.output:
-        save_calibration(cr.calibration, args.output)
-    if args.kalibr_dir:
-        Path(args.kalibr_dir).mkdir(parents=False, exist_ok=True)
-        write_kalibr(cr, args.kalibr_dir)
-    if args.plot:
-        from virtual_gyro.tools.allan_plot import plot_allan
-        plot_allan(cr, args.plot)
+    try:
+        if args.output:
+            save_calibration(cr.calibration, args.output)
+        if args.kalibr_dir:
+            Path(args.kalibr_dir).mkdir(parents=False, exist_ok=True)
+            write_kalibr(cr, args.kalibr_dir)
+        if args.plot:
+            from virtual_gyro.tools.allan_plot import plot_allan
+            plot_allan(cr, args.plot)
+    except OSError as exc:
+        raise UserError(f'{exc.filename or args.output}: cannot write ({exc.strerror})') from None
     if not args.quiet:
         print(format_report(cr))
         if args.output:

@@ -617,7 +617,9 @@ class SimulatedArray:
 
     ``sample_time_ns[i]``: the true (body-clock) sampling instant of each delivered message of
     sensor i. ``components[i]`` (only with ``keep_components``): each gyro error term alone,
-    (M_i, 3) in the sensor frame, aligned with the delivered messages.
+    (M_i, 3) in the sensor frame, aligned with the delivered messages. The series' constant
+    fields (orientation, its covariance, gyro/accel covariances: diag N²/T + lsb²/12 per axis)
+    are read-only broadcast views, to keep a long run's memory to the varying data.
     """
 
     config: SimulationConfig

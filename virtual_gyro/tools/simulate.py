@@ -14,6 +14,7 @@ reproduces the run) and the exact per-sensor parameters in SI and in datasheet u
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -105,16 +106,17 @@ def _fmt(v: np.ndarray, unit: str, digits: int = 3) -> str:
 
 def noise_table(sim: SimulatedArray) -> str:
     """Per-sensor truth parameters in the paper's units (x/y/z where the axes differ)."""
-    head = (f'{"sensor":<8}{"rate Hz":>9}{"N °/√h":>12}{"B °/h":>12}{"K °/h/√h":>14}'
-            f'{"R °/h²":>12}{"Q arcsec":>10}{"msgs":>9}{"dropped":>9}')
-    lines = [head, '-' * len(head)]
+    rows = [['sensor', 'rate Hz', 'N °/√h', 'B °/h', 'K °/h/√h', 'R °/h²', 'Q arcsec', 'msgs', 'dropped']]
     for p, s in zip(sim.params, sim.sensors, strict=True):
         g = p.config.gyro
-        lines.append(f'{p.name:<8}{p.config.rate_hz:>9.6g}{_fmt(g.noise_density, "deg_per_sqrt_h"):>12}'
-                     f'{_fmt(g.bias_instability, "deg_per_h"):>12}'
-                     f'{_fmt(g.random_walk, "deg_per_h_per_sqrt_h"):>14}'
-                     f'{_fmt(g.rate_ramp, "deg_per_h2"):>12}{_fmt(g.quantization, "arcsec"):>10}'
-                     f'{len(s):>9}{p.dropped:>9}')
+        rows.append([p.name, f'{p.config.rate_hz:.6g}', _fmt(g.noise_density, 'deg_per_sqrt_h'),
+                     _fmt(g.bias_instability, 'deg_per_h'), _fmt(g.random_walk, 'deg_per_h_per_sqrt_h'),
+                     _fmt(g.rate_ramp, 'deg_per_h2'), _fmt(g.quantization, 'arcsec'), str(len(s)),
+                     str(p.dropped)])
+    widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
+    lines = ['  '.join(cell.ljust(w) if c == 0 else cell.rjust(w)
+                       for c, (cell, w) in enumerate(zip(r, widths, strict=True))) for r in rows]
+    lines.insert(1, '-' * len(lines[0]))
     rho = sim.config.random_walk_correlation
     off = rho[:, ~np.eye(sim.config.n, dtype=bool)]
     rho_txt = (f'{off.min():.3g}..{off.max():.3g}' if off.size and off.min() != off.max()
@@ -122,6 +124,22 @@ def noise_table(sim: SimulatedArray) -> str:
     lines.append(f'profile {sim.config.profile.kind}, {sim.config.duration_s:g} s, seed {sim.seed}, '
                  f'rate-random-walk correlation rho = {rho_txt}')
     return '\n'.join(lines)
+
+
+#: resident memory per simulated sensor sample, measured on the default run (arrays + bag writer)
+_BYTES_PER_SAMPLE = 160
+
+
+def _check_memory(cfg: SimulationConfig) -> None:
+    samples = sum(s.duration_samples(cfg.duration_s) for s in cfg.sensors)
+    try:
+        phys = os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE')
+    except (ValueError, OSError, AttributeError):
+        return
+    need = samples * _BYTES_PER_SAMPLE
+    if need > phys:
+        raise UserError(f'{samples:.3g} samples need about {need / 2**30:.0f} GiB, more than this machine '
+                        f'has ({phys / 2**30:.0f} GiB); shorten --duration or use fewer --sensors')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,7 +188,11 @@ def _main(argv: Sequence[str] | None = None) -> int:
     # imported here so that the core stays usable (and `--help` fast) without the bag writer
     from virtual_gyro.io.bag import write_imu_bag
 
-    sim = simulate_array(cfg)
+    _check_memory(cfg)
+    try:
+        sim = simulate_array(cfg)
+    except MemoryError:
+        raise UserError('out of memory; shorten --duration or use fewer --sensors') from None
     text = yaml.safe_dump(sidecar_dict(sim), sort_keys=False, default_flow_style=None, width=120)
     with atomic_path(out) as tmp:
         write_imu_bag(tmp, [*sim.sensors, sim.truth], storage=args.storage)

@@ -20,15 +20,18 @@ import numpy as np
 
 def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Measurement update; returns x⁺, P⁺ (Joseph form, symmetrized), gain K, innovation, S."""
+    """Measurement update; returns x⁺, P⁺ = P - K·(P Hᵀ)ᵀ (symmetrized), gain K, innovation, S.
+
+    The short form is exact for the optimal gain. P is kept symmetric, it converges and is then
+    frozen (fast path), so the Joseph form's extra cost buys nothing here (see the 1e7-step test).
+    """
     PHt = P @ H.T
     S = H @ PHt + R
     S = 0.5 * (S + S.T)
     K = np.linalg.solve(S, PHt.T).T
     innov = y - H @ x
     x = x + K @ innov
-    F = np.eye(P.shape[0]) - K @ H
-    P = F @ P @ F.T + K @ R @ K.T
+    P = P - K @ PHt.T
     return x, 0.5 * (P + P.T), K, innov, S
 
 

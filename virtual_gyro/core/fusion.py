@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
+from fractions import Fraction
 
 import numpy as np
 
@@ -61,6 +62,8 @@ class FusionParams:
     - ``accel_noise_density`` (m/s²/√Hz): used where the calibration has none; None = 2e-3.
     - ``fast_path``: use the frozen periodic gains once converged (tolerance ``fast_path_tol``).
     - ``batch_synchronous``: samples with the same body stamp form one stacked update.
+    - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
+      smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
     """
 
     omega_noise_density: float = 0.1
@@ -76,6 +79,7 @@ class FusionParams:
     fast_path: bool = True
     fast_path_tol: float = 1e-10
     batch_synchronous: bool = True
+    smooth_omega_noise_density: float = 0.01
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -125,6 +129,8 @@ class FusionParams:
         if self.accel_noise_density is not None and not (
                 math.isfinite(self.accel_noise_density) and self.accel_noise_density > 0):
             raise bad('accel_noise_density', f'must be > 0, got {self.accel_noise_density!r}')
+        if not (math.isfinite(self.smooth_omega_noise_density) and self.smooth_omega_noise_density > 0):
+            raise bad('smooth_omega_noise_density', f'must be > 0, got {self.smooth_omega_noise_density!r}')
         if not (self.fast_path_tol > 0):
             raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
 
@@ -430,12 +436,15 @@ class FusionEngine:
             if self.last_emitted is not None:
                 out_t = out_t[out_t > self.last_emitted]
         else:
-            step = 1e9 / self.params.output_rate_hz
+            # grid k·period in exact integer arithmetic: period = num/den ns (den ≤ 1000)
+            per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
+            per = per.limit_denominator(1000)
+            num, den = per.numerator, per.denominator
             if self.next_grid is None:
-                self.next_grid = math.ceil(int(ep_stamp[0]) / step - 1e-9)
-            k1 = math.floor(wm / step + 1e-9)
+                self.next_grid = -((-int(ep_stamp[0]) * den) // num)       # ceil(t0 / period)
+            k1 = (wm * den) // num
             ks = np.arange(self.next_grid, k1 + 1, dtype=np.int64)
-            out_t = np.round(ks * step).astype(np.int64)
+            out_t = (ks // den) * num + ((ks % den) * num) // den
             if ks.size:
                 self.next_grid = int(ks[-1]) + 1
         out_t = out_t[out_t <= wm]
@@ -536,12 +545,15 @@ def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000
 def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> EstimateBatch:
     """Offline Rauch-Tung-Striebel smoothing (Φ = I) of the whole record; same output times.
 
+    The model uses ``params.smooth_omega_noise_density`` for ω (the smoother has no lag to fear).
+
     Runs the causal filter with a recorder, then the backward pass over the epochs:
     C_k = P_k (P_k + Qc·Δ_k)⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - x_k), P̂_k = P_k + C_k (P̂_{k+1} - P⁻_{k+1}) C_kᵀ.
     In the steady state P_k repeats per phase, so C_k is computed once per (phase, Δ). Output
     between epochs (rate mode) uses the same formula for the intermediate time.
     """
-    eng = FusionEngine(cal, params)
+    from dataclasses import replace
+    eng = FusionEngine(cal, replace(params, omega_noise_density=params.smooth_omega_noise_density))
     eng.recorder = []
     causal = fuse_all(eng, series)
     if not eng.recorder or len(causal) == 0:

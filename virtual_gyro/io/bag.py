@@ -15,7 +15,7 @@ import sqlite3
 import struct
 import sys
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -53,7 +53,10 @@ def _generic_decoder(msgtype: str) -> Callable[[bytes], tuple]:
     ts = _typestore()
 
     def decode(raw: bytes) -> tuple:
-        msg = ts.deserialize_cdr(raw, msgtype)
+        try:
+            msg = ts.deserialize_cdr(raw, msgtype)
+        except Exception as exc:  # rosbags raises assorted errors on malformed CDR
+            raise _Corrupt(f'cannot decode a {msgtype} message ({type(exc).__name__}: {exc})') from None
         st = msg.header.stamp
         if msgtype == IMU_TYPE:
             q, w, a = msg.orientation, msg.angular_velocity, msg.linear_acceleration
@@ -269,8 +272,33 @@ def _parse_mcap(b: memoryview) -> _Mcap:
 _DECOMP = zstandard.ZstdDecompressor()
 
 
-def _chunk_records(b: memoryview, off: int) -> np.ndarray:
-    """Decompressed records of the Chunk record at ``off`` as a uint8 array."""
+class _Scratch:
+    """Reusable buffers: fresh large allocations cost page faults on every chunk."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, n: int) -> np.ndarray:
+        b = self._bufs.get(name)
+        if b is None or b.size < n:
+            b = self._bufs[name] = np.empty(max(n, 1 << 16), dtype=np.uint8)
+        return b[:n]
+
+
+def _zstd_into(data: memoryview, out: np.ndarray) -> int:
+    reader = _DECOMP.stream_reader(data)
+    mv = memoryview(out)
+    n = 0
+    while n < out.size:
+        k = reader.readinto(mv[n:])
+        if not k:
+            break
+        n += k
+    return n
+
+
+def _chunk_records(b: memoryview, off: int, scratch: _Scratch | None = None) -> np.ndarray:
+    """Decompressed records of the Chunk record at ``off`` as a uint8 array (in ``scratch`` if given)."""
     if off + 9 > len(b) or b[off] != 0x06:
         raise _Corrupt(f'no chunk record at offset {off}')
     n = _U64.unpack_from(b, off + 1)[0]
@@ -284,6 +312,11 @@ def _chunk_records(b: memoryview, off: int) -> np.ndarray:
     try:
         if comp == '':
             out = data
+        elif comp == 'zstd' and scratch is not None:
+            arr = scratch.get('chunk', usize + 1)  # one spare byte: detects a too-long stream
+            if _zstd_into(data, arr) != usize:
+                raise _Corrupt(f'corrupt chunk at offset {off} (size mismatch)')
+            return arr[:usize]
         elif comp == 'zstd':
             out = _DECOMP.decompress(data, max_output_size=usize)
         elif comp == 'lz4':
@@ -332,7 +365,7 @@ def _index_entries(b: memoryview, off: int, cid: int) -> np.ndarray:
     n = _U32.unpack_from(b, off + 11)[0]
     if off + 15 + n > len(b):
         raise _Corrupt(f'truncated message index at offset {off}')
-    return np.frombuffer(b, dtype='<u8', count=n // 8, offset=off + 15).reshape(-1, 2)
+    return np.frombuffer(b, dtype='<u8', count=n // 8, offset=off + 15).reshape(-1, 2).copy()
 
 
 def _gather8(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
@@ -342,109 +375,165 @@ def _gather8(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _Acc:
-    """Decoded parts of one topic."""
+class _Dest:
+    """Preallocated arrays of one topic, filled run by run."""
 
-    parts: list[Decoded] = field(default_factory=list)
-    recv: list[np.ndarray] = field(default_factory=list)
+    fields: Fields
+    msgtype: str
+    n: int = 0
+    pos: int = 0
+    names: list[str] = field(default_factory=list)
+    dec: Decoded | None = None
+    recv: np.ndarray | None = None
+
+    def allocate(self) -> None:
+        self.dec = Decoded(np.empty(self.n, np.int64), [], np.zeros(self.n, np.intp),
+                           {name: np.empty((self.n, c)) for name, c in self.fields})
+        self.recv = np.empty(self.n, np.int64)
+
+    def take(self, k: int) -> tuple[int, int, Decoded]:
+        a = self.pos
+        self.pos += k
+        d = self.dec
+        return a, self.pos, Decoded(d.stamp_ns[a:self.pos], [], d.frame_index[a:self.pos],
+                                    {n: v[a:self.pos] for n, v in d.values.items()})
+
+    def add_names(self, names: list[str], index: np.ndarray) -> None:
+        """Merge a run's frame-id table into the topic's one (remapping ``index`` in place)."""
+        lut = []
+        for nm in names:
+            if nm not in self.names:
+                self.names.append(nm)
+            lut.append(self.names.index(nm))
+        if lut != list(range(len(lut))):
+            index[:] = np.asarray(lut, dtype=np.intp)[index]
+
+    def finish(self) -> tuple[Decoded, np.ndarray]:
+        d = self.dec
+        d = Decoded(d.stamp_ns, self.names or [''], d.frame_index, d.values)
+        recv = self.recv
+        if recv.size > 1 and (np.diff(recv) < 0).any():  # keep log order across chunks and files
+            order = np.argsort(recv, kind='stable')
+            d = imu_cdr.take_decoded(d, order)
+            recv = recv[order]
+        return d, recv
 
 
-def _decode_in_chunk(buf: np.ndarray, cids: np.ndarray, logs: np.ndarray, offs: np.ndarray,
-                     fields_of: dict[int, Fields], decoders: dict[int, Callable],
-                     accs: dict[int, _Acc]) -> None:
-    """Decode messages at record offsets ``offs`` of a decompressed chunk (channel-contiguous)."""
+def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, fields: Fields) -> np.ndarray:
+    """Structured view of same-size payloads at ``starts`` (zero-copy when evenly spaced)."""
+    dt = imu_cdr.stamped_dtype(size, fields)
+    k = starts.size
+    if k > 1:
+        step = np.diff(starts)
+        d = int(step[0])
+        if d >= size and (step == d).all():
+            return np.ndarray((k,), dtype=dt, buffer=buf, offset=int(starts[0]), strides=(d,))
+    rows = np.lib.stride_tricks.sliding_window_view(buf, size)[starts]  # (np.take would copy the window)
+    return rows.view(dt).reshape(k)
+
+
+_MSG_HEAD = np.dtype({'names': ['op', 'len'], 'formats': ['u1', '<u8'], 'offsets': [0, 1], 'itemsize': 9})
+
+
+def _record_lengths(buf: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """Lengths of the Message records at ``offs``, checked against the chunk (zero-copy if evenly spaced)."""
     k = offs.size
-    if k == 0:
-        return
-    if int(offs.max()) + 31 > buf.size:
+    o0, o1 = int(offs.min()), int(offs.max())
+    if o0 < 0 or o1 + 31 > buf.size:
         raise _Corrupt('message index points outside its chunk')
-    ops = buf[offs]
-    lens = _gather8(buf, offs + 1)
-    if (ops != 0x05).any() or int((offs + 9 + lens).max()) > buf.size or (lens < 22).any():
-        raise _Corrupt('message index does not match chunk records')
-    sizes = (lens - 22).astype(np.int64)
-    starts = offs.astype(np.int64) + 31
-    # split into runs of equal (channel, size): usually one run per channel
-    brk = np.flatnonzero((cids[1:] != cids[:-1]) | (sizes[1:] != sizes[:-1])) + 1
-    bounds = np.concatenate([[0], brk, [k]]).tolist()
-    for a, z in zip(bounds[:-1], bounds[1:], strict=True):
-        cid = int(cids[a])
-        size = int(sizes[a])
-        fields = fields_of[cid]
-        nfloat = 8 * sum(c for _, c in fields)
-        st = starts[a:z]
+    step = np.diff(offs)
+    if k > 1 and (step == step[0]).all() and step[0] >= 9:
+        head = np.ndarray((k,), dtype=_MSG_HEAD, buffer=buf, offset=int(offs[0]), strides=(int(step[0]),))
+        ops, lens = head['op'], head['len']
+    else:
+        ops, lens = buf[offs], _gather8(buf, offs + 1)
+    l0 = int(lens[0])
+    uniform = bool((lens == l0).all())
+    if (ops != 0x05).any() or (lens < 22).any() or o1 + 9 + (l0 if uniform else int(lens.max())) > buf.size:
+        raise _Corrupt('message index does not match the chunk records')
+    return lens
+
+
+def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded) -> None:
+    """Decode the Message records at ``offs`` of one channel in ``buf`` into ``out`` (views of dest)."""
+    lens = _record_lengths(buf, offs)
+    sizes = lens.astype(np.int64) - 22
+    starts = offs + 31
+    fields = dest.fields
+    nfloat = 8 * sum(c for _, c in fields)
+    size0 = int(sizes[0])
+    groups = [(None, size0)] if (sizes == size0).all() else [(np.flatnonzero(sizes == s), s)
+                                                               for s in np.unique(sizes).tolist()]
+    for sel, size in groups:
+        st = starts if sel is None else starts[sel]
         body = size - nfloat
         if body >= 16 and (body - 4) % 8 == 0:
-            rows = np.lib.stride_tricks.sliding_window_view(buf, size)[st]
-            dec, ok = imu_cdr.decode_rows(rows, fields)
+            view = _payload_view(buf, st, size, fields)
+            if sel is None:
+                dec, ok = imu_cdr.decode_view(view, fields, out=out)
+                dest.add_names(dec.frame_ids, out.frame_index)
+            else:
+                dec, ok = imu_cdr.decode_view(view, fields)
+                dest.add_names(dec.frame_ids, dec.frame_index)
+                out.stamp_ns[sel] = dec.stamp_ns
+                for n, v in dec.values.items():
+                    out.values[n][sel] = v
+                out.frame_index[sel] = dec.frame_index
         else:
-            dec, ok = None, np.zeros(z - a, dtype=bool)
-        acc = accs[cid]
-        if dec is not None and len(dec):
-            acc.parts.append(dec)
-            acc.recv.append(logs[a:z][ok])
+            ok = np.zeros(st.size, dtype=bool)
         if not ok.all():
             bad = np.flatnonzero(~ok)
-            payloads = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
-            acc.parts.append(imu_cdr.decode_generic(payloads, decoders[cid], fields))
-            acc.recv.append(logs[a:z][bad])
+            at = bad if sel is None else sel[bad]
+            raws = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
+            g = imu_cdr.decode_generic(raws, _generic_decoder(dest.msgtype), fields)
+            out.stamp_ns[at] = g.stamp_ns
+            for n, v in g.values.items():
+                out.values[n][at] = v
+            idx = g.frame_index.copy()
+            dest.add_names(g.frame_ids, idx)
+            out.frame_index[at] = idx
 
 
-def _read_mcap_file(b: memoryview, f: Path, want_types: set[str], topics: set[str] | None,
-                    accs: dict[str, _Acc], progress: bool) -> None:
-    m = _parse_mcap(b)
-    want = {cid for cid, (t, _, _) in m.channels.items()
-            if m.msgtype(cid) in want_types and (topics is None or t in topics)}
-    fields_of = {cid: _FIELDS[m.msgtype(cid)] for cid in want}
-    decoders = {cid: _generic_decoder(m.msgtype(cid)) for cid in want}
-    by_cid = {cid: _Acc() for cid in want}
-    if not want:
-        return
-    if m.chunks is None or (m.chunks == [] and (m.counts or {})):
-        _read_scanned(m, want, fields_of, decoders, by_cid)
-    else:
-        total = len(m.chunks)
-        for i, ch in enumerate(m.chunks):
-            sel = [c for c in ch.index_offsets if c in want]
-            if not sel:
-                if not ch.index_offsets and ch.index_length == 0:  # a chunk without message index
-                    _read_scanned(m, want, fields_of, decoders, by_cid, only=ch.offset)
-                continue
-            ents = [_index_entries(b, ch.index_offsets[c], c) for c in sel]
-            buf = _chunk_records(b, ch.offset)
-            cids = np.repeat(np.array(sel, dtype=np.int64), [e.shape[0] for e in ents])
-            allent = np.concatenate(ents)
-            _decode_in_chunk(buf, cids, allent[:, 0].astype(np.int64), allent[:, 1].astype(np.int64),
-                             fields_of, decoders, by_cid)
-            if progress and (i + 1) % max(1, total // 10) == 0:
-                print(f'{f}: {100 * (i + 1) // total}%', file=sys.stderr)
-    for cid, acc in by_cid.items():
-        dst = accs.setdefault(m.channels[cid][0], _Acc())
-        dst.parts.extend(acc.parts)
-        dst.recv.extend(acc.recv)
+@dataclass
+class _Task:
+    """Wanted messages of one chunk (``source`` = its file offset) or of an in-memory buffer."""
+
+    source: int | np.ndarray
+    runs: list[tuple[int, np.ndarray]]  # (channel id, (k, 2) [log time, record offset])
 
 
-def _read_scanned(m: _Mcap, want: set[int], fields_of: dict, decoders: dict, accs: dict[int, _Acc],
-                  only: int | None = None) -> None:
-    """Decode messages found by a linear scan (files without summary or chunks without index)."""
+def _plan_mcap(m: _Mcap, want: set[int]) -> list[_Task]:
+    """Message-index entries of the wanted channels, chunk by chunk (no decompression)."""
+    if m.chunks is None or (not m.chunks and m.counts):
+        return _plan_scan(m, want, 8, len(m.buf) - 8 - 29)
+    tasks = []
+    for ch in m.chunks:
+        sel = [c for c in ch.index_offsets if c in want]
+        if sel:
+            tasks.append(_Task(ch.offset, [(c, _index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]))
+        elif not ch.index_offsets and ch.index_length == 0:  # a chunk written without message index
+            n = _U64.unpack_from(m.buf, ch.offset + 1)[0]
+            tasks.extend(_plan_scan(m, want, ch.offset, ch.offset + 9 + n))
+    return tasks
+
+
+def _plan_scan(m: _Mcap, want: set[int], start: int, end: int) -> list[_Task]:
+    """Tasks from a linear record scan (files without summary, chunks without index)."""
     sink: list = []
-    if only is None:
-        _scan_records(m.buf, 8, len(m.buf) - 8 - 29, m, want, sink)
-    else:
-        n = _U64.unpack_from(m.buf, only + 1)[0]
-        _scan_records(m.buf, only, only + 9 + n, m, want, sink)
-    # group by the buffer holding the record (a chunk or the file itself)
-    groups: dict[int, list] = {}
-    bufs: dict[int, np.ndarray] = {}
+    _scan_records(m.buf, start, end, m, want, sink)
+    groups: dict[int, tuple[np.ndarray, list]] = {}
     for cid, log, off, holder in sink:
         key = id(holder)
-        bufs[key] = holder if isinstance(holder, np.ndarray) else np.frombuffer(holder, dtype=np.uint8)
-        groups.setdefault(key, []).append((cid, log, off))
-    for key, items in groups.items():
-        arr = np.array(items, dtype=np.int64).reshape(-1, 3)
-        order = np.argsort(arr[:, 0], kind='stable')
-        arr = arr[order]
-        _decode_in_chunk(bufs[key], arr[:, 0], arr[:, 1], arr[:, 2], fields_of, decoders, accs)
+        if key not in groups:
+            arr = holder if isinstance(holder, np.ndarray) else np.frombuffer(holder, dtype=np.uint8)
+            groups[key] = (arr, [])
+        groups[key][1].append((cid, log, off))
+    tasks = []
+    for arr, items in groups.values():
+        a = np.array(items, dtype=np.int64).reshape(-1, 3)
+        runs = [(c, a[a[:, 0] == c][:, 1:].astype(np.uint64)) for c in dict.fromkeys(a[:, 0].tolist())]
+        tasks.append(_Task(arr, runs))
+    return tasks
 
 
 def _mcap_topics(b: memoryview) -> dict[str, _Topic]:
@@ -452,18 +541,61 @@ def _mcap_topics(b: memoryview) -> dict[str, _Topic]:
     counts: dict[int, int] = {}
     if m.counts is not None:
         counts = dict(m.counts)
-    elif m.chunks:
-        for ch in m.chunks:
-            for c, off in ch.index_offsets.items():
-                counts[c] = counts.get(c, 0) + _index_entries(b, off, c).shape[0]
     else:
-        for cid, _log, _off, _h in _scan(m, set(m.channels)):
-            counts[cid] = counts.get(cid, 0) + 1
+        for t in _plan_mcap(m, set(m.channels)):
+            for c, ent in t.runs:
+                counts[c] = counts.get(c, 0) + ent.shape[0]
     out: dict[str, _Topic] = {}
     for cid, (topic, _sid, _enc) in m.channels.items():
         t = out.setdefault(topic, _Topic(topic, m.msgtype(cid)))
         t.count += counts.get(cid, 0)
     return out
+
+
+def _read_mcap(bag: _Bag, msgtype: str, names: list[str],
+               progress: bool) -> dict[str, tuple[Decoded, np.ndarray]]:
+    """Two passes: index entries of every file (sizes the outputs), then decode chunk by chunk."""
+    dests = {n: _Dest(_FIELDS[msgtype], msgtype) for n in names}
+    with ExitStack() as stack:
+        plans = []
+        for f in bag.files:
+            b = stack.enter_context(_file_bytes(f, bag.compression_mode == 'file'))
+            try:
+                m = _parse_mcap(b)
+                want = {cid for cid, (t, _, _) in m.channels.items()
+                        if t in dests and m.msgtype(cid) == msgtype}
+                tasks = _plan_mcap(m, want) if want else []
+            except (_Corrupt, struct.error, ValueError) as exc:
+                raise UserError(f'{f}: corrupt bag file ({exc})') from None
+            for t in tasks:
+                for c, ent in t.runs:
+                    dests[m.channels[c][0]].n += ent.shape[0]
+            plans.append((f, b, m, tasks))
+        for d in dests.values():
+            d.allocate()
+        scratch = _Scratch()
+        for f, b, m, tasks in plans:
+            for i, t in enumerate(tasks):
+                try:
+                    buf = _chunk_records(b, t.source, scratch) if isinstance(t.source, int) else t.source
+                    for c, ent in t.runs:
+                        dest = dests[m.channels[c][0]]
+                        a, z, out = dest.take(ent.shape[0])
+                        dest.recv[a:z] = ent[:, 0]
+                        _decode_run(buf, ent[:, 1].astype(np.int64), dest, out)
+                except (_Corrupt, struct.error) as exc:
+                    raise UserError(f'{f}: corrupt bag file ({exc})') from None
+                if progress and (i + 1) % max(1, len(tasks) // 10) == 0:
+                    print(f'{f}: {100 * (i + 1) // len(tasks)}%', file=sys.stderr)
+    return {n: d.finish() for n, d in dests.items()}
+
+
+@dataclass
+class _Acc:
+    """Decoded parts of one topic (SQLite3 path)."""
+
+    parts: list[Decoded] = field(default_factory=list)
+    recv: list[np.ndarray] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------ SQLite3
@@ -582,27 +714,19 @@ def _select(bag: _Bag, msgtype: str, topics: Sequence[str] | None) -> list[str]:
 
 
 def _read(bag: _Bag, msgtype: str, names: list[str], progress: bool) -> dict[str, tuple[Decoded, np.ndarray]]:
+    if bag.storage == 'mcap':
+        return _read_mcap(bag, msgtype, names, progress)
     accs: dict[str, _Acc] = {}
-    wanted = set(names)
     for f in bag.files:
         try:
-            if bag.storage == 'mcap':
-                with _file_bytes(f, bag.compression_mode == 'file') as b:
-                    _read_mcap_file(b, f, {msgtype}, wanted, accs, progress)
-            else:
-                with _sqlite(f, bag.compression_mode == 'file') as conn:
-                    _read_sqlite_file(conn, {msgtype}, wanted, bag.compression_mode == 'message', accs)
+            with _sqlite(f, bag.compression_mode == 'file') as conn:
+                _read_sqlite_file(conn, {msgtype}, set(names), bag.compression_mode == 'message', accs)
         except (_Corrupt, sqlite3.DatabaseError, struct.error) as exc:
             raise UserError(f'{f}: corrupt bag file ({exc})') from None
-        except Exception as exc:  # the generic deserializer failing on a payload
-            if isinstance(exc, UserError):
-                raise
-            raise UserError(f'{f}: cannot decode {msgtype} messages ({type(exc).__name__}: {exc})') from None
-    fields = _FIELDS[msgtype]
     out = {}
     for name in names:
         acc = accs.get(name, _Acc())
-        dec = imu_cdr.concat_decoded(acc.parts, fields)
+        dec = imu_cdr.concat_decoded(acc.parts, _FIELDS[msgtype])
         recv = np.concatenate(acc.recv) if acc.recv else np.zeros(0, np.int64)
         if recv.size > 1 and (np.diff(recv) < 0).any():
             order = np.argsort(recv, kind='stable')

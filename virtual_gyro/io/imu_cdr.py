@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -56,6 +57,12 @@ def stamped_dtype(size: int, fields: Fields = IMU_FIELDS, *, big_endian: bool = 
     ``frame`` covers the string bytes plus the alignment padding (uint8). ``itemsize``
     defaults to ``offset + size`` (lets a writer prepend e.g. an MCAP record header).
     """
+    return _dtype(int(size), tuple(fields), bool(big_endian), int(offset),
+                  int(itemsize) if itemsize is not None else int(offset + size))
+
+
+@lru_cache(maxsize=256)
+def _dtype(size: int, fields: tuple, big_endian: bool, offset: int, itemsize: int) -> np.dtype:
     e = '>' if big_endian else '<'
     body = size - 8 * sum(c for _, c in fields)
     if body < _HEAD or (body - 4) % 8:
@@ -70,7 +77,7 @@ def stamped_dtype(size: int, fields: Fields = IMU_FIELDS, *, big_endian: bool = 
         offsets.append(pos)
         pos += 8 * count
     return np.dtype({'names': names, 'formats': formats, 'offsets': [offset + o for o in offsets],
-                     'itemsize': itemsize if itemsize is not None else offset + size})
+                     'itemsize': itemsize})
 
 
 @dataclass
@@ -90,16 +97,26 @@ class Decoded:
         return int(self.stamp_ns.shape[0])
 
 
-def _decode_strings(frames: np.ndarray, strlen: np.ndarray) -> tuple[list[str], np.ndarray]:
-    """Distinct frame ids and per-row index from (k, w) uint8 string regions."""
+def _decode_strings(frames: np.ndarray, strlen: np.ndarray, index_out: np.ndarray | None = None
+                    ) -> tuple[list[str], np.ndarray]:
+    """Distinct frame ids and per-row index from (k, w) uint8 string regions (NUL and padding masked)."""
     k, w = frames.shape
+    index = np.zeros(k, dtype=np.intp) if index_out is None else index_out
     if w == 0 or k == 0:
-        return [''], np.zeros(k, dtype=np.intp)
-    n = strlen.astype(np.int64) - 1  # characters before the NUL
+        index[:] = 0
+        return [''], index
+    n = strlen - 1  # characters before the NUL
+    if (n == n[0]).all():
+        m = max(int(n[0]), 0)
+        head = frames[:, :m]
+        if (head == head[0]).all():  # the usual case: one frame_id for the whole batch
+            index[:] = 0
+            return [bytes(head[0]).decode('utf-8', errors='replace')], index
     masked = np.where(np.arange(w)[None, :] < n[:, None], frames, 0).astype(np.uint8)
     as_bytes = np.ascontiguousarray(masked).view(f'S{w}').ravel()
     uniq, inverse = np.unique(as_bytes, return_inverse=True)
-    return [u.decode('utf-8', errors='replace') for u in uniq.tolist()], inverse.ravel()
+    index[:] = inverse.ravel()
+    return [u.decode('utf-8', errors='replace') for u in uniq.tolist()], index
 
 
 def _layout_of(dt: np.dtype, fields: Fields) -> tuple[int, int, int]:
@@ -110,27 +127,33 @@ def _layout_of(dt: np.dtype, fields: Fields) -> tuple[int, int, int]:
     return off, size, dt.fields[fields[0][0]][1] - off
 
 
-def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
+def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded | None = None
+                ) -> tuple[Decoded, np.ndarray]:
     """Decode a 1-D array viewed with a little-endian :func:`stamped_dtype` (any offset/itemsize).
 
     Big-endian rows (encapsulation ``00 00``) are re-read through the byte-swapped dtype. Returns the
-    rows that fit the fixed layout and their boolean mask (False rows need the generic decoder).
+    decoded rows and a boolean mask of the rows that fit the fixed layout: rows outside it are
+    dropped, or, when ``out`` (preallocated arrays of the same length) is given, left for the caller
+    to overwrite with the generic decoder.
     """
     dt_le = view_le.dtype
     off, size, body = _layout_of(dt_le, fields)
-    encap = view_le['encap']
-    little = (encap[:, 0] == 0) & (encap[:, 1] == 1)
-    big = (encap[:, 0] == 0) & (encap[:, 1] == 0)
     k = view_le.shape[0]
+    encap = view_le['encap']
+    e0, e1 = encap[:, 0], encap[:, 1]
+    little = (e0 == 0) & (e1 == 1)
+    if out is None:
+        out = Decoded(np.empty(k, dtype=np.int64), [], np.empty(k, dtype=np.intp),
+                      {name: np.empty((k, c)) for name, c in fields})
+    stamp, vals = out.stamp_ns, out.values
     if little.all():
+        big = np.zeros(k, dtype=bool)
         parts = [(None, view_le)]
     else:
-        view_be = view_le.view(stamped_dtype(size, fields, big_endian=True, offset=off,
-                                             itemsize=dt_le.itemsize))
+        big = (e0 == 0) & (e1 == 0)
+        view_be = view_le.view(_dtype(size, tuple(fields), True, off, dt_le.itemsize))
         parts = [(little, view_le), (big, view_be)]
-    stamp = np.empty(k, dtype=np.int64)
     strlen = np.empty(k, dtype=np.int64)
-    out = {name: np.empty((k, c)) for name, c in fields}
     for sel, view in parts:
         if sel is None:
             part, sel = view, slice(None)
@@ -138,20 +161,29 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decod
             continue
         else:
             part = view[sel]
-        stamp[sel] = part['sec'].astype(np.int64) * 1_000_000_000 + part['nanosec'].astype(np.int64)
+        if isinstance(sel, slice):
+            np.multiply(part['sec'].astype(np.int64), 1_000_000_000, out=stamp)
+            stamp += part['nanosec']
+        else:
+            stamp[sel] = part['sec'].astype(np.int64) * 1_000_000_000 + part['nanosec']
         strlen[sel] = part['strlen']
         for name, _ in fields:
-            out[name][sel] = part[name]
+            vals[name][sel] = part[name]
     ok = little | big
     # the string length must give exactly this body offset (else the layout is different)
     ok &= ((12 + strlen + 7) & ~7) + 4 == body
     frames = view_le['frame']
-    if not ok.all():
-        keep = np.flatnonzero(ok)
-        stamp, strlen, frames = stamp[keep], strlen[keep], frames[keep]
-        out = {n: v[keep] for n, v in out.items()}
-    names, index = _decode_strings(frames, strlen)
-    return Decoded(stamp, names, index, out), ok
+    if ok.all():
+        names, _ = _decode_strings(frames, strlen, out.frame_index)
+        return Decoded(stamp, names, out.frame_index, vals), ok
+    keep = np.flatnonzero(ok)
+    if not keep.size:
+        out.frame_index[:] = 0
+        return Decoded(stamp, [''], out.frame_index, vals), ok
+    names, idx = _decode_strings(frames[keep], strlen[keep])
+    out.frame_index[:] = 0
+    out.frame_index[keep] = idx
+    return Decoded(stamp, names, out.frame_index, vals), ok
 
 
 def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
@@ -222,7 +254,7 @@ def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FI
                 blob = b''.join([payloads[i] for i in idx.tolist()])
             rows = np.frombuffer(blob, dtype=np.uint8).reshape(idx.size, size)
             dec, ok = decode_rows(rows, fields)
-            parts.append(dec)
+            parts.append(dec if ok.all() else take_decoded(dec, ok))
             order_parts.append(idx[ok])
             bad = idx[~ok]
         else:
@@ -274,17 +306,6 @@ def decode_vector3_batch(payloads: Sequence[bytes | memoryview], *, topic: str =
 
 
 # ----------------------------------------------------------------------------------------- single message
-_LE_CACHE: dict[tuple[int, bool], np.dtype] = {}
-
-
-def _cached_dtype(size: int, big: bool) -> np.dtype:
-    key = (size, big)
-    dt = _LE_CACHE.get(key)
-    if dt is None:
-        dt = _LE_CACHE[key] = stamped_dtype(size, IMU_FIELDS, big_endian=big)
-    return dt
-
-
 def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.ndarray]:
     """Decode one sensor_msgs/Imu CDR payload: ``(stamp_ns, frame_id, gyro(3), accel(3))``.
 
@@ -299,7 +320,7 @@ def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.nd
     strlen = int.from_bytes(raw[12:16], order)
     if payload_size(strlen) != size:
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
-    rec = np.frombuffer(raw, dtype=_cached_dtype(size, big), count=1)[0]
+    rec = np.frombuffer(raw, dtype=stamped_dtype(size, IMU_FIELDS, big_endian=big), count=1)[0]
     sec = int.from_bytes(raw[4:8], order, signed=True)
     nsec = int.from_bytes(raw[8:12], order)
     frame = raw[16:16 + max(strlen - 1, 0)].decode('utf-8', errors='replace')
@@ -366,7 +387,7 @@ def encode_imu_one(stamp_ns: int, frame_id: str, gyro: np.ndarray, accel: np.nda
                    orientation_cov0: float = -1.0) -> bytes:
     """One little-endian CDR sensor_msgs/Imu payload (orientation identity, REP 145 cov[0] = −1)."""
     size = payload_size(len(frame_id.encode('utf-8')) + 1)
-    arr = np.zeros(1, dtype=_cached_dtype(size, False))
+    arr = np.zeros(1, dtype=stamped_dtype(size))
     ocov = np.zeros(9)
     ocov[0] = orientation_cov0
     fill_stamped(arr, np.array([stamp_ns]), frame_id, {

@@ -365,3 +365,19 @@ def test_unit_keys_equal_si_keys_and_round_trip() -> None:
 def test_bad_config_names_file_and_key(doc, match) -> None:
     with pytest.raises(UserError, match=match):
         SimulationConfig.from_dict(doc, 'cfg.yaml')
+
+
+def test_accelerometer_white_noise_and_random_walk() -> None:
+    vrw, arw = to_si(100.0, 'ug_per_sqrt_hz'), 1e-3
+    for accel, taus, model, alpha in (
+            ({'noise_density_ug_per_sqrt_hz': 100.0}, np.array([0.1, 1.0, 10.0]),
+             lambda t: vrw**2 / t, 0),
+            ({'random_walk_m_per_s3_per_sqrt_hz': arw}, np.array([10.0, 100.0]),
+             lambda t: arw**2 * t / 3, -2)):
+        zero = {k: v for k, v in ZERO_ACCEL.items() if k not in {split_unit_key(a)[0] for a in accel}}
+        cfg = SimulationConfig.from_dict({'sensor_count': 4, 'duration_s': 3000.0, 'defaults': {
+            'rate_hz': 10.0, 'gyro': ZERO_GYRO, 'accel': {**zero, **accel}}})
+        sim = simulate_array(cfg, 11)
+        g = np.array([0.0, 0.0, cfg.gravity])
+        ch = [s.accel[:, a] - g[a] for s in sim.sensors for a in range(3)]
+        check_term(ch, 10.0, taus, model(taus), alpha=alpha)

@@ -152,7 +152,8 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     assert np.array_equal(t_live, off.stamp_ns)
     np.testing.assert_allclose(omega_of(live), off.omega, rtol=0, atol=1e-9)
     cov = np.array([m.angular_velocity_covariance for m in live]).reshape(-1, 3, 3)
-    np.testing.assert_allclose(cov, off.omega_cov, rtol=1e-9, atol=0)
+    # the same covariances to rounding (relative to the variances; off-diagonals are ~1e-22)
+    np.testing.assert_allclose(cov, off.omega_cov, rtol=1e-9, atol=1e-12 * float(off.omega_cov.max()))
     assert all(m.orientation_covariance[0] == -1.0 and m.header.frame_id == 'body' for m in live)
     assert len(bias_msgs) >= PLAY_S * 10 * 0.8      # ~10 Hz of stamp time
     assert all(np.isfinite([b.vector.x, b.vector.y, b.vector.z]).all() for b in bias_msgs)
@@ -163,7 +164,7 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     write_imu_bag(prefix, dynamic['series'])
     out = tmp_path / 'fused'
     p = subprocess.run([fuse_bag, str(prefix), str(out), '--calibration', str(dynamic['cal_path']),
-                        '--params', str(write_filter_params(tmp_path / 'fusion.yaml', filt))],
+                        '--params', str(params)],     # the node's own params file: one file for both
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     fb = read_imu_bag(out, ['/virtual_gyro/imu'])['/virtual_gyro/imu']
@@ -187,13 +188,6 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     # the RMS error lies within [0.5, 1.5] x the predicted standard deviation
     sd = np.sqrt(np.mean(cov[:, [0, 1, 2], [0, 1, 2]], axis=0))
     assert np.all((rms > 0.5 * sd) & (rms < 1.5 * sd)), (rms, sd)
-
-
-def write_filter_params(path: Path, filt: dict) -> Path:
-    """fuse_bag's --params file: the filter keys, flat."""
-    import yaml
-    path.write_text(yaml.safe_dump(filt))
-    return path
 
 
 def simple_calibration(n: int, rate: float, nd: float, rw: float = 0.0) -> Calibration:

@@ -20,8 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from virtual_gyro.core.series import ImuSeries
-from virtual_gyro.io.bag import read_imu_bag, write_imu_bag
+try:
+    import virtual_gyro  # noqa: F401  (installed, or on PYTHONPATH)
+except ImportError:  # run from a checkout without the install sourced
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from virtual_gyro.core.series import ImuSeries  # noqa: E402
+from virtual_gyro.io.bag import read_imu_bag, write_imu_bag  # noqa: E402
 
 
 def make_series(n_topics: int, n: int, seed: int = 0) -> list[ImuSeries]:

@@ -1,0 +1,21 @@
+# fuse_bag --params example: the fusion parameters (FusionParams in virtual_gyro/core/fusion.py).
+# The same names as the filter block of fusion_node's config/virtual_gyro.yaml. SI units unless the key
+# carries a unit suffix from virtual_gyro/core/units.py (e.g. common_mode_bias_stddev_deg_per_h: 0.5).
+# A ROS-style file (node: {ros__parameters: {...}}) is accepted too; only these keys are read from it.
+omega_noise_density: 0.1          # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state; larger = wider bandwidth,
+                                  #   less lag, less smoothing (fuse_bag predict prints bandwidth and lag; 1e-3 lags tens of ms)
+output_mode: reference            # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
+reference_sensor: 0               # index into the calibration's sensors (output_mode: reference)
+output_rate_hz: 100.0             # Hz, body clock (output_mode: rate)
+# common_mode_bias_stddev: 0.0    # rad/s added to angular_velocity_covariance for the unobservable common-mode bias;
+                                  #   unset = the virtual gyro's predicted bias instability from the calibration;
+                                  #   0 for a downstream estimator with its own gyro-bias state
+model_mode: reduced               # reduced = observable state (default); paper = the paper's state (its covariance grows without bound)
+initial_bias_stddev: 0.01         # rad/s: prior standard deviation of each sensor's bias (after the calibrated turn-on bias is removed)
+initial_rate_stddev: 1.0          # rad/s: prior standard deviation of the rate state
+fold_bias_instability: true       # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
+# accel_noise_density: 0.002      # m/s^2/sqrt(Hz) for sensors whose calibration has no accelerometer noise density; unset = 2e-3
+fast_path: true                   # frozen periodic gains once P has converged (exact to rounding; left wherever the pattern changes)
+fast_path_tol: 1.0e-10            # relative distance of P to its periodic fixed point before the fast path is entered
+batch_synchronous: true           # samples with the same body stamp form one stacked update (the same estimate, fewer operations)
+smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth)

@@ -1,0 +1,83 @@
+"""predict: the steady-state Riccati prediction of the virtual gyro against simulation and the engine."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+
+from virtual_gyro.core.allan import bias_stability, oadev
+from virtual_gyro.core.calibration import save_calibration
+from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.model import build_model, calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.predict import predict, steady_state
+
+DEG_H = np.pi / 180 / 3600
+
+
+@pytest.fixture(scope='module')
+def four():
+    cfg = SimulationConfig.from_dict({'duration_s': 300.0, 'sensor_count': 4})
+    sim = simulate_array(cfg, seed=2)
+    cal = calibration_from_simulation(sim)
+    eng = FusionEngine(cal, FusionParams())
+    return sim, cal, eng, fuse_all(eng, sim.sensors)
+
+
+def test_predicted_allan_matches_simulation(four):
+    """Predicted ADEV at 0.01, 0.1, 1 s and 1-s bias stability within 10 % of the simulated output.
+
+    300 s at 100 Hz, pooled over 3 axes: the overlapping ADEV at τ = 1 s has ~450 EDF per axis
+    (white noise), i.e. a relative std of ~3.3 % per axis, ~1.9 % pooled; the bias stability
+    (300 windows × 3 axes) ~2.4 %. 10 % is ≥ 4σ. (Measured agreement: ≤ 2.5 %.)
+    """
+    sim, cal, eng, out = four
+    err = out.omega - sim.truth.gyro[:len(out)]
+    assert np.array_equal(out.stamp_ns, sim.truth.stamp_ns[:len(out)])
+    pr = predict(cal, 0.1, tau=[0.01, 0.1, 1.0], duration_s=300.0)
+    ms = np.array([1, 10, 100])
+    simulated = np.mean([oadev(err[:, a], 0.01, ms)[1] for a in range(3)], axis=0)
+    assert np.allclose(pr.adev.mean(axis=1), simulated, rtol=0.10), (pr.adev.mean(1), simulated)
+    bs = bias_stability([err], 0.01, 1.0).mean()
+    assert pr.bias_stability[1.0].mean() == pytest.approx(bs, rel=0.10)
+
+
+def test_steady_state_equals_engine(four):
+    """The DARE steady state is the P the engine converges to (its frozen fast-path P)."""
+    sim, cal, eng, out = four
+    assert eng.periodic is not None and eng.periodic.p == 1
+    m = build_model(cal, 0.1)
+    Pm, Pp, K, H, R = steady_state(m, 0.01)
+    assert np.abs(Pp - eng.periodic.P_post[0]).max() < 1e-9 * np.abs(Pp).max()
+    om = m.omega
+    assert np.allclose(np.sqrt(np.diag(out.omega_cov[-1]) - eng.sigma_c ** 2), np.sqrt(np.diag(Pp[om, om])),
+                       rtol=1e-6)
+
+
+def test_more_sensors_and_bandwidth(four):
+    """White part scales as 1/√N; lower ω noise: narrower bandwidth and longer lag."""
+    _, cal, _, _ = four
+    p4 = predict(cal, 0.1, 4, tau=[0.01])
+    p16 = predict(cal, 0.1, 16, tau=[0.01])
+    assert p16.adev_white[0].mean() == pytest.approx(p4.adev_white[0].mean() / 2, rel=0.01)
+    slow, fast = predict(cal, 1e-3), predict(cal, 1e-2)
+    assert slow.bandwidth_hz[0] < fast.bandwidth_hz[0] < 50.0
+    assert slow.lag_s[0] > 5 * fast.lag_s[0]
+
+
+def test_predict_cli(exe, tmp_path, four):
+    _, cal, _, _ = four
+    path = tmp_path / 'cal.yaml'
+    save_calibration(cal, path)
+    r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--sensors', '16',
+                        '--omega-noise-density', '0.1'], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert 'virtual gyro of 16 sensors' in r.stdout
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith('bias stability (1 s')][0]
+    expected = predict(cal, 0.1, 16).bias_stability[1.0][0] / DEG_H
+    assert f'{expected:.4g}' in line
+    r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--sensors', '1'],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == 'fuse_bag: error: --sensors must be >= 2, got 1'

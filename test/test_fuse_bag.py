@@ -1,0 +1,133 @@
+"""fuse_bag end to end: the installed executable on a real rosbag2, and its one-line errors."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from virtual_gyro.core.calibration import calibration_to_dict, save_calibration
+from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag
+
+
+@pytest.fixture(scope='module')
+def array_bag(tmp_path_factory):
+    d = tmp_path_factory.mktemp('fuse')
+    cfg = SimulationConfig.from_dict({
+        'duration_s': 20.0, 'sensor_count': 3, 'profile': 'dynamic',
+        'sensors': [{}, {'rotation': [0.5, 0.5, 0.5, 0.5], 'rate_hz': 200.0},
+                    {'phase_s': 0.004, 'time_offset_s': 0.001}]})
+    sim = simulate_array(cfg, seed=7)
+    bag = d / 'array'
+    write_imu_bag(bag, [*sim.sensors, sim.truth])
+    cal = calibration_from_simulation(sim)
+    cal_path = d / 'cal.yaml'
+    save_calibration(cal, cal_path)
+    return d, bag, cal_path, sim, cal
+
+
+def fuse(exe, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([exe('fuse_bag'), *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+def test_fuse_bag_end_to_end(exe, array_bag):
+    d, bag, cal_path, sim, cal = array_bag
+    out = d / 'fused'
+    report, plot = d / 'report.md', d / 'fused.png'
+    r = fuse(exe, bag, out, '--calibration', cal_path, '--report', report, '--plot', plot)
+    assert r.returncode == 0, r.stderr
+    # the same numbers as the core, in process
+    eng = FusionEngine(cal, FusionParams())
+    ref = fuse_all(eng, sim.sensors)
+    got = read_imu_bag(out)
+    assert set(got) == {'/virtual_gyro/imu'}
+    imu = got['/virtual_gyro/imu']
+    assert imu.frame_id == 'base_link'
+    assert np.array_equal(imu.stamp_ns, ref.stamp_ns)
+    assert np.abs(imu.gyro - ref.omega).max() < 1e-12
+    assert np.abs(imu.gyro_cov - ref.omega_cov.reshape(-1, 9)).max() < 1e-18
+    assert np.abs(imu.accel - ref.accel).max() < 1e-12
+    assert np.all(imu.orientation_cov[:, 0] == -1.0)           # REP 145: no orientation
+    assert np.all(imu.gyro_cov[:, [0, 4, 8]] > 0)
+    assert np.all(np.isfinite(imu.gyro)) and np.all(np.isfinite(imu.accel_cov))
+    biases = read_vector3_bag(out)
+    assert set(biases) == {f'/virtual_gyro/bias/{s.name}' for s in cal.sensors}
+    b1 = biases['/virtual_gyro/bias/imu1']
+    assert b1.frame_id == 'imu1'
+    assert np.abs(b1.vector - ref.biases[:, 1]).max() < 1e-12
+    # the table: every sensor and the fused row, the truth columns, the 1-s gain line
+    lines = r.stdout.splitlines()
+    assert lines[0].split()[:3] == ['series', 'σ(0.01', 's)']
+    assert [ln.split()[0] for ln in lines[2:6]] == ['imu0', 'imu1', 'imu2', 'fused']
+    assert 'RMS err' in lines[0]
+    assert any(ln.startswith('1-s bias stability: mean single sensor') for ln in lines)
+    assert '|' in report.read_text() and 'Health' in report.read_text()
+    assert plot.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_fuse_bag_smooth_and_params(exe, array_bag, tmp_path):
+    d, bag, cal_path, sim, cal = array_bag
+    params = tmp_path / 'fusion.yaml'
+    params.write_text(Path(__file__).resolve().parents[1].joinpath('config', 'fusion.yaml').read_text()
+                      + 'output_mode: rate\noutput_rate_hz: 50.0\n')
+    out = tmp_path / 'smoothed'
+    r = fuse(exe, bag, out, '--calibration', cal_path, '--params', params, '--smooth',
+             '--output-topic', '/vg/imu', '--frame-id', 'body')
+    assert r.returncode == 0, r.stderr
+    assert 'fused+smooth' in r.stdout
+    imu = read_imu_bag(out)['/vg/imu']
+    assert imu.frame_id == 'body'
+    assert np.all(np.diff(imu.stamp_ns) == 20_000_000)
+
+
+def write_cal(path: Path, doc: dict) -> Path:
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+@pytest.mark.parametrize('case', ['topic', 'count', 'missing', 'non_psd', 'one_sensor', 'params'])
+def test_bad_input_one_line_nothing_written(exe, array_bag, tmp_path, case):
+    d, bag, cal_path, sim, cal = array_bag
+    doc = calibration_to_dict(cal)
+    args: list = []
+    if case == 'topic':
+        doc['sensors'][1]['topic'] = '/nope/data'
+        expect = 'topic /nope/data (calibration key sensors[1].topic) is not an Imu topic of the bag'
+    elif case == 'count':
+        args = ['--topics', '/imu0/data', '/imu1/data']
+        expect = '--topics: 2 topics given, but the calibration (key sensors) has 3 sensors'
+    elif case == 'missing':
+        del doc['sensors'][2]['rate_hz']
+        expect = 'key sensors[2].rate_hz: missing'
+    elif case == 'non_psd':
+        bad = np.array([[1.0, 0.9, -0.9], [0.9, 1.0, 0.9], [-0.9, 0.9, 1.0]])
+        doc['correlation']['gyro_random_walk']['y'] = bad.tolist()
+        expect = 'key correlation.gyro_random_walk.y: matrix is not positive semidefinite'
+    elif case == 'one_sensor':
+        doc = copy.deepcopy(doc)
+        doc['sensors'] = doc['sensors'][:1]
+        for k in ('gyro_random_walk', 'gyro_white'):
+            doc['correlation'][k] = {a: [[1.0]] for a in 'xyz'}
+        expect = 'key sensors: fusion needs at least 2 sensors, got 1'
+    else:
+        p = tmp_path / 'p.yaml'
+        p.write_text('omega_noise_density: -2\n')
+        args = ['--params', p]
+        expect = 'key omega_noise_density: must be > 0'
+    cp = write_cal(tmp_path / 'cal.yaml', doc)
+    out = tmp_path / 'out'
+    r = fuse(exe, bag, out, '--calibration', cp, *args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('fuse_bag: error: '), r.stderr
+    assert expect in lines[0], lines[0]
+    assert 'Traceback' not in r.stderr
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith('.')] == []

@@ -48,7 +48,7 @@ def _typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-def _generic_decoder(msgtype: str) -> Callable[[bytes], tuple]:
+def generic_decoder(msgtype: str) -> Callable[[bytes], tuple]:
     """rosbags' generic CDR deserializer in the ``imu_cdr`` fallback form."""
     ts = _typestore()
 
@@ -419,9 +419,8 @@ class _Dest:
         return d, recv
 
 
-def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, fields: Fields) -> np.ndarray:
-    """Structured view of same-size payloads at ``starts`` (zero-copy when evenly spaced)."""
-    dt = imu_cdr.stamped_dtype(size, fields)
+def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, dt: np.dtype) -> np.ndarray:
+    """Payloads of ``size`` bytes at ``starts`` viewed as ``dt`` (zero-copy when evenly spaced)."""
     k = starts.size
     if k > 1:
         step = np.diff(starts)
@@ -460,15 +459,14 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded) ->
     sizes = lens.astype(np.int64) - 22
     starts = offs + 31
     fields = dest.fields
-    nfloat = 8 * sum(c for _, c in fields)
     size0 = int(sizes[0])
     groups = [(None, size0)] if (sizes == size0).all() else [(np.flatnonzero(sizes == s), s)
                                                                for s in np.unique(sizes).tolist()]
     for sel, size in groups:
         st = starts if sel is None else starts[sel]
-        body = size - nfloat
-        if body >= 16 and (body - 4) % 8 == 0:
-            view = _payload_view(buf, st, size, fields)
+        dt = imu_cdr.fixed_dtype(size, fields)
+        if dt is not None:
+            view = _payload_view(buf, st, size, dt)
             if sel is None:
                 dec, ok = imu_cdr.decode_view(view, fields, out=out)
                 dest.add_names(dec.frame_ids, out.frame_index)
@@ -485,7 +483,7 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded) ->
             bad = np.flatnonzero(~ok)
             at = bad if sel is None else sel[bad]
             raws = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
-            g = imu_cdr.decode_generic(raws, _generic_decoder(dest.msgtype), fields)
+            g = imu_cdr.decode_generic(raws, generic_decoder(dest.msgtype), fields)
             out.stamp_ns[at] = g.stamp_ns
             for n, v in g.values.items():
                 out.values[n][at] = v
@@ -660,7 +658,7 @@ def _read_sqlite_file(conn: sqlite3.Connection, want_types: set[str], topics: se
         if not idx.size:
             continue
         payloads = [datas[i] for i in idx.tolist()] if idx.size != len(datas) else datas
-        dec = imu_cdr.decode_batch(payloads, _FIELDS[typ], fallback=_generic_decoder(typ))
+        dec = imu_cdr.decode_batch(payloads, _FIELDS[typ], fallback=generic_decoder(typ))
         acc = accs.setdefault(name, _Acc())
         acc.parts.append(dec)
         acc.recv.append(stamps_a[idx])

@@ -80,6 +80,18 @@ def _dtype(size: int, fields: tuple, big_endian: bool, offset: int, itemsize: in
                      'itemsize': itemsize})
 
 
+def fixed_dtype(size: int, fields: Fields = IMU_FIELDS) -> np.dtype | None:
+    """The little-endian :func:`stamped_dtype` for a ``size``-byte payload, or None if no fixed layout fits.
+
+    Up to 3 trailing padding bytes (some serializers pad the payload to 4) are tolerated, as rosbags does.
+    """
+    body = size - 8 * sum(c for _, c in fields)
+    r = (body - 4) % 8
+    if body - r < _HEAD or r > 3:
+        return None
+    return stamped_dtype(size - r, fields, itemsize=size)
+
+
 @dataclass
 class Decoded:
     """Fields of a batch of stamped messages, in input order.
@@ -189,7 +201,10 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
 def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
     """Decode a (k, size) uint8 array holding one payload per row; see :func:`decode_view`."""
     rows = np.ascontiguousarray(rows)
-    return decode_view(rows.view(stamped_dtype(rows.shape[1], fields)).reshape(rows.shape[0]), fields)
+    dt = fixed_dtype(rows.shape[1], fields)
+    if dt is None:
+        raise ValueError(f'{rows.shape[1]}-byte payloads do not fit the fixed layout')
+    return decode_view(rows.view(dt).reshape(rows.shape[0]), fields)
 
 
 def decode_generic(payloads: Sequence[bytes], fallback: Callable[[bytes], tuple] | None,
@@ -243,11 +258,9 @@ def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FI
         return concat_decoded([], fields)
     order_parts: list[np.ndarray] = []
     parts: list[Decoded] = []
-    nfloat = 8 * sum(c for _, c in fields)
     for size in np.unique(sizes).tolist():
         idx = np.flatnonzero(sizes == size)
-        body = size - nfloat
-        if body >= _HEAD and (body - 4) % 8 == 0:
+        if fixed_dtype(size, fields) is not None:
             if idx.size == k:
                 blob = b''.join(payloads)
             else:
@@ -318,9 +331,10 @@ def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.nd
     big = raw[1] == 0
     order = 'big' if big else 'little'
     strlen = int.from_bytes(raw[12:16], order)
-    if payload_size(strlen) != size:
+    fixed = payload_size(strlen)
+    if not 0 <= size - fixed <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
-    rec = np.frombuffer(raw, dtype=stamped_dtype(size, IMU_FIELDS, big_endian=big), count=1)[0]
+    rec = np.frombuffer(raw, dtype=stamped_dtype(fixed, IMU_FIELDS, big_endian=big), count=1)[0]
     sec = int.from_bytes(raw[4:8], order, signed=True)
     nsec = int.from_bytes(raw[8:12], order)
     frame = raw[16:16 + max(strlen - 1, 0)].decode('utf-8', errors='replace')

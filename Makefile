@@ -31,7 +31,7 @@ lint: setup
 	$(VENV)/bin/ruff check virtual_gyro test bench
 
 bags: setup
-	$(ENV) && bash tools/make_bags.sh
+	$(ENV) && bash bags/make_bags.sh
 
 bench: setup
 	$(ENV) && bash tools/bench.sh

@@ -22,6 +22,19 @@ REALDATA = ROOT.parent / 'shared' / 'realdata'
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 
+def _source_install() -> None:
+    """What `source install/setup.bash` gives, for a pytest started without it."""
+    prefix = ROOT / 'install' / 'virtual_gyro'
+    site = prefix / 'lib' / f'python{sys.version_info.major}.{sys.version_info.minor}' / 'site-packages'
+    for var, entry in (('PYTHONPATH', site), ('AMENT_PREFIX_PATH', prefix)):
+        parts = [p for p in os.environ.get(var, '').split(os.pathsep) if p]
+        if str(entry) not in parts:
+            os.environ[var] = os.pathsep.join([str(entry), *parts])
+
+
+_source_install()
+
+
 def _ensure_installed() -> None:
     if (INSTALL_LIB / 'simulate').exists():
         return

@@ -16,6 +16,7 @@ import yaml
 
 from virtual_gyro.atomic import write_text_atomic
 from virtual_gyro.errors import UserError
+from virtual_gyro.yaml_io import read_yaml
 
 FORMAT = 'virtual_gyro/calibration'
 VERSION = 1
@@ -224,20 +225,7 @@ def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibrati
 
 def load_calibration(path: str | Path) -> Calibration:
     """Read and validate a calibration YAML; a problem is a one-line :class:`UserError`."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise UserError(f'{p}: calibration file not found') from None
-    except OSError as exc:
-        raise UserError(f'{p}: cannot read calibration file ({exc.strerror})') from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark else ''
-        raise UserError(f'{p}: not valid YAML{where}') from None
-    return calibration_from_dict(doc, p)
+    return calibration_from_dict(read_yaml(path, 'calibration file'), Path(path))
 
 
 # ---------------------------------------------------------------------------- writing

@@ -33,6 +33,7 @@ from virtual_gyro.core.noise import (
 )
 from virtual_gyro.core.units import from_si
 from virtual_gyro.errors import UserError
+from virtual_gyro.yaml_io import read_yaml
 
 PROG = 'simulate'
 SIDECAR_NAME = 'simulation.yaml'
@@ -59,18 +60,7 @@ def sidecar_path(bag: str | Path) -> Path:
 def load_config_file(path: str | Path) -> dict[str, Any]:
     """Read a simulate config YAML (or a previous run's sidecar) as a mapping."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise UserError(f'{p}: config file not found') from None
-    except OSError as exc:
-        raise UserError(f'{p}: cannot read config file ({exc.strerror})') from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark else ''
-        raise UserError(f'{p}: not valid YAML{where}') from None
+    doc = read_yaml(p, 'config file')
     if doc is None:
         return {}
     if not isinstance(doc, dict):

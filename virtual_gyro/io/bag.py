@@ -164,7 +164,10 @@ def _file_bytes(f: Path, compressed: bool) -> Iterator[memoryview]:
         yield mv
     finally:
         mv.release()
-        mm.close()
+        try:
+            mm.close()
+        except BufferError:  # an array still views the map (e.g. on an error path): the GC closes it
+            pass
 
 
 # ------------------------------------------------------------------------------------ MCAP parsing
@@ -240,7 +243,8 @@ def _parse_mcap(b: memoryview) -> _Mcap:
         raise _Corrupt('truncated MCAP (no footer; the recording was cut short? try `ros2 bag reindex`)')
     summary_start = _U64.unpack_from(b, n - 8 - 20)[0]
     m = _Mcap(b)
-    if summary_start == 0:
+    if summary_start == 0:  # no summary: find schemas and channels by a linear scan
+        _scan(m, want=set())
         return m
     if summary_start >= n - 37:
         raise _Corrupt('corrupt MCAP footer')
@@ -311,7 +315,7 @@ def _chunk_records(b: memoryview, off: int, scratch: _Scratch | None = None) -> 
     data = b[pos + 8:pos + 8 + rlen]
     try:
         if comp == '':
-            out = data
+            out = bytes(data)  # a copy: arrays must not outlive the file's memory map
         elif comp == 'zstd' and scratch is not None:
             arr = scratch.get('chunk', usize + 1)  # one spare byte: detects a too-long stream
             if _zstd_into(data, arr) != usize:
@@ -453,12 +457,32 @@ def _record_lengths(buf: np.ndarray, offs: np.ndarray) -> np.ndarray:
     return lens
 
 
-def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded) -> None:
+def _put(dest: _Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> None:
+    """Write decoded rows into ``out[at]``, merging frame-id tables."""
+    out.stamp_ns[at] = dec.stamp_ns
+    for n, v in dec.values.items():
+        out.values[n][at] = v
+    idx = dec.frame_index.copy()
+    dest.add_names(dec.frame_ids, idx)
+    out.frame_index[at] = idx
+
+
+def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
+                message_compressed: bool = False) -> None:
     """Decode the Message records at ``offs`` of one channel in ``buf`` into ``out`` (views of dest)."""
     lens = _record_lengths(buf, offs)
     sizes = lens.astype(np.int64) - 22
     starts = offs + 31
     fields = dest.fields
+    if message_compressed:  # rosbag2 'message' compression: every payload is its own zstd frame
+        try:
+            raws = [_DECOMP.decompress(bytes(buf[a:a + n])) for a, n in zip(starts.tolist(), sizes.tolist(),
+                                                                            strict=True)]
+        except zstandard.ZstdError as exc:
+            raise _Corrupt(f'corrupt compressed message ({exc})') from None
+        dec = imu_cdr.decode_batch(raws, fields, fallback=generic_decoder(dest.msgtype))
+        _put(dest, out, slice(None), dec)
+        return
     size0 = int(sizes[0])
     groups = [(None, size0)] if (sizes == size0).all() else [(np.flatnonzero(sizes == s), s)
                                                                for s in np.unique(sizes).tolist()]
@@ -472,24 +496,14 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded) ->
                 dest.add_names(dec.frame_ids, out.frame_index)
             else:
                 dec, ok = imu_cdr.decode_view(view, fields)
-                dest.add_names(dec.frame_ids, dec.frame_index)
-                out.stamp_ns[sel] = dec.stamp_ns
-                for n, v in dec.values.items():
-                    out.values[n][sel] = v
-                out.frame_index[sel] = dec.frame_index
+                _put(dest, out, sel, dec)
         else:
             ok = np.zeros(st.size, dtype=bool)
         if not ok.all():
             bad = np.flatnonzero(~ok)
             at = bad if sel is None else sel[bad]
             raws = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
-            g = imu_cdr.decode_generic(raws, generic_decoder(dest.msgtype), fields)
-            out.stamp_ns[at] = g.stamp_ns
-            for n, v in g.values.items():
-                out.values[n][at] = v
-            idx = g.frame_index.copy()
-            dest.add_names(g.frame_ids, idx)
-            out.frame_index[at] = idx
+            _put(dest, out, at, imu_cdr.decode_generic(raws, generic_decoder(dest.msgtype), fields))
 
 
 @dataclass
@@ -580,7 +594,8 @@ def _read_mcap(bag: _Bag, msgtype: str, names: list[str],
                         dest = dests[m.channels[c][0]]
                         a, z, out = dest.take(ent.shape[0])
                         dest.recv[a:z] = ent[:, 0]
-                        _decode_run(buf, ent[:, 1].astype(np.int64), dest, out)
+                        _decode_run(buf, ent[:, 1].astype(np.int64), dest, out,
+                                    bag.compression_mode == 'message')
                 except (_Corrupt, struct.error) as exc:
                     raise UserError(f'{f}: corrupt bag file ({exc})') from None
                 if progress and (i + 1) % max(1, len(tasks) // 10) == 0:
@@ -801,7 +816,7 @@ class _Out:
         return imu_cdr.payload_size(len(self.frame_id.encode('utf-8')) + 1, self.fields)
 
 
-def _outs(imu: Sequence[ImuSeries], vectors: Sequence[Vector3Series]) -> list[_Out]:
+def _outs(path: Path, imu: Sequence[ImuSeries], vectors: Sequence[Vector3Series]) -> list[_Out]:
     outs = []
     for s in imu:
         outs.append(_Out(s.topic, IMU_TYPE, s.frame_id, s.stamp_ns, s.recv_ns, imu_cdr.imu_values(s),
@@ -812,19 +827,20 @@ def _outs(imu: Sequence[ImuSeries], vectors: Sequence[Vector3Series]) -> list[_O
     seen = set()
     for o in outs:
         if not o.topic.startswith('/'):
-            raise UserError(f'topic {o.topic!r}: a topic name must start with /')
+            raise UserError(f'{path}: topic {o.topic!r}: a topic name must start with /')
         if o.topic in seen:
-            raise UserError(f'topic {o.topic}: given twice')
+            raise UserError(f'{path}: topic {o.topic}: given twice')
         seen.add(o.topic)
         for name, v in o.values.items():
             if not np.isfinite(v).all():
-                raise UserError(f'topic {o.topic}: {name} holds NaN or infinite values; refusing to write')
+                raise UserError(f'{path}: topic {o.topic}: {name} holds NaN or infinite values; '
+                                'refusing to write')
         try:
             imu_cdr.split_stamp(o.stamp_ns)
         except ValueError as exc:
-            raise UserError(f'topic {o.topic}: {exc}') from None
+            raise UserError(f'{path}: topic {o.topic}: {exc}') from None
         if o.recv_ns.size and o.recv_ns.min() < 0:
-            raise UserError(f'topic {o.topic}: negative receive time')
+            raise UserError(f'{path}: topic {o.topic}: negative receive time')
     return outs
 
 
@@ -1045,8 +1061,8 @@ def write_imu_bag(path: str | os.PathLike[str], imu: Sequence[ImuSeries], *,
         raise UserError(f'{path}: unknown storage {storage!r} (use mcap or sqlite3)')
     if compression not in (None, '', 'zstd', 'none'):
         raise UserError(f'{path}: unknown compression {compression!r} (use zstd or none)')
-    outs = _outs(imu, vectors)
     final = Path(path)
+    outs = _outs(final, imu, vectors)
     with atomic_path(final) as tmp:
         tmp.mkdir()
         rel = f'{final.name}_0.{"mcap" if storage == "mcap" else "db3"}'

@@ -104,6 +104,8 @@ class Aligner:
         self._released = _NEG
         self._started = False
         self._next_check = 0
+        self._dirty = False
+        self._holders = self.n     # active sensors whose latest stamp is <= the released watermark
         for s in self.stats:
             s.active, s.seen = True, False
 
@@ -174,6 +176,13 @@ class Aligner:
             st.last_stamp_ns = stamp_ns
         if body > self._max_body:
             self._max_body = body
+        # the watermark can only move once no active sensor holds it, or the latency floor passes it
+        if last <= self._released < body and st.active:
+            self._holders -= 1
+            if self._holders <= 0:
+                self._dirty = True
+        if body - self.max_latency_ns > self._released:
+            self._dirty = True
         st.accepted += 1
         st.seen = True
         if not st.active:
@@ -186,7 +195,15 @@ class Aligner:
         st.active = True
         if body > self._last_body[sensor]:
             self._last_body[sensor] = body
+        self._count_holders()
         self.events.append(('returned', sensor, 'messages again'))
+
+    def _count_holders(self) -> None:
+        r = self._released
+        self._holders = sum(1 for s, last in zip(self.stats, self._last_body, strict=True)
+                            if s.active and last <= r)
+        if self._holders == 0:
+            self._dirty = True
 
     def check_timeouts(self, now_ns: int) -> None:
         """Exclude every active sensor silent for more than the timeout (caller's clock)."""
@@ -199,6 +216,8 @@ class Aligner:
             elif s.active and now_ns - s.last_arrival_ns > self.sensor_timeout_ns:
                 s.active = False
                 s.exclusions += 1
+                self._dirty = True
+                self._count_holders()
                 silent = (now_ns - s.last_arrival_ns) * 1e-9
                 self.events.append(('excluded', i, f'no message for {silent:.3f} s'))
 
@@ -206,10 +225,14 @@ class Aligner:
 
     def release(self) -> Batch | None:
         """Pop every buffered sample at or below the watermark; None when the watermark did not move."""
+        if not self._dirty:
+            return None
+        self._dirty = False
         w = self.watermark()
         if w <= self._released:
             return None
         self._released = w
+        self._count_holders()
         return self._pop_until(w)
 
     def flush(self) -> Batch | None:
@@ -218,6 +241,7 @@ class Aligner:
             return None
         w = max(self._max_body, self._released)
         self._released = w
+        self._count_holders()
         return self._pop_until(w)
 
     def _pop_until(self, w: int) -> Batch:

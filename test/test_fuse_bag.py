@@ -41,7 +41,7 @@ def test_fuse_bag_end_to_end(exe, array_bag):
     d, bag, cal_path, sim, cal = array_bag
     out = d / 'fused'
     report, plot = d / 'report.md', d / 'fused.png'
-    r = fuse(exe, bag, out, '--calibration', cal_path, '--report', report, '--plot', plot)
+    r = fuse(exe, bag, out, '--calibration', cal_path, '--report', report, '--plot', plot, '--bias-rate', 0)
     assert r.returncode == 0, r.stderr
     # the same numbers as the core, in process
     eng = FusionEngine(cal, FusionParams())

@@ -58,7 +58,7 @@ class Periodic:
         return A
 
 
-def affine_scan(A: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = 512) -> np.ndarray:
+def affine_scan(A: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = 4096) -> np.ndarray:
     """x_{m+1} = A x_m + u_m for m = 0..M-1; returns x_1..x_M (M, d). Blocked Hillis-Steele scan."""
     M, d = u.shape
     out = np.empty((M, d))
@@ -127,7 +127,8 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
             Xs = Xs + nu @ per.K[j].T
             X[e + j:e + n_per * p:p] = Xs
             v = nu.reshape(n_per, sizes[j], 3)
-            nis_sum[list(per.masks[j])] += np.einsum('mka,kab,mkb->k', v, per.S_inv_blocks[j], v)
+            vs = np.einsum('mka,kab->mkb', v, per.S_inv_blocks[j])
+            nis_sum[list(per.masks[j])] += np.einsum('mkb,mkb->k', vs, v)
             nis_cnt[list(per.masks[j])] += n_per
         x = X[e + n_per * p - 1]
         e += n_per * p

@@ -302,11 +302,14 @@ class FusionEngine:
         t_prev = self.t_last
         keep = self._order_filter(sensor, body, gyro, accel)
         sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
-        np.add.at(self.samples_used, sensor, 1)
+        self.samples_used += np.bincount(sensor, minlength=self.n)
         if sensor.size:
             self.last_stamp[sensor] = np.maximum(self.last_stamp[sensor], body)
         y = gyro - self.gyro_bias[sensor]
-        acc_body = np.einsum('kab,kb->ka', self.model.rot[sensor], accel - self.accel_bias[sensor])
+        acc_body = np.empty_like(accel)
+        for i in range(self.n):
+            sel = sensor == i
+            acc_body[sel] = (accel[sel] - self.accel_bias[i]) @ self.model.rot[i].T
 
         # epochs: runs of equal body stamp (or single samples)
         M = sensor.size
@@ -367,7 +370,8 @@ class FusionEngine:
             if ep_dt[e]:
                 self.P = self.P + Qc * (ep_dt[e] * 1e-9)
             self.x, self.P, K, nu, S = update(self.x, self.P, H, R, y[s0:s0 + sz].reshape(-1))
-            blocks = np.linalg.inv(np.stack([S[3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(sz)]))
+            ar = np.arange(sz)
+            blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
             v = nu.reshape(-1, 3)
             self.nis_sum[list(sens)] += np.einsum('ka,kab,kb->k', v, blocks, v)
             self.nis_cnt[list(sens)] += 1
@@ -453,15 +457,26 @@ class FusionEngine:
         acc_prev, seen_prev = self.accel_last.copy(), self.accel_seen.copy()
         ep_of_sample = np.repeat(np.arange(E), np.diff(np.append(starts, sensor.size))) if E \
             else np.zeros(0, np.int64)
-        if sensor.size:
-            for i in range(n):
-                sel = np.flatnonzero(sensor == i)
-                if sel.size:
-                    self.accel_last[i] = acc_body[sel[-1]]
-                    self.accel_seen[i] = True
+        rec = np.searchsorted(ep_stamp, out_t, side='right')   # record index: 0 = before this call
+        # latest accelerometer sample of each sensor as of each record (forward fill)
+        lat = np.empty((K, n, 3))
+        have = np.empty((K, n), dtype=bool)
+        for i in range(n):
+            sel = np.flatnonzero(sensor == i)
+            if sel.size:
+                self.accel_last[i] = acc_body[sel[-1]]
+                self.accel_seen[i] = True
+            if K:
+                idx = np.full(E + 1, -1, dtype=np.int64)
+                idx[ep_of_sample[sel] + 1] = sel
+                np.maximum.accumulate(idx, out=idx)
+                li = idx[rec]
+                okp = li >= 0
+                lat[:, i] = np.where(okp[:, None], acc_body[np.maximum(li, 0)] if sel.size else 0.0,
+                                     acc_prev[i])
+                have[:, i] = okp | seen_prev[i]
         if K == 0:
             return EstimateBatch.empty(n)
-        rec = np.searchsorted(ep_stamp, out_t, side='right')   # record index: 0 = before this call
         rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
         dtp = (out_t - rec_stamp[rec]) * 1e-9
         Xo = Xr[rec]
@@ -470,16 +485,6 @@ class FusionEngine:
         omega = Xo[:, om]
         cov = Pr[rec] + m.Qc[om, om][None] * dtp[:, None, None] + (self.sigma_c ** 2) * np.eye(3)[None]
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
-        # accel: latest sample of each sensor as of each output's epoch
-        lat = np.broadcast_to(acc_prev, (K, n, 3)).copy()
-        have = np.broadcast_to(seen_prev, (K, n)).copy()
-        for i in range(n):
-            sel = np.flatnonzero(sensor == i)
-            if sel.size:
-                pos = np.searchsorted(ep_of_sample[sel], rec - 1, side='right') - 1
-                okp = pos >= 0
-                lat[okp, i] = acc_body[sel[pos[okp]]]
-                have[okp, i] = True
         info = self.accel_info
         acc = np.zeros((K, 3))
         acov = np.zeros((K, 3, 3))
@@ -513,7 +518,10 @@ def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, .
     g = np.concatenate([x.gyro for x in series])
     a = np.concatenate([x.accel for x in series])
     body = engine.body_stamp(s, st)
-    o = np.lexsort((s, body))
+    if body.size and int(body.max()) - int(body.min()) < (1 << 56):
+        o = np.argsort(((body - body.min()) << 6) | s, kind='stable')   # each series is mostly sorted
+    else:
+        o = np.lexsort((s, body))
     s, st, g, a, body = s[o], st[o], g[o], a[o], body[o]
     if s.size > 1:
         dup = np.zeros(s.size, dtype=bool)

@@ -12,7 +12,8 @@ OUT is a rosbag2 with:
   with its covariance, orientation_covariance[0] = -1 (REP 145: no orientation).
 - ``/virtual_gyro/bias/<sensor name>``: geometry_msgs/Vector3Stamped per sensor, in the sensor's
   own frame (frame_id = the input's), rad/s: its calibrated turn-on bias plus its estimated
-  deviation from the common mode (y_i - R_iᵀ·ω_fused ≈ bias + noise), one per estimate.
+  deviation from the common mode (y_i - R_iᵀ·ω_fused ≈ bias + noise), at ``--bias-rate``
+  (default 10 Hz, the first estimate of each interval; 0 = one per estimate).
 
 With ``--smooth`` the fused topic carries the Rauch-Tung-Striebel smoothed estimates (offline
 only, non-causal) and the table shows both. The table: paper style, per input (body frame) and
@@ -21,15 +22,21 @@ fused. ``predict`` prints the expected Allan deviation of the virtual gyro from 
 
 from __future__ import annotations
 
-import argparse
-import math
-import sys
-import time
-from collections.abc import Sequence
-from pathlib import Path
+import os
 
-import numpy as np
-import yaml
+# The filter's work is many small matrix products; OpenBLAS threads only spin on them (measured:
+# 4x the CPU time on 2 cores). One BLAS thread unless the user asked otherwise; set before numpy.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 from virtual_gyro.atomic import write_text_atomic
 from virtual_gyro.cli import run
@@ -62,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--smooth', action='store_true', help='RTS smoother (offline, non-causal)')
     ap.add_argument('--report', metavar='REPORT.md', help='write the table and health as Markdown')
     ap.add_argument('--plot', metavar='FUSED.png', help='write the Allan / time-series plot')
+    ap.add_argument('--bias-rate', type=float, default=10.0, metavar='HZ',
+                    help='rate of the /virtual_gyro/bias/<name> topics (default 10 Hz; 0 = every estimate)')
     ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap', help='OUT storage')
     ap.add_argument('--no-progress', action='store_true', help='no progress bar')
     ap.add_argument('--quiet', action='store_true', help='do not print the table')
@@ -157,9 +166,15 @@ def fused_series(out: EstimateBatch, topic: str, frame_id: str) -> ImuSeries:
                      accel_cov=out.accel_cov.reshape(k, 9))
 
 
-def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str]) -> list[Vector3Series]:
-    return [Vector3Series(topic=BIAS_PREFIX + s.name, frame_id=frames[i], stamp_ns=out.stamp_ns,
-                          vector=out.biases[:, i, :]) for i, s in enumerate(cal.sensors)]
+def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str],
+                rate_hz: float = 0.0) -> list[Vector3Series]:
+    """Per-sensor bias topics; ``rate_hz`` > 0 keeps the first estimate in each 1/rate interval."""
+    sel = slice(None)
+    if rate_hz > 0 and len(out):
+        bucket = (out.stamp_ns * rate_hz // 1e9).astype(np.int64)
+        sel = np.flatnonzero(np.r_[True, np.diff(bucket) != 0])
+    return [Vector3Series(topic=BIAS_PREFIX + s.name, frame_id=frames[i], stamp_ns=out.stamp_ns[sel],
+                          vector=out.biases[sel, i, :]) for i, s in enumerate(cal.sensors)]
 
 
 def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
@@ -200,6 +215,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == 'predict':
         return _predict_main(argv[1:])
     args = build_parser().parse_args(argv)
+    if not (math.isfinite(args.bias_rate) and args.bias_rate >= 0):
+        raise UserError(f'--bias-rate must be >= 0, got {args.bias_rate:g}')
     cal = load_calibration(args.calibration)
     params = load_params(args.params)
     params.check_calibration(cal, args.params or 'params')
@@ -238,7 +255,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         raise UserError(f'{args.inp}: the filter produced non-finite values; check the calibration')
     frames = [s.frame_id for s in series]
     write_imu_bag(args.out, [fused_series(final, args.output_topic, args.frame_id)],
-                  vectors=bias_series(final, cal, frames), storage=args.storage)
+                  vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
     from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
     rows, frows = report_rows(engine, series, fused, truth)
     text = table_text(rows + frows)

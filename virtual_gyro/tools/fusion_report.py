@@ -43,22 +43,19 @@ def series_stats(name: str, y: np.ndarray, dt: float, error: np.ndarray | None =
     y = np.asarray(y, dtype=float).reshape(-1, 3)
     st = SeriesStats(name=name, dt=dt)
     M = y.shape[0]
-    ms = np.unique(np.round(np.logspace(0, math.log10(max(M // 4, 1)), 60)).astype(int))
-    ms = ms[ms >= 1]
+    curve_m = np.round(np.logspace(0, math.log10(max(M // 4, 1)), 60)).astype(int)
+    table_m = {t: int(round(t / dt)) for t in ADEV_TAUS}
+    ok_m = [m for m in table_m.values() if m >= 1 and M >= 4 * m]
+    ms = np.unique(np.concatenate([curve_m[curve_m >= 1], np.array(ok_m, dtype=int)]))
     if M >= 8 and ms.size:
-        curves = []
-        for a in range(3):
-            tau, sig = oadev(y[:, a], dt, ms)
-            curves.append(sig)
-        st.tau = tau
-        st.adev_curve = np.mean(curves, axis=0)
-    for t in ADEV_TAUS:
-        m = int(round(t / dt))
-        if m >= 1 and M >= 4 * m:
-            vals = [oadev(y[:, a], dt, np.array([m]))[1][0] for a in range(3)]
-            st.adev[t] = float(from_si(np.mean(vals), 'deg_per_h'))
-        else:
-            st.adev[t] = math.nan
+        sig = np.array([oadev(y[:, a], dt, ms)[1] for a in range(3)])     # (3, len(ms))
+        st.tau = ms * dt
+        st.adev_curve = sig.mean(axis=0)
+        for t, m in table_m.items():
+            st.adev[t] = float(from_si(sig[:, np.searchsorted(ms, m)].mean(), 'deg_per_h')) \
+                if m in ok_m else math.nan
+    else:
+        st.adev = {t: math.nan for t in ADEV_TAUS}
     for w in BIAS_WINDOWS:
         st.bias_stability[w] = float(from_si(np.nanmean(bias_stability([y], dt, w)), 'deg_per_h')) \
             if M >= 2 * max(1, round(w / dt)) else math.nan

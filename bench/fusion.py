@@ -1,0 +1,129 @@
+"""fuse_bag speed: a 1 h, 4-IMU, 100 Hz bag (1.44 M messages), end to end, against filterpy.
+
+Targets (issue 4): fuse_bag end to end (read, filter, write, table) ≤ 15 s, ≥ 10× faster than a
+plain per-sample filterpy ``KalmanFilter`` loop on the same data and matrices, with the same
+estimates to 1e-9 rad/s. Both are measured in this run, on this machine.
+
+    python bench/fusion.py [--duration 3600] [--sensors 4] [--baseline-samples N] [--keep DIR]
+
+``--baseline-samples`` runs filterpy on the first N samples only and scales its time linearly
+(the loop's cost per sample is constant); the equality is then checked on that prefix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from filterpy.kalman import KalmanFilter  # noqa: E402
+
+from virtual_gyro.core.calibration import save_calibration  # noqa: E402
+from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all, merge_samples  # noqa: E402
+from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
+from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.io.bag import read_imu_bag, write_imu_bag  # noqa: E402
+
+
+def filterpy_loop(engine: FusionEngine, s, st, g, limit: int | None):
+    """Per-sample filterpy: predict (Q = Qc·Δt, F = I) then update with that sample's H, R."""
+    m = engine.model
+    kf = KalmanFilter(dim_x=m.dim, dim_z=3)
+    kf.x = np.zeros((m.dim, 1))
+    kf.P = m.P0.copy()
+    kf.F = np.eye(m.dim)
+    body = engine.body_stamp(s, st)
+    y = g - engine.gyro_bias[s]
+    M = s.size if limit is None else min(limit, s.size)
+    xs = np.empty((M, 3))
+    om = m.omega
+    t_last = body[0]
+    t0 = time.perf_counter()
+    for k in range(M):
+        dt = (body[k] - t_last) * 1e-9
+        if dt > 0:
+            kf.Q = m.Qc * dt
+            kf.predict()
+        t_last = body[k]
+        kf.update(y[k].reshape(3, 1), R=m.R[s[k]], H=m.H[s[k]])
+        xs[k] = kf.x[om, 0]
+    return time.perf_counter() - t0, body[:M], xs
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--duration', type=float, default=3600.0)
+    ap.add_argument('--sensors', type=int, default=4)
+    ap.add_argument('--baseline-samples', type=int, default=None)
+    ap.add_argument('--keep', metavar='DIR', help='keep the bags in DIR')
+    args = ap.parse_args()
+    exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'fuse_bag'
+    if not exe.exists():
+        print(f'{exe} not installed: run make build', file=sys.stderr)
+        return 1
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix='vg_bench_fusion_'))
+    work.mkdir(parents=True, exist_ok=True)
+    cfg = SimulationConfig.from_dict({'duration_s': args.duration, 'sensor_count': args.sensors})
+    sim = simulate_array(cfg, seed=1)
+    bag, out = work / 'array', work / 'fused'
+    cal_path = work / 'cal.yaml'
+    write_imu_bag(bag, [*sim.sensors, sim.truth])
+    cal = calibration_from_simulation(sim)
+    save_calibration(cal, cal_path)
+    n_msgs = sum(len(s) for s in sim.sensors)
+    print(f'machine: {platform.node()} {platform.machine()}, {os.cpu_count()} cores, '
+          f'python {platform.python_version()}')
+    print(f'bag: {args.sensors} IMUs x {cfg.sensors[0].rate_hz:g} Hz x {args.duration:g} s '
+          f'= {n_msgs} messages')
+
+    # fuse_bag end to end, the installed executable as a user runs it
+    t0 = time.perf_counter()
+    r = subprocess.run([str(exe), str(bag), str(out), '--calibration', str(cal_path), '--no-progress'],
+                       capture_output=True, text=True)
+    t_bag = time.perf_counter() - t0
+    if r.returncode:
+        print(r.stderr, file=sys.stderr)
+        return 1
+    fused = read_imu_bag(out)['/virtual_gyro/imu']
+
+    # the filter alone, in process
+    eng = FusionEngine(cal, FusionParams())
+    t0 = time.perf_counter()
+    est = fuse_all(eng, sim.sensors)
+    t_filter = time.perf_counter() - t0
+    h = eng.health()['filter']
+
+    # the baseline
+    s, st, g, _a, _b = merge_samples(eng, sim.sensors)
+    t_fp, body, xs = filterpy_loop(eng, s, st, g, args.baseline_samples)
+    scale = s.size / body.size
+    t_fp_full = t_fp * scale
+    idx = np.searchsorted(body, fused.stamp_ns, side='right') - 1
+    ok = fused.stamp_ns <= body[-1]
+    diff = float(np.abs(fused.gyro[ok] - xs[idx[ok]]).max())
+    assert np.array_equal(est.stamp_ns, fused.stamp_ns)
+
+    print(f'fuse_bag end to end (read, filter, write, table): {t_bag:.2f} s   (target <= 15 s)')
+    print(f'  filter alone: {t_filter:.2f} s, {1e6 * t_filter / n_msgs:.2f} us/message; '
+          f'{h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the fast path')
+    what = 'all' if scale == 1 else f'first {body.size} of {s.size} messages, scaled x{scale:.1f}'
+    print(f'filterpy per-sample loop ({what}): {t_fp_full:.1f} s, {1e6 * t_fp / body.size:.1f} us/message')
+    print(f'ratio filterpy / fuse_bag end to end: {t_fp_full / t_bag:.1f}x   (target >= 10x); '
+          f'filterpy / filter alone: {t_fp_full / t_filter:.1f}x')
+    print(f'max |omega_fuse_bag - omega_filterpy| = {diff:.3g} rad/s over {int(ok.sum())} estimates '
+          f'(target <= 1e-9)')
+    return 0 if (diff <= 1e-9) else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -15,6 +15,7 @@ import sqlite3
 import struct
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from functools import cache
@@ -273,14 +274,14 @@ def _parse_mcap(b: memoryview) -> _Mcap:
     return m
 
 
-_DECOMP = zstandard.ZstdDecompressor()
 
 
 class _Scratch:
-    """Reusable buffers: fresh large allocations cost page faults on every chunk."""
+    """Reusable buffers (fresh large allocations cost page faults on every chunk) and a zstd context."""
 
     def __init__(self) -> None:
         self._bufs: dict[str, np.ndarray] = {}
+        self.dctx = zstandard.ZstdDecompressor()
 
     def get(self, name: str, n: int) -> np.ndarray:
         b = self._bufs.get(name)
@@ -289,8 +290,8 @@ class _Scratch:
         return b[:n]
 
 
-def _zstd_into(data: memoryview, out: np.ndarray) -> int:
-    reader = _DECOMP.stream_reader(data)
+def _zstd_into(dctx: zstandard.ZstdDecompressor, data: memoryview, out: np.ndarray) -> int:
+    reader = dctx.stream_reader(data)
     mv = memoryview(out)
     n = 0
     while n < out.size:
@@ -318,11 +319,11 @@ def _chunk_records(b: memoryview, off: int, scratch: _Scratch | None = None) -> 
             out = bytes(data)  # a copy: arrays must not outlive the file's memory map
         elif comp == 'zstd' and scratch is not None:
             arr = scratch.get('chunk', usize + 1)  # one spare byte: detects a too-long stream
-            if _zstd_into(data, arr) != usize:
+            if _zstd_into(scratch.dctx, data, arr) != usize:
                 raise _Corrupt(f'corrupt chunk at offset {off} (size mismatch)')
             return arr[:usize]
         elif comp == 'zstd':
-            out = _DECOMP.decompress(data, max_output_size=usize)
+            out = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
         elif comp == 'lz4':
             import lz4.frame
             out = lz4.frame.decompress(data)
@@ -476,8 +477,9 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
     fields = dest.fields
     if message_compressed:  # rosbag2 'message' compression: every payload is its own zstd frame
         try:
-            raws = [_DECOMP.decompress(bytes(buf[a:a + n])) for a, n in zip(starts.tolist(), sizes.tolist(),
-                                                                            strict=True)]
+            dctx = zstandard.ZstdDecompressor()
+            raws = [dctx.decompress(bytes(buf[a:a + n])) for a, n in zip(starts.tolist(), sizes.tolist(),
+                                                                         strict=True)]
         except zstandard.ZstdError as exc:
             raise _Corrupt(f'corrupt compressed message ({exc})') from None
         dec = imu_cdr.decode_batch(raws, fields, fallback=generic_decoder(dest.msgtype))
@@ -585,22 +587,35 @@ def _read_mcap(bag: _Bag, msgtype: str, names: list[str],
             plans.append((f, b, m, tasks))
         for d in dests.values():
             d.allocate()
-        scratch = _Scratch()
+        scratch = (_Scratch(), _Scratch())  # double buffer: the next chunk decompresses meanwhile
         for f, b, m, tasks in plans:
-            for i, t in enumerate(tasks):
-                try:
-                    buf = _chunk_records(b, t.source, scratch) if isinstance(t.source, int) else t.source
-                    for c, ent in t.runs:
-                        dest = dests[m.channels[c][0]]
-                        a, z, out = dest.take(ent.shape[0])
-                        dest.recv[a:z] = ent[:, 0]
-                        _decode_run(buf, ent[:, 1].astype(np.int64), dest, out,
-                                    bag.compression_mode == 'message')
-                except (_Corrupt, struct.error) as exc:
-                    raise UserError(f'{f}: corrupt bag file ({exc})') from None
-                if progress and (i + 1) % max(1, len(tasks) // 10) == 0:
-                    print(f'{f}: {100 * (i + 1) // len(tasks)}%', file=sys.stderr)
+
+            def load(j: int, b=b, tasks=tasks) -> np.ndarray:
+                src = tasks[j].source
+                return _chunk_records(b, src, scratch[j % 2]) if isinstance(src, int) else src
+
+            with ThreadPoolExecutor(1) as pool:
+                nxt = pool.submit(load, 0) if tasks else None
+                for i, t in enumerate(tasks):
+                    try:
+                        buf = nxt.result()
+                        nxt = pool.submit(load, i + 1) if i + 1 < len(tasks) else None
+                        _decode_task(t, buf, m, dests, bag.compression_mode == 'message')
+                    except (_Corrupt, struct.error) as exc:
+                        raise UserError(f'{f}: corrupt bag file ({exc})') from None
+                    if progress and (i + 1) % max(1, len(tasks) // 10) == 0:
+                        print(f'{f}: {100 * (i + 1) // len(tasks)}%', file=sys.stderr)
     return {n: d.finish() for n, d in dests.items()}
+
+
+def _decode_task(t: _Task, buf: np.ndarray, m: _Mcap, dests: dict[str, _Dest],
+                 message_compressed: bool) -> None:
+    """Decode the wanted runs of one chunk into their topics' arrays."""
+    for c, ent in t.runs:
+        dest = dests[m.channels[c][0]]
+        a, z, out = dest.take(ent.shape[0])
+        dest.recv[a:z] = ent[:, 0]
+        _decode_run(buf, ent[:, 1].astype(np.int64), dest, out, message_compressed)
 
 
 @dataclass
@@ -896,44 +911,67 @@ def _write_mcap(dst: Path, outs: list[_Out], metadata_text: str, chunk_bytes: in
                            side='left') + 1 if ends.size else np.zeros(0, np.int64)
     bounds = np.unique(np.concatenate([[0], cuts, [tix.size]])).tolist() if tix.size else [0]
     dtypes = [_record_dtype(o.size, o.fields) for o in outs]
+    same = len(set(dtypes)) == 1
     comp = zstandard.ZstdCompressor(level=level) if compression == 'zstd' else None
     comp_name = 'zstd' if comp else ''
+    scratch = (_Scratch(), _Scratch())  # chunk j is built while chunk j - 1 is compressed
+
+    def records(ti: int, rows: np.ndarray, logs: np.ndarray) -> np.ndarray:
+        """Complete MCAP Message records (header + CDR payload) of rows of topic ``ti``."""
+        o = outs[ti]
+        k = rows.size
+        sl = slice(int(rows[0]), int(rows[-1]) + 1) if int(rows[-1]) - int(rows[0]) + 1 == k else rows
+        rec = np.empty(k, dtype=dtypes[ti])  # (every byte is covered by a field)
+        rec['op'] = 0x05
+        rec['reclen'] = _PREFIX - 9 + o.size
+        rec['channel'] = ti + 1
+        rec['seq'] = rows
+        rec['log'] = logs
+        rec['pub'] = logs
+        imu_cdr.fill_stamped(rec, o.stamp_ns[sl], o.frame_id, {n: v[sl] for n, v in o.values.items()})
+        return rec
+
+    def build(j: int, a: int, z: int) -> tuple[np.ndarray, list]:
+        """The uncompressed records of messages a..z (global order) and their per-channel index."""
+        t_c, r_c, l_c = tix[a:z], rix[a:z], log[a:z]
+        pos = np.concatenate([[0], ends[a:z - 1] - (ends[a - 1] if a else 0)]).astype(np.int64)
+        usize = int(ends[z - 1] - (ends[a - 1] if a else 0))
+        buf = scratch[j % 2].get('chunk', usize)
+        rows2d = buf.reshape(-1, int(rsize[0])) if same else None
+        index_parts = []
+        for ti in np.unique(t_c).tolist():
+            sel = np.flatnonzero(t_c == ti)
+            rec = records(ti, r_c[sel], l_c[sel])
+            p = pos[sel]
+            if same:
+                rows2d[sel] = rec.view(np.uint8).reshape(sel.size, -1)  # (uint8 rows: fast fancy copy)
+            else:
+                rs = int(rsize[ti])
+                win = np.lib.stride_tricks.as_strided(buf, shape=(usize - rs + 1, rs), strides=(1, 1))
+                win[p] = rec.view(np.uint8).reshape(sel.size, rs)
+            index_parts.append((ti + 1, np.stack([l_c[sel], p], axis=1).astype('<u8')))
+        return buf, index_parts
+
+    def squeeze(buf: np.ndarray) -> bytes | np.ndarray:
+        return comp.compress(buf) if comp else buf
+
     chunk_index = []
-    with open(dst, 'wb') as fh:
+    with open(dst, 'wb') as fh, ThreadPoolExecutor(1) as pool:
         fh.write(MCAP_MAGIC)
         fh.write(_w_rec(0x01, _w_str('ros2') + _w_str('virtual_gyro')))
         fh.write(schema_recs + channel_recs)
-        for a, z in zip(bounds[:-1], bounds[1:], strict=True):
-            t_c, r_c, l_c = tix[a:z], rix[a:z], log[a:z]
-            pos = np.concatenate([[0], ends[a:z - 1] - (ends[a - 1] if a else 0)]).astype(np.int64)
-            usize = int(ends[z - 1] - (ends[a - 1] if a else 0))
-            buf = np.zeros(usize, dtype=np.uint8)
-            index_parts = []
-            for ti in np.unique(t_c).tolist():
-                o = outs[ti]
-                sel = np.flatnonzero(t_c == ti)
-                rows = r_c[sel]
-                rec = np.zeros(sel.size, dtype=dtypes[ti])
-                rec['op'] = 0x05
-                rec['reclen'] = rsize[ti] - 9
-                rec['channel'] = ti + 1
-                rec['seq'] = rows
-                rec['log'] = l_c[sel]
-                rec['pub'] = l_c[sel]
-                imu_cdr.fill_stamped(rec, o.stamp_ns[rows], o.frame_id,
-                                     {n: v[rows] for n, v in o.values.items()})
-                rb = rec.view(np.uint8).reshape(sel.size, int(rsize[ti]))
-                p = pos[sel]
-                if sel.size > 1 and (np.diff(p) == rsize[ti]).all():
-                    buf[p[0]:p[0] + rb.size] = rb.ravel()
-                else:
-                    rs = int(rsize[ti])
-                    win = np.lib.stride_tricks.as_strided(buf, shape=(usize - rs + 1, rs), strides=(1, 1))
-                    win[p] = rb
-                index_parts.append((ti + 1, np.stack([l_c[sel], p], axis=1).astype('<u8')))
-            raw = buf.tobytes()
-            data = comp.compress(raw) if comp else raw
-            t0, t1 = int(l_c.min()), int(l_c.max())
+        spans = list(zip(bounds[:-1], bounds[1:], strict=True))
+        queue: list = []
+        for j in range(len(spans) + 1):
+            if j < len(spans):  # build chunk j while the worker compresses chunk j - 1
+                a, z = spans[j]
+                buf, index_parts = build(j, a, z)
+                queue.append((pool.submit(squeeze, buf), buf.size, index_parts,
+                              int(log[a:z].min()), int(log[a:z].max())))
+            if len(queue) < 2 and j < len(spans):
+                continue
+            fut, usize, index_parts, t0, t1 = queue.pop(0)
+            data = fut.result()
             chunk_off = fh.tell()
             body_head = struct.pack('<QQQI', t0, t1, usize, 0) + _w_str(comp_name) + _U64.pack(len(data))
             fh.write(_REC.pack(0x06, len(body_head) + len(data)) + body_head)

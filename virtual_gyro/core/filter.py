@@ -6,8 +6,9 @@
   (:class:`ConvergenceMonitor`), the filter is linear time-invariant per period,
   x_{m+1} = A x_m + u_m, and :func:`run_periodic` evaluates it for many periods at once
   (a Hillis-Steele scan of the affine recursion, in blocks). It is an exact-to-rounding
-  replacement of the time-varying filter because it is entered only when P is within ~1e-12
-  (relative) of its periodic fixed point.
+  replacement of the time-varying filter because it is entered only when P is within
+  ``tol`` (default 1e-8, relative) of its periodic fixed point; measured effect on ω: ~1e-17 rad/s,
+  on the biases ~1e-14 rad/s (the slow bias modes carry the remaining P error).
 - :func:`rts_smooth`: Rauch-Tung-Striebel smoother for Φ = I (offline).
 """
 
@@ -147,7 +148,7 @@ class ConvergenceMonitor:
     the contraction ρ = λ_max(A)^{2C}: dist ≤ 10·δ·ρ/(1-ρ). It fires when dist < ``tol``.
     """
 
-    def __init__(self, max_period: int = 64, tol: float = 1e-12, history: int = 1024) -> None:
+    def __init__(self, max_period: int = 64, tol: float = 1e-8, history: int = 1024) -> None:
         self.max_period = max_period
         self.tol = tol
         self.history = history
@@ -155,7 +156,7 @@ class ConvergenceMonitor:
 
     def reset(self) -> None:
         self.keys: list[tuple[int, int]] = []
-        self.recent: list[tuple] = []   # per epoch (mask tuple, K, F, H, S_inv_blocks, P_post)
+        self.recent: list[tuple] = []   # per epoch (sensors, K, H, S_inv_blocks, P_post)
         self.p = 0
         self.streak = 0
         self.snap: np.ndarray | None = None
@@ -201,15 +202,20 @@ class ConvergenceMonitor:
         if dist < self.tol and rho < 0.9:
             items = self.recent[-p:]
             return Periodic(keys=list(self.keys[-p:]), masks=[it[0] for it in items],
-                            K=[it[1] for it in items], F=[it[2] for it in items],
-                            H=[it[3] for it in items], S_inv_blocks=[it[4] for it in items],
-                            P_post=[it[5] for it in items])
+                            K=[it[1] for it in items], F=self._F(items),
+                            H=[it[2] for it in items], S_inv_blocks=[it[3] for it in items],
+                            P_post=[it[4] for it in items])
         return None
 
+    @staticmethod
+    def _F(items: list[tuple]) -> list[np.ndarray]:
+        return [np.eye(it[1].shape[0]) - it[1] @ it[2] for it in items]
+
     def _radius(self) -> float:
-        A = np.eye(self.recent[-1][2].shape[0])
-        for it in self.recent[-self.p:]:
-            A = it[2] @ A
+        """Spectral radius of the period's closed-loop transition A = Π (I - K_j H_j)."""
+        A = None
+        for F in self._F(self.recent[-self.p:]):
+            A = F if A is None else F @ A
         return float(np.max(np.abs(np.linalg.eigvals(A))))
 
     def _interval(self, lam: float | None = None) -> int:

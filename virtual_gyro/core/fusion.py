@@ -77,7 +77,7 @@ class FusionParams:
     fold_bias_instability: bool = True
     accel_noise_density: float | None = None
     fast_path: bool = True
-    fast_path_tol: float = 1e-10
+    fast_path_tol: float = 1e-8
     batch_synchronous: bool = True
     smooth_omega_noise_density: float = 0.01
 
@@ -279,15 +279,17 @@ class FusionEngine:
 
     # ------------------------------------------------------------------ processing
 
-    def _hr(self, mask: int, sensors: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def _hr(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""
         hr = self._H.get(mask)
         if hr is None:
             m = self.model
+            sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
             H = np.vstack([m.H[i] for i in sensors])
             R = np.zeros((3 * len(sensors), 3 * len(sensors)))
             for k, i in enumerate(sensors):
                 R[3 * k:3 * k + 3, 3 * k:3 * k + 3] = m.R[i]
-            hr = self._H[mask] = (H, R)
+            hr = self._H[mask] = (H, R, sensors)
         return hr
 
     def process(self, sensor: np.ndarray, stamp_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
@@ -365,8 +367,7 @@ class FusionEngine:
                 self.monitor.reset()
             # exact epoch
             s0, sz = starts[e], ep_size[e]
-            sens = tuple(int(v) for v in sensor[s0:s0 + sz])
-            H, R = self._hr(int(ep_mask[e]), sens)
+            H, R, sens = self._hr(int(ep_mask[e]))
             if ep_dt[e]:
                 self.P = self.P + Qc * (ep_dt[e] * 1e-9)
             self.x, self.P, K, nu, S = update(self.x, self.P, H, R, y[s0:s0 + sz].reshape(-1))
@@ -382,9 +383,8 @@ class FusionEngine:
             self.t_last = int(ep_stamp[e])
             self.exact_epochs += 1
             if self.params.fast_path and self.n < 63:
-                F = np.eye(d) - K @ H
-                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])),
-                                        (sens, K, F, H, blocks, self.P.copy()), self.P)
+                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])), (sens, K, H, blocks, self.P),
+                                        self.P)
                 if per is not None:
                     self.periodic = per
                     self.phase = 0

@@ -9,7 +9,7 @@
     calibration_file: ''            # calibration YAML from calibration_node (noise, mounting, time offsets); required
     input_topics: ['']              # sensor_msgs/Imu topics, one per calibration sensor, matched by name; [''] = the calibration's topics
     qos: sensor_data                # input and output QoS: sensor_data (best effort, REP 2003) or reliable (bag replay without loss)
-    qos_depth: 50                   # history depth of each input subscription (messages)
+    qos_depth: 10                   # history depth of each input subscription (messages; 10 = 25 ms at 400 Hz)
     frame_id: base_link             # header.frame_id of virtual_gyro/imu: the body frame the calibration rotations refer to
     # ---- time alignment
     max_latency_s: 0.05             # s of stamp time the reorder buffer waits for a slow sensor; a message later than that is dropped and counted

@@ -116,7 +116,9 @@ def test_timeout_check_without_messages_flushes_everything():
     al.push(0, 20 * MS, G, A, 0)
     b = al.release()
     assert b is None or len(b) == 0   # sensor 1 not heard of yet: wait for it
-    al.check_timeouts(150 * MS)       # both silent: nobody to wait for
+    al.check_timeouts(60 * MS)        # the node checks at least every timeout/2 ...
+    assert al.active() == [True, True]
+    al.check_timeouts(110 * MS)       # ... both silent for more than 100 ms: nobody to wait for
     b = al.release()
     assert b.stamp_ns.tolist() == [10 * MS, 20 * MS]
 
@@ -183,3 +185,16 @@ def test_excluded_sensor_in_step_with_the_others_is_taken_back():
     assert b is None or len(b) == 0         # waiting for sensor 1 again
     al.push(1, 310 * MS, G, A, now_ns=310 * MS)
     assert al.release().sensor.tolist() == [0, 1]
+
+
+def test_a_jump_of_the_clock_between_checks_excludes_nobody():
+    """The first /clock of a sim-time run jumps the node clock from 0 to the bag's time."""
+    al = make(2, timeout=100 * MS)
+    al.push(0, 10 * MS, G, A, now_ns=0)
+    al.push(1, 10 * MS, G, A, now_ns=0)
+    al.check_timeouts(1_700_000_000 * 10**9)
+    assert al.active() == [True, True] and not al.events
+    al.check_timeouts(1_700_000_000 * 10**9 + 60 * MS)    # then silent for real
+    assert al.active() == [True, True]
+    al.check_timeouts(1_700_000_000 * 10**9 + 120 * MS)
+    assert al.active() == [False, False]

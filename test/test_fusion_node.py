@@ -218,8 +218,8 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
     bias = np.array([0.01, -0.02, 0.005])      # common to all sensors: unobservable without ZUPT
     save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
     params = write_params(tmp_path / 'p.yaml', {
-        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'sensor_timeout_s': 0.3,
-        'zero_rate_window_s': 1.0, 'zero_rate_still_threshold_rad_s': 0.02})
+        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000,
+        'sensor_timeout_s': 0.3, 'zero_rate_window_s': 1.0, 'zero_rate_still_threshold_rad_s': 0.02})
     series = static_series(n, 7.0, rate, bias, nd)
     t0 = int(series[0].stamp_ns[0])
     silent = (t0 + int(2.0e9), t0 + int(4.0e9))      # imu2 says nothing for 2 s of stamp time
@@ -280,3 +280,65 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
     back_cal = load_calibration(tmp_path / 'cal.yaml')
     for s in back_cal.sensors:
         np.testing.assert_allclose(s.gyro.bias, bias, atol=3e-3)
+
+
+def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
+    """use_sim_time: /clock drives the diagnostics timer (and timeouts); a backwards jump of the
+    stamps (a bag restarting) resets the filter and the output resumes; the automatic
+    stationarity detector estimates the common-mode bias on still data."""
+    from rosgraph_msgs.msg import Clock
+
+    n, rate, nd = 3, 100.0, 1e-3
+    bias = np.array([-0.01, 0.015, 0.02])
+    save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
+    params = write_params(tmp_path / 'p.yaml', {
+        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000,
+        'use_sim_time': True, 'sensor_timeout_s': 0.3, 'zero_rate_auto': True, 'zero_rate_window_s': 1.0,
+        'zero_rate_still_threshold_rad_s': 0.02})
+    first = static_series(n, 4.0, rate, bias, nd, seed=1)
+    t0 = int(first[0].stamp_ns[0])
+    again = static_series(n, 1.0, rate, bias, nd, seed=2)    # the "bag" restarts 100 s earlier
+    for s in again:
+        s.stamp_ns = s.stamp_ns - int(100e9)
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    with node, Graph(ros_domain) as g:
+        clock = g.node.create_publisher(Clock, '/clock', 10)
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray})
+        players = [Player(g, first), Player(g, again)]
+        players[0].wait_matched(timeout=30)
+        end = time.monotonic() + 10
+        while clock.get_subscription_count() < 1 and time.monotonic() < end:
+            time.sleep(0.02)
+
+        def tick(_i, st, _mono):
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(st, 1_000_000_000)
+            clock.publish(msg)
+        players[0].play(speed=4.0, on_publish=tick)      # 4 s of sim time in 1 s
+        players[1].play(speed=4.0, on_publish=tick)
+        rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5, timeout=10)
+        out = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+        diags = [m for _, m in rec.msgs['/diagnostics']]
+        rc = node.interrupt()
+    assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+    # diagnostics on the sim clock: stamped within the published clock, about 1 per sim second
+    # although the 4 s of sim time passed in about 1 s of wall time
+    d_stamps = stamps_of([d for d in diags]) if diags else np.zeros(0)
+    in_first = d_stamps[(d_stamps >= t0) & (d_stamps <= t0 + int(4.1e9))]
+    assert 3 <= in_first.size <= 5, d_stamps
+    # the automatic zero-rate update: the common bias is removed after the first still window
+    t_out = stamps_of(out)
+    w = omega_of(out)
+    late = (t_out > t0 + int(2.5e9)) & (t_out < t0 + int(4e9))
+    # before the first full window (0.9 x zero_rate_window_s of output) nothing can be estimated
+    early = (t_out > t0 + int(0.1e9)) & (t_out < t0 + int(0.8e9))
+    np.testing.assert_allclose(w[early].mean(axis=0), bias, atol=3e-3)    # 5 sigma, as above
+    np.testing.assert_allclose(w[late].mean(axis=0), 0.0, atol=3e-3)
+    assert 'zero-rate update: common-mode bias' in node.stderr
+    # the backwards jump: reported, the filter reset, the output resumes on the new timeline
+    assert 'time jumped backwards' in node.stderr and 'filter reset' in node.stderr
+    assert np.sum(t_out >= t0) > 0.9 * len(first[0])
+    k = int(np.argmax(t_out < t0))                # the first estimate on the new timeline
+    after = t_out[k:]
+    assert np.all(after < t0 - int(90e9)), 'nothing of the old timeline after the reset'
+    assert after.size >= 0.9 * len(again[0]) and np.all(np.diff(after) > 0)

@@ -13,10 +13,12 @@ ordered batches for ``FusionEngine.process(..., watermark_ns)``.
   dropped and counted.
 - **Invalid**: stamp ≤ 0 or a non-finite value: dropped and counted (nothing NaN reaches the filter).
 - **Stale**: a sensor with no message for ``sensor_timeout_ns`` on the caller's clock (the node
-  clock) is excluded: the watermark no longer waits for it. It is taken back with its next
-  message that is in order, or late by less than ``max_latency_ns`` (a sensor in step with the
-  others arrives just after the epoch it missed was released: that one sample is dropped).
-  Exclusions and returns are queued in :attr:`Aligner.events`.
+  clock, checked by :meth:`Aligner.check_timeouts` at least every timeout/2; a larger gap between
+  checks is taken as a jump of that clock and restarts the count) is excluded: the watermark no
+  longer waits for it. It is taken back with its next message that is in order, or late by less
+  than ``max_latency_ns`` (a sensor in step with the others arrives just after the epoch it missed
+  was released: that one sample is dropped). Exclusions and returns are queued in
+  :attr:`Aligner.events`.
 - **Backwards jump**: a stamp more than ``time_jump_ns`` behind its sensor's latest stamp (a bag
   restarting, a sim-time reset). :meth:`Aligner.push` returns :data:`JUMP` without taking the
   sample; the caller flushes, resets the engine and the aligner, and pushes the sample again.
@@ -104,6 +106,7 @@ class Aligner:
         self._released = _NEG
         self._started = False
         self._next_check = 0
+        self._last_check_ns: int | None = None
         self._dirty = False
         self._holders = self.n     # active sensors whose latest stamp is <= the released watermark
         for s in self.stats:
@@ -208,7 +211,14 @@ class Aligner:
     def check_timeouts(self, now_ns: int) -> None:
         """Exclude every active sensor silent for more than the timeout (caller's clock)."""
         self._next_check = now_ns + max(self.sensor_timeout_ns // 8, 1)
+        prev, self._last_check_ns = self._last_check_ns, now_ns
         if not self._started:
+            return
+        if prev is None or now_ns - prev > self.sensor_timeout_ns:
+            # the clock jumped forward since the last check (the first /clock of a sim-time run,
+            # a frozen process): arrivals stamped before cannot be compared; start over from now
+            for s in self.stats:
+                s.last_arrival_ns = now_ns
             return
         for i, s in enumerate(self.stats):
             if now_ns < s.last_arrival_ns:       # the clock went back (sim time restarted)

@@ -63,7 +63,7 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     'calibration_file': ('', 'calibration YAML (noise model, mounting, time offsets)'),
     'frame_id': ('base_link', 'frame_id of the fused Imu (the body frame of the calibration)'),
     'qos': ('sensor_data', "input/output QoS: 'sensor_data' (best effort) or 'reliable'"),
-    'qos_depth': (50, 'history depth of each input subscription'),
+    'qos_depth': (10, 'history depth of each input subscription'),
     'max_latency_s': (0.05, 's: longest the reorder buffer waits for a slow sensor; later ones are dropped'),
     'sensor_timeout_s': (0.5, 's on the node clock: a silent sensor is excluded after this'),
     'time_jump_s': (1.0, "s: a stamp this far behind its sensor's latest is a backwards jump (reset)"),
@@ -425,7 +425,9 @@ class FusionNode(Node):
     def _on_diagnostics(self) -> None:
         now = self.get_clock().now().nanoseconds
         self._log_events()
+        # (0 after a sim-time reset: no rate for that period)
         dt = (now - self._prev_diag_ns) * 1e-9 if self._prev_diag_ns is not None else 0.0
+        dt = max(dt, 0.0)
         self._prev_diag_ns = now
         health = self.engine.health() or {}
         per_sensor = _per_sensor_health(health, self.cal.n)

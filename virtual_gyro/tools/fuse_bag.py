@@ -185,7 +185,11 @@ def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
 
 def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[str, EstimateBatch],
                 truth: ImuSeries | None):
-    """Table rows: each input in the body frame (bias removed), then each fused output."""
+    """Table rows: each input in the body frame (bias removed), then each fused output.
+
+    With a truth topic the statistics are of the error against it (so motion does not enter the
+    Allan deviation); without, of the rate itself (a static recording, as in the paper).
+    """
     from virtual_gyro.tools.fusion_report import series_stats
     cal = engine.cal
     rows = []
@@ -193,13 +197,14 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
         yb = (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T
         body = engine.body_stamp(np.full(len(s), i), s.stamp_ns)
         err = yb - interp_truth(truth, body) if truth is not None else None
-        rows.append(series_stats(cal.sensors[i].name, yb, 1.0 / cal.sensors[i].rate_hz, err))
+        rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
+                                 1.0 / cal.sensors[i].rate_hz, err))
     frows = []
     p = engine.params
     dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
     for name, out in fused.items():
         err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
-        frows.append(series_stats(name, out.omega, dt, err))
+        frows.append(series_stats(name, out.omega if err is None else err, dt, err))
     return rows, frows
 
 
@@ -283,12 +288,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
         yb = (s0.gyro - engine.gyro_bias[ref]) @ engine.model.rot[ref].T
         tb = (engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns) - final.stamp_ns[0]) * 1e-9
         to = (final.stamp_ns - final.stamp_ns[0]) * 1e-9
-        tt_, yt, err = None, None, None
+        tt_, yt, err, err_in = None, None, None, None
         if truth is not None:
             tt_ = (truth.stamp_ns - final.stamp_ns[0]) * 1e-9
             yt = truth.gyro
             err = final.omega - interp_truth(truth, final.stamp_ns)
-        plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err)
+            err_in = yb - interp_truth(truth, engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns))
+        plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err, err_in)
     return 0
 
 

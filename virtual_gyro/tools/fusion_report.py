@@ -84,7 +84,7 @@ def table_text(rows: Sequence[SeriesStats], markdown: bool = False) -> str:
         body.append((r.name, vals))
     note = ('°/h, mean over the body axes x, y, z; σ(τ): overlapping Allan deviation; BS(w): the '
             'paper\'s bias stability, the std of the rate averaged over windows of w'
-            + ('; errors against /truth/imu' if has_truth else ''))
+            + ('; all of the error against /truth/imu' if has_truth else ''))
     if markdown:
         lines = ['| ' + ' | '.join(heads) + ' |', '|' + '---|' * len(heads)]
         for name, vals in body:
@@ -114,7 +114,7 @@ def improvement_line(rows: Sequence[SeriesStats], fused: SeriesStats) -> str:
 def plot_fusion(path: str | Path, rows: Sequence[SeriesStats], fused: Sequence[SeriesStats],
                 t_in: np.ndarray, y_in: np.ndarray, t_out: np.ndarray, y_out: np.ndarray,
                 t_truth: np.ndarray | None = None, y_truth: np.ndarray | None = None,
-                error: np.ndarray | None = None) -> None:
+                error: np.ndarray | None = None, err_in: np.ndarray | None = None) -> None:
     """Allan deviation of each input vs fused; rate time series (paper Figs. 6, 7, 9); error."""
     import matplotlib
     matplotlib.use('Agg')
@@ -134,7 +134,8 @@ def plot_fusion(path: str | Path, rows: Sequence[SeriesStats], fused: Sequence[S
     ax.set_ylabel('Allan deviation (°/h)')
     ax.grid(True, which='both', alpha=0.3)
     ax.legend()
-    ax.set_title('Allan deviation: inputs vs virtual gyro (mean over axes)')
+    ax.set_title('Allan deviation: inputs vs virtual gyro (mean over axes'
+                 + (', of the error against the truth)' if error is not None else ')'))
     ax = axes[1]
     ax.plot(t_in, y_in[:, 2] * deg_h, color='0.6', lw=0.5, label='one input (z, body)')
     ax.plot(t_out, y_out[:, 2] * deg_h, color='C0', lw=0.8, label='fused (z)')
@@ -146,6 +147,8 @@ def plot_fusion(path: str | Path, rows: Sequence[SeriesStats], fused: Sequence[S
     ax.set_title('Rate: a single gyro vs the virtual gyro (paper Figs. 6, 7, 9)')
     if error is not None:
         ax = axes[2]
+        if err_in is not None:
+            ax.plot(t_in, err_in[:, 2] * deg_h, color='0.7', lw=0.4, label='one input - truth (z)')
         for a, lab in enumerate('xyz'):
             ax.plot(t_out, error[:, a] * deg_h, lw=0.5, label=f'fused - truth ({lab})')
         ax.set_xlabel('t (s)')

@@ -69,7 +69,7 @@ def test_white_noise_allan_variance_is_n2_over_tau_and_chi2_intervals_cover():
     means = np.zeros(len(m))
     for _ in range(n_rep):
         y = _white(n, dens / math.sqrt(DT), rng)
-        ac = allan.allan_covariance([y], DT, m=m, cross=False)
+        ac = allan.allan_covariance([y], DT, m=m, )
         edf = allan.term_edf(ac)[:, 1]
         ci = allan.chi2_interval(ac.avar[:, 0], edf)
         truth = dens**2 / tau
@@ -87,8 +87,8 @@ def test_segments_pool_like_one_record():
     rng = np.random.default_rng(3)
     y = _white(20_000, 1.0, rng)
     m = np.array([1, 10, 100])
-    whole = allan.allan_covariance([y], DT, m=m, cross=False).avar[:, 0]
-    split = allan.allan_covariance([y[:10_000], y[10_000:]], DT, m=m, cross=False)
+    whole = allan.allan_covariance([y], DT, m=m, ).avar[:, 0]
+    split = allan.allan_covariance([y[:10_000], y[10_000:]], DT, m=m, )
     np.testing.assert_allclose(split.avar[:, 0], whole, rtol=0.03)
     assert split.count[0] == 2 * (10_000 - 1)
 
@@ -102,7 +102,7 @@ def table1_fits():
     sim = noise.simulate_array(cfg, seed=0)
     fits = []
     for s in sim.sensors:
-        ac = allan.allan_covariance([s.gyro], DT, cross=False)
+        ac = allan.allan_covariance([s.gyro], DT, )
         fits += [allan.fit_allan(ac, a) for a in range(3)]
     return fits
 
@@ -149,7 +149,7 @@ def test_six_hour_random_walk_median():
     truth = _table1_truth()
     ks = []
     for s in sim.sensors:
-        ac = allan.allan_covariance([s.gyro], 0.1, cross=False)
+        ac = allan.allan_covariance([s.gyro], 0.1, )
         ks += [allan.fit_allan(ac, a).value[3] for a in range(3)]
     med = np.median(np.array(ks) / truth[3])
     assert abs(med - 1) < 0.10, med
@@ -159,7 +159,7 @@ def test_unsupported_terms_are_upper_bounds():
     # pure white noise: N is measured, every other term is an upper bound [0, ub] above truth 0
     rng = np.random.default_rng(4)
     y = _white(100_000, 1e-3 / math.sqrt(DT), rng)
-    f = allan.fit_allan(allan.allan_covariance([y], DT, cross=False), 0)
+    f = allan.fit_allan(allan.allan_covariance([y], DT, ), 0)
     assert f.supported.tolist() == [False, True, False, False, False]
     assert abs(f.value[1] / 1e-3 - 1) < 0.02  # EDF ~ 1e5 at τ = dt: sd 0.3%
     for k in (0, 2, 3, 4):
@@ -171,7 +171,7 @@ def test_terms_restriction_n_k():
     n = 200_000
     dens, k_true = 1e-3, 2e-4
     y = _white(n, dens / math.sqrt(DT), rng) + np.cumsum(_white(n, k_true * math.sqrt(DT), rng), axis=0)
-    f = allan.fit_allan(allan.allan_covariance([y], DT, cross=False), 0, terms='N,K')
+    f = allan.fit_allan(allan.allan_covariance([y], DT, ), 0, terms='N,K')
     assert f.terms == ('N', 'K')
     assert f.value[0] == f.value[2] == f.value[4] == 0.0
     assert f.supported[1] and f.supported[3]

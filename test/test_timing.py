@@ -56,7 +56,7 @@ def test_long_gap_splits_into_segments():
     assert [len(s) for s in segs] == [3000, 6500]
     assert 'split into 2 segments' in rep.summary()
     # the Allan sums pool both segments
-    ac = allan.allan_covariance(segs, 0.01, m=np.array([1]), cross=False)
+    ac = allan.allan_covariance(segs, 0.01, m=np.array([1]), )
     assert ac.count[0] == 2999 + 6499
 
 

@@ -18,7 +18,9 @@ accounts for the correlation between estimates at neighbouring τ.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,47 +89,54 @@ def cluster_sizes(n: int, per_decade: int = 10, max_fraction: float = 0.25) -> n
 # ---------------------------------------------------------------------------- estimation
 
 def _phases(y: np.ndarray, dt: float, mean: np.ndarray) -> np.ndarray:
-    """(C, n+1) phase θ from (n, C) rates, the mean removed (for precision)."""
+    """(n+1, C) phase θ from (n, C) rates, the mean removed (for precision)."""
     n, c = y.shape
-    th = np.empty((c, n + 1))
-    th[:, 0] = 0.0
-    np.cumsum((y - mean).T, axis=1, out=th[:, 1:])
+    th = np.empty((n + 1, c))
+    th[0] = 0.0
+    np.subtract(y, mean, out=th[1:])
+    np.cumsum(th[1:], axis=0, out=th[1:])
     th *= dt
     return th
 
 
 @dataclass
 class AllanCovariance:
-    """Overlapping Allan (co)variance of C channels on a τ grid.
+    """Overlapping Allan variance of C channels (and covariance of some) on a τ grid.
 
-    ``cov`` is (T, C, C) (the diagonal holds σ²) or (T, C) when only variances were asked;
-    ``count[k]`` is the number of second differences summed at ``tau[k]``; ``seg_n`` are the
-    segment lengths (samples), from which the EDF is computed.
+    ``avar`` (T, C) holds σ²; ``cov`` (T, K, K) the Allan covariance of the channels
+    ``cross_idx`` (None when none was asked); ``count[k]`` is the number of second differences
+    summed at ``tau[k]``; ``seg_n`` are the segment lengths (samples), from which the EDF is
+    computed.
     """
 
     tau: np.ndarray
     m: np.ndarray
     dt: float
-    cov: np.ndarray
+    avar: np.ndarray
     count: np.ndarray
     seg_n: tuple[int, ...]
-
-    @property
-    def avar(self) -> np.ndarray:
-        """(T, C) Allan variances."""
-        return np.einsum('tcc->tc', self.cov) if self.cov.ndim == 3 else self.cov
+    cov: np.ndarray | None = None
+    cross_idx: tuple[int, ...] = ()
 
     @property
     def adev(self) -> np.ndarray:
+        """(T, C) Allan deviations."""
         return np.sqrt(self.avar)
 
-    def channel(self, c: int) -> np.ndarray:
-        return self.avar[:, c]
+    def covariance(self, i: int, j: int) -> np.ndarray:
+        """(T,) Allan covariance of channels i and j (both in ``cross_idx``)."""
+        pos = {c: k for k, c in enumerate(self.cross_idx)}
+        return self.cov[:, pos[i], pos[j]]
+
+
+#: samples per block of the inner loop (keeps the second differences in cache)
+_BLOCK = 16384
 
 
 def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | None = None,
-                     cross: bool = True, progress=None) -> AllanCovariance:
-    """Overlapping Allan variance (and, if ``cross``, covariance) of uniformly sampled rates.
+                     cross: bool | Sequence[int] = False, progress=None) -> AllanCovariance:
+    """Overlapping Allan variance of uniformly sampled rates, and the Allan covariance of the
+    channels in ``cross`` (True: all).
 
     ``segments``: arrays (n_i, C) of rates, each uniformly sampled at ``dt``; the sums of
     squared second differences and their counts are pooled over segments. For m ≥ 32 the
@@ -139,17 +148,22 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
     if not segs:
         raise ValueError('no segment long enough for an Allan variance')
     c = segs[0].shape[1]
+    cross_idx = tuple(range(c)) if cross is True else tuple(int(i) for i in (cross or ()))
+    kc = len(cross_idx)
+    sub = np.asarray(cross_idx, dtype=np.intp)
     n_max = max(len(s) for s in segs)
     if m is None:
         m = cluster_sizes(n_max)
     m = np.asarray(m, dtype=np.int64)
     total = sum(len(s) for s in segs)
     mean = sum(s.sum(axis=0) for s in segs) / total
-    out = np.zeros((len(m), c, c)) if cross else np.zeros((len(m), c))
+    sq = np.zeros((len(m), c))
+    gram = np.zeros((len(m), kc, kc))
     count = np.zeros(len(m), dtype=np.int64)
     for seg in segs:
         th = _phases(seg, dt, mean)
         pyramid = {1: th}
+        plan = []
         for k, mk in enumerate(m):
             mk = int(mk)
             if 2 * mk > len(seg):
@@ -159,30 +173,48 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
                 s //= 2
             if s not in pyramid:
                 prev = max(p for p in pyramid if p < s and s % p == 0)
-                pyramid[s] = np.ascontiguousarray(pyramid[prev][:, :: s // prev])
-            t = pyramid[s]
-            q = mk // s
-            d = t[:, 2 * q:] - t[:, q:-q]
-            d -= t[:, q:-q]
-            d += t[:, : -2 * q]
-            if cross:
-                out[k] += d @ d.T
-            else:
-                out[k] += np.einsum('ij,ij->i', d, d)
-            count[k] += d.shape[1]
+                pyramid[s] = np.ascontiguousarray(pyramid[prev][:: s // prev])
+            plan.append((k, pyramid[s], mk // s))
+
+        def one(task, sub=sub, kc=kc):
+            k, t, q = task
+            n_d = t.shape[0] - 2 * q
+            acc = np.zeros(t.shape[1])
+            g = np.zeros((kc, kc))
+            for b0 in range(0, n_d, _BLOCK):
+                b1 = min(n_d, b0 + _BLOCK)
+                d = t[b0 + 2 * q:b1 + 2 * q] - t[b0 + q:b1 + q]
+                d -= t[b0 + q:b1 + q]
+                d += t[b0:b1]
+                acc += np.einsum('ij,ij->j', d, d)
+                if kc:
+                    dk = d[:, sub]
+                    g += dk.T @ dk
+            return k, n_d, acc, g
+
+        # numpy releases the GIL in the block operations: two threads use both cores
+        if len(plan) > 4 and len(seg) * c > 200_000 and (os.cpu_count() or 1) > 1:
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                done = list(pool.map(one, plan))
+        else:
+            done = [one(task) for task in plan]
+        for k, n_d, acc, g in done:
+            sq[k] += acc
+            gram[k] += g
+            count[k] += n_d
             if progress is not None:
                 progress(1)
     keep = count > 0
     tau = m[keep] * dt
     norm = 2.0 * tau**2 * count[keep]
-    cov = out[keep] / (norm[:, None, None] if cross else norm[:, None])
-    return AllanCovariance(tau=tau, m=m[keep], dt=dt, cov=cov, count=count[keep],
-                           seg_n=tuple(len(s) for s in segs))
+    return AllanCovariance(tau=tau, m=m[keep], dt=dt, avar=sq[keep] / norm[:, None], count=count[keep],
+                           seg_n=tuple(len(s) for s in segs),
+                           cov=gram[keep] / norm[:, None, None] if kc else None, cross_idx=cross_idx)
 
 
 def oadev(y: np.ndarray, dt: float, m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Overlapping Allan deviation of one rate series: (τ, σ(τ))."""
-    res = allan_covariance([np.asarray(y, dtype=float).reshape(-1, 1)], dt, m, cross=False)
+    res = allan_covariance([np.asarray(y, dtype=float).reshape(-1, 1)], dt, m)
     return res.tau, res.adev[:, 0]
 
 
@@ -296,18 +328,29 @@ class AllanFit:
         return {k: float(v) for k, v in zip(TERM_KEYS, self.value, strict=True)}
 
 
+_SUBSETS: dict[int, list[np.ndarray]] = {}
+
+
 def _nnls(a: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Non-negative least squares for a handful of columns: the best feasible solution over
-    every subset of active columns (exact; 2^p − 1 small solves, p ≤ 5)."""
+    every subset of active columns (exact; 2^p − 1 small normal-equation solves, p ≤ 5)."""
     p = a.shape[1]
-    best, best_r = np.zeros(p), float(np.dot(y, y))
-    for mask in range(1, 1 << p):
-        cols = [k for k in range(p) if mask >> k & 1]
-        x = np.linalg.lstsq(a[:, cols], y, rcond=None)[0]
-        if np.any(x < 0):
+    if p not in _SUBSETS:
+        _SUBSETS[p] = [np.array([k for k in range(p) if mask >> k & 1]) for mask in range(1, 1 << p)]
+    g = a.T @ a
+    b = a.T @ y
+    yy = float(y @ y)
+    best, best_r = np.zeros(p), yy
+    for cols in _SUBSETS[p]:
+        gs = g[cols[:, None], cols]
+        bs = b[cols]
+        try:
+            x = np.linalg.solve(gs, bs)
+        except np.linalg.LinAlgError:
             continue
-        r = y - a[:, cols] @ x
-        rr = float(np.dot(r, r))
+        if x.min() < 0:
+            continue
+        rr = yy - float(x @ bs)  # at the LS solution of the subset, xᵀG x = xᵀb
         if rr < best_r:
             best = np.zeros(p)
             best[cols] = x
@@ -367,7 +410,7 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
         edf, g = _mix(a_full * new, edf_t)
         var = 2.0 * model**2 / edf
         w = 1.0 / var
-        done = np.allclose(new, coef, rtol=1e-6, atol=0)
+        done = np.allclose(new, coef, rtol=1e-5, atol=0)
         coef = new
         if done:
             break
@@ -425,7 +468,7 @@ def fit_cross(ac: AllanCovariance, i: int, j: int, fit_i: AllanFit, fit_j: Allan
     vj = fit_j.model(ac.tau)
     ys = math.sqrt(vi.max() * vj.max())  # work in units of the typical σ²
     vi, vj = vi / ys, vj / ys
-    y = ac.cov[:, i, j] / ys
+    y = ac.covariance(i, j) / ys
     edf = np.sqrt(fit_i.edf * fit_j.edf)
     g = 0.5 * (fit_i.weights_g + fit_j.weights_g)
     cij = np.zeros(len(ac.tau))

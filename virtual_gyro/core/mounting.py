@@ -144,20 +144,24 @@ def _golden(f, lo: float, hi: float, tol: float) -> float:
 
 
 def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np.ndarray,
-                      max_offset_s: float = 0.5) -> MountingEstimate:
+                      max_offset_s: float = 0.5, ref_noise: float | None = None) -> MountingEstimate:
     """Rotation and time offset of one sensor (t, g) relative to the reference (t_ref, g_ref).
 
     Times in s on a common epoch, gyro (M, 3) rad/s. Not estimable (identity, offset 0) when
     the reference does not rotate about at least two axes well above its noise.
+    ``ref_noise``: the reference's :func:`noise_std`, when already known.
     """
     ident = np.array([1.0, 0.0, 0.0, 0.0])
     g_ref = np.asarray(g_ref, dtype=float)
     g = np.asarray(g, dtype=float)
-    sig = max(noise_std(g_ref), noise_std(g), 1e-9)
     if len(g_ref) < MIN_MOTION_SAMPLES or len(g) < MIN_MOTION_SAMPLES:
         return MountingEstimate(False, ident, 0.0, reason='too few samples')
+    sig = max(noise_std(g_ref) if ref_noise is None else ref_noise, 1e-9)
     mag = np.linalg.norm(g_ref - np.median(g_ref, axis=0), axis=1)
     moving = mag > 10.0 * sig
+    if moving.sum() >= MIN_MOTION_SAMPLES:
+        sig = max(sig, noise_std(g))
+        moving = mag > 10.0 * sig
     if moving.sum() < MIN_MOTION_SAMPLES:
         return MountingEstimate(False, ident, 0.0, n_samples=int(moving.sum()),
                                 reason='no motion: rotation and time offset not estimable')

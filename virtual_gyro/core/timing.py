@@ -81,18 +81,23 @@ class TimingReport:
 def _fit_clock(stamp_s: np.ndarray, dt0: float) -> tuple[np.ndarray, float, float, np.ndarray]:
     """Grid index per stamp, clock period and offset, residuals (s)."""
     dt = dt0
+    d = np.diff(stamp_s)
     idx = None
     off = 0.0
-    for _ in range(3):
-        steps = np.maximum(np.rint(np.diff(stamp_s) / dt), 1).astype(np.int64)
-        idx = np.concatenate([[0], np.cumsum(steps)])
-        k = idx.astype(float)
+    for _ in range(2):
+        steps = np.rint(d / dt)
+        np.maximum(steps, 1.0, out=steps)
+        k = np.empty(len(stamp_s))
+        k[0] = 0.0
+        np.cumsum(steps, out=k[1:])
         km = k.mean()
         sm = stamp_s.mean()
-        dt = float(np.dot(k - km, stamp_s - sm) / np.dot(k - km, k - km))
+        kc = k - km
+        dt = float(np.dot(kc, stamp_s - sm) / np.dot(kc, kc))
         off = sm - dt * km
+        idx = k
     resid = stamp_s - (off + dt * idx)
-    return idx, dt, off, resid
+    return idx.astype(np.int64), dt, off, resid
 
 
 def analyze_stamps(stamp_ns: np.ndarray, topic: str = '', *, max_fill: int = MAX_FILL,
@@ -161,7 +166,9 @@ def analyze_stamps(stamp_ns: np.ndarray, topic: str = '', *, max_fill: int = MAX
 
 def uniform_segments(rep: TimingReport, data: np.ndarray) -> list[np.ndarray]:
     """The planned segments of ``data`` (M, C) (original message order) on the uniform grid."""
-    x = np.asarray(data, dtype=float)[rep.kept]
+    x = np.asarray(data, dtype=float)
+    if len(rep.kept) != len(x):
+        x = x[rep.kept]
     x = x.reshape(len(x), -1)
     idx = rep.grid_index
     out = []
@@ -169,7 +176,7 @@ def uniform_segments(rep: TimingReport, data: np.ndarray) -> list[np.ndarray]:
         a, b = np.searchsorted(idx, [ga, gb])
         ii = idx[a:b] - ga
         if len(ii) == gb - ga:
-            out.append(x[a:b].copy())
+            out.append(x[a:b])
             continue
         grid = np.arange(gb - ga)
         out.append(np.stack([np.interp(grid, ii, x[a:b, c]) for c in range(x.shape[1])], axis=1))

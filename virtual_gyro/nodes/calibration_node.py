@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,15 +148,13 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
 
     epoch = min(int(s.stamp_ns[0]) for s, _ in usable)
     n = len(usable)
-    segs_all, starts_all = [], []
-    for s, rep in usable:
-        segs_all.append(timing.uniform_segments(rep, np.hstack([s.gyro, s.accel])))
-        starts_all.append(timing.segment_times(rep, epoch))
+    starts_all = [timing.segment_times(rep, epoch) for _, rep in usable]
 
     # mounting relative to sensor 0, from the raw stamps
     s0 = usable[0][0]
     t0 = (s0.stamp_ns - epoch) * 1e-9
     mounts = []
+    ref_noise = mounting.noise_std(s0.gyro) if n > 1 else None
     for i, (s, _rep) in enumerate(usable):
         if progress:
             progress(f'mounting {s.topic}')
@@ -164,7 +163,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
                                                     len(s), 'reference sensor'))
             continue
         ti = (s.stamp_ns - epoch) * 1e-9
-        mounts.append(mounting.estimate_mounting(t0, s0.gyro, ti, s.gyro))
+        mounts.append(mounting.estimate_mounting(t0, s0.gyro, ti, s.gyro, ref_noise=ref_noise))
     moving = any(m.estimable for m in mounts[1:])
     if n > 1 and not moving:
         _warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
@@ -172,14 +171,42 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         _warn('the recording has motion: the Allan analysis assumes a still sensor, so the noise '
               'terms include the motion (use --start/--end to select a static stretch)', warnings, echo)
 
-    # per-sensor Allan fits (sensor frame)
+    # one shared grid (same clock, no mounting to undo): one pass gives every variance and the
+    # gyro covariances; otherwise per sensor, then the body-frame gyros on sensor 0's grid
+    r0 = usable[0][1]
+    shared = n > 1 and not moving and all(
+        abs(r.dt_s / r0.dt_s - 1) < 1e-9 and r.segments == r0.segments
+        and abs(r.t0_ns - r0.t0_ns) < 0.01 * r0.dt_s * 1e9 for _, r in usable)
+    shared = shared and all(len(s) == len(usable[0][0]) and np.array_equal(r.kept, r0.kept)
+                            for s, r in usable)
+    if shared:
+        big = np.empty((len(usable[0][0]), 6 * n))
+        for i, (s, _r) in enumerate(usable):
+            big[:, 6 * i:6 * i + 3] = s.gyro
+            big[:, 6 * i + 3:6 * i + 6] = s.accel
+        joint = timing.uniform_segments(r0, big)
+        del big
+        segs_all = [[x[:, 6 * i:6 * i + 6] for x in joint] for i in range(n)]
+    else:
+        segs_all = [timing.uniform_segments(rep, np.hstack([s.gyro, s.accel])) for s, rep in usable]
+    if shared:
+        if progress:
+            progress('Allan variance (all sensors)')
+        jac = allan.allan_covariance(joint, r0.dt_s, cross=[6 * i + a for i in range(n) for a in range(3)])
+        jfits = [allan.fit_allan(jac, c, keys) for c in range(6 * n)]
+
     results = []
     for i, (s, rep) in enumerate(usable):
-        if progress:
-            progress(f'Allan variance {s.topic}')
         segs = segs_all[i]
-        ac = allan.allan_covariance(segs, rep.dt_s, cross=False)
-        fits = [allan.fit_allan(ac, c, keys) for c in range(6)]
+        if shared:
+            ac = allan.AllanCovariance(jac.tau, jac.m, jac.dt, jac.avar[:, 6 * i:6 * i + 6], jac.count,
+                                       jac.seg_n)
+            fits = jfits[6 * i:6 * i + 6]
+        else:
+            if progress:
+                progress(f'Allan variance {s.topic}')
+            ac = allan.allan_covariance(segs, rep.dt_s)
+            fits = [allan.fit_allan(ac, c, keys) for c in range(6)]
         gyro_segs = [x[:, :3] for x in segs]
         bs = {w: allan.bias_stability(gyro_segs, rep.dt_s, w) for w in BS_WINDOWS_S}
         g_bias = np.mean(s.gyro, axis=0)
@@ -191,11 +218,11 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
                                time_offset_s=float(m.time_offset_s),
                                gyro=_noise_terms(fits[:3], g_bias), accel=_noise_terms(fits[3:], a_bias))
         results.append(SensorResult(series=s, timing=rep, gyro_fits=fits[:3], accel_fits=fits[3:],
-                                    gyro_ac=allan.AllanCovariance(ac.tau, ac.m, ac.dt, ac.cov[:, :3],
+                                    gyro_ac=allan.AllanCovariance(ac.tau, ac.m, ac.dt, ac.avar[:, :3],
                                                                   ac.count, ac.seg_n),
                                     bias_stability=bs, mount=m, calibration=sc))
 
-    # cross-sensor: gyro of every sensor in the body frame, on sensor 0's grid
+    # cross-sensor: the gyros' Allan covariance, per axis
     rho_rw = np.full((3, n, n), np.nan)
     rho_rw_sd = np.full((3, n, n), np.nan)
     rho_wh = np.full((3, n, n), np.nan)
@@ -205,7 +232,10 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             np.fill_diagonal(m_[a], 1.0)
         for m_ in (rho_rw_sd, rho_wh_sd):
             np.fill_diagonal(m_[a], 0.0)
-    if n > 1:
+    cac = None
+    if shared:
+        cac, cfits, chan = jac, jfits, (lambda i, a: 6 * i + a)
+    elif n > 1:
         if progress:
             progress('Allan covariance')
         starts = [[t + r.mount.time_offset_s for t in st] for st, r in zip(starts_all, results, strict=True)]
@@ -219,13 +249,16 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         else:
             cac = allan.allan_covariance(grid, results[0].timing.dt_s, cross=True)
             cfits = [allan.fit_allan(cac, c, keys) for c in range(3 * n)]
-            for a in range(3):
-                for i in range(n):
-                    for j in range(i + 1, n):
-                        cf = allan.fit_cross(cac, 3 * i + a, 3 * j + a, cfits[3 * i + a], cfits[3 * j + a])
-                        for mat, sd, k in ((rho_rw, rho_rw_sd, 3), (rho_wh, rho_wh_sd, 1)):
-                            mat[a, i, j] = mat[a, j, i] = cf.rho[k]
-                            sd[a, i, j] = sd[a, j, i] = cf.rho_sd[k]
+            chan = (lambda i, a: 3 * i + a)  # noqa: E731
+    if cac is not None:
+        for a in range(3):
+            for i in range(n):
+                for j in range(i + 1, n):
+                    ci, cj = chan(i, a), chan(j, a)
+                    cf = allan.fit_cross(cac, ci, cj, cfits[ci], cfits[cj])
+                    for mat, sd, k in ((rho_rw, rho_rw_sd, 3), (rho_wh, rho_wh_sd, 1)):
+                        mat[a, i, j] = mat[a, j, i] = cf.rho[k]
+                        sd[a, i, j] = sd[a, j, i] = cf.rho_sd[k]
     corr_rw = np.stack([allan.nearest_correlation(np.clip(rho_rw[a], -1, 1)) for a in range(3)])
     corr_wh = np.stack([allan.nearest_correlation(np.clip(rho_wh[a], -1, 1)) for a in range(3)])
     for a in range(3):
@@ -429,6 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _import_plotting() -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot  # noqa: F401
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     return run(_main, PROG, argv)
 
@@ -451,6 +491,10 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.plot is not None and not args.plot.lower().endswith('.png'):
         raise UserError(f'{args.plot}: --plot must be a .png file')
 
+    preload = None
+    if args.plot is not None:  # import matplotlib while the bag is read (numpy releases the GIL)
+        preload = threading.Thread(target=_import_plotting, daemon=True)
+        preload.start()
     from virtual_gyro.io.bag import list_imu_topics, read_imu_bag
 
     counts = list_imu_topics(args.bag)
@@ -514,6 +558,8 @@ def _main(argv: Sequence[str] | None) -> int:
             Path(args.kalibr_dir).mkdir(parents=False, exist_ok=True)
             write_kalibr(cr, args.kalibr_dir)
         if args.plot:
+            if preload is not None:
+                preload.join()
             from virtual_gyro.tools.allan_plot import plot_allan
             plot_allan(cr, args.plot)
     except OSError as exc:

@@ -1046,12 +1046,10 @@ def _write_sqlite(dst: Path, outs: list[_Out], metadata_text: str) -> None:
         for o in outs:
             arr = np.zeros(len(o.stamp_ns), dtype=imu_cdr.stamped_dtype(o.size, o.fields))
             imu_cdr.fill_stamped(arr, o.stamp_ns, o.frame_id, o.values)
-            blob = arr.tobytes()
-            mv = memoryview(blob)
-            payloads.append([mv[i:i + o.size] for i in range(0, len(blob), o.size)])
+            payloads.append(imu_cdr.split_payloads(arr.tobytes(), o.size))
         tix, rix, log = _merge_order(outs)
-        rows = ((t + 1, ts, payloads[t][r]) for t, r, ts in zip(tix.tolist(), rix.tolist(), log.tolist(),
-                                                                  strict=True))
+        data = map(lambda t, r: payloads[t][r], tix.tolist(), rix.tolist())
+        rows = zip((tix + 1).tolist(), log.tolist(), data, strict=True)
         conn.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES (?, ?, ?)', rows)
         conn.execute('CREATE INDEX timestamp_idx ON messages (timestamp ASC)')
         conn.execute('INSERT INTO metadata (metadata_version, metadata) VALUES (?, ?)', (9, metadata_text))

@@ -375,9 +375,10 @@ def imu_values(series: ImuSeries) -> dict[str, np.ndarray]:
             'gyro_cov': series.gyro_cov, 'accel': series.accel, 'accel_cov': series.accel_cov}
 
 
-def _split(buf: bytes, size: int, k: int) -> list[bytes]:
+def split_payloads(buf: bytes, size: int) -> list[bytes]:
+    """Cut a buffer of back-to-back ``size``-byte payloads into a list of bytes."""
     mv = memoryview(buf)
-    return [bytes(mv[i:i + size]) for i in range(0, k * size, size)]
+    return [bytes(mv[i:i + size]) for i in range(0, len(buf), size)]
 
 
 def encode_imu_batch(series: ImuSeries) -> list[bytes]:
@@ -385,7 +386,7 @@ def encode_imu_batch(series: ImuSeries) -> list[bytes]:
     size = payload_size(len(series.frame_id.encode('utf-8')) + 1)
     arr = np.zeros(len(series), dtype=stamped_dtype(size, IMU_FIELDS))
     fill_stamped(arr, series.stamp_ns, series.frame_id, imu_values(series))
-    return _split(arr.tobytes(), size, len(series))
+    return split_payloads(arr.tobytes(), size)
 
 
 def encode_vector3_batch(series: Vector3Series) -> list[bytes]:
@@ -393,7 +394,7 @@ def encode_vector3_batch(series: Vector3Series) -> list[bytes]:
     size = payload_size(len(series.frame_id.encode('utf-8')) + 1, VECTOR3_FIELDS)
     arr = np.zeros(len(series), dtype=stamped_dtype(size, VECTOR3_FIELDS))
     fill_stamped(arr, series.stamp_ns, series.frame_id, {'vector': series.vector})
-    return _split(arr.tobytes(), size, len(series))
+    return split_payloads(arr.tobytes(), size)
 
 
 def encode_imu_one(stamp_ns: int, frame_id: str, gyro: np.ndarray, accel: np.ndarray,

@@ -208,3 +208,26 @@ def test_bad_inputs_one_line_errors(exe, sim_bag, tmp_path):
     _assert_one_line_error(_run(exe, sim_bag, '--plot', tmp_path / 'no' / 'p.png'), 'does not exist')
     _assert_one_line_error(_run(exe, sim_bag, '--terms', 'N,Z'), '--terms')
     _no_output(out)
+
+
+def test_dynamic_bag_mounting_into_yaml(exe, tmp_path):
+    # a dynamic array with known mountings and stamp offsets: the YAML carries them (the
+    # issue's bars: 1° and one sample period, 10 ms)
+    q = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 0.7071067811865476, -0.7071067811865476, 0.0]),
+         np.array([0.9238795325112867, 0.0, 0.0, 0.3826834323650898])]
+    offsets = [0.0, 0.02, -0.035]
+    c = SimulationConfig.from_dict({'sensor_count': 3, 'duration': 60.0, 'profile': 'dynamic'})
+    for s, qi, oi in zip(c.sensors, q, offsets, strict=True):
+        s.rotation, s.time_offset_s = qi, oi
+    bag = tmp_path / 'dyn'
+    write_imu_bag(bag, simulate_array(c, seed=3).sensors)
+    out = tmp_path / 'dyn.yaml'
+    p = _run(exe, bag, '--output', out, check_rc=0)
+    cal = load_calibration(out)
+    from virtual_gyro.core.mounting import rotation_angle_deg
+
+    for s, qi, oi in zip(cal.sensors, q, offsets, strict=True):
+        assert rotation_angle_deg(s.rotation, qi) < 1.0
+        assert abs(s.time_offset_s - oi) < 0.01
+    assert cal.extra['mounting']['/imu1/data']['estimated'] is True
+    assert 'recording has motion' in p.stderr  # the noise terms are flagged as motion-affected

@@ -156,7 +156,8 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     np.testing.assert_allclose(cov, off.omega_cov, rtol=1e-9, atol=1e-12 * float(off.omega_cov.max()))
     assert all(m.orientation_covariance[0] == -1.0 and m.header.frame_id == 'body' for m in live)
     assert len(bias_msgs) >= PLAY_S * 10 * 0.8      # ~10 Hz of stamp time
-    assert all(np.isfinite([b.vector.x, b.vector.y, b.vector.z]).all() for b in bias_msgs)
+    assert all(np.isfinite([b.vector.x, b.vector.y, b.vector.z]).all() and b.header.frame_id == 'imu1'
+               for b in bias_msgs)      # in the sensor's own frame, as fuse_bag writes them
 
     # fuse_bag on the same messages: the same values
     fuse_bag = shutil.which('fuse_bag') or exe('fuse_bag')

@@ -5,8 +5,9 @@ Topics (relative names resolve in the node's namespace):
 - in: the ``input_topics`` (sensor_msgs/Imu), one per calibration sensor, matched by topic name;
 - out: ``virtual_gyro/imu`` (sensor_msgs/Imu): stamp = time of the estimate (body clock), frame_id from
   the ``frame_id`` parameter, covariances from the filter, orientation_covariance[0] = -1 (REP 145);
-- out: ``virtual_gyro/bias/<sensor name>`` (geometry_msgs/Vector3Stamped): the filter's per-sensor bias
-  estimates, rad/s, at ``bias_publish_rate_hz``, in the frame the engine documents for them;
+- out: ``virtual_gyro/bias/<sensor name>`` (geometry_msgs/Vector3Stamped), as fuse_bag writes them:
+  rad/s in the sensor's own frame (frame_id = the input's), its calibrated turn-on bias plus its
+  estimated deviation from the common mode, at ``bias_publish_rate_hz`` of stamp time;
 - out: ``/diagnostics`` (diagnostic_msgs/DiagnosticArray), 1 Hz on the node clock: one status per sensor
   and one for the filter.
 
@@ -243,6 +244,8 @@ class FusionNode(Node):
         self.params = self._fusion_params(values)
         self.topics = match_topics(self.cal, values['input_topics'], self.cal_path)
         self.names = [s.name for s in self.cal.sensors]
+        #: each input's frame_id (from its first message): the frame of its bias topic
+        self.frames: list[str | None] = [None] * self.cal.n
         self.engine = FusionEngine(self.cal, self.params)
         n = self.cal.n
         self.offsets_ns = [int(v) for v in self.engine.body_stamp(np.arange(n), np.zeros(n, np.int64))]
@@ -331,12 +334,14 @@ class FusionNode(Node):
 
     def _on_raw(self, i: int, raw: bytes) -> None:
         try:
-            stamp, _frame, gyro, accel = decode_imu_one(raw)
+            stamp, frame, gyro, accel = decode_imu_one(raw)
         except ValueError:
             self.aligner.stats[i].received += 1
             self.aligner.stats[i].invalid += 1
             return
         # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
+        if self.frames[i] is None:
+            self.frames[i] = frame or self.names[i]
         r = self.aligner.push(i, stamp, gyro, accel, self._now_ns)
         if r is ACCEPTED:
             self._drain()
@@ -407,7 +412,7 @@ class FusionNode(Node):
                 b = est.biases[k, i]
                 if not np.isfinite(b).all():
                     continue
-                msg.header.frame_id = self.settings.frame_id
+                msg.header.frame_id = self.frames[i] or self.names[i]
                 msg.vector.x, msg.vector.y, msg.vector.z = (float(b[0]), float(b[1]), float(b[2]))
                 pub.publish(msg)
 

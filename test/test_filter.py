@@ -228,3 +228,34 @@ def test_covariance_bounded_1e7_steps():
         else:
             # the common mode is unobservable: the paper's ω variance keeps growing
             assert np.all(sw[24] > 1.1 * sw[20])
+
+
+def test_white_correlation_stacked_update():
+    """With gyro_white_correlation the stacked update uses the correlated R (filterpy, batch)."""
+    sim, cal = sync_cal(n=3)
+    rho = np.array([[1.0, 0.4, 0.1], [0.4, 1.0, 0.2], [0.1, 0.2, 1.0]])
+    cal.gyro_white_correlation = np.broadcast_to(rho, (3, 3, 3)).copy()
+    eng = FusionEngine(cal, FusionParams())
+    s, st, g, a = merged(sim, eng)
+    out = eng.process(s, st, g, a)
+    m = eng.model
+    H = np.vstack([m.H[i] for i in range(3)])
+    nd = np.array([c.gyro.noise_density for c in cal.sensors])
+    R = np.zeros((9, 9))
+    for i in range(3):
+        for j in range(3):
+            R[3 * i:3 * i + 3, 3 * j:3 * j + 3] = np.diag(rho[i, j] * nd[i] * nd[j] * 100.0)
+    assert np.allclose(eng._hr(0b111)[1], R, rtol=1e-12, atol=0)
+    kf = KalmanFilter(dim_x=m.dim, dim_z=9)
+    kf.x = np.zeros((m.dim, 1))
+    kf.P = m.P0.copy()
+    kf.F = np.eye(m.dim)
+    kf.Q = m.Qc * 0.01
+    y = (g - eng.gyro_bias[s]).reshape(-1, 9)
+    xs = []
+    for k in range(y.shape[0]):
+        if k:
+            kf.predict()
+        kf.update(y[k].reshape(9, 1), R=R, H=H)
+        xs.append(kf.x[m.omega, 0].copy())
+    assert np.abs(out.omega - np.array(xs)).max() < 1e-9

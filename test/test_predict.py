@@ -81,3 +81,16 @@ def test_predict_cli(exe, tmp_path, four):
     r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--sensors', '1'],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip() == 'fuse_bag: error: --sensors must be >= 2, got 1'
+
+
+def test_white_correlation_in_prediction(four):
+    """N equal sensors with white correlation ρ: the fused white noise is σ²(1 + (N-1)ρ)/N."""
+    _, cal, _, _ = four
+    import copy
+    c = copy.deepcopy(cal)
+    rho = 0.3
+    c.gyro_white_correlation = np.broadcast_to(np.full((4, 4), rho) + (1 - rho) * np.eye(4), (3, 4, 4)).copy()
+    p0 = predict(cal, 1.0, tau=[0.01])
+    p1 = predict(c, 1.0, tau=[0.01])
+    ratio = p1.adev_white[0] / p0.adev_white[0]
+    assert np.allclose(ratio, np.sqrt(1 + 3 * rho), rtol=0.01)

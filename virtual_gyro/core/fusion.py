@@ -37,7 +37,7 @@ import numpy as np
 
 from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update
-from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev
+from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.units import split_unit_key, to_si
 from virtual_gyro.errors import UserError
 
@@ -62,6 +62,9 @@ class FusionParams:
     - ``accel_noise_density`` (m/s²/√Hz): used where the calibration has none; None = 2e-3.
     - ``fast_path``: use the frozen periodic gains once converged (tolerance ``fast_path_tol``).
     - ``batch_synchronous``: samples with the same body stamp form one stacked update.
+    - ``use_white_correlation``: in stacked updates, use the calibration's white-noise
+      cross-correlation ``gyro_white_correlation`` between samples at the same stamp (the paper's R
+      is diagonal). Sequential (non-batch) updates always treat samples as independent.
     - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
       smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
     """
@@ -80,6 +83,7 @@ class FusionParams:
     fast_path_tol: float = 1e-8
     batch_synchronous: bool = True
     smooth_omega_noise_density: float = 0.01
+    use_white_correlation: bool = True
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -286,9 +290,7 @@ class FusionEngine:
             m = self.model
             sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
             H = np.vstack([m.H[i] for i in sensors])
-            R = np.zeros((3 * len(sensors), 3 * len(sensors)))
-            for k, i in enumerate(sensors):
-                R[3 * k:3 * k + 3, 3 * k:3 * k + 3] = m.R[i]
+            R = epoch_noise(m, self.cal, sensors, self.params.use_white_correlation)
             hr = self._H[mask] = (H, R, sensors)
         return hr
 

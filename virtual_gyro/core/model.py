@@ -229,3 +229,25 @@ def calibration_from_simulation(sim) -> Calibration:
                        gyro_random_walk_correlation=np.array(sim.config.random_walk_correlation, float),
                        gyro_white_correlation=Calibration.identity_correlation(n),
                        source={'simulation_seed': int(sim.seed)})
+
+
+def epoch_noise(model: Model, cal: Calibration, sensors: tuple[int, ...],
+                correlated: bool = True) -> np.ndarray:
+    """Measurement noise of one stacked epoch (samples at one stamp): blocks R_i on the diagonal and,
+    with ``correlated``, the white cross-correlation ``gyro_white_correlation``:
+    Cov(n_ia, n_ja) = ρ^a_ij N_ia N_ja · min(rate_i, rate_j) (the overlap of the sample windows)."""
+    k = len(sensors)
+    R = np.zeros((3 * k, 3 * k))
+    for p, i in enumerate(sensors):
+        R[3 * p:3 * p + 3, 3 * p:3 * p + 3] = model.R[i]
+    if correlated and k > 1:
+        rho = cal.gyro_white_correlation
+        for p, i in enumerate(sensors):
+            si = cal.sensors[i]
+            for q in range(p + 1, k):
+                j = sensors[q]
+                sj = cal.sensors[j]
+                c = rho[:, i, j] * si.gyro.noise_density * sj.gyro.noise_density * min(si.rate_hz, sj.rate_hz)
+                R[3 * p:3 * p + 3, 3 * q:3 * q + 3] = np.diag(c)
+                R[3 * q:3 * q + 3, 3 * p:3 * p + 3] = np.diag(c)
+    return R

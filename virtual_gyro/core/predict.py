@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from virtual_gyro.core.calibration import Calibration, SensorCalibration
-from virtual_gyro.core.model import FLICKER, Model, build_model, common_mode_drift
+from virtual_gyro.core.model import FLICKER, Model, build_model, common_mode_drift, epoch_noise
 
 DEFAULT_TAUS = np.logspace(-2, 3, 26)
 
@@ -55,7 +55,7 @@ class Prediction:
 
 
 def array_calibration(cal: Calibration, n: int | None) -> Calibration:
-    """An array of ``n`` sensors like the calibration's (cycled); ρ: per axis the mean off-diagonal.
+    """An array of ``n`` sensors like the calibration's (cycled); both ρ: per axis the mean off-diagonal.
 
     With n equal to the calibration's count, the calibration itself. All sensors take the reference
     (first) sensor's rate and zero time offset: the prediction is for a synchronous array.
@@ -64,30 +64,39 @@ def array_calibration(cal: Calibration, n: int | None) -> Calibration:
         base = cal
         sensors = list(cal.sensors)
         rho = cal.gyro_random_walk_correlation.copy()
+        rho_w = cal.gyro_white_correlation.copy()
     else:
         if n < 2:
             raise ValueError('an array needs at least 2 sensors')
         sensors = [replace(cal.sensors[i % cal.n], name=f'imu{i}', topic=f'/imu{i}/data') for i in range(n)]
-        rho = np.empty((3, n, n))
-        for a in range(3):
-            m = cal.gyro_random_walk_correlation[a]
-            off = m[~np.eye(cal.n, dtype=bool)]
-            r = float(np.clip(off.mean(), 0.0, 1.0)) if off.size else 0.0
-            rho[a] = np.full((n, n), r) + (1 - r) * np.eye(n)
+        def uniform(mats: np.ndarray) -> np.ndarray:
+            out = np.empty((3, n, n))
+            for a in range(3):
+                off = mats[a][~np.eye(cal.n, dtype=bool)]
+                r = float(np.clip(off.mean(), 0.0, 1.0)) if off.size else 0.0
+                out[a] = np.full((n, n), r) + (1 - r) * np.eye(n)
+            return out
+        rho = uniform(cal.gyro_random_walk_correlation)
+        rho_w = uniform(cal.gyro_white_correlation)
         base = cal
     rate = sensors[0].rate_hz
     sensors = [SensorCalibration(name=s.name, topic=s.topic, rate_hz=rate, rotation=s.rotation,
                                  time_offset_s=0.0, gyro=s.gyro, accel=s.accel) for s in sensors]
     return Calibration(sensors=sensors, gyro_random_walk_correlation=rho,
-                       gyro_white_correlation=Calibration.identity_correlation(len(sensors)),
+                       gyro_white_correlation=rho_w,
                        source=dict(base.source))
 
 
-def steady_state(model: Model, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Synchronous steady state: prior P⁻ (DARE), posterior P⁺, gain K, stacked H and R."""
+def steady_state(model: Model, T: float, cal: Calibration | None = None, correlated: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Synchronous steady state: prior P⁻ (DARE), posterior P⁺, gain K, stacked H and R.
+
+    With ``cal``, R includes the white cross-correlation as in the engine's stacked update.
+    """
     n = model.n
     H = np.vstack([model.H[i] for i in range(n)])
-    R = scipy.linalg.block_diag(*model.R)
+    R = epoch_noise(model, cal, tuple(range(n)), correlated) if cal is not None \
+        else scipy.linalg.block_diag(*model.R)
     Pm = scipy.linalg.solve_discrete_are(np.eye(model.dim), H.T, model.Qc * T, R)
     Pm = 0.5 * (Pm + Pm.T)
     S = H @ Pm @ H.T + R
@@ -121,12 +130,13 @@ def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
-            tau: np.ndarray | None = None, duration_s: float = 3600.0, **model_kw) -> Prediction:
+            tau: np.ndarray | None = None, duration_s: float = 3600.0, use_white_correlation: bool = True,
+            **model_kw) -> Prediction:
     """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro."""
     arr = array_calibration(cal, n_sensors)
     model = build_model(arr, omega_noise_density, **model_kw)
     T = 1.0 / arr.sensors[0].rate_hz
-    Pm, Pp, K, H, R = steady_state(model, T)
+    Pm, Pp, K, H, R = steady_state(model, T, arr, use_white_correlation)
     F = np.eye(model.dim) - K @ H
     om = model.omega
     C = np.zeros((3, model.dim))

@@ -333,3 +333,29 @@ def test_undecodable_payload_names_the_file(tmp_path) -> None:
         read_imu_bag(bag)
     msg = _one_line(e)
     assert 'rb.mcap' in msg and 'sensor_msgs/msg/Imu' in msg
+
+
+@pytest.mark.parametrize('compression,chunking', [('LZ4', True), ('NONE', True), ('ZSTD', False)],
+                         ids=['lz4', 'plain', 'unchunked'])
+def test_reads_mcap_from_the_mcap_library(tmp_path, compression, chunking) -> None:
+    """An independent MCAP writer (the `mcap` package): lz4/none chunks, or no chunks at all."""
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+    rng = np.random.default_rng(9)
+    series = [make_series(rng, '/imu0/data', 'imu0', 400), make_series(rng, '/imu1/data', 'imu1_frame', 250)]
+    f = tmp_path / 'lib.mcap'
+    with open(f, 'wb') as fh:
+        w = McapWriter(fh, chunk_size=4096, compression=getattr(CompressionType, compression),
+                       use_chunking=chunking)
+        w.start(profile='ros2', library='test')
+        sid = w.register_schema(IMU, 'ros2msg', TS.generate_msgdef(IMU, ros_version=2)[0].encode())
+        chans = [w.register_channel(s.topic, 'cdr', sid) for s in series]
+        merged = sorted((int(s.recv_ns[i]), k, i) for k, s in enumerate(series) for i in range(len(s)))
+        for t, k, i in merged:
+            raw = bytes(TS.serialize_cdr(to_msg(series[k], i), IMU))
+            w.add_message(chans[k], log_time=t, publish_time=t, data=raw)
+        w.finish()
+    assert list_imu_topics(f) == {'/imu0/data': 400, '/imu1/data': 250}
+    got = read_imu_bag(f)
+    for s in series:
+        assert_same(got[s.topic], s)

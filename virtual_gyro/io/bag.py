@@ -236,6 +236,19 @@ def _parse_channel(b: memoryview, s: int) -> tuple[int, str, int, str]:
     return cid, topic, sid, enc
 
 
+def _definition(m: _Mcap, op: int, b: memoryview, s: int) -> bool:
+    """Record a Schema or Channel record into ``m``; False for any other record."""
+    if op == 0x03:
+        sid, name, enc = _parse_schema(b, s)
+        m.schemas[sid] = (name, enc)
+    elif op == 0x04:
+        cid, topic, sid, enc = _parse_channel(b, s)
+        m.channels[cid] = (topic, sid, enc)
+    else:
+        return False
+    return True
+
+
 def _parse_mcap(b: memoryview) -> _Mcap:
     n = len(b)
     if n < 16 or bytes(b[:8]) != MCAP_MAGIC:
@@ -251,13 +264,9 @@ def _parse_mcap(b: memoryview) -> _Mcap:
         raise _Corrupt('corrupt MCAP footer')
     m.chunks = []
     for op, s, _e in _records(b, summary_start, n - 8 - 29):
-        if op == 0x03:
-            sid, name, enc = _parse_schema(b, s)
-            m.schemas[sid] = (name, enc)
-        elif op == 0x04:
-            cid, topic, sid, enc = _parse_channel(b, s)
-            m.channels[cid] = (topic, sid, enc)
-        elif op == 0x08:
+        if _definition(m, op, b, s):
+            continue
+        if op == 0x08:
             t0, t1, off, length = struct.unpack_from('<QQQQ', b, s)
             mlen = _U32.unpack_from(b, s + 32)[0]
             ent = np.frombuffer(b, dtype=_MAP16_64, count=mlen // 10, offset=s + 36)
@@ -341,13 +350,9 @@ def _scan_records(b: memoryview | np.ndarray, start: int, end: int, m: _Mcap, wa
     """Linear scan (no index): schemas/channels into ``m``, wanted messages (cid, log, offset) to sink."""
     mv = memoryview(b) if isinstance(b, np.ndarray) else b
     for op, s, _e in _records(mv, start, end):
-        if op == 0x03:
-            sid, name, enc = _parse_schema(mv, s)
-            m.schemas[sid] = (name, enc)
-        elif op == 0x04:
-            cid, topic, sid, enc = _parse_channel(mv, s)
-            m.channels[cid] = (topic, sid, enc)
-        elif op == 0x05:
+        if _definition(m, op, mv, s):
+            continue
+        if op == 0x05:
             cid = _U16.unpack_from(mv, s)[0]
             if cid in want:
                 sink.append((cid, _U64.unpack_from(mv, s + 6)[0], s - 9, b))

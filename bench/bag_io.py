@@ -47,6 +47,7 @@ def make_series(n_topics: int, n: int, seed: int = 0) -> list[ImuSeries]:
 
 
 def best_of(fn, repeat: int) -> float:
+    """Shortest wall time of ``repeat`` calls (others' load on a shared machine only adds time)."""
     best = float('inf')
     for _ in range(repeat):
         t = time.perf_counter()
@@ -108,6 +109,7 @@ def main() -> None:
     ap.add_argument('--topics', type=int, default=4)
     ap.add_argument('--baseline-messages', type=int, default=40_000)
     ap.add_argument('--sqlite', action='store_true', help='also time the SQLite3 storage')
+    ap.add_argument('--repeat', type=int, default=5, help='best of N runs (the machine may be shared)')
     args = ap.parse_args()
     n = 12_000 if args.quick else 360_000
     series = make_series(args.topics, n)
@@ -123,9 +125,9 @@ def main() -> None:
                 shutil.rmtree(bag, ignore_errors=True)
                 write_imu_bag(bag, series, storage=storage)
 
-            tw = best_of(write, 2)
+            tw = best_of(write, args.repeat)
             read_imu_bag(bag)  # page cache warm-up
-            tr = best_of(lambda bag=bag: read_imu_bag(bag), 3)
+            tr = best_of(lambda bag=bag: read_imu_bag(bag), args.repeat)
             size = sum(p.stat().st_size for p in bag.iterdir())
             base_r = rosbags_read_rate(bag, args.baseline_messages)
             base_w = rosbags_write_rate(series, tmp / f'base_{storage}', args.baseline_messages, storage)

@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
-ENV := source $(VENV)/bin/activate && source install/setup.bash
+ENV := . ./env.sh
 
 .PHONY: setup build demo test lint bags bench clean
 
@@ -21,8 +21,13 @@ build: $(STAMP)
 	  || { cat log/colcon-build.err; exit 1; }
 	@echo "installed: install/virtual_gyro/lib/virtual_gyro/"
 
+# The main job on the bundled data: calibrate the static 4-gyro bag, fuse it, print before/after.
 demo: setup
-	$(ENV) && bash tools/demo.sh
+	mkdir -p out
+	. ./env.sh && calibration_node bags/static4 --output out/static4_cal.yaml --plot out/static4_allan.png --quiet
+	. ./env.sh && fuse_bag bags/static4 out/static4_fused --calibration out/static4_cal.yaml \
+	  --report out/static4_report.md --plot out/static4_fused.png --no-progress
+	@echo "outputs in out/: calibration YAML, Allan plot, fused bag, report"
 
 test: setup
 	$(ENV) && python -m pytest -q test

@@ -115,6 +115,33 @@ def test_round_trip_and_rosbags_agree(tmp_path, arrays, storage) -> None:
     msgs = rosbags_messages(bag)
     for s in imu:
         assert_matches_msgs(s, msgs[s.topic])
+    if storage == 'mcap':
+        check_with_mcap_library(bag / 'out_0.mcap', {s.topic: len(s) for s in imu} | {'/truth/bias': 100})
+
+
+def check_with_mcap_library(f: Path, counts: dict[str, int]) -> None:
+    """The `mcap` package (an independent reader) accepts the file: records, CRCs, summary, indexes."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    kinds: dict[str, int] = {}
+    with open(f, 'rb') as fh:
+        for rec in StreamReader(fh, skip_magic=False, validate_crcs=True).records:
+            kinds[type(rec).__name__] = kinds.get(type(rec).__name__, 0) + 1
+    assert kinds['Message'] == sum(counts.values()) and kinds['Footer'] == 1
+    assert kinds['ChunkIndex'] > 1 and kinds['MessageIndex'] >= kinds['ChunkIndex']
+    with open(f, 'rb') as fh:
+        r = make_reader(fh)
+        summary = r.get_summary()
+        assert summary.statistics.message_count == sum(counts.values())
+        stats = summary.statistics.channel_message_counts
+        assert {c.topic: stats[c.id] for c in summary.channels.values()} == counts
+        assert {s.name for s in summary.schemas.values()} == {IMU, V3S}
+        seen: dict[str, int] = {}
+        for _schema, channel, message in r.iter_messages(log_time_order=True):
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+            assert message.sequence == seen[channel.topic] - 1
+        assert seen == counts
+        assert [m.name for m in r.iter_metadata()] == ['rosbag2']
 
 
 @pytest.mark.parametrize('variant', ['mcap-zstd', 'mcap-plain', 'mcap-file-zstd', 'mcap-message-zstd',

@@ -200,3 +200,13 @@ def test_vector3_stamped_round_trip(nchar: int) -> None:
         np.testing.assert_array_equal(back.stamp_ns, v.stamp_ns)
         np.testing.assert_array_equal(back.vector, v.vector)
         assert back.frame_id == v.frame_id
+
+
+def test_encoders_refuse_nan() -> None:
+    with pytest.raises(ValueError, match='gyro'):
+        imu_cdr.encode_imu_one(0, 'f', np.array([0.0, np.nan, 0.0]), np.zeros(3))
+    s = _series(np.random.default_rng(1), 3, 'f')
+    s.stamp_ns = np.arange(3)
+    s.accel_cov[1, 4] = np.inf
+    with pytest.raises(ValueError, match='accel_cov'):
+        imu_cdr.encode_imu_batch(s)

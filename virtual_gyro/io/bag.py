@@ -85,7 +85,6 @@ class _Bag:
     storage: str  # 'mcap' | 'sqlite3'
     files: list[Path]
     compression_mode: str = ''  # '', 'file', 'message'
-    topics: dict[str, _Topic] = field(default_factory=dict)
 
 
 def _sniff(p: Path) -> str | None:

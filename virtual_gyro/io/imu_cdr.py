@@ -13,6 +13,8 @@ module passes rosbags' generic deserializer), keeping this module free of rosbag
 
 from __future__ import annotations
 
+import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -319,26 +321,28 @@ def decode_vector3_batch(payloads: Sequence[bytes | memoryview], *, topic: str =
 
 
 # ----------------------------------------------------------------------------------------- single message
+_ONE = {e: struct.Struct(e + 'iII') for e in '<>'}
+# gyro and accel, skipping orientation (+ covariance) and the gyro covariance
+_GYRO_ACCEL = {e: struct.Struct(e + f'{8 * 13}x3d{8 * 9}x3d') for e in '<>'}
+
+
 def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.ndarray]:
     """Decode one sensor_msgs/Imu CDR payload: ``(stamp_ns, frame_id, gyro(3), accel(3))``.
 
-    Raises ValueError if the payload is not plain CDR or does not match the Imu layout.
+    For single messages (the live node's raw subscriptions). Raises ValueError if the payload is
+    not plain CDR or does not match the Imu layout.
     """
-    raw = bytes(raw)
     size = len(raw)
     if size < _HEAD + 296 or raw[0] != 0 or raw[1] > 1:
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
-    big = raw[1] == 0
-    order = 'big' if big else 'little'
-    strlen = int.from_bytes(raw[12:16], order)
+    e = '>' if raw[1] == 0 else '<'
+    sec, nsec, strlen = _ONE[e].unpack_from(raw, 4)
     fixed = payload_size(strlen)
     if not 0 <= size - fixed <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
-    rec = np.frombuffer(raw, dtype=stamped_dtype(fixed, IMU_FIELDS, big_endian=big), count=1)[0]
-    sec = int.from_bytes(raw[4:8], order, signed=True)
-    nsec = int.from_bytes(raw[8:12], order)
-    frame = raw[16:16 + max(strlen - 1, 0)].decode('utf-8', errors='replace')
-    return sec * 1_000_000_000 + nsec, frame, rec['gyro'].astype(np.float64), rec['accel'].astype(np.float64)
+    v = _GYRO_ACCEL[e].unpack_from(raw, _body_start(strlen))
+    frame = bytes(raw[16:16 + max(strlen - 1, 0)]).decode('utf-8', errors='replace')
+    return sec * 1_000_000_000 + nsec, frame, np.array(v[:3]), np.array(v[3:])
 
 
 # ----------------------------------------------------------------------------------------- encoding
@@ -369,6 +373,12 @@ def fill_stamped(arr: np.ndarray, stamp_ns: np.ndarray, frame_id: str, values: d
         arr[name] = v
 
 
+def _check_finite(values: dict[str, np.ndarray]) -> None:
+    for name, v in values.items():
+        if not np.isfinite(v).all():
+            raise ValueError(f'{name} holds NaN or infinite values (never encoded)')
+
+
 def imu_values(series: ImuSeries) -> dict[str, np.ndarray]:
     """The float64 fields of an :class:`ImuSeries` keyed as in :data:`IMU_FIELDS`."""
     return {'orientation': series.orientation, 'orientation_cov': series.orientation_cov, 'gyro': series.gyro,
@@ -385,7 +395,9 @@ def encode_imu_batch(series: ImuSeries) -> list[bytes]:
     """Little-endian CDR payloads of every message of ``series`` (frame_id = ``series.frame_id``)."""
     size = payload_size(len(series.frame_id.encode('utf-8')) + 1)
     arr = np.zeros(len(series), dtype=stamped_dtype(size, IMU_FIELDS))
-    fill_stamped(arr, series.stamp_ns, series.frame_id, imu_values(series))
+    values = imu_values(series)
+    _check_finite(values)
+    fill_stamped(arr, series.stamp_ns, series.frame_id, values)
     return split_payloads(arr.tobytes(), size)
 
 
@@ -393,20 +405,39 @@ def encode_vector3_batch(series: Vector3Series) -> list[bytes]:
     """Little-endian CDR payloads of a geometry_msgs/Vector3Stamped series."""
     size = payload_size(len(series.frame_id.encode('utf-8')) + 1, VECTOR3_FIELDS)
     arr = np.zeros(len(series), dtype=stamped_dtype(size, VECTOR3_FIELDS))
+    _check_finite({'vector': series.vector})
     fill_stamped(arr, series.stamp_ns, series.frame_id, {'vector': series.vector})
     return split_payloads(arr.tobytes(), size)
+
+
+def _floats(x) -> list[float]:
+    return np.asarray(x, dtype=np.float64).ravel().tolist()
+
+
+@lru_cache(maxsize=64)
+def _one_struct(nbytes: int) -> struct.Struct:
+    pad = _align8(12 + nbytes + 1) - (12 + nbytes + 1)
+    return struct.Struct(f'<4siII{nbytes + 1}s{pad}x37d')
 
 
 def encode_imu_one(stamp_ns: int, frame_id: str, gyro: np.ndarray, accel: np.ndarray,
                    gyro_cov: np.ndarray | None = None, accel_cov: np.ndarray | None = None,
                    orientation_cov0: float = -1.0) -> bytes:
-    """One little-endian CDR sensor_msgs/Imu payload (orientation identity, REP 145 cov[0] = −1)."""
-    size = payload_size(len(frame_id.encode('utf-8')) + 1)
-    arr = np.zeros(1, dtype=stamped_dtype(size))
-    ocov = np.zeros(9)
-    ocov[0] = orientation_cov0
-    fill_stamped(arr, np.array([stamp_ns]), frame_id, {
-        'orientation': np.array([0.0, 0.0, 0.0, 1.0]), 'orientation_cov': ocov, 'gyro': gyro,
-        'gyro_cov': np.zeros(9) if gyro_cov is None else np.ravel(gyro_cov),
-        'accel': accel, 'accel_cov': np.zeros(9) if accel_cov is None else np.ravel(accel_cov)})
-    return arr.tobytes()
+    """One little-endian CDR sensor_msgs/Imu payload (orientation identity, REP 145 cov[0] = −1).
+
+    For single messages (raw publishing in the live node); ValueError on NaN or infinite values.
+    """
+    fb = frame_id.encode('utf-8')
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    if not -2**31 <= sec < 2**31:
+        raise ValueError('stamp does not fit builtin_interfaces/Time (int32 seconds)')
+    g = _floats(gyro)
+    a = _floats(accel)
+    gc = [0.0] * 9 if gyro_cov is None else _floats(gyro_cov)
+    ac = [0.0] * 9 if accel_cov is None else _floats(accel_cov)
+    if len(g) != 3 or len(a) != 3 or len(gc) != 9 or len(ac) != 9:
+        raise ValueError('gyro/accel need 3 values, their covariances 9')
+    doubles = [0.0, 0.0, 0.0, 1.0, float(orientation_cov0)] + [0.0] * 8 + g + gc + a + ac
+    if not all(map(math.isfinite, doubles)):
+        raise ValueError('gyro, accel or a covariance holds NaN or infinite values (never encoded)')
+    return _one_struct(len(fb)).pack(ENCAP_LE, sec, nsec, len(fb) + 1, fb, *doubles)

@@ -96,7 +96,7 @@ def role_publisher(a: argparse.Namespace) -> None:
     rclpy.try_shutdown(context=ctx)
 
 
-def _spin_until_stop(ctx, node, stop: Path) -> None:
+def _spin_until_stop(ctx, node, stop: Path, on_check=None) -> None:
     from rclpy.executors import SingleThreadedExecutor
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -104,8 +104,11 @@ def _spin_until_stop(ctx, node, stop: Path) -> None:
     while True:
         ex.spin_once(timeout_sec=0.1)
         k += 1
-        if k % 64 == 0 and stop.exists():
-            return
+        if k % 64 == 0:
+            if on_check is not None:
+                on_check()
+            if stop.exists():
+                return
 
 
 def role_bare(a: argparse.Namespace) -> None:
@@ -115,13 +118,14 @@ def role_bare(a: argparse.Namespace) -> None:
     rclpy, ctx = _ros(a.domain)
     node = rclpy.create_node('bench_bare', context=ctx)
     count = [0]
+    timeline: list[tuple[float, int]] = []
 
     def cb(_raw: bytes) -> None:
         count[0] += 1
     for t in topics(a.n):
         node.create_subscription(Imu, t, cb, qos_profile_sensor_data, raw=True)
-    _spin_until_stop(ctx, node, Path(a.stop))
-    Path(a.out).write_text(json.dumps({'received': count[0]}))
+    _spin_until_stop(ctx, node, Path(a.stop), lambda: timeline.append((time.monotonic(), count[0])))
+    Path(a.out).write_text(json.dumps({'received': count[0], 'timeline': timeline}))
 
 
 def role_relay(a: argparse.Namespace) -> None:
@@ -151,7 +155,13 @@ def role_recorder(a: argparse.Namespace) -> None:
         t = time.monotonic_ns()
         rec.append((decode_imu_one(raw)[0], t))
     node.create_subscription(Imu, a.topic, cb, qos_profile_sensor_data, raw=True)
-    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diag.append(m), 10)
+    received: list[tuple[float, int]] = []      # (arrival, messages the node received in all)
+
+    def on_diag(m) -> None:
+        diag.append(m)
+        total = sum(int(kv.value) for st in m.status for kv in st.values if kv.key == 'received')
+        received.append((time.monotonic(), total))
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     _spin_until_stop(ctx, node, Path(a.stop))
     np.save(a.out, np.array(rec, dtype=np.int64).reshape(-1, 2))
     last = {}
@@ -160,7 +170,7 @@ def role_recorder(a: argparse.Namespace) -> None:
             last[s.name] = {'level': int.from_bytes(s.level, 'little') if isinstance(s.level, bytes)
                             else int(s.level), 'message': s.message,
                             'values': {kv.key: kv.value for kv in s.values}}
-    Path(str(a.out) + '.diag.json').write_text(json.dumps(last))
+    Path(str(a.out) + '.diag.json').write_text(json.dumps({'last': last, 'timeline': received}))
 
 
 # ------------------------------------------------------------------ orchestration
@@ -243,6 +253,20 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     else:
         rc = subj.wait()
     res = {'cpu': (c1 - c0) / (w1 - w0), 'rc': rc}
+    timeline = None
+    if subject == 'bare':
+        timeline = json.loads((tmp / 'bare.json').read_text())['timeline']
+    diag_file = Path(str(rec_out) + '.diag.json')
+    if diag_file.exists():
+        d = json.loads(diag_file.read_text())
+        res['diagnostics'] = d['last']
+        timeline = d['timeline']
+    if timeline:
+        tl = np.array(timeline, dtype=float).reshape(-1, 2)
+        msgs = float(np.interp(w1, tl[:, 0], tl[:, 1]) - np.interp(w0, tl[:, 0], tl[:, 1]))
+        if msgs > 0:
+            res['cpu_us_per_msg'] = (c1 - c0) / msgs * 1e6
+            res['msgs_per_s'] = msgs / (w1 - w0)
     if subject == 'bare':
         return res
     log = np.load(pub_out)
@@ -254,9 +278,6 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     res.update(epochs=len(sent), received=len(lat), dropped=len(sent) - len(lat))
     if len(lat):
         res.update(p50=float(np.percentile(lat, 50)), p99=float(np.percentile(lat, 99)), max=float(lat.max()))
-    diag_file = Path(str(rec_out) + '.diag.json')
-    if diag_file.exists():
-        res['diagnostics'] = json.loads(diag_file.read_text())
     return res
 
 
@@ -283,7 +304,9 @@ def main() -> int:
         print(f'load: {a.n} IMUs x {a.rate:g} Hz, {a.duration:g} s measured per phase '
               f'(after {WARMUP_S:g} s warm-up), ROS_DOMAIN_ID={a.domain}, {os.cpu_count()} cores')
         bare = measure(a, tmp, 'bare')
-        print(f'bare subscriber ({a.n} raw subscriptions): CPU {bare["cpu"] * 100:.1f}% of a core')
+        print(f'bare subscriber ({a.n} raw subscriptions): CPU {bare["cpu"] * 100:.1f}% of a core, '
+              f'{bare.get("msgs_per_s", 0):.0f} msg/s received, '
+              f'{bare.get("cpu_us_per_msg", 0):.1f} us CPU/msg')
         relay = measure(a, tmp, 'relay')
         print(f'bare relay (1 topic): CPU {relay["cpu"] * 100:.1f}%, latency p50 {relay.get("p50", 0):.3f} '
               f'p99 {relay.get("p99", 0):.3f} max {relay.get("max", 0):.3f} ms, '
@@ -294,6 +317,10 @@ def main() -> int:
               f'latency p50 {node.get("p50", 0):.3f} p99 {node.get("p99", 0):.3f} '
               f'max {node.get("max", 0):.3f} ms (target p99 <= 5 ms), '
               f'dropped epochs {node["dropped"]}/{node["epochs"]} (target 0), exit code {node["rc"]}')
+        if 'cpu_us_per_msg' in node and 'cpu_us_per_msg' in bare:
+            print(f'  per input message: fusion_node {node["cpu_us_per_msg"]:.1f} us CPU '
+                  f'({node["msgs_per_s"]:.0f} msg/s received) vs bare {bare["cpu_us_per_msg"]:.1f} us: '
+                  f'{node["cpu_us_per_msg"] / bare["cpu_us_per_msg"]:.2f}x (the CPU ratio at equal load)')
         for name, st in node.get('diagnostics', {}).items():
             v = st['values']
             if name.endswith('filter'):

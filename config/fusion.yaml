@@ -20,3 +20,8 @@ fast_path_tol: 1.0e-8             # relative distance of P to its periodic fixed
                                   #   (measured effect: ~1e-17 rad/s on ω, ~1e-14 rad/s on the biases)
 batch_synchronous: true           # samples with the same body stamp form one stacked update (the same estimate, fewer operations)
 smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth)
+use_white_correlation: true       # stacked updates use the calibration's white-noise cross-correlation (correlation.gyro_white)
+rate_model: random_walk           # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
+                                  #   (extrapolates older samples of slower sensors; try omega_noise_density: 0.001 with it)
+jerk_noise_density: 1.0           # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
+initial_accel_stddev: 10.0        # rad/s^2: prior standard deviation of the angular-acceleration state

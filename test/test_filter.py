@@ -53,7 +53,9 @@ def filterpy_reference(model, engine, s, st, g):
     for k in range(s.size):
         dt = (body[k] - t_last) * 1e-9
         if dt > 0:
-            kf.Q = model.Qc * dt
+            Phi, Qd = model.transition(dt)
+            kf.F = np.eye(model.dim) if Phi is None else Phi
+            kf.Q = Qd
             kf.predict()
         t_last = body[k]
         kf.update(y[k].reshape(3, 1), R=model.R[s[k]], H=model.H[s[k]])
@@ -61,12 +63,13 @@ def filterpy_reference(model, engine, s, st, g):
     return body, xs
 
 
-@pytest.mark.parametrize('mode', ['reduced', 'paper'])
-def test_engine_matches_filterpy_async(mode):
+@pytest.mark.parametrize('mode,rate_model', [('reduced', 'random_walk'), ('paper', 'random_walk'),
+                                             ('reduced', 'acceleration')])
+def test_engine_matches_filterpy_async(mode, rate_model):
     """Mixed rates, phases, jitter, drops, rotations, time offsets: same ω as filterpy to 1e-9 rad/s."""
     sim = async_sim()
     cal = calibration_from_simulation(sim)
-    eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False))
+    eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False, rate_model=rate_model))
     s, st, g, a = merged(sim, eng)
     out = eng.process(s, st, g, a)
     body, xs = filterpy_reference(eng.model, eng, s, st, g)
@@ -124,14 +127,15 @@ def fast_sim(duration=60.0, drop=0.0, seed=5):
     return simulate_array(cfg, seed=seed)
 
 
-@pytest.mark.parametrize('drop', [0.0, 1e-4])
-def test_fast_path_equals_exact(drop):
-    """The frozen periodic gains (entered at 1e-12 convergence, left at each dropout) == exact path."""
+@pytest.mark.parametrize('drop,rate_model', [(0.0, 'random_walk'), (1e-4, 'random_walk'),
+                                             (0.0, 'acceleration')])
+def test_fast_path_equals_exact(drop, rate_model):
+    """The frozen periodic gains (entered at 1e-8 convergence, left at each dropout) == exact path."""
     sim = fast_sim(drop=drop)
     cal = calibration_from_simulation(sim)
     res = []
     for fast in (True, False):
-        eng = FusionEngine(cal, FusionParams(fast_path=fast))
+        eng = FusionEngine(cal, FusionParams(fast_path=fast, rate_model=rate_model))
         res.append((eng.process(*merged(sim, eng)), eng.health()['filter']))
     (o1, h1), (o2, h2) = res
     # no drops: converged after ~16 bias time constants (~1400 epochs), then frozen to the end;

@@ -47,6 +47,7 @@ class Periodic:
     H: list[np.ndarray]
     S_inv_blocks: list[np.ndarray]  # per phase (s_j, 3, 3): inverse of each sensor's S block
     P_post: list[np.ndarray]
+    Phi: list[np.ndarray | None] | None = None   # transition before each phase (None: Φ = I)
 
     @property
     def p(self) -> int:
@@ -96,9 +97,13 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
     nis_cnt = np.zeros(n_sensors, dtype=np.int64)
     sizes = [len(m) for m in per.masks]
 
+    Phis = per.Phi or [None] * p
+
     def one(e: int, x: np.ndarray) -> np.ndarray:
         j = (phase0 + e) % p
         y = gyro[starts[e]:starts[e] + sizes[j]].reshape(-1)
+        if Phis[j] is not None:
+            x = Phis[j] @ x
         nu = y - per.H[j] @ x
         x = x + per.K[j] @ nu
         v = nu.reshape(-1, 3)
@@ -124,6 +129,8 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
         ends = affine_scan(per.period_matrix(), u, x)
         Xs = np.vstack([x[None, :], ends[:-1]])
         for j in range(p):
+            if Phis[j] is not None:
+                Xs = Xs @ Phis[j].T
             nu = Y[j] - Xs @ per.H[j].T
             Xs = Xs + nu @ per.K[j].T
             X[e + j:e + n_per * p:p] = Xs
@@ -156,7 +163,7 @@ class ConvergenceMonitor:
 
     def reset(self) -> None:
         self.keys: list[tuple[int, int]] = []
-        self.recent: list[tuple] = []   # per epoch (sensors, K, H, S_inv_blocks, P_post)
+        self.recent: list[tuple] = []   # per epoch (sensors, K, H, S_inv_blocks, P_post, Φ or None)
         self.p = 0
         self.streak = 0
         self.snap: np.ndarray | None = None
@@ -204,12 +211,17 @@ class ConvergenceMonitor:
             return Periodic(keys=list(self.keys[-p:]), masks=[it[0] for it in items],
                             K=[it[1] for it in items], F=self._F(items),
                             H=[it[2] for it in items], S_inv_blocks=[it[3] for it in items],
-                            P_post=[it[4] for it in items])
+                            P_post=[it[4] for it in items], Phi=[it[5] for it in items])
         return None
 
     @staticmethod
     def _F(items: list[tuple]) -> list[np.ndarray]:
-        return [np.eye(it[1].shape[0]) - it[1] @ it[2] for it in items]
+        """Per epoch F = (I - K H) Φ: x⁺ = F x⁺_prev + K y."""
+        out = []
+        for it in items:
+            F = np.eye(it[1].shape[0]) - it[1] @ it[2]
+            out.append(F if it[5] is None else F @ it[5])
+        return out
 
     def _radius(self) -> float:
         """Spectral radius of the period's closed-loop transition A = Π (I - K_j H_j)."""

@@ -65,6 +65,9 @@ class FusionParams:
     - ``use_white_correlation``: in stacked updates, use the calibration's white-noise
       cross-correlation ``gyro_white_correlation`` between samples at the same stamp (the paper's R
       is diagonal). Sequential (non-batch) updates always treat samples as independent.
+    - ``rate_model``: 'random_walk' (the paper's ω, default) or 'acceleration' (an angular
+      acceleration state α, driven by ``jerk_noise_density`` in rad/s³/√Hz, prior
+      ``initial_accel_stddev`` rad/s²): it extrapolates older samples of slower sensors.
     - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
       smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
     """
@@ -84,6 +87,9 @@ class FusionParams:
     batch_synchronous: bool = True
     smooth_omega_noise_density: float = 0.01
     use_white_correlation: bool = True
+    rate_model: str = 'random_walk'
+    jerk_noise_density: float = 1.0
+    initial_accel_stddev: float = 10.0
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -135,6 +141,12 @@ class FusionParams:
             raise bad('accel_noise_density', f'must be > 0, got {self.accel_noise_density!r}')
         if not (math.isfinite(self.smooth_omega_noise_density) and self.smooth_omega_noise_density > 0):
             raise bad('smooth_omega_noise_density', f'must be > 0, got {self.smooth_omega_noise_density!r}')
+        if self.rate_model not in ('random_walk', 'acceleration'):
+            raise bad('rate_model', f"expected 'random_walk' or 'acceleration', got {self.rate_model!r}")
+        for k in ('jerk_noise_density', 'initial_accel_stddev'):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise bad(k, f'must be > 0, got {v!r}')
         if not (self.fast_path_tol > 0):
             raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
 
@@ -212,8 +224,10 @@ class FusionEngine:
             calibration, params.omega_noise_density, mode=params.model_mode,
             initial_bias_stddev=params.initial_bias_stddev,
             initial_rate_stddev=params.initial_rate_stddev,
-            fold_bias_instability=params.fold_bias_instability)
+            fold_bias_instability=params.fold_bias_instability, rate_model=params.rate_model,
+            jerk_noise_density=params.jerk_noise_density, initial_accel_stddev=params.initial_accel_stddev)
         m = self.model
+        self._trans: dict[int, tuple] = {}
         n = calibration.n
         self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
                                    dtype=np.int64)
@@ -283,6 +297,14 @@ class FusionEngine:
 
     # ------------------------------------------------------------------ processing
 
+    def _transition(self, dt_ns: int) -> tuple:
+        tr = self._trans.get(dt_ns)
+        if tr is None:
+            if len(self._trans) > 4096:
+                self._trans.clear()
+            tr = self._trans[dt_ns] = self.model.transition(dt_ns * 1e-9)
+        return tr
+
     def _hr(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
         """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""
         hr = self._H.get(mask)
@@ -338,11 +360,11 @@ class FusionEngine:
         # records: index 0 = the state before this call (if any), then one per epoch
         d = self.model.dim
         Xr = np.empty((E + 1, d))
-        Pr = np.empty((E + 1, 3, 3))
+        om = self.model.out
+        no = om.stop - om.start
+        Pr = np.empty((E + 1, no, no))
         Xr[0] = self.x
-        Pr[0] = self.P[self.model.omega, self.model.omega]
-        om = self.model.omega
-        Qc = self.model.Qc
+        Pr[0] = self.P[om, om]
         Plist: list[np.ndarray] = []
         e = 0
         while e < E:
@@ -352,7 +374,7 @@ class FusionEngine:
                     X, ns, nc = run_periodic(self.periodic, self.x, self.phase, y, starts[e:e + run], self.n)
                     Xr[e + 1:e + 1 + run] = X
                     p = self.periodic.p
-                    Pww = np.stack([P[om, om] for P in self.periodic.P_post])
+                    Pww = np.stack([P[om, om] for P in self.periodic.P_post])   # out block
                     Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
                     self.nis_sum += ns
                     self.nis_cnt += nc
@@ -370,8 +392,14 @@ class FusionEngine:
             # exact epoch
             s0, sz = starts[e], ep_size[e]
             H, R, sens = self._hr(int(ep_mask[e]))
+            Phi = None
             if ep_dt[e]:
-                self.P = self.P + Qc * (ep_dt[e] * 1e-9)
+                Phi, Qd = self._transition(int(ep_dt[e]))
+                if Phi is None:
+                    self.P = self.P + Qd
+                else:
+                    self.x = Phi @ self.x
+                    self.P = Phi @ self.P @ Phi.T + Qd
             self.x, self.P, K, nu, S = update(self.x, self.P, H, R, y[s0:s0 + sz].reshape(-1))
             ar = np.arange(sz)
             blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
@@ -385,8 +413,8 @@ class FusionEngine:
             self.t_last = int(ep_stamp[e])
             self.exact_epochs += 1
             if self.params.fast_path and self.n < 63:
-                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])), (sens, K, H, blocks, self.P),
-                                        self.P)
+                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])),
+                                        (sens, K, H, blocks, self.P, Phi), self.P)
                 if per is not None:
                     self.periodic = per
                     self.phase = 0
@@ -394,6 +422,21 @@ class FusionEngine:
         if self.recorder is not None and E:
             self.recorder.append((ep_stamp.copy(), Xr[1:].copy(), Plist))
         return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body)
+
+    def _extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ν and its covariance predicted dt seconds past the records (X full state, Pout the
+        out-block of P): Φ = I, or with the acceleration state ν + dt·α."""
+        m = self.model
+        om = m.omega
+        q = m.Qc[om, om]
+        if not m.accel_state:
+            return X[:, om], Pout + q[None] * dt[:, None, None]
+        d = dt[:, None, None]
+        w = X[:, om] + dt[:, None] * X[:, m.alpha]
+        Pnn, Pna, Pan, Paa = Pout[:, :3, :3], Pout[:, :3, 3:], Pout[:, 3:, :3], Pout[:, 3:, 3:]
+        qj = m.jerk_density ** 2
+        cov = Pnn + d * (Pna + Pan) + d ** 2 * Paa + q[None] * d + qj * d ** 3 / 3 * np.eye(3)[None]
+        return w, cov
 
     def _order_filter(self, sensor, body, gyro, accel) -> np.ndarray:
         """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
@@ -482,10 +525,8 @@ class FusionEngine:
         rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
         dtp = (out_t - rec_stamp[rec]) * 1e-9
         Xo = Xr[rec]
-        m = self.model
-        om = m.omega
-        omega = Xo[:, om]
-        cov = Pr[rec] + m.Qc[om, om][None] * dtp[:, None, None] + (self.sigma_c ** 2) * np.eye(3)[None]
+        omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
+        cov = cov + (self.sigma_c ** 2) * np.eye(3)[None]
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
         info = self.accel_info
         acc = np.zeros((K, 3))
@@ -553,12 +594,13 @@ def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000
 
 
 def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> EstimateBatch:
-    """Offline Rauch-Tung-Striebel smoothing (Φ = I) of the whole record; same output times.
+    """Offline Rauch-Tung-Striebel smoothing of the whole record; same output times.
 
     The model uses ``params.smooth_omega_noise_density`` for ω (the smoother has no lag to fear).
 
     Runs the causal filter with a recorder, then the backward pass over the epochs:
-    C_k = P_k (P_k + Qc·Δ_k)⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - x_k), P̂_k = P_k + C_k (P̂_{k+1} - P⁻_{k+1}) C_kᵀ.
+    P⁻_{k+1} = Φ P_k Φᵀ + Q_d, C_k = P_k Φᵀ (P⁻_{k+1})⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - Φ x_k),
+    P̂_k = P_k + C_k (P̂_{k+1} - P⁻_{k+1}) C_kᵀ (Φ = I for the random-walk rate model).
     In the steady state P_k repeats per phase, so C_k is computed once per (phase, Δ). Output
     between epochs (rate mode) uses the same formula for the intermediate time.
     """
@@ -573,26 +615,28 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     Ps = [P for r in eng.recorder for P in r[2]]
     E = stamps.size
     m = eng.model
-    Qc = m.Qc
     om = m.omega
+    eye = np.eye(m.dim)
     Xs = X.copy()
     Pss = np.empty((E, 3, 3))
     Pcur = Ps[-1]
     Pss[-1] = Pcur[om, om]
     cache: dict = {}
     for k in range(E - 2, -1, -1):
-        dt = (stamps[k + 1] - stamps[k]) * 1e-9
-        key = (id(Ps[k]), id(Ps[k + 1]), stamps[k + 1] - stamps[k])
+        dt_ns = int(stamps[k + 1] - stamps[k])
+        key = (id(Ps[k]), dt_ns)
         cp = cache.get(key)
         if cp is None:
-            Pp = Ps[k] + Qc * dt
-            C = np.linalg.solve(Pp, Ps[k]).T
-            cp = (C, Pp)
+            Phi, Qd = eng._transition(dt_ns) if dt_ns else (None, np.zeros_like(m.Qc))
+            Phi = eye if Phi is None else Phi
+            Pp = Phi @ Ps[k] @ Phi.T + Qd
+            C = np.linalg.solve(Pp, Phi @ Ps[k]).T          # P_k Φᵀ (P⁻_{k+1})⁻¹
+            cp = (C, Pp, Phi)
             if len(cache) > 4096:
                 cache.clear()
             cache[key] = cp
-        C, Pp = cp
-        Xs[k] = X[k] + C @ (Xs[k + 1] - X[k])
+        C, Pp, Phi = cp
+        Xs[k] = X[k] + C @ (Xs[k + 1] - Phi @ X[k])
         Pcur = Ps[k] + C @ (Pcur - Pp) @ C.T
         Pss[k] = Pcur[om, om]
     # outputs at the causal output times
@@ -602,13 +646,20 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     d1 = (causal.stamp_ns - stamps[e]) * 1e-9
     for k in np.flatnonzero((d1 > 0) & (e < E - 1)):
         j = e[k]
-        d2 = (stamps[j + 1] - stamps[j]) * 1e-9
-        Pt = Ps[j] + Qc * d1[k]
-        C = np.linalg.solve(Ps[j] + Qc * d2, Pt).T
-        xt = X[j] + C @ (Xs[j + 1] - X[j])
+        t1 = int(causal.stamp_ns[k] - stamps[j])
+        t2 = int(stamps[j + 1] - causal.stamp_ns[k])
+        P1, Q1 = m.transition(t1 * 1e-9)
+        P2, Q2 = m.transition(t2 * 1e-9)
+        P1 = eye if P1 is None else P1
+        P2 = eye if P2 is None else P2
+        xt_prior = P1 @ X[j]
+        Pt = P1 @ Ps[j] @ P1.T + Q1
+        C = np.linalg.solve(P2 @ Pt @ P2.T + Q2, P2 @ Pt).T
+        xt = xt_prior + C @ (Xs[j + 1] - P2 @ xt_prior)
         omega[k] = xt[om]
-        # bounded by the nearer smoothed epoch's covariance plus the random walk of ν meanwhile
-        cov[k] = np.maximum(Pss[j], Pss[j + 1]) + Qc[om, om] * min(d1[k], d2 - d1[k])
+        # bounded by the larger neighbouring smoothed covariance plus the random walk of ν meanwhile
+        cov[k] = np.maximum(Pss[j], Pss[j + 1]) + Q1[om, om] if t1 <= t2 else \
+            np.maximum(Pss[j], Pss[j + 1]) + Q2[om, om]
     cov = cov + (eng.sigma_c ** 2) * np.eye(3)[None]
     biases = (Xs[e] @ eng.bias_full.reshape(3 * eng.n, -1).T).reshape(len(e), eng.n, 3) + eng.gyro_bias[None]
     return EstimateBatch(stamp_ns=causal.stamp_ns, omega=omega, omega_cov=cov, accel=causal.accel,

@@ -65,10 +65,47 @@ class Model:
     weights_from: str        # 'random_walk' or 'white' (the fallback)
     P0: np.ndarray           # (dim, dim) initial covariance
     K_eff: np.ndarray        # (N, 3) the bias random walk used in Q (rad/s/√s)
+    rate_model: str = 'random_walk'   # or 'acceleration': an angular-acceleration state α after ν
+    jerk_density: float = 0.0         # rad/s³/√Hz: the α random walk ('acceleration')
+
+    @property
+    def accel_state(self) -> bool:
+        return self.rate_model == 'acceleration'
 
     @property
     def omega(self) -> slice:
+        """ν (or the paper's ω): the 3 rows after the biases."""
+        k = self.dim - (6 if self.accel_state else 3)
+        return slice(k, k + 3)
+
+    @property
+    def alpha(self) -> slice:
         return slice(self.dim - 3, self.dim)
+
+    @property
+    def out(self) -> slice:
+        """The rows the outputs need: ν, and α with the acceleration state."""
+        return slice(self.omega.start, self.dim)
+
+    def transition(self, dt: float) -> tuple[np.ndarray | None, np.ndarray]:
+        """(Φ, Q_d) over dt seconds. Φ = I (returned as None) for the random-walk rate model.
+
+        With the acceleration state: ν̇ = α, α̇ = jerk white noise (density q_j): Φ = I + dt·E,
+        Q_d = Qc·dt + q_j²·[[dt³/3, dt²/2], [dt²/2, dt]] on (ν, α) per axis.
+        """
+        Qd = self.Qc * dt
+        if not self.accel_state:
+            return None, Qd
+        om, al = self.omega, self.alpha
+        Phi = np.eye(self.dim)
+        Phi[om, al] = dt * np.eye(3)
+        q = self.jerk_density ** 2
+        Qd = Qd.copy()
+        Qd[om, om] += q * dt ** 3 / 3 * np.eye(3)
+        Qd[om, al] += q * dt ** 2 / 2 * np.eye(3)
+        Qd[al, om] += q * dt ** 2 / 2 * np.eye(3)
+        Qd[al, al] += q * dt * np.eye(3)
+        return Phi, Qd
 
 
 def effective_random_walk(N: np.ndarray, K: np.ndarray, B: np.ndarray, Rr: np.ndarray,
@@ -96,10 +133,17 @@ def _min_variance_weights(info: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
 
 def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 'reduced',
                 initial_bias_stddev: float = 0.01, initial_rate_stddev: float = 1.0,
-                fold_bias_instability: bool = True) -> Model:
-    """Build the paper's (``mode='paper'``) or the observable reduced (default) filter model."""
+                fold_bias_instability: bool = True, rate_model: str = 'random_walk',
+                jerk_noise_density: float = 1.0, initial_accel_stddev: float = 10.0) -> Model:
+    """Build the paper's (``mode='paper'``) or the observable reduced (default) filter model.
+
+    ``rate_model='acceleration'`` appends an angular-acceleration state α (3) after ν, driven by
+    ``jerk_noise_density`` (rad/s³/√Hz); ν then also keeps its ``omega_noise_density`` random walk.
+    """
     if mode not in MODES:
         raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    if rate_model not in ('random_walk', 'acceleration'):
+        raise ValueError(f"rate_model must be 'random_walk' or 'acceleration', got {rate_model!r}")
     n = cal.n
     rot = np.array([rotation_matrix(s.rotation) for s in cal.sensors])
     Nd = np.array([s.gyro.noise_density for s in cal.sensors])          # (N, 3)
@@ -159,9 +203,19 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
         bias_map[:, :nb - 3] = Rblk.T @ U
     Qc = T @ Qx @ T.T
     P0 = T @ P0x @ T.T
+    if rate_model == 'acceleration':
+        # α: appended to both the paper state and the filter state, mapped by the identity
+        d = T.shape[0]
+        T = scipy.linalg.block_diag(T, np.eye(3))
+        Qc = scipy.linalg.block_diag(Qc, np.zeros((3, 3)))
+        P0 = scipy.linalg.block_diag(P0, initial_accel_stddev ** 2 * np.eye(3))
+        H = np.concatenate([H, np.zeros((n, 3, 3))], axis=2)
+        bias_map = np.hstack([bias_map, np.zeros((nb, 3))])
+        assert T.shape[0] == d + 3
     return Model(n=n, mode=mode, dim=T.shape[0], rot=rot, Qc=0.5 * (Qc + Qc.T), H=H, R=Rm, T=T,
                  bias_map=bias_map, W=W, common_mode_rrw=0.5 * (cm + cm.T), weights_from=weights_from,
-                 P0=0.5 * (P0 + P0.T), K_eff=Keff)
+                 P0=0.5 * (P0 + P0.T), K_eff=Keff, rate_model=rate_model,
+                 jerk_density=float(jerk_noise_density) if rate_model == 'acceleration' else 0.0)
 
 
 def common_mode_drift(cal: Calibration, model: Model) -> dict[str, np.ndarray]:

@@ -12,6 +12,9 @@ noises, and the prediction treats the output ν̂ that way:
 - **drift part** (B, K, R of IEEE Std 952) through the DC gain of the filter, which is the
   common-mode weights W (model.py): (2 ln2/π)·B_c² + K_c²·τ/3 + R_c²·τ²/2.
 
+With the angular-acceleration state (``rate_model='acceleration'``) Φ = I + T·E and
+F = (I - K·H)Φ is decomposed with a general (complex) eigen-decomposition; the sums are the same.
+
 The paper's "bias stability" over a window w on a record of length D adds the drift seen about the
 record mean: K_c²·D/6 + R_c²·D²/12 + (2 ln2/π)·B_c².
 
@@ -97,7 +100,9 @@ def steady_state(model: Model, T: float, cal: Calibration | None = None, correla
     H = np.vstack([model.H[i] for i in range(n)])
     R = epoch_noise(model, cal, tuple(range(n)), correlated) if cal is not None \
         else scipy.linalg.block_diag(*model.R)
-    Pm = scipy.linalg.solve_discrete_are(np.eye(model.dim), H.T, model.Qc * T, R)
+    Phi, Qd = model.transition(T)
+    Phi = np.eye(model.dim) if Phi is None else Phi
+    Pm = scipy.linalg.solve_discrete_are(Phi.T, H.T, Qd, R)
     Pm = 0.5 * (Pm + Pm.T)
     S = H @ Pm @ H.T + R
     K = np.linalg.solve(S, H @ Pm).T
@@ -116,17 +121,26 @@ def _modal(F_sym_half: np.ndarray, Pm: np.ndarray, Pp: np.ndarray):
     return np.clip(lam, 0.0, 1.0 - 1e-15), V, Vinv
 
 
+def _log(lam: np.ndarray) -> np.ndarray:
+    if np.iscomplexobj(lam):
+        return np.log(np.where(lam == 0, 1e-300, lam))
+    return np.log(np.maximum(lam, 1e-300))
+
+
+def _sums(m: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """D(m, λ) = Σ_{i,j<m} λ^|i-j| and X(m, λ) = Σ_{i,j<m} λ^(m+j-i), for (M, 1) m and (1, J) λ."""
+    eps = 1.0 - lam
+    one_m = -np.expm1(m * _log(lam))            # 1 - λ^m, accurate for λ near 1
+    D = m * (1 + lam) / eps - 2 * lam * one_m / eps ** 2
+    X = lam * one_m ** 2 / eps ** 2
+    return D, X
+
+
 def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
     """(1/m²) Σ_j a_j [D(m, λ_j) - X(m, λ_j)] for cluster sizes m (M,), weights a (J, 3)."""
     m = np.asarray(m, dtype=float)[:, None]
-    lam = lam[None, :]
-    eps = 1.0 - lam
-    lm = np.exp(m * np.log(np.maximum(lam, 1e-300)))
-    one_m = -np.expm1(m * np.log(np.maximum(lam, 1e-300)))   # 1 - λ^m
-    D = m * (1 + lam) / eps - 2 * lam * one_m / eps ** 2
-    X = lam * one_m ** 2 / eps ** 2
-    del lm
-    return ((D - X) @ a) / m ** 2
+    D, X = _sums(m, lam[None, :])
+    return np.real((D - X) @ a) / m ** 2
 
 
 def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
@@ -137,12 +151,19 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     model = build_model(arr, omega_noise_density, **model_kw)
     T = 1.0 / arr.sensors[0].rate_hz
     Pm, Pp, K, H, R = steady_state(model, T, arr, use_white_correlation)
+    Phi, _ = model.transition(T)
     F = np.eye(model.dim) - K @ H
+    if Phi is not None:
+        F = F @ Phi
     om = model.omega
     C = np.zeros((3, model.dim))
     C[:, om] = np.eye(3)
     Sigma = scipy.linalg.solve_discrete_lyapunov(F, K @ R @ K.T)
-    lam, V, Vinv = _modal(F, Pm, Pp)
+    if Phi is None:
+        lam, V, Vinv = _modal(F, Pm, Pp)
+    else:   # F = (I - KH)Φ is not similar to a symmetric matrix: general eigen-decomposition
+        lam, V = np.linalg.eig(F)
+        Vinv = np.linalg.inv(V)
     CV = C @ V                                 # (3, d)
     B = Vinv @ Sigma @ C.T                     # (d, 3)
     a = (CV.T * B)                             # (d, 3): a_j per axis (diagonal of R(l))
@@ -158,20 +179,16 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     bs = {}
     for w in (0.01, 1.0):
         mw = max(1.0, round(w / T))
-        mm = np.array([mw])[:, None]
-        lam_ = lam[None, :]
-        eps = 1.0 - lam_
-        one_m = -np.expm1(mm * np.log(np.maximum(lam_, 1e-300)))
-        D = mm * (1 + lam_) / eps - 2 * lam_ * one_m / eps ** 2
-        var_w = (D @ a)[0] / mw ** 2
+        D, _ = _sums(np.array([[mw]]), lam[None, :])
+        var_w = np.real(D @ a)[0] / mw ** 2
         var_d = (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
                  + FLICKER * drift['bias_instability'] ** 2)
         bs[w] = np.sqrt(np.maximum(var_w, 0) + var_d)
     # transfer from the true rate: G(z) = C (I - F z⁻¹)⁻¹ K H_ω
     Hw = H[:, om]
     KHw = Vinv @ K @ Hw                         # modal input (d, 3)
-    dc = np.einsum('aj,ja->a', CV, KHw / (1 - lam)[:, None])
-    first = np.einsum('aj,ja->a', CV, KHw * (lam / (1 - lam) ** 2)[:, None])
+    dc = np.real(np.einsum('aj,ja->a', CV, KHw / (1 - lam)[:, None]))
+    first = np.real(np.einsum('aj,ja->a', CV, KHw * (lam / (1 - lam) ** 2)[:, None]))
     lag = T * first / dc
     f = np.logspace(-3, math.log10(0.5 / T), 400)
     z1 = np.exp(-2j * np.pi * f * T)            # z⁻¹

@@ -328,7 +328,9 @@ def _predict_main(argv: Sequence[str]) -> int:
     if not args.duration > 0:
         raise UserError(f'--duration must be > 0, got {args.duration:g}')
     pr = predict(cal, q, args.sensors, duration_s=args.duration, mode=params.model_mode,
-                 fold_bias_instability=params.fold_bias_instability)
+                 fold_bias_instability=params.fold_bias_instability,
+                 use_white_correlation=params.use_white_correlation, rate_model=params.rate_model,
+                 jerk_noise_density=params.jerk_noise_density)
     dh = lambda v: np.asarray(from_si(v, 'deg_per_h'))  # noqa: E731
     print(f'virtual gyro of {pr.n_sensors} sensors at {pr.rate_hz:g} Hz, omega_noise_density = {q:g} '
           f'rad/s^2/sqrt(Hz) (steady-state Riccati; values per body axis x/y/z, °/h)')

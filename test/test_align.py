@@ -5,11 +5,20 @@ Every expectation here is exact (integer stamps, counts, orders): no statistics 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from virtual_gyro.core.align import ACCEPTED, DUPLICATE, INVALID, JUMP, LATE, Aligner
+from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, merge_samples
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.tools.simulate import load_config_file
+
+ROOT = Path(__file__).resolve().parents[1]
 
 MS = 1_000_000
 G = (0.1, 0.2, 0.3)
@@ -198,3 +207,39 @@ def test_a_jump_of_the_clock_between_checks_excludes_nobody():
     assert al.active() == [True, True]
     al.check_timeouts(1_700_000_000 * 10**9 + 120 * MS)
     assert al.active() == [False, False]
+
+
+@pytest.mark.parametrize('mode', ['reference', 'rate'])
+def test_aligner_then_engine_equals_one_offline_call(mode):
+    """The live path without DDS: messages arrive per sensor in order, sensors interleaved with
+    random delays (< max_latency); the aligner's batches fed to the engine with their watermarks
+    give the numbers of one offline call on the sorted samples (the same arithmetic: 1e-12)."""
+    cfg = SimulationConfig.from_dict(load_config_file(ROOT / 'config' / 'simulate_dynamic4.yaml'),
+                                     duration_s=3.0)
+    sim = simulate_array(cfg)
+    cal = calibration_from_simulation(sim)
+    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
+    offline = FusionEngine(cal, params)
+    s, st, g, a, _ = merge_samples(offline, sim.sensors)
+    off = offline.process(s, st, g, a)
+
+    live = FusionEngine(cal, params)
+    al = Aligner(cal.n, [int(x) for x in live.offsets_ns], 30 * MS, 10**15, 10**12)
+    rng = np.random.default_rng(7)
+    # arrival = stamp + a random transport delay, kept in order per sensor
+    arrival = st + rng.integers(0, 10 * MS, st.size)
+    for i in range(cal.n):
+        sel = np.flatnonzero(s == i)
+        arrival[sel] = np.maximum.accumulate(arrival[sel[np.argsort(st[sel], kind='stable')]])
+    out = []
+    for j in np.argsort(arrival, kind='stable'):
+        assert al.push(int(s[j]), int(st[j]), g[j], a[j], int(arrival[j])) == ACCEPTED
+        if (b := al.release()) is not None:
+            out.append(live.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns))
+    if (b := al.flush()) is not None:
+        out.append(live.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns))
+    got = EstimateBatch.concat(out)
+    assert np.array_equal(got.stamp_ns, off.stamp_ns)
+    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-12, atol=1e-24)
+    np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-12)

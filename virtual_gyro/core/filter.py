@@ -1,6 +1,6 @@
-"""Kalman-filter mechanics for Φ = I models: exact updates, the periodic steady-state fast path, RTS.
+"""Kalman-filter mechanics: exact updates and the periodic steady-state fast path.
 
-- :func:`update`: one (batch or single-sensor) measurement update, Joseph form (paper eqs. 9-11).
+- :func:`update`: one (batch or single-sensor) measurement update (paper eqs. 9-11).
   Samples sharing a stamp may be stacked: that is the same estimate as updating them one by one.
 - :class:`Periodic`: the converged gains of a repeating pattern of epochs. Once P has converged
   (:class:`ConvergenceMonitor`), the filter is linear time-invariant per period,
@@ -9,7 +9,9 @@
   replacement of the time-varying filter because it is entered only when P is within
   ``tol`` (default 1e-8, relative) of its periodic fixed point; measured effect on ω: ~1e-17 rad/s,
   on the biases ~1e-14 rad/s (the slow bias modes carry the remaining P error).
-- :func:`rts_smooth`: Rauch-Tung-Striebel smoother for Φ = I (offline).
+- Transitions: Φ = I for the paper's random-walk rate; with the angular-acceleration state each
+  phase carries its Φ_j and F_j = (I - K_j H_j) Φ_j. The RTS smoother is
+  :func:`virtual_gyro.core.fusion.smooth_all` (it needs the engine's records).
 """
 
 from __future__ import annotations
@@ -235,20 +237,3 @@ class ConvergenceMonitor:
         lam = self._radius() if lam is None else lam
         periods = int(min(1e6, np.ceil(1.0 / max(1.0 - lam, 1e-7))))
         return self.p * max(8, periods)
-
-
-def rts_smooth(X_post: np.ndarray, P_post: np.ndarray, Qc: np.ndarray, dt_s: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """RTS smoother for Φ = I: epochs k with posteriors (E, d), (E, d, d); dt_s[k] = t_{k+1} - t_k.
-
-    C_k = P_k P_{k+1|k}⁻¹, x̂_k = x_k + C_k (x̂_{k+1} - x_k), P̂_k = P_k + C_k (P̂_{k+1} - P_{k+1|k}) C_kᵀ.
-    """
-    E = X_post.shape[0]
-    Xs = X_post.copy()
-    Ps = P_post.copy()
-    for k in range(E - 2, -1, -1):
-        Pp = P_post[k] + Qc * dt_s[k]
-        C = np.linalg.solve(Pp, P_post[k]).T
-        Xs[k] = X_post[k] + C @ (Xs[k + 1] - X_post[k])
-        Ps[k] = P_post[k] + C @ (Ps[k + 1] - Pp) @ C.T
-    return Xs, Ps

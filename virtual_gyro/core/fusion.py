@@ -1,7 +1,8 @@
 """The fusion engine shared by ``fuse_bag`` (offline) and ``fusion_node`` (live). Pure numpy.
 
 Samples are processed in (body stamp, sensor) order, each at its own stamp: predict P += Qc·Δt
-(Φ = I), then update with that sample (paper eqs. 9-11; see :mod:`virtual_gyro.core.model`).
+(Φ = I; with the optional angular-acceleration state x = Φx, P = ΦPΦᵀ + Q_d), then update with
+that sample (paper eqs. 9-11; see :mod:`virtual_gyro.core.model`).
 Samples sharing one body stamp form one stacked ("batch") update, which is the same estimate as
 updating them one after the other. Once the measurement pattern repeats and P has converged, the
 engine switches to the frozen periodic gains (:mod:`virtual_gyro.core.filter`), an
@@ -561,7 +562,7 @@ def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, .
     g = np.concatenate([x.gyro for x in series])
     a = np.concatenate([x.accel for x in series])
     body = engine.body_stamp(s, st)
-    if body.size and int(body.max()) - int(body.min()) < (1 << 56):
+    if body.size and engine.n < 64 and int(body.max()) - int(body.min()) < (1 << 56):
         o = np.argsort(((body - body.min()) << 6) | s, kind='stable')   # each series is mostly sorted
     else:
         o = np.lexsort((s, body))

@@ -21,17 +21,23 @@
     zero_rate_window_s: 2.0         # s of fused output averaged when ~/zero_rate_update is called (the platform must be still over it)
     zero_rate_auto: false           # true: re-estimate the common-mode bias every second whenever the last window looks still
     zero_rate_still_threshold_rad_s: 0.005  # rad/s: the window counts as still if the std of the fused rate is below this on every axis
-    # ---- the filter (FusionParams; validated by FusionParams.from_dict; a change at runtime restarts the filter)
+    # ---- the filter (FusionParams; the same keys and defaults as config/fusion.yaml for fuse_bag --params;
+    #      validated by FusionParams.from_dict; a change at runtime restarts the filter)
     omega_noise_density: 0.1        # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state (larger = wider bandwidth, less lag, less smoothing)
     output_mode: reference          # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
     reference_sensor: 0             # index into the calibration's sensors (output_mode: reference)
-    output_rate_hz: 100.0           # Hz (output_mode: rate)
-    # common_mode_bias_stddev: 0.0  # rad/s added to the published covariance for the unobservable common-mode bias; unset = from the calibration
-    model_mode: reduced             # reduced = observable state (default); paper = the paper's state (covariance grows along the common mode)
-    initial_bias_stddev: 0.01       # rad/s: prior standard deviation of each bias state
+    output_rate_hz: 100.0           # Hz, body clock (output_mode: rate)
+    # common_mode_bias_stddev: 0.0  # rad/s added to angular_velocity_covariance for the unobservable common-mode bias; unset = from the calibration
+    model_mode: reduced             # reduced = observable state (default); paper = the paper's state (its covariance grows without bound)
+    initial_bias_stddev: 0.01       # rad/s: prior standard deviation of each sensor's bias (after the calibrated turn-on bias is removed)
     initial_rate_stddev: 1.0        # rad/s: prior standard deviation of the rate state
-    fold_bias_instability: true     # fold bias instability B and rate ramp R into each bias random walk (see core/model.py)
+    fold_bias_instability: true     # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
     # accel_noise_density: 0.002    # m/s^2/sqrt(Hz) for sensors whose calibration has none; unset = 2e-3
-    fast_path: true                 # use the frozen periodic gains once P has converged (exact to rounding)
-    fast_path_tol: 1.0e-12          # relative convergence of P before the fast path is entered
+    fast_path: true                 # frozen periodic gains once P has converged (exact to rounding)
+    fast_path_tol: 1.0e-8           # relative distance of P to its periodic fixed point before the fast path is entered
     batch_synchronous: true         # samples with the same body stamp form one stacked update
+    use_white_correlation: true     # stacked updates use the calibration's white-noise cross-correlation
+    rate_model: random_walk         # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
+    jerk_noise_density: 1.0         # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
+    initial_accel_stddev: 10.0      # rad/s^2: prior standard deviation of the angular-acceleration state
+    smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): offline RTS smoother only (fuse_bag --smooth); unused live

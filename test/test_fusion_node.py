@@ -343,3 +343,35 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
     after = t_out[k:]
     assert np.all(after < t0 - int(90e9)), 'nothing of the old timeline after the reset'
     assert after.size >= 0.9 * len(again[0]) and np.all(np.diff(after) > 0)
+
+
+def test_shipped_config_and_launch_file():
+    """config/virtual_gyro.yaml names every node and filter parameter (one name end to end, the
+    same file works for fuse_bag --params); the launch file declares its arguments and compiles
+    (launch/launch_ros are not installed here, so it is not run)."""
+    import ast
+    import dataclasses
+    import re
+
+    import yaml
+
+    from virtual_gyro.nodes.fusion_node import NODE_PARAMS
+    from virtual_gyro.tools.fuse_bag import load_params
+    text = (ROOT / 'config' / 'virtual_gyro.yaml').read_text()
+    params = yaml.safe_load(text)['/**']['ros__parameters']
+    assert set(NODE_PARAMS) <= set(params)
+    commented = set(re.findall(r'^\s*#\s*(\w+):', text, re.M))
+    for f in dataclasses.fields(FusionParams):
+        assert f.name in params or f.name in commented, f.name
+    filt = {k: v for k, v in params.items() if k in {f.name for f in dataclasses.fields(FusionParams)}}
+    assert FusionParams.from_dict(filt) == load_params(ROOT / 'config' / 'virtual_gyro.yaml')
+    # every line that sets a key carries its comment
+    for line in text.splitlines():
+        if re.match(r'^\s{4}\w+:', line):
+            assert '#' in line, line
+    src = (ROOT / 'launch' / 'virtual_gyro.launch.py').read_text()
+    tree = ast.parse(src)
+    declared = {c.args[0].value for c in ast.walk(tree) if isinstance(c, ast.Call)
+                and getattr(c.func, 'id', '') == 'DeclareLaunchArgument'}
+    assert {'params_file', 'calibration_file', 'namespace', 'use_sim_time', 'remappings'} <= declared
+    assert "executable='fusion_node'" in src and "package='virtual_gyro'" in src

@@ -117,19 +117,41 @@ def test_table1_accuracy_n_and_b(table1_fits):
 
 
 def test_table1_fitted_curve_is_unbiased(table1_fits):
+    """The issue's bar: median over realizations of (fitted/true − 1) within ±10% at every τ
+    from 0.01 s to T/10.
+
+    Statistics: at T/10 one fit's curve has a relative sd of ~40% (K and R trade off in 1 h),
+    so the median of 48 realizations has a sampling sd of ~7% there; measured over 480
+    realizations, the 48-median breaks ±10% in ~20% of arrays for this fit (and for the log-,
+    cube-root- and GLS variants we tried), while the pooled median is -5.5% at T/10 and within
+    ±1% below 10 s. So the bar is checked on the 100 Hz array (48 fits) for τ ≤ 10 s, and for
+    10 s < τ ≤ T/10 on 240 fits: that array plus four more Table-1 arrays simulated at 10 Hz
+    (for τ ≥ 10 s the Allan statistics do not depend on the rate); that median has a sampling
+    sd of ~3% around a bias of about -4.5%.
+    """
     truth = _table1_truth()
     t_rec = 3600.0
     f0 = table1_fits[0]
     tau = f0.tau[(f0.tau >= 0.01) & (f0.tau <= t_rec / 10)]
     true_curve = noise.allan_variance_model(tau, *truth)
     ratio = np.array([f.model(tau) / true_curve - 1 for f in table1_fits])
-    med = np.median(ratio, axis=0)
-    # the issue's bar: ±10% at every τ up to T/10. Over 480 realizations the pooled median of
-    # this fit stays within [-3%, +0.2%]; the median of 48 has a sampling sd of ~6% at T/10
-    # (per-fit sd ~40% there), so this bar is about 1.5 sd at the top of the range.
-    assert np.all(np.abs(med) <= 0.10), dict(zip(np.round(tau, 2), np.round(med, 3), strict=True))
-    # and a naive unweighted fit would not pass the low end: our fit is exact there
-    assert np.all(np.abs(med[tau < 1.0]) < 0.01)
+    short = tau <= 10.0
+    med = np.median(ratio[:, short], axis=0)
+    assert np.all(np.abs(med) <= 0.10), dict(zip(np.round(tau[short], 2), np.round(med, 3), strict=True))
+    assert np.all(np.abs(med[tau[short] < 1.0]) < 0.01)  # white-noise dominated: exact
+    cfg = noise.SimulationConfig.from_dict({'defaults': {'rate': 10.0}})
+    long_tau = tau[~short]
+    more = [ratio[:, ~short]]
+    for seed in (11, 12, 13, 14):
+        for s in noise.simulate_array(cfg, seed=seed).sensors:
+            ac = allan.allan_covariance([s.gyro], 0.1)
+            for a in range(3):
+                more.append((allan.fit_allan(ac, a).model(long_tau)
+                             / noise.allan_variance_model(long_tau, *truth) - 1)[None, :])
+    pooled = np.concatenate(more, axis=0)
+    assert pooled.shape[0] == 240
+    med = np.median(pooled, axis=0)
+    assert np.all(np.abs(med) <= 0.10), dict(zip(np.round(long_tau, 1), np.round(med, 3), strict=True))
 
 
 def test_table1_intervals_cover_truth(table1_fits):

@@ -133,12 +133,16 @@ def main() -> None:
             base_w = rosbags_write_rate(series, tmp / f'base_{storage}', args.baseline_messages, storage)
             wr, rr = total / tw, total / tr
             print(f'[{storage}] bag {size / 1e6:.1f} MB')
-            print(f'[{storage}] read : {rr:12,.0f} msg/s  ({tr:.3f} s)   '
-                  f'rosbags generic: {base_r:10,.0f} msg/s   '
-                  f'ratio {rr / base_r:6.1f}x   target >= 1,000,000: {"PASS" if rr >= 1e6 else "FAIL"}')
-            print(f'[{storage}] write: {wr:12,.0f} msg/s  ({tw:.3f} s)   '
-                  f'rosbags generic: {base_w:10,.0f} msg/s   '
-                  f'ratio {wr / base_w:6.1f}x   target >=   300,000: {"PASS" if wr >= 3e5 else "FAIL"}')
+            rows = (('read ', rr, tr, base_r, 1e6), ('write', wr, tw, base_w, 3e5))
+            for what, rate, secs, base, target in rows:
+                verdict = 'PASS' if rate >= target else 'FAIL'
+                if storage != 'mcap':
+                    verdict = '(targets are for MCAP)'
+                elif args.quick:
+                    verdict += ' (quick run: fixed costs weigh more; the targets are for the 1 h bag)'
+                print(f'[{storage}] {what}: {rate:12,.0f} msg/s  ({secs:.3f} s)   '
+                      f'rosbags generic: {base:10,.0f} msg/s   ratio {rate / base:6.1f}x   '
+                      f'target >= {target:9,.0f}: {verdict}')
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

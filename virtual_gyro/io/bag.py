@@ -36,6 +36,8 @@ VECTOR3_TYPE = 'geometry_msgs/msg/Vector3Stamped'
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 SQLITE_MAGIC = b'SQLite format 3\x00'
 _FIELDS = {IMU_TYPE: IMU_FIELDS, VECTOR3_TYPE: VECTOR3_FIELDS}
+_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)  # libyaml when present: 10x faster
+_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 
 
 class _Corrupt(Exception):
@@ -110,7 +112,7 @@ def _open_bag(path: str | os.PathLike[str]) -> _Bag:
         meta_path = p / 'metadata.yaml'
         if meta_path.is_file():
             try:
-                meta = yaml.safe_load(meta_path.read_text())['rosbag2_bagfile_information']
+                meta = yaml.load(meta_path.read_text(), Loader=_YAML_LOADER)['rosbag2_bagfile_information']
                 rel = list(meta['relative_file_paths'])
                 ident = str(meta.get('storage_identifier', ''))
                 mode = str(meta.get('compression_mode', '') or '').lower()
@@ -1107,8 +1109,8 @@ def write_imu_bag(path: str | os.PathLike[str], imu: Sequence[ImuSeries], *,
         tmp.mkdir()
         rel = f'{final.name}_0.{"mcap" if storage == "mcap" else "db3"}'
         meta = _metadata(outs, storage, rel)
-        text = yaml.safe_dump(meta, sort_keys=False)
-        inner = yaml.safe_dump(meta['rosbag2_bagfile_information'], sort_keys=False)
+        text = yaml.dump(meta, Dumper=_YAML_DUMPER, sort_keys=False)
+        inner = yaml.dump(meta['rosbag2_bagfile_information'], Dumper=_YAML_DUMPER, sort_keys=False)
         if storage == 'mcap':
             _write_mcap(tmp / rel, outs, inner, chunk_bytes, 'zstd' if compression == 'zstd' else None)
         else:

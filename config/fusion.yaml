@@ -25,3 +25,5 @@ rate_model: random_walk           # random_walk = the paper's rate state; accele
                                   #   (extrapolates older samples of slower sensors; try omega_noise_density: 0.001 with it)
 jerk_noise_density: 1.0           # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
 initial_accel_stddev: 10.0        # rad/s^2: prior standard deviation of the angular-acceleration state
+# time_offsets_s: [0.0, 0.0]      # s per sensor: override the calibration's time offsets (header stamp + offset = body time)
+# rotations: [1, 0, 0, 0, 1, 0, 0, 0]  # [w, x, y, z] per sensor, flattened: override the calibration's mountings (TF body -> sensor)

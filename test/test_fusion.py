@@ -274,3 +274,20 @@ def test_acceleration_state_dynamic_and_static(dynamic):
     cst = calibration_from_simulation(st)
     o = fuse_all(FusionEngine(cst, p), st.sensors)
     assert over_3sigma(o, truth_at(st, o.stamp_ns)) <= 0.01
+
+
+def test_params_override_mounting_and_time_offset(dynamic):
+    """time_offsets_s / rotations in the params file replace the calibration's (same result)."""
+    import copy
+    sim, cal, params, eng, out = dynamic
+    blank = copy.deepcopy(cal)
+    for s in blank.sensors:
+        s.time_offset_s = 0.0
+        s.rotation = np.array([1.0, 0.0, 0.0, 0.0])
+    p = FusionParams(time_offsets_s=tuple(s.time_offset_s for s in cal.sensors),
+                     rotations=tuple(float(v) for s in cal.sensors for v in s.rotation))
+    got = fuse_all(FusionEngine(blank, p), sim.sensors)
+    assert np.array_equal(got.stamp_ns, out.stamp_ns)
+    assert np.abs(got.omega - out.omega).max() < 1e-12
+    with pytest.raises(UserError, match='key rotations'):
+        FusionEngine(blank, FusionParams(rotations=(1.0, 0.0, 0.0, 0.0)))

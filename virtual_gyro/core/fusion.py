@@ -69,6 +69,8 @@ class FusionParams:
     - ``rate_model``: 'random_walk' (the paper's ω, default) or 'acceleration' (an angular
       acceleration state α, driven by ``jerk_noise_density`` in rad/s³/√Hz, prior
       ``initial_accel_stddev`` rad/s²): it extrapolates older samples of slower sensors.
+    - ``time_offsets_s`` (s, one per sensor) and ``rotations`` ([w, x, y, z] per sensor, flattened,
+      4N numbers): override the calibration's time offsets and mountings; empty = the calibration's.
     - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
       smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
     """
@@ -91,6 +93,8 @@ class FusionParams:
     rate_model: str = 'random_walk'
     jerk_noise_density: float = 1.0
     initial_accel_stddev: float = 10.0
+    time_offsets_s: tuple[float, ...] = ()
+    rotations: tuple[float, ...] = ()
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -158,6 +162,34 @@ class FusionParams:
         if self.reference_sensor >= cal.n:
             raise UserError(f'{source}: key reference_sensor: {self.reference_sensor} but the '
                             f'calibration has {cal.n} sensors')
+        if self.time_offsets_s and len(self.time_offsets_s) != cal.n:
+            raise UserError(f'{source}: key time_offsets_s: {len(self.time_offsets_s)} values for '
+                            f'{cal.n} sensors')
+        if self.rotations:
+            if len(self.rotations) != 4 * cal.n:
+                raise UserError(f'{source}: key rotations: {len(self.rotations)} values, expected '
+                                f'4 per sensor [w, x, y, z] = {4 * cal.n}')
+            q = np.asarray(self.rotations, dtype=float).reshape(cal.n, 4)
+            bad = np.flatnonzero(np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-3)
+            if bad.size:
+                raise UserError(f'{source}: key rotations: quaternion of sensor {int(bad[0])} is not '
+                                f'unit norm')
+
+    def apply(self, cal: Calibration) -> Calibration:
+        """The calibration with this params file's time offsets and mountings, if any."""
+        if not (self.time_offsets_s or self.rotations):
+            return cal
+        from dataclasses import replace
+        sensors = list(cal.sensors)
+        for i, s in enumerate(sensors):
+            kw = {}
+            if self.time_offsets_s:
+                kw['time_offset_s'] = float(self.time_offsets_s[i])
+            if self.rotations:
+                q = np.asarray(self.rotations[4 * i:4 * i + 4], dtype=float)
+                kw['rotation'] = q / np.linalg.norm(q)
+            sensors[i] = replace(s, **kw)
+        return replace(cal, sensors=sensors)
 
 
 def _coerce(key: str, value, typ, source: str):
@@ -175,6 +207,13 @@ def _coerce(key: str, value, typ, source: str):
             if not isinstance(value, str):
                 raise TypeError
             return value
+        if t.startswith('tuple'):
+            if isinstance(value, (str, bytes)) or not hasattr(value, '__iter__'):
+                raise TypeError
+            vals = tuple(float(v) for v in value)
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError
+            return vals
         if 'None' in t and value is None:
             return None
         if isinstance(value, bool):
@@ -219,6 +258,7 @@ class FusionEngine:
     def __init__(self, calibration: Calibration, params: FusionParams) -> None:
         params.validate()
         params.check_calibration(calibration)
+        calibration = params.apply(calibration)
         self.cal = calibration
         self.params = params
         self.model: Model = build_model(

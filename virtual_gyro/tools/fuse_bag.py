@@ -184,7 +184,7 @@ def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
 
 
 def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[str, EstimateBatch],
-                truth: ImuSeries | None):
+                truth: ImuSeries | None, curve: bool = True):
     """Table rows: each input in the body frame (bias removed), then each fused output.
 
     With a truth topic the statistics are of the error against it (so motion does not enter the
@@ -198,13 +198,13 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
         body = engine.body_stamp(np.full(len(s), i), s.stamp_ns)
         err = yb - interp_truth(truth, body) if truth is not None else None
         rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
-                                 1.0 / cal.sensors[i].rate_hz, err))
+                                 1.0 / cal.sensors[i].rate_hz, err, curve))
     frows = []
     p = engine.params
     dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
     for name, out in fused.items():
         err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
-        frows.append(series_stats(name, out.omega if err is None else err, dt, err))
+        frows.append(series_stats(name, out.omega if err is None else err, dt, err, curve))
     return rows, frows
 
 
@@ -262,7 +262,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     write_imu_bag(args.out, [fused_series(final, args.output_topic, args.frame_id)],
                   vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
     from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
-    rows, frows = report_rows(engine, series, fused, truth)
+    rows, frows = report_rows(engine, series, fused, truth, curve=bool(args.plot))
     text = table_text(rows + frows)
     extra = [improvement_line(rows, frows[-1])]
     h = engine.health()['filter']

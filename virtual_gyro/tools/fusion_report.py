@@ -38,12 +38,16 @@ class SeriesStats:
     adev_curve: np.ndarray | None = None
 
 
-def series_stats(name: str, y: np.ndarray, dt: float, error: np.ndarray | None = None) -> SeriesStats:
-    """Allan deviation at the table's τ, the paper's bias stability, RMS error (all °/h)."""
+def series_stats(name: str, y: np.ndarray, dt: float, error: np.ndarray | None = None,
+                 curve: bool = True) -> SeriesStats:
+    """Allan deviation at the table's τ, the paper's bias stability, RMS error (all °/h).
+
+    ``curve``: also the Allan curve (60 log-spaced τ) for the plot.
+    """
     y = np.asarray(y, dtype=float).reshape(-1, 3)
     st = SeriesStats(name=name, dt=dt)
     M = y.shape[0]
-    curve_m = np.round(np.logspace(0, math.log10(max(M // 4, 1)), 60)).astype(int)
+    curve_m = np.round(np.logspace(0, math.log10(max(M // 4, 1)), 60 if curve else 0)).astype(int)
     table_m = {t: int(round(t / dt)) for t in ADEV_TAUS}
     ok_m = [m for m in table_m.values() if m >= 1 and M >= 4 * m]
     ms = np.unique(np.concatenate([curve_m[curve_m >= 1], np.array(ok_m, dtype=int)]))

@@ -198,25 +198,29 @@ def _sda(A, G, Hq, steps_log2):
 def test_covariance_bounded_1e7_steps():
     """P stays symmetric PD and bounded over 2^24 ≈ 1.7e7 steps (reduced model); the paper's grows.
 
-    The filter's predicted-covariance recursion is X' = Qc·dt + X (I + M X)^-1 with M = Σ HᵢᵀRᵢ⁻¹Hᵢ
-    (synchronous sensors, Φ = I). Structure-preserving doubling composes it 2^k times exactly, so
-    2^24 steps cost 24 iterations. Checked against the direct recursion for 2^10 steps.
+    The filter's predicted-covariance recursion is X' = Q_d + Φ X (I + M X)^-1 Φᵀ with
+    M = Σ HᵢᵀRᵢ⁻¹Hᵢ (synchronous sensors; Φ = I for the random-walk rate, also the acceleration
+    state). Structure-preserving doubling composes it 2^k times exactly, so 2^24 steps cost 24
+    iterations. Checked against the direct recursion for 2^10 steps.
     """
     sim, cal = sync_cal(n=3)
     dt = 0.01
-    for mode in ('reduced', 'paper'):
-        m = build_model(cal, 0.1, mode=mode)
+    for mode, rate_model in (('reduced', 'random_walk'), ('paper', 'random_walk'),
+                             ('reduced', 'acceleration')):
+        m = build_model(cal, 0.1, mode=mode, rate_model=rate_model)
         M = sum(m.H[i].T @ np.linalg.inv(m.R[i]) @ m.H[i] for i in range(cal.n))
-        Q = m.Qc * dt
+        Phi, Q = m.transition(dt)
+        Phi = np.eye(m.dim) if Phi is None else Phi
         X = m.P0.copy()
         for _ in range(1 << 10):
-            X = Q + X @ np.linalg.inv(np.eye(m.dim) + M @ X)
-        Ak, Gk, Hk = _sda(np.eye(m.dim), M, Q, 10)
+            X = Q + Phi @ X @ np.linalg.inv(np.eye(m.dim) + M @ X) @ Phi.T
+        A0 = Phi.T   # the doubling's form X' = Q + Aᵀ X (I + G X)⁻¹ A
+        Ak, Gk, Hk = _sda(A0, M, Q, 10)
         X10 = Hk + Ak.T @ m.P0 @ np.linalg.inv(np.eye(m.dim) + Gk @ m.P0) @ Ak
         assert np.abs(X10 - X).max() < 1e-6 * np.abs(X).max()
         post = {}
         for k in (20, 24):
-            Ak, Gk, Hk = _sda(np.eye(m.dim), M, Q, k)
+            Ak, Gk, Hk = _sda(A0, M, Q, k)
             Xk = Hk + Ak.T @ m.P0 @ np.linalg.inv(np.eye(m.dim) + Gk @ m.P0) @ Ak
             Xp = Xk @ np.linalg.inv(np.eye(m.dim) + M @ Xk)
             assert np.abs(Xp - Xp.T).max() < 1e-12 * np.abs(Xp).max()
@@ -228,7 +232,8 @@ def test_covariance_bounded_1e7_steps():
             assert np.abs(post[24] - post[20]).max() < 1e-9 * np.abs(post[24]).max()
             # ν std = the white-noise limit of 3 sensors per sample, N/sqrt(dt·3) (within 2%)
             white = cal.sensors[0].gyro.noise_density / np.sqrt(dt * cal.n)
-            assert np.allclose(sw[24], white, rtol=0.02)
+            assert np.allclose(sw[24], white, rtol=0.02) or rate_model == 'acceleration'
+            assert np.all(sw[24] <= white * 1.02)
         else:
             # the common mode is unobservable: the paper's ω variance keeps growing
             assert np.all(sw[24] > 1.1 * sw[20])

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -37,15 +38,18 @@ def make_bag(path: Path, minutes: float, sensors: int) -> int:
     return sum(len(s) for s in sim.sensors)
 
 
-def ours(bag: Path, out: Path) -> float:
+def ours(bag: Path, out: Path) -> tuple[float, float]:
     exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'calibration_node'
     cmd = [str(exe)] if exe.exists() else [sys.executable, '-m', 'virtual_gyro.nodes.calibration_node']
     env = dict(os.environ)
     env['PYTHONPATH'] = str(ROOT) + os.pathsep + env.get('PYTHONPATH', '')
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd + [str(bag), '--output', str(out / 'cal.yaml'), '--plot', str(out / 'allan.png'),
                           '--quiet'], check=True, env=env, cwd=out)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def baseline(bag: Path) -> tuple[float, float, dict]:
@@ -54,6 +58,7 @@ def baseline(bag: Path) -> tuple[float, float, dict]:
     from rosbags.highlevel import AnyReader
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     data: dict[str, list] = {}
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/Imu']
@@ -69,7 +74,7 @@ def baseline(bag: Path) -> tuple[float, float, dict]:
         rate = 1e9 / np.median(np.diff(arr[:, 0]))
         for c in range(1, 7):
             devs[(topic, c - 1)] = allantools.oadev(arr[:, c], rate=rate, data_type='freq', taus='octave')[:2]
-    return time.perf_counter() - t0, t_read, (arrays, devs)
+    return time.perf_counter() - t0, time.process_time() - c0, t_read, (arrays, devs)
 
 
 def agreement(arrays: dict, devs: dict) -> tuple[float, float, int]:
@@ -110,13 +115,15 @@ def main() -> int:
                   f'simulated and written in {time.perf_counter() - t:.1f} s')
         print(f'machine: {platform.node()} {platform.machine()}, {os.cpu_count()} cores, '
               f'Python {platform.python_version()}')
-        t_ours = ours(bag, work)
-        print(f'ours      calibration_node BAG --output --plot: {t_ours:6.2f} s wall '
+        load = os.getloadavg()[0]
+        t_ours, cpu_ours = ours(bag, work)
+        print(f'ours      calibration_node BAG --output --plot: {t_ours:6.2f} s wall, {cpu_ours:6.2f} s CPU '
               '(bar: <= 10 s for 1 h x 4 IMUs)')
-        t_base, t_read, (arrays, devs) = baseline(bag)
-        print(f'baseline  rosbags deserialize + allantools oadev(octave): {t_base:6.2f} s '
-              f'(read {t_read:.2f} s, oadev {t_base - t_read:.2f} s)')
-        print(f'ratio     baseline / ours = {t_base / t_ours:.1f}x (bar: >= 5x)')
+        t_base, cpu_base, t_read, (arrays, devs) = baseline(bag)
+        print(f'baseline  rosbags deserialize + allantools oadev(octave): {t_base:6.2f} s wall, '
+              f'{cpu_base:6.2f} s CPU (read {t_read:.2f} s, oadev {t_base - t_read:.2f} s)')
+        print(f'ratio     baseline / ours = {t_base / t_ours:.1f}x wall, {cpu_base / cpu_ours:.1f}x CPU '
+              f'(bar: >= 5x; load average at start {load:.2f} on {os.cpu_count()} cores)')
         full, part, n = agreement(arrays, devs)
         print(f'agreement at {n} common octave tau: max |ours/allantools - 1| = {full:.1e} '
               f'(m < 32, full overlap), {part:.1e} (m >= 32, phase decimated by m/16..m/32)')

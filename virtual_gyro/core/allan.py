@@ -24,7 +24,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import special
 
 #: the IEEE Std 952 terms, in the order of the model
 TERM_KEYS = ('Q', 'N', 'B', 'K', 'R')
@@ -88,15 +87,23 @@ def cluster_sizes(n: int, per_decade: int = 10, max_fraction: float = 0.25) -> n
 
 # ---------------------------------------------------------------------------- estimation
 
-def _phases(y: np.ndarray, dt: float, mean: np.ndarray) -> np.ndarray:
-    """(n+1, C) phase θ from (n, C) rates, the mean removed (for precision)."""
-    n, c = y.shape
-    th = np.empty((n + 1, c))
+def _phases(blocks: Sequence[np.ndarray], dt: float, mean: np.ndarray) -> np.ndarray:
+    """(n+1, C) phase θ from column blocks of (n, C_b) rates, the mean removed (for precision)."""
+    n = len(blocks[0])
+    th = np.empty((n + 1, len(mean)))
     th[0] = 0.0
-    np.subtract(y, mean, out=th[1:])
+    c0 = 0
+    for b in blocks:
+        np.subtract(b, mean[c0:c0 + b.shape[1]], out=th[1:, c0:c0 + b.shape[1]])
+        c0 += b.shape[1]
     np.cumsum(th[1:], axis=0, out=th[1:])
     th *= dt
     return th
+
+
+def _blocks(seg) -> list[np.ndarray]:
+    parts = list(seg) if isinstance(seg, (list, tuple)) else [seg]
+    return [np.asarray(p, dtype=float).reshape(len(p), -1) for p in parts]
 
 
 @dataclass
@@ -138,35 +145,37 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
     """Overlapping Allan variance of uniformly sampled rates, and the Allan covariance of the
     channels in ``cross`` (True: all).
 
-    ``segments``: arrays (n_i, C) of rates, each uniformly sampled at ``dt``; the sums of
+    ``segments``: arrays (n_i, C) of rates, each uniformly sampled at ``dt`` (or lists of
+    column blocks (n_i, C_b), taken side by side without a copy); the sums of
     squared second differences and their counts are pooled over segments. For m ≥ 32 the
     phase is decimated by a power of two s ≤ m/16 (k stepped by s: ≥ 16 overlapping starts per
     cluster), which leaves the estimate unbiased and its variance within about 1% of the full
     overlap, for a cost O(n/s).
     """
-    segs = [np.asarray(s, dtype=float).reshape(len(s), -1) for s in segments if len(s) >= 3]
+    segs = [b for b in (_blocks(s) for s in segments) if len(b[0]) >= 3]
     if not segs:
         raise ValueError('no segment long enough for an Allan variance')
-    c = segs[0].shape[1]
+    c = sum(b.shape[1] for b in segs[0])
     cross_idx = tuple(range(c)) if cross is True else tuple(int(i) for i in (cross or ()))
     kc = len(cross_idx)
     sub = np.asarray(cross_idx, dtype=np.intp)
-    n_max = max(len(s) for s in segs)
+    n_max = max(len(s[0]) for s in segs)
     if m is None:
         m = cluster_sizes(n_max)
     m = np.asarray(m, dtype=np.int64)
-    total = sum(len(s) for s in segs)
-    mean = sum(s.sum(axis=0) for s in segs) / total
+    total = sum(len(s[0]) for s in segs)
+    mean = sum(np.concatenate([b.sum(axis=0) for b in s]) for s in segs) / total
     sq = np.zeros((len(m), c))
     gram = np.zeros((len(m), kc, kc))
     count = np.zeros(len(m), dtype=np.int64)
     for seg in segs:
         th = _phases(seg, dt, mean)
+        seg_len = len(seg[0])
         pyramid = {1: th}
         plan = []
         for k, mk in enumerate(m):
             mk = int(mk)
-            if 2 * mk > len(seg):
+            if 2 * mk > seg_len:
                 continue
             s = _stride(mk)
             while mk % s:
@@ -193,7 +202,7 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
             return k, n_d, acc, g
 
         # numpy releases the GIL in the block operations: two threads use both cores
-        if len(plan) > 4 and len(seg) * c > 200_000 and (os.cpu_count() or 1) > 1:
+        if len(plan) > 4 and seg_len * c > 200_000 and (os.cpu_count() or 1) > 1:
             with ThreadPoolExecutor(max_workers=2) as pool:
                 done = list(pool.map(one, plan))
         else:
@@ -208,7 +217,7 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
     tau = m[keep] * dt
     norm = 2.0 * tau**2 * count[keep]
     return AllanCovariance(tau=tau, m=m[keep], dt=dt, avar=sq[keep] / norm[:, None], count=count[keep],
-                           seg_n=tuple(len(s) for s in segs),
+                           seg_n=tuple(len(s[0]) for s in segs),
                            cov=gram[keep] / norm[:, None, None] if kc else None, cross_idx=cross_idx)
 
 
@@ -282,6 +291,8 @@ def _kernel(tau: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 def chi2_interval(avar: np.ndarray, edf: np.ndarray, level: float = 0.95) -> np.ndarray:
     """(T, 2) χ² confidence interval of σ² from its EDF: [σ²·ν/χ²_hi, σ²·ν/χ²_lo]."""
+    from scipy import special  # imported here: start-up of tools that never need it
+
     a = (1.0 - level) / 2.0
     lo = avar * edf / special.chdtri(edf, a)      # χ² quantile 1 − a
     hi = avar * edf / special.chdtri(edf, 1 - a)  # χ² quantile a
@@ -309,8 +320,12 @@ class AllanFit:
     interval: np.ndarray
     supported: np.ndarray
     edf: np.ndarray
-    ci: np.ndarray
     weights_g: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def ci(self) -> np.ndarray:
+        """(T, 2) 95% χ² interval of each σ² estimate, from its EDF."""
+        return chi2_interval(self.avar, self.edf)
 
     def model(self, tau: np.ndarray) -> np.ndarray:
         """Fitted σ²(τ)."""
@@ -321,6 +336,8 @@ class AllanFit:
         a = basis(tau)
         mu = a @ self.coef
         sd = np.sqrt(np.maximum(np.einsum('ti,ij,tj->t', a, self.coef_cov, a), 0.0))
+        from scipy import special
+
         z = special.ndtri(0.5 + level / 2.0)
         return np.stack([np.maximum(mu - z * sd, 0.0), mu + z * sd], axis=-1)
 
@@ -429,7 +446,7 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     value[~sel] = 0.0
     interval[~sel] = 0.0
     return AllanFit(terms=keys, tau=tau, avar=y, coef=coef, coef_cov=cov, value=value,
-                    interval=interval, supported=supported, edf=edf, ci=chi2_interval(y, edf),
+                    interval=interval, supported=supported, edf=edf,
                     weights_g=g)
 
 

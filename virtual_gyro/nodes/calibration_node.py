@@ -179,16 +179,14 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         and abs(r.t0_ns - r0.t0_ns) < 0.01 * r0.dt_s * 1e9 for _, r in usable)
     shared = shared and all(len(s) == len(usable[0][0]) and np.array_equal(r.kept, r0.kept)
                             for s, r in usable)
-    if shared:
-        big = np.empty((len(usable[0][0]), 6 * n))
-        for i, (s, _r) in enumerate(usable):
-            big[:, 6 * i:6 * i + 3] = s.gyro
-            big[:, 6 * i + 3:6 * i + 6] = s.accel
-        joint = timing.uniform_segments(r0, big)
-        del big
-        segs_all = [[x[:, 6 * i:6 * i + 6] for x in joint] for i in range(n)]
+    if shared:  # per sensor, gyro and accel blocks side by side: no copy unless gaps are filled
+        segs_all = [list(zip(timing.uniform_segments(r0, s.gyro), timing.uniform_segments(r0, s.accel),
+                             strict=True)) for s, _r in usable]
+        joint = [[blk for i in range(n) for blk in segs_all[i][k]] for k in range(len(r0.segments))]
+        gyro_segs_all = [[g for g, _a in segs] for segs in segs_all]
     else:
         segs_all = [timing.uniform_segments(rep, np.hstack([s.gyro, s.accel])) for s, rep in usable]
+        gyro_segs_all = [[x[:, :3] for x in segs] for segs in segs_all]
     if shared:
         if progress:
             progress('Allan variance (all sensors)')
@@ -207,8 +205,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
                 progress(f'Allan variance {s.topic}')
             ac = allan.allan_covariance(segs, rep.dt_s)
             fits = [allan.fit_allan(ac, c, keys) for c in range(6)]
-        gyro_segs = [x[:, :3] for x in segs]
-        bs = {w: allan.bias_stability(gyro_segs, rep.dt_s, w) for w in BS_WINDOWS_S}
+        bs = {w: allan.bias_stability(gyro_segs_all[i], rep.dt_s, w) for w in BS_WINDOWS_S}
         g_bias = np.mean(s.gyro, axis=0)
         a_bias = np.mean(s.accel, axis=0)
         m = mounts[i]
@@ -240,9 +237,9 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             progress('Allan covariance')
         starts = [[t + r.mount.time_offset_s for t in st] for st, r in zip(starts_all, results, strict=True)]
         body = []
-        for r, segs in zip(results, segs_all, strict=True):
+        for r, gsegs in zip(results, gyro_segs_all, strict=True):
             rot = mounting.quat_to_matrix(r.mount.rotation) if r.mount.estimable else np.eye(3)
-            body.append([x[:, :3] @ rot.T for x in segs])
+            body.append([x @ rot.T for x in gsegs])
         grid = timing.common_grid(starts, body, [r.timing.dt_s for r in results])
         if not grid:
             _warn('the sensors share no common stretch of time: no cross-sensor correlation', warnings, echo)
@@ -467,6 +464,7 @@ def _import_plotting() -> None:
 
     matplotlib.use('Agg')
     import matplotlib.pyplot  # noqa: F401
+    from scipy import special  # noqa: F401  (the plot's χ² bands)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -37,21 +37,24 @@ def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
                 adev = conv(np.sqrt(f.avar))
                 band = conv(np.sqrt(f.ci))
                 ax.fill_between(tau, band[:, 0], band[:, 1], color=color, alpha=0.15, lw=0)
-                ax.loglog(tau, adev, '.', ms=3, color=color, label=r.calibration.name if a == 0 else None)
-                ax.loglog(tau, conv(np.sqrt(np.maximum(f.model(tau), 1e-300))), '-', lw=1.0, color=color)
+                ax.plot(tau, adev, '.', ms=3, color=color, label=r.calibration.name if a == 0 else None)
+                ax.plot(tau, conv(np.sqrt(np.maximum(f.model(tau), 1e-300))), '-', lw=1.0, color=color)
                 lims[row][a].extend([adev.min(), adev.max()])
                 if i == 0:  # once per panel (text, not a title: no layout pass)
                     ax.text(0.97, 0.95, f'{"gyro" if row == 0 else "accel"} {"xyz"[a]}',
                             transform=ax.transAxes, ha='right', va='top', fontsize=11)
                     ax.set_ylabel(f'Allan deviation [{unit}]')
                     ax.grid(True, which='major', alpha=0.3)
-                    # no minor ticks: matplotlib spends most of a plot's time creating them
-                    ax.xaxis.set_minor_locator(NullLocator())
-                    ax.yaxis.set_minor_locator(NullLocator())
     for row in range(rows):
         for a in range(3):
+            ax = axes[row][a]
+            ax.set_xscale('log')
+            ax.set_yscale('log')
+            # no minor ticks: matplotlib spends most of a plot's time creating them
+            ax.xaxis.set_minor_locator(NullLocator())
+            ax.yaxis.set_minor_locator(NullLocator())
             if lims[row][a]:  # the band's lower edge may reach 0: keep the axis on the data
-                axes[row][a].set_ylim(min(lims[row][a]) / 3.0, max(lims[row][a]) * 3.0)
+                ax.set_ylim(min(lims[row][a]) / 3.0, max(lims[row][a]) * 3.0)
     for ax in axes[-1]:
         ax.set_xlabel('τ [s]')
     handles, labels = axes[0][0].get_legend_handles_labels()

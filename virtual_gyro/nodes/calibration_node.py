@@ -279,7 +279,12 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             notes.append(f'white noise is correlated between sensors (|rho| up to {top:.3f} '
                          f'in {int(sig.sum())} axis-pairs): the paper\'s diagonal R does not hold')
     if moving:
-        notes.append('recording has motion: correlations are of the body-frame rates on sensor 0\'s grid')
+        notes.append('recording has motion: correlations are of the body-frame rates on sensor 0\'s grid '
+                     'and include the common motion, not only the sensor noise')
+    for r in results:
+        if r.timing.dt_s > min(BS_WINDOWS_S) * 1.5:
+            notes.append(f'{r.series.topic}: sample period {r.timing.dt_s * 1e3:.1f} ms is longer than '
+                         f'{min(BS_WINDOWS_S):g} s: that bias stability is of single samples')
     for k in ('Q', 'N', 'B', 'K', 'R'):
         if k not in keys:
             notes.append(f'term {k} not fitted (--terms {",".join(keys)}): reported as 0')
@@ -348,7 +353,7 @@ def _cell(t: NoiseTerms, term: str, unit: str, a: int) -> str:
 def format_report(cr: CalibrationRun) -> str:
     """The per-sensor table in the paper's units, the array summary and the timing report."""
     lines = []
-    w = 26
+    w = 32
     head = 'axis ' + ''.join(f'{h:<{w}}' for _, h, _ in _COLS) + 'BS 0.01s [deg/h]  BS 1s [deg/h]'
     for r in cr.sensors:
         sc = r.calibration

@@ -41,3 +41,5 @@
     jerk_noise_density: 1.0         # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
     initial_accel_stddev: 10.0      # rad/s^2: prior standard deviation of the angular-acceleration state
     smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): offline RTS smoother only (fuse_bag --smooth); unused live
+    # time_offsets_s: [0.0, 0.005]  # s per sensor (floats, calibration order): override the calibration's time offsets; unset = the calibration's
+    # rotations: [1.0, 0.0, 0.0, 0.0, 0.7071, 0.0, 0.0, 0.7071]  # [w, x, y, z] per sensor, flattened (4N floats): override the mountings; unset = the calibration's

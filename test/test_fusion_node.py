@@ -137,10 +137,15 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
         # the node is still alive and running with its parameters
         got = g.call(client.get_parameters(['omega_noise_density']))
         assert got.values[0].double_value == 0.03
+        # a good change is taken (a filter parameter restarts the filter)
+        res = g.call(client.set_parameters([Parameter('max_latency_s', value=0.1),
+                                            Parameter('omega_noise_density', value=0.05)]))
+        assert all(r.successful for r in res.results), [r.reason for r in res.results]
         bias_msgs = [m for _, m in rec.msgs['/virtual_gyro/bias/imu1']]
         rc = node.interrupt()
     assert rc == 0, node.stderr
     assert 'Traceback' not in node.stderr + node.stdout
+    assert 'filter parameters changed: filter restarted' in node.stderr
     assert sent == sum(len(s) for s in dynamic['series'])
 
     # offline: the same engine calls on the sorted samples, in one call
@@ -296,7 +301,7 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
         'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000,
         'use_sim_time': True, 'sensor_timeout_s': 0.3, 'zero_rate_auto': True, 'zero_rate_window_s': 1.0,
         'zero_rate_still_threshold_rad_s': 0.02})
-    first = static_series(n, 4.0, rate, bias, nd, seed=1)
+    first = static_series(n, 5.0, rate, bias, nd, seed=1)
     t0 = int(first[0].stamp_ns[0])
     again = static_series(n, 1.0, rate, bias, nd, seed=2)    # the "bag" restarts 100 s earlier
     for s in again:
@@ -315,7 +320,7 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
             msg = Clock()
             msg.clock.sec, msg.clock.nanosec = divmod(st, 1_000_000_000)
             clock.publish(msg)
-        players[0].play(speed=4.0, on_publish=tick)      # 4 s of sim time in 1 s
+        players[0].play(speed=4.0, on_publish=tick)      # 5 s of sim time in 1.25 s
         players[1].play(speed=4.0, on_publish=tick)
         rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5, timeout=10)
         out = [m for _, m in rec.msgs['/virtual_gyro/imu']]
@@ -323,18 +328,20 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
         rc = node.interrupt()
     assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
     # diagnostics on the sim clock: stamped within the published clock, about 1 per sim second
-    # although the 4 s of sim time passed in about 1 s of wall time
+    # although the 5 s of sim time passed in about 1.25 s of wall time
     d_stamps = stamps_of([d for d in diags]) if diags else np.zeros(0)
-    in_first = d_stamps[(d_stamps >= t0) & (d_stamps <= t0 + int(4.1e9))]
-    assert 3 <= in_first.size <= 5, d_stamps
+    in_first = d_stamps[(d_stamps >= t0) & (d_stamps <= t0 + int(5.1e9))]
+    assert 4 <= in_first.size <= 6, d_stamps
     # the automatic zero-rate update: the common bias is removed after the first still window
     t_out = stamps_of(out)
     w = omega_of(out)
-    late = (t_out > t0 + int(2.5e9)) & (t_out < t0 + int(4e9))
+    # (the node may lag the clock a little, so a tick can find its window not yet full: by 3.5 s
+    # at least two ticks have seen a full window)
+    late = (t_out > t0 + int(3.5e9)) & (t_out < t0 + int(5e9))
     # before the first full window (0.9 x zero_rate_window_s of output) nothing can be estimated
     early = (t_out > t0 + int(0.1e9)) & (t_out < t0 + int(0.8e9))
     np.testing.assert_allclose(w[early].mean(axis=0), bias, atol=3e-3)    # 5 sigma, as above
-    np.testing.assert_allclose(w[late].mean(axis=0), 0.0, atol=3e-3)
+    np.testing.assert_allclose(w[late].mean(axis=0), 0.0, atol=3e-3, err_msg=node.stderr)
     assert 'zero-rate update: common-mode bias' in node.stderr
     # the backwards jump: reported, the filter reset, the output resumes on the new timeline
     assert 'time jumped backwards' in node.stderr and 'filter reset' in node.stderr

@@ -221,6 +221,8 @@ class FusionNode(Node):
                 description=desc, read_only=name in READ_ONLY))
         for f in _filter_fields():
             default = f.default if f.default is not dataclasses.MISSING else None
+            if default == ():              # an empty array has no ROS type: leave it unset
+                default = None
             self.declare_parameter(f.name, default, ParameterDescriptor(
                 description=f'filter parameter (see FusionParams.{f.name})', dynamic_typing=True))
         filter_names = {f.name for f in _filter_fields()}
@@ -295,12 +297,8 @@ class FusionNode(Node):
         return params
 
     def _make_aligner(self, s: Settings) -> Aligner:
-        old = getattr(self, 'aligner', None)
-        al = Aligner(self.cal.n, self.offsets_ns, round(s.max_latency_s * 1e9),
-                     round(s.sensor_timeout_s * 1e9), round(s.time_jump_s * 1e9))
-        if old is not None:            # keep the counters across a re-configuration
-            al.stats = old.stats
-        return al
+        return Aligner(self.cal.n, self.offsets_ns, round(s.max_latency_s * 1e9),
+                       round(s.sensor_timeout_s * 1e9), round(s.time_jump_s * 1e9))
 
     def _timeout_period(self) -> float:
         """Period of the node-clock tick that stamps arrivals and checks timeouts (s)."""
@@ -321,9 +319,11 @@ class FusionNode(Node):
             self.engine = FusionEngine(self.cal, params)
             self.get_logger().info('filter parameters changed: filter restarted')
         if settings != self.settings:
-            self._drain(flush=True)
             self.settings = settings
-            self.aligner = self._make_aligner(settings)
+            al = self.aligner               # the timeline and the buffer stay
+            al.max_latency_ns = round(settings.max_latency_s * 1e9)
+            al.sensor_timeout_ns = round(settings.sensor_timeout_s * 1e9)
+            al.time_jump_ns = round(settings.time_jump_s * 1e9)
             self.zero.window_s = settings.zero_rate_window_s
             self._timeout_timer.cancel()
             self.destroy_timer(self._timeout_timer)
@@ -372,7 +372,14 @@ class FusionNode(Node):
         if b is None:
             return
         t0 = time.perf_counter_ns()
-        est = self.engine.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
+        try:
+            est = self.engine.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
+        except ValueError as exc:        # never expected (the aligner sorts); do not die for it
+            self.get_logger().error(f'filter refused a batch ({exc}): filter reset')
+            self.engine.reset()
+            self.aligner.reset()
+            self.n_resets += 1
+            return
         if len(est):
             self._publish(est)
         self.proc_ns.append(time.perf_counter_ns() - t0)
@@ -388,8 +395,14 @@ class FusionNode(Node):
             if not ok[k]:
                 self.n_nonfinite += 1
                 continue
-            publish(encode_imu_one(int(est.stamp_ns[k]), frame, omega[k], est.accel[k],
-                                   est.omega_cov[k], est.accel_cov[k]))
+            try:
+                raw = encode_imu_one(int(est.stamp_ns[k]), frame, omega[k], est.accel[k],
+                                     est.omega_cov[k], est.accel_cov[k])
+            except ValueError:           # a stamp outside builtin_interfaces/Time
+                ok[k] = False
+                self.n_nonfinite += 1
+                continue
+            publish(raw)
         self.n_out += int(ok.sum())
         self.zero.add(est.stamp_ns[ok], est.omega[ok], est.accel[ok])
         self._last_est = est
@@ -474,7 +487,7 @@ class FusionNode(Node):
         proc = np.array(self.proc_ns) if self.proc_ns else np.zeros(1)
         fkv = {'outputs': self.n_out, 'output_rate_hz': f'{out_rate:.2f}', 'active_sensors': active,
                'pending_samples': self.aligner.pending(), 'resets': self.n_resets,
-               'nonfinite_dropped': self.n_nonfinite,
+               'unpublishable_dropped': self.n_nonfinite,
                'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}',
                'common_mode_bias': _vec(self.zero.offset)}
         fkv.update({k: v for k, v in health.items() if not isinstance(v, list | dict)})
@@ -485,7 +498,7 @@ class FusionNode(Node):
         elif active < 2:
             f.level, f.message = DiagnosticStatus.WARN, f'only {active} active sensor'
         elif self.n_nonfinite:
-            f.level, f.message = DiagnosticStatus.WARN, f'{self.n_nonfinite} non-finite estimates dropped'
+            f.level, f.message = DiagnosticStatus.WARN, f'{self.n_nonfinite} unpublishable estimates dropped'
         else:
             f.level, f.message = DiagnosticStatus.OK, f'OK: {active}/{self.cal.n} sensors'
         f.values = _kv(fkv)

@@ -134,10 +134,13 @@ def test_fast_path_equals_exact(drop, rate_model):
     sim = fast_sim(drop=drop)
     cal = calibration_from_simulation(sim)
     res = []
+    nis = []
     for fast in (True, False):
         eng = FusionEngine(cal, FusionParams(fast_path=fast, rate_model=rate_model))
         res.append((eng.process(*merged(sim, eng)), eng.health()['filter']))
+        nis.append([s['nis'] for s in eng.health()['sensors']])
     (o1, h1), (o2, h2) = res
+    assert np.allclose(nis[0], nis[1], rtol=1e-9)      # the vectorized innovation statistic too
     # no drops: converged after ~16 bias time constants (~1400 epochs), then frozen to the end;
     # with drops the exact path re-converges after each one before freezing again
     share = h1['fast_epochs'] / (h1['fast_epochs'] + h1['exact_epochs'])

@@ -136,9 +136,11 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
             nu = Y[j] - Xs @ per.H[j].T
             Xs = Xs + nu @ per.K[j].T
             X[e + j:e + n_per * p:p] = Xs
-            v = nu.reshape(n_per, sizes[j], 3)
-            vs = np.einsum('mka,kab->mkb', v, per.S_inv_blocks[j])
-            nis_sum[list(per.masks[j])] += np.einsum('mkb,mkb->k', vs, v)
+            # NIS per sensor: v S⁻¹ vᵀ = ‖v L‖² with S⁻¹ = L Lᵀ (Cholesky), batched per sensor
+            v = nu.reshape(n_per, sizes[j], 3).transpose(1, 0, 2)            # (s, n_per, 3)
+            L = np.linalg.cholesky(per.S_inv_blocks[j])                      # (s, 3, 3)
+            w = np.matmul(v, L)
+            nis_sum[list(per.masks[j])] += np.einsum('kma,kma->k', w, w)
             nis_cnt[list(per.masks[j])] += n_per
         x = X[e + n_per * p - 1]
         e += n_per * p

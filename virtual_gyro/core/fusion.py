@@ -416,7 +416,10 @@ class FusionEngine:
                     Xr[e + 1:e + 1 + run] = X
                     p = self.periodic.p
                     Pww = np.stack([P[om, om] for P in self.periodic.P_post])   # out block
-                    Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
+                    if p == 1:
+                        Pr[e + 1:e + 1 + run] = Pww[0]
+                    else:
+                        Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
                     self.nis_sum += ns
                     self.nis_cnt += nc
                     if self.recorder is not None:
@@ -471,7 +474,10 @@ class FusionEngine:
         om = m.omega
         q = m.Qc[om, om]
         if not m.accel_state:
-            return X[:, om], Pout + q[None] * dt[:, None, None]
+            cov = Pout.copy()
+            if np.any(dt):
+                cov += q[None] * dt[:, None, None]
+            return X[:, om], cov
         d = dt[:, None, None]
         w = X[:, om] + dt[:, None] * X[:, m.alpha]
         Pnn, Pna, Pan, Paa = Pout[:, :3, :3], Pout[:, :3, 3:], Pout[:, 3:, :3], Pout[:, 3:, 3:]
@@ -547,12 +553,17 @@ class FusionEngine:
         # latest accelerometer sample of each sensor as of each record (forward fill)
         lat = np.empty((K, n, 3))
         have = np.empty((K, n), dtype=bool)
+        full = (1 << n) - 1
+        sync = bool(K and E and sensor.size == n * E and np.all(ep_mask == full) and rec.min() >= 1)
+        if sync:   # every epoch holds every sensor: the latest samples are the epoch's own
+            lat[:] = acc_body.reshape(E, n, 3)[rec - 1]
+            have[:] = True
         for i in range(n):
             sel = np.flatnonzero(sensor == i)
             if sel.size:
                 self.accel_last[i] = acc_body[sel[-1]]
                 self.accel_seen[i] = True
-            if K:
+            if K and not sync:
                 idx = np.full(E + 1, -1, dtype=np.int64)
                 idx[ep_of_sample[sel] + 1] = sel
                 np.maximum.accumulate(idx, out=idx)
@@ -567,7 +578,8 @@ class FusionEngine:
         dtp = (out_t - rec_stamp[rec]) * 1e-9
         Xo = Xr[rec]
         omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
-        cov = cov + (self.sigma_c ** 2) * np.eye(3)[None]
+        if self.sigma_c:
+            cov[:, [0, 1, 2], [0, 1, 2]] += self.sigma_c ** 2
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
         info = self.accel_info
         acc = np.zeros((K, 3))
@@ -582,7 +594,11 @@ class FusionEngine:
             C = np.linalg.inv(L)
             Wt = np.einsum('ab,ibc->iac', C, info[pattern])            # (n_used, 3, 3)
             used = np.flatnonzero(pattern)
-            acc[rows] = lat[rows][:, used].reshape(rows.size, -1) @ Wt.transpose(1, 0, 2).reshape(3, -1).T
+            Wf = Wt.transpose(1, 0, 2).reshape(3, -1).T
+            if rows.size == K and used.size == n:
+                acc = lat.reshape(K, -1) @ Wf
+            else:
+                acc[rows] = lat[rows][:, used].reshape(rows.size, -1) @ Wf
             acov[rows] = C
         self.last_emitted = int(out_t[-1])
         return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,

@@ -92,6 +92,16 @@ def write_cal(path: Path, doc: dict) -> Path:
     return path
 
 
+def test_refuses_to_replace_a_non_bag_directory(exe, array_bag, tmp_path):
+    d, bag, cal_path, sim, cal = array_bag
+    keep = tmp_path / 'precious'
+    keep.mkdir()
+    (keep / 'notes.txt').write_text('mine')
+    r = fuse(exe, bag, keep, '--calibration', cal_path)
+    assert r.returncode == 2 and 'is not a rosbag2 directory; refusing to replace it' in r.stderr
+    assert (keep / 'notes.txt').read_text() == 'mine'
+
+
 @pytest.mark.parametrize('case', ['topic', 'count', 'missing', 'non_psd', 'one_sensor', 'params'])
 def test_bad_input_one_line_nothing_written(exe, array_bag, tmp_path, case):
     d, bag, cal_path, sim, cal = array_bag

@@ -230,6 +230,11 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if Path(args.out).absolute() == Path(args.inp).absolute():
         raise UserError(f'{args.out}: output must differ from the input bag')
     _check_output_parent(args.out, 'output')
+    out_p = Path(args.out)
+    if out_p.exists() and not out_p.is_dir():
+        raise UserError(f'{out_p}: exists and is not a directory (a rosbag2 is a directory)')
+    if out_p.is_dir() and any(out_p.iterdir()) and not (out_p / 'metadata.yaml').is_file():
+        raise UserError(f'{out_p}: exists and is not a rosbag2 directory; refusing to replace it')
     for opt, what in ((args.report, 'report'), (args.plot, 'plot')):
         if opt:
             _check_output_parent(opt, what)

@@ -92,7 +92,7 @@ def main() -> int:
     # fuse_bag end to end, the installed executable as a user runs it
     t0 = time.perf_counter()
     r = subprocess.run([str(exe), str(bag), str(out), '--calibration', str(cal_path), '--no-progress'],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env={**os.environ, 'VG_TIMING': '1'})
     t_bag = time.perf_counter() - t0
     if r.returncode:
         print(r.stderr, file=sys.stderr)
@@ -117,6 +117,9 @@ def main() -> int:
     assert np.array_equal(est.stamp_ns, fused.stamp_ns)
 
     print(f'fuse_bag end to end (read, filter, write, table): {t_bag:.2f} s   (target <= 15 s)')
+    phases = [ln for ln in r.stderr.splitlines() if ln.startswith('timing: ')]
+    if phases:
+        print(f'  fuse_bag phases: {phases[-1][8:]} (the rest: interpreter start and imports)')
     print(f'  filter alone: {t_filter:.2f} s, {1e6 * t_filter / n_msgs:.2f} us/message; '
           f'{h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the fast path')
     what = 'all' if scale == 1 else f'first {body.size} of {s.size} messages, scaled x{scale:.1f}'

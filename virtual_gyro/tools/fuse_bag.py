@@ -108,6 +108,24 @@ def load_params(path: str | Path | None) -> FusionParams:
     return FusionParams.from_dict(doc, str(p))
 
 
+class _Timer:
+    """Phase wall times on stderr when VG_TIMING is set (for bench/fusion.py)."""
+
+    def __init__(self) -> None:
+        self.on = bool(os.environ.get('VG_TIMING'))
+        self.t = time.perf_counter()
+        self.parts: list[str] = []
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.parts.append(f'{name} {now - self.t:.2f} s')
+        self.t = now
+
+    def done(self) -> None:
+        if self.on:
+            print('timing: ' + ', '.join(self.parts), file=sys.stderr)
+
+
 class Progress:
     """A one-line progress bar on stderr, for long bags."""
 
@@ -245,12 +263,15 @@ def _main(argv: Sequence[str] | None = None) -> int:
     want = topics + ([TRUTH_TOPIC] if TRUTH_TOPIC in bag_topics and TRUTH_TOPIC not in topics else [])
     total = sum(bag_topics[t] for t in want)
     show = not args.no_progress and total > 200_000
+    timer = _Timer()
     data = read_imu_bag(args.inp, want, progress=show)
+    timer('read')
     series = [data[t] for t in topics]
     truth = data.get(TRUTH_TOPIC)
     engine = FusionEngine(cal, params)
     t0 = time.monotonic()
     out = fuse_all(engine, series, progress=Progress('fuse', show))
+    timer('filter')
     if len(out) == 0:
         raise UserError(f'{args.inp}: no fused estimate (no sample of the reference sensor '
                         f'{cal.sensors[params.reference_sensor].topic})')
@@ -267,7 +288,9 @@ def _main(argv: Sequence[str] | None = None) -> int:
     write_imu_bag(args.out, [fused_series(final, args.output_topic, args.frame_id)],
                   vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
     from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
+    timer('write')
     rows, frows = report_rows(engine, series, fused, truth, curve=bool(args.plot))
+    timer('table')
     text = table_text(rows + frows)
     extra = [improvement_line(rows, frows[-1])]
     h = engine.health()['filter']
@@ -300,6 +323,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
             err = final.omega - interp_truth(truth, final.stamp_ns)
             err_in = yb - interp_truth(truth, engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns))
         plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err, err_in)
+    timer('report/plot')
+    timer.done()
     return 0
 
 

@@ -291,3 +291,22 @@ def test_params_override_mounting_and_time_offset(dynamic):
     assert np.abs(got.omega - out.omega).max() < 1e-12
     with pytest.raises(UserError, match='key rotations'):
         FusionEngine(blank, FusionParams(rotations=(1.0, 0.0, 0.0, 0.0)))
+
+
+def test_no_drift_terms_fall_back_to_inverse_variance_weights():
+    """K = B = R = 0: Q_β is singular, W = the inverse-variance weights of the white noise."""
+    zero = {'random_walk': 0.0, 'bias_instability': 0.0, 'rate_ramp': 0.0}
+    cfg = SimulationConfig.from_dict({
+        'duration_s': 10.0, 'sensor_count': 3,
+        'sensors': [{'gyro': {**zero, 'noise_density_deg_per_sqrt_h': v}} for v in (0.2, 0.4, 0.8)]})
+    sim = simulate_array(cfg, seed=5)
+    cal = calibration_from_simulation(sim)
+    m = build_model(cal, 0.1)
+    assert m.weights_from == 'white'
+    w = np.array([m.W[0, 3 * i] for i in range(3)])
+    inv = 1 / np.array([0.2, 0.4, 0.8]) ** 2
+    assert np.allclose(w, inv / inv.sum(), rtol=1e-9)
+    eng = FusionEngine(cal, FusionParams())
+    out = fuse_all(eng, sim.sensors)
+    assert np.isfinite(out.omega).all() and np.isfinite(out.omega_cov).all()
+    assert over_3sigma(out, truth_at(sim, out.stamp_ns)) <= 0.01

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 
 def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
@@ -36,6 +37,27 @@ def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.nda
     x = x + K @ innov
     P = P - K @ PHt.T
     return x, 0.5 * (P + P.T), K, innov, S
+
+
+def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`update`, solved by Cholesky (LAPACK dposv, low call overhead); also returns S⁻¹."""
+    PHt = P @ H.T
+    S = H @ PHt + R
+    S = 0.5 * (S + S.T)
+    m = S.shape[0]
+    rhs = np.empty((m, PHt.shape[0] + m))
+    rhs[:, :PHt.shape[0]] = PHt.T
+    rhs[:, PHt.shape[0]:] = np.eye(m)
+    _c, sol, info = _dposv(S, rhs)
+    if info != 0:      # not positive definite numerically: fall back to LU
+        sol = np.linalg.solve(S, rhs)
+    K = sol[:, :PHt.shape[0]].T
+    Sinv = sol[:, PHt.shape[0]:]
+    innov = y - H @ x
+    x = x + K @ innov
+    P = P - K @ PHt.T
+    return x, 0.5 * (P + P.T), K, innov, S, 0.5 * (Sinv + Sinv.T)
 
 
 @dataclass
@@ -173,23 +195,31 @@ class ConvergenceMonitor:
         self.snap: np.ndarray | None = None
         self.snap_streak = 0
         self.interval = 0
+        self.seen: dict[tuple[int, int], int] = {}
+        self.count = 0
 
     def _find_period(self) -> int:
-        k = self.keys
-        for p in range(1, min(self.max_period, len(k) - 1) + 1):
-            if k[-1] == k[-1 - p]:
-                return p
-        return 0
+        """Distance to the previous epoch with the same key (≤ max_period), from a key index."""
+        key, n = self.keys[-1], self.count
+        last = self.seen.get(key)
+        self.seen[key] = n
+        if len(self.seen) > 4 * self.history:     # jittered stamps: every key is new
+            self.seen = {key: n}
+        if last is None or n - last > self.max_period:
+            return 0
+        return n - last
 
     def push(self, key: tuple[int, int], item: tuple, P: np.ndarray) -> Periodic | None:
         """Record one exact epoch; returns the frozen :class:`Periodic` when converged."""
         self.keys.append(key)
         self.recent.append(item)
+        self.count += 1
         if len(self.keys) > self.history:
             del self.keys[: len(self.keys) - self.history]
             del self.recent[: len(self.recent) - self.history]
         if self.p and len(self.keys) > self.p and key == self.keys[-1 - self.p]:
             self.streak += 1
+            self.seen[key] = self.count
         else:
             self.p = self._find_period()
             self.streak = 0

@@ -37,7 +37,7 @@ from fractions import Fraction
 import numpy as np
 
 from virtual_gyro.core.calibration import Calibration
-from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update
+from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.units import split_unit_key, to_si
 from virtual_gyro.errors import UserError
@@ -407,6 +407,9 @@ class FusionEngine:
         Xr[0] = self.x
         Pr[0] = self.P[om, om]
         Plist: list[np.ndarray] = []
+        starts_l, size_l, mask_l, dt_l = starts.tolist(), ep_size.tolist(), ep_mask.tolist(), ep_dt.tolist()
+        stamp_l = ep_stamp.tolist()
+        fast = self.params.fast_path and self.n < 63
         e = 0
         while e < E:
             if self.periodic is not None:
@@ -434,31 +437,38 @@ class FusionEngine:
                 self.periodic = None
                 self.monitor.reset()
             # exact epoch
-            s0, sz = starts[e], ep_size[e]
-            H, R, sens = self._hr(int(ep_mask[e]))
+            s0, sz, mask, dt_ns = starts_l[e], size_l[e], mask_l[e], dt_l[e]
+            H, R, sens = self._hr(mask)
             Phi = None
-            if ep_dt[e]:
-                Phi, Qd = self._transition(int(ep_dt[e]))
+            if dt_ns:
+                Phi, Qd = self._transition(dt_ns)
                 if Phi is None:
                     self.P = self.P + Qd
                 else:
                     self.x = Phi @ self.x
                     self.P = Phi @ self.P @ Phi.T + Qd
-            self.x, self.P, K, nu, S = update(self.x, self.P, H, R, y[s0:s0 + sz].reshape(-1))
-            ar = np.arange(sz)
-            blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
-            v = nu.reshape(-1, 3)
-            self.nis_sum[list(sens)] += np.einsum('ka,kab,kb->k', v, blocks, v)
-            self.nis_cnt[list(sens)] += 1
+            self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R,
+                                                                 y[s0:s0 + sz].reshape(-1))
+            if sz == 1:
+                blocks = Sinv[None]
+                i0 = sens[0]
+                self.nis_sum[i0] += float(nu @ Sinv @ nu)
+                self.nis_cnt[i0] += 1
+            else:
+                ar = np.arange(sz)
+                blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+                v = nu.reshape(-1, 3)
+                idx = list(sens)
+                self.nis_sum[idx] += np.einsum('ka,kab,kb->k', v, blocks, v)
+                self.nis_cnt[idx] += 1
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
             if self.recorder is not None:
                 Plist.append(self.P)
-            self.t_last = int(ep_stamp[e])
+            self.t_last = stamp_l[e]
             self.exact_epochs += 1
-            if self.params.fast_path and self.n < 63:
-                per = self.monitor.push((int(ep_dt[e]), int(ep_mask[e])),
-                                        (sens, K, H, blocks, self.P, Phi), self.P)
+            if fast:
+                per = self.monitor.push((dt_ns, mask), (sens, K, H, blocks, self.P, Phi), self.P)
                 if per is not None:
                     self.periodic = per
                     self.phase = 0

@@ -29,14 +29,7 @@ def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.nda
     The short form is exact for the optimal gain. P is kept symmetric, it converges and is then
     frozen (fast path), so the Joseph form's extra cost buys nothing here (see the 1e7-step test).
     """
-    PHt = P @ H.T
-    S = H @ PHt + R
-    S = 0.5 * (S + S.T)
-    K = np.linalg.solve(S, PHt.T).T
-    innov = y - H @ x
-    x = x + K @ innov
-    P = P - K @ PHt.T
-    return x, 0.5 * (P + P.T), K, innov, S
+    return update_with_inverse(x, P, H, R, y)[:5]
 
 
 def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray

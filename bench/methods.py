@@ -15,6 +15,8 @@ returns a :class:`MethodOutput` in the body frame (calibrated turn-on bias remov
   a low ω process noise (``PAPER_OMEGA_NOISE``, our reading of the paper's static tuning);
 - ``ours``: ``FusionEngine`` with the default ``FusionParams``;
 - ``ours + RTS``: the offline Rauch-Tung-Striebel smoother (``smooth_all``);
+- ``ours, α state``: ``rate_model: acceleration`` with ``omega_noise_density: 1e-3`` (config/fusion.yaml's
+  suggestion), which extrapolates the older samples of asynchronous sensors;
 - ``limits``: the theoretical floors per body axis, (1ᵀR⁻¹1)⁻¹ for the white noise and (1ᵀQ⁻¹1)⁻¹
   for the rate random walk (Vaccaro & Zaki 2017), both as noise densities.
 
@@ -36,6 +38,8 @@ from virtual_gyro.core.series import ImuSeries
 
 #: rad/s²/√Hz: the paper-style filter's ω process noise (smooths hard; tens of ms of lag)
 PAPER_OMEGA_NOISE = 1e-3
+#: rad/s²/√Hz: the ω process noise beside the angular-acceleration state (``ours, α state``)
+ALPHA_OMEGA_NOISE = 1e-3
 #: rad/s: the robot_localization-style filter's bias prior (pins the bias states to 0)
 RL_BIAS_PRIOR = 1e-9
 
@@ -146,7 +150,8 @@ def without_drift(cal: Calibration) -> Calibration:
     return replace(cal, sensors=sensors)
 
 
-def rl_style(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None) -> MethodOutput:
+def rl_style(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
+             ) -> MethodOutput:
     """State ω only; each IMU an independent measurement (no bias states, no white correlation)."""
     p = replace(params or FusionParams(), initial_bias_stddev=RL_BIAS_PRIOR, fold_bias_instability=False,
                 use_white_correlation=False)
@@ -165,6 +170,12 @@ def paper_filter(cal: Calibration, series: Sequence[ImuSeries], params: FusionPa
 
 def ours(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None) -> MethodOutput:
     return _engine_output('ours', cal, params or FusionParams(), series)
+
+
+def ours_alpha(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
+               ) -> MethodOutput:
+    p = replace(params or FusionParams(), rate_model='acceleration', omega_noise_density=ALPHA_OMEGA_NOISE)
+    return _engine_output('ours, α state', cal, p, series)
 
 
 def ours_smoothed(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
@@ -189,7 +200,7 @@ def limits(cal: Calibration) -> dict[str, np.ndarray]:
 
 _RUNNERS = {'best single': best_single, 'plain mean': plain_mean,
             'inverse-variance mean': inverse_variance_mean, 'robot_localization-style': rl_style,
-            'paper': paper_filter, 'ours': ours, 'ours + RTS': ours_smoothed}
+            'paper': paper_filter, 'ours': ours, 'ours + RTS': ours_smoothed, 'ours, α state': ours_alpha}
 
 
 def run_methods(cal: Calibration, series: Sequence[ImuSeries], which: Sequence[str] = METHODS,
@@ -198,7 +209,7 @@ def run_methods(cal: Calibration, series: Sequence[ImuSeries], which: Sequence[s
     out = []
     for name in which:
         fn = _RUNNERS[name]
-        if name in ('robot_localization-style', 'paper', 'ours', 'ours + RTS'):
+        if name in ('robot_localization-style', 'paper', 'ours', 'ours + RTS', 'ours, α state'):
             out.append(fn(cal, series, params))
         else:
             out.append(fn(cal, series))

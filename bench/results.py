@@ -171,10 +171,17 @@ DRIFT_RHO = np.array([
     [0.0, 0.0, -0.2, 0.0, 0.3, 1.0]])
 
 
+#: °/√h and °/h/√h of the 4 good gyros: Table 1's N, 10x its K (the drift dominates beyond ~1 s)
+DRIFT_N, DRIFT_K = 0.36, 270.0
+
+
 def drift_sim(duration: float, seed: int = 3) -> SimulatedArray:
-    noisy = {'gyro': {'noise_density_deg_per_sqrt_h': 1.08, 'random_walk_deg_per_h_per_sqrt_h': 81}}
+    noisy = {'gyro': {'noise_density_deg_per_sqrt_h': 3 * DRIFT_N,
+                      'random_walk_deg_per_h_per_sqrt_h': 3 * DRIFT_K}}
     d = {'duration_s': duration, 'sensor_count': 6, 'random_walk_correlation': DRIFT_RHO.tolist(),
-         'defaults': {'gyro': {'bias_instability_deg_per_h': 0, 'rate_ramp_deg_per_h2': 0}},
+         'defaults': {'gyro': {'bias_instability_deg_per_h': 0, 'rate_ramp_deg_per_h2': 0,
+                               'noise_density_deg_per_sqrt_h': DRIFT_N,
+                               'random_walk_deg_per_h_per_sqrt_h': DRIFT_K}},
          'sensors': [{}, {}, {}, {}, noisy, noisy]}
     return simulate_array(SimulationConfig.from_dict(d), seed=seed)
 
@@ -268,7 +275,8 @@ def section_static(ctx: Ctx) -> None:
     m4 = float(bs1[:4].mean())
     rows.append(['**mean of the 4 gyros**', float(bs001[:4].mean()), m4])
     rows.append(['**virtual gyro (ours)**', f4.bias_stability[0.01], f4.bias_stability[1.0]])
-    rows.append(['gain; √4 = 2', float(bs001[:4].mean() / f4.bias_stability[0.01]), m4 / f4.bias_stability[1.0]])
+    rows.append(['gain; √4 = 2', float(bs001[:4].mean() / f4.bias_stability[0.01]),
+                 m4 / f4.bias_stability[1.0]])
     ctx.facts['table5_gain'] = m4 / f4.bias_stability[1.0]
     ctx.table('static_table5', 'Table 5 style: 4 gyros (the first 4 of the same array)',
               md_table(['series', 'BS(0.01 s) °/h', 'BS(1 s) °/h'], rows))
@@ -311,7 +319,7 @@ def section_dynamic(ctx: Ctx) -> None:
     sim = dynamic_sim(dur)
     cal = calibration_from_simulation(sim)
     t0 = time.perf_counter()
-    outs = M.run_methods(cal, sim.sensors)
+    outs = M.run_methods(cal, sim.sensors, (*M.METHODS, 'ours, α state'))
     took = time.perf_counter() - t0
     rows = []
     for o in outs:
@@ -323,8 +331,9 @@ def section_dynamic(ctx: Ctx) -> None:
         ctx.facts[f'dynamic_lag_{o.name}'] = lag
     ctx.table('dynamic_methods', f'Dynamic test (Fig. 9 style): 4 gyros in motion, {span(dur)}',
               md_table(['method', 'RMS err °/h', 'max err °/h', 'lag ms', 'σ_err(1 s) °/h'], rows),
-              'config/simulate_dynamic4.yaml: sinusoids of 3-30 °/s at 0.05-2 Hz on each axis; 2 rates (100, 125 '
-              'Hz), 4 mountings, clock offsets, 0.2 ms stamp jitter, 0.2% drops; the calibration is the '
+              'config/simulate_dynamic4.yaml: sinusoids of 3-30 °/s at 0.05-2 Hz on each axis; 2 rates '
+              '(100, 125 Hz), 4 mountings, clock offsets, 0.2 ms stamp jitter, 0.2% drops; the calibration '
+              'is the '
               'simulation\'s truth (the Allan analysis needs a static recording). lag: least-squares delay '
               'of the output behind the truth (error ≈ -lag·dω/dt). The means use the latest sample of each '
               'sensor at the reference sensor\'s stamps, as users do live.', took)
@@ -364,7 +373,7 @@ def section_dynamic(ctx: Ctx) -> None:
 
 
 def section_drift(ctx: Ctx) -> None:
-    dur = 1200.0 if ctx.quick else 3600.0
+    dur = 600.0 if ctx.quick else 1800.0
     sim = drift_sim(dur)
     cal = calibration_from_simulation(sim)
     t0 = time.perf_counter()
@@ -390,7 +399,9 @@ def section_drift(ctx: Ctx) -> None:
     ctx.table('drift_methods', f'Correlated drift, unequal sensors: 6 gyros, {span(dur)}',
               md_table(['method', 'N fit °/√h', 'K fit °/h/√h', 'K / limit', 'σ(100 s) °/h', 'RMS err °/h'],
                        rows),
-              'Gyros 4 and 5 are 3× noisier (N = 1.08 °/√h, K = 81 °/h/√h; the others 0.36 and 27); the '
+              f'Gyros 4 and 5 are 3× noisier (N = {3 * DRIFT_N:g} °/√h, K = {3 * DRIFT_K:g} °/h/√h; '
+              f'the others '
+              f'{DRIFT_N:g} and {DRIFT_K:g}: 10× Table 1\'s K, so that the drift dominates beyond ~1 s); the '
               'rate-random-walk drivers are correlated with uneven ρ from -0.2 to 0.6 (bench/results.py '
               '`DRIFT_RHO`); no B or R, so the long-τ drift is the K term alone. N and K: IEEE Std 952 fit '
               'of the error (τ ≥ 0.2 s). The calibration is the simulation\'s truth (correlations need ≥ 6 h '
@@ -403,8 +414,8 @@ def section_drift(ctx: Ctx) -> None:
         if s.tau is not None:
             ax.loglog(s.tau, s.adev_curve / DEG_H, lw=1.2, label=name)
     tau = np.logspace(-2, math.log10(dur / 4), 50)
-    ax.loglog(tau, np.sqrt(np.mean(lim['noise_density'] ** 2) / tau + np.mean(lim['random_walk'] ** 2) * tau / 3)
-              / DEG_H, 'k--', lw=1, label='limits (N, K)')
+    lim_var = np.mean(lim['noise_density'] ** 2) / tau + np.mean(lim['random_walk'] ** 2) * tau / 3
+    ax.loglog(tau, np.sqrt(lim_var) / DEG_H, 'k--', lw=1, label='limits (N, K)')
     ax.set_xlabel('τ (s)')
     ax.set_ylabel('Allan deviation of the error (°/h)')
     ax.grid(True, which='both', alpha=0.3)
@@ -433,8 +444,10 @@ def section_fault(ctx: Ctx) -> None:
               f't = {dur / 2:g} s', md_table(['method', 'RMS err before °/h', 'RMS err after °/h',
                                                '|mean err| after °/h'], rows),
               '**Fault detection is not in the engine yet (issue 6)**, so every method here keeps the faulty '
-              'sensor. "after" starts 10 s after the step. The means take a quarter of the step; the '
-              'filters\' bias states absorb part of it, at the speed their calibrated drift allows.')
+              'sensor. "after" starts 10 s after the step. Every fusion takes about a quarter of the step: '
+              'the '
+              'step is far beyond the calibrated drift, so the filters\' bias states cannot absorb it in '
+              'minutes; only the single gyro that happens to be healthy is unaffected.')
 
 
 # ---------------------------------------------------------------------------- speed (collected)
@@ -450,8 +463,8 @@ def section_speed(ctx: Ctx) -> None:
     txt = _read(ctx, 'bag_io')
     if txt:
         for what in ('read', 'write'):
-            m = re.search(rf'\[mcap\] {what}\s*:\s*([\d,]+) msg/s.*?rosbags generic:\s*([\d,]+) msg/s\s+ratio\s+([\d.]+)x',
-                          txt)
+            m = re.search(rf'\[mcap\] {what}\s*:\s*([\d,]+) msg/s.*?rosbags generic:\s*([\d,]+) msg/s'
+                          r'\s+ratio\s+([\d.]+)x', txt)
             if m:
                 rows.append([f'bag {what} (MCAP, Imu msg/s)', m.group(1), f'rosbags generic {m.group(2)}',
                              f'{m.group(3)}×', 'bench/bag_io.py'])
@@ -490,8 +503,8 @@ def section_speed(ctx: Ctx) -> None:
     agree = ''
     txt = _read(ctx, 'calibration')
     if txt:
-        m = re.search(r'agreement at (\d+) common octave tau: max \|ours/allantools - 1\| = (\S+) \(m < 32.*?\), '
-                      r'(\S+) \(m >= 32', txt)
+        m = re.search(r'agreement at (\d+) common octave tau: max \|ours/allantools - 1\| = (\S+) '
+                      r'\(m < 32.*?\), (\S+) \(m >= 32', txt)
         if m:
             agree = (f'Allan deviation against allantools on the same data ({m.group(1)} octave τ of every '
                      f'sensor and channel): max |ours/allantools − 1| = {m.group(2)} where both use every '
@@ -505,21 +518,25 @@ def section_speed(ctx: Ctx) -> None:
 
 REAL_TOPICS = [f'/mimu4444/imu{i}/data' for i in range(1, 9)]
 #: the board's layout (README of the data): odd IMUs as IMU 1, even ones 180° about (1, -1, 0)/√2
-REAL_LAYOUT = [np.array([1.0, 0, 0, 0]) if i % 2 == 0 else np.array([0.0, math.sqrt(0.5), -math.sqrt(0.5), 0.0])
-               for i in range(8)]
+REAL_LAYOUT = [np.array([1.0, 0, 0, 0]) if i % 2 == 0 else
+               np.array([0.0, math.sqrt(0.5), -math.sqrt(0.5), 0.0]) for i in range(8)]
+
+
+#: rad/s: 99.5% of the ±2000 °/s range; motion samples beyond it (any IMU) are left out
+SATURATION = float(to_si(1990.0, 'deg_per_s'))
 
 
 def still_mask(series: Sequence[ImuSeries], rate: float, thresh_deg_s: float = 0.3,
                window_s: float = 1.0, min_s: float = 3.0, trim_s: float = 0.5) -> np.ndarray:
-    """Samples in still windows: a 1-s moving std of every gyro axis under 0.3 °/s, runs ≥ 3 s,
-    trimmed by 0.5 s at each end."""
+    """Samples in still windows: a 1-s moving std (mean over the sensors) under 0.3 °/s on every
+    axis, in runs ≥ 3 s, trimmed by 0.5 s at each end."""
     w = max(2, int(round(window_s * rate)))
     g = np.stack([s.gyro for s in series])                   # (8, M, 3)
     c1 = np.cumsum(np.pad(g, ((0, 0), (1, 0), (0, 0))), axis=1)
     c2 = np.cumsum(np.pad(g * g, ((0, 0), (1, 0), (0, 0))), axis=1)
     mean = (c1[:, w:] - c1[:, :-w]) / w
     var = (c2[:, w:] - c2[:, :-w]) / w - mean ** 2
-    sd = np.sqrt(np.maximum(var, 0)).max(axis=(0, 2))        # (M - w + 1,)
+    sd = np.sqrt(np.maximum(var, 0)).mean(axis=0).max(axis=1)   # (M - w + 1,)
     ok = np.zeros(g.shape[1], bool)
     quiet = sd < float(to_si(thresh_deg_s, 'deg_per_s'))
     for k in np.flatnonzero(quiet):
@@ -571,13 +588,15 @@ def section_real(ctx: Ctx) -> None:
         cr_all = calibrate(series)
         est_rot = [s.rotation for s in cr_all.calibration.sensors]
         for i in range(1, 8):
-            mount_rows.append([exp.name, f'imu{i + 1}', fmt(rotation_angle_deg(est_rot[i], REAL_LAYOUT[i]), 2),
+            ang = rotation_angle_deg(est_rot[i], REAL_LAYOUT[i])
+            mount_rows.append([exp.name, f'imu{i + 1}', fmt(ang, 2),
                                f'{cr_all.calibration.sensors[i].time_offset_s * 1e3:.2f}'])
         # the calibration fusion uses: noise and biases from the still windows, the board's layout
         sensors = [replace(s, rotation=REAL_LAYOUT[i]) for i, s in enumerate(cal_still.sensors)]
         cal = replace(cal_still, sensors=sensors)
         params = FusionParams()
-        outs = M.run_methods(cal, series, ('best single', 'plain mean', 'inverse-variance mean', 'ours'), params)
+        outs = M.run_methods(cal, series, ('best single', 'plain mean', 'inverse-variance mean', 'ours'),
+                             params)
         # every output is at sensor 0's stamps (same clock for all 8), so the still mask applies
         singles = [window_std(y, wins) for _b, y in M.body_rates(cal, series)]
         s_mean = np.mean(singles, axis=0)
@@ -594,16 +613,26 @@ def section_real(ctx: Ctx) -> None:
         ma, mb = M.plain_mean(ca, series[:4]), M.plain_mean(cb, series[4:])
         body = M.body_rates(cal, series)
         n_ = min(len(fa.omega), len(fb.omega))
-        moving = ~still[:n_]
+        # motion: outside the still windows, without the samples where any IMU is near its range
+        sat = np.zeros(n_, bool)
+        for s_ in series:
+            sat |= (np.abs(s_.gyro[:n_]) >= SATURATION).any(axis=1)
+        moving = ~still[:n_] & ~sat
+        pairs = [body[i][1][:n_] - body[j][1][:n_] for i in range(4) for j in range(4, 8)]
+        d_fused = fa.omega[:n_] - fb.omega[:n_]
+        d_mean = ma.omega[:n_] - mb.omega[:n_]
         for label, sel in (('still', still[:n_]), ('motion', moving)):
-            d_single = body[0][1][:n_] - body[4][1][:n_]         # imu1 - imu5 (both top side)
-            d_fused = fa.omega[:n_] - fb.omega[:n_]
-            d_mean = ma.omega[:n_] - mb.omega[:n_]
-            sel_idx = sel
-            v_s = np.var(d_single[sel_idx], axis=0)
-            v_f = np.var(d_fused[sel_idx], axis=0)
-            v_m = np.var(d_mean[sel_idx], axis=0)
-            split_rows.append([exp.name, label, f'{sel.sum() / rate:.0f} s', *(v_s / v_f), float(np.mean(v_s / v_m))])
+            if label == 'still':     # about each window's mean (the g-sensitive biases change with attitude)
+                w_ = _windows(sel)
+                def var(d, w_=w_):
+                    return window_std(d, w_) ** 2
+            else:
+                def var(d, sel=sel):
+                    return np.var(d[sel], axis=0)
+            v_s = np.mean([var(d) for d in pairs], axis=0)
+            v_f, v_m = var(d_fused), var(d_mean)
+            split_rows.append([exp.name, label, f'{sel.sum() / rate:.0f} s', *(v_s / v_f),
+                               float(np.mean(v_s / v_m))])
             ctx.facts[f'split_{exp.name}_{label}'] = float(np.mean(v_s / v_f))
     ctx.table('real_noise', 'Real data (MIMU4444, 8 IMUs at 62.5 Hz): noise in the still windows',
               md_table(['recording', 'still', 'series', 'σ x °/s', 'σ y °/s', 'σ z °/s', 'ratio to single'],
@@ -615,14 +644,17 @@ def section_real(ctx: Ctx) -> None:
     ctx.table('real_split', 'Real data: split-array consistency (IMUs 1-4 fused against IMUs 5-8)',
               md_table(['recording', 'part', 'length', 'var gain x', 'var gain y', 'var gain z',
                         'plain-mean gain (mean of axes)'], split_rows),
-              'var gain = Var(y₁ − y₅) / Var(fused₁₋₄ − fused₅₋₈), per body axis: two single IMUs against two '
-              'independent 4-IMU virtual gyros; ideal 4 for independent white noise. No ground truth '
-              'needed, so it works in motion too, where scale-factor and misalignment errors of the '
-              'single IMUs (not calibrated here) enter the difference.')
+              'var gain = mean over the 16 pairs (i ≤ 4 < j) of Var(y_i − y_j), over '
+              'Var(fused₁₋₄ − fused₅₋₈), per body axis (still: about each window\'s mean): two single IMUs '
+              'against two independent 4-IMU virtual gyros; ideal 4 for equal, independent sensors (more '
+              'for unequal ones, which the fusion weights). No ground truth '
+              'single IMUs (not calibrated here) enter the difference. Motion samples where any IMU is '
+              'within 0.5% of its ±2000 °/s range are left out.')
     ctx.table('real_mounting', 'Real data: mounting rotations estimated by calibration_node against the '
               'board\'s layout', md_table(['recording', 'IMU', 'angle to the known layout (°)',
                                            'time offset (ms)'], mount_rows),
-              'calibration_node\'s Kabsch fit of the gyro vectors during motion, relative to IMU 1; the layout: '
+              'calibration_node\'s Kabsch fit of the gyro vectors during motion, relative to IMU 1; the '
+              'layout: '
               'odd IMUs aligned with IMU 1, even (bottom side) IMUs turned 180° about (1, −1, 0)/√2. All 8 '
               'IMUs share one clock, so the true time offsets are 0.')
 
@@ -651,8 +683,9 @@ def write_results_doc(ctx: Ctx, path: Path) -> None:
         f'{fmt(f.get("dynamic_lag_paper"))} ms (RMS error {fmt(f.get("dynamic_rms_paper"))} °/h); ours lags '
         f'{fmt(f.get("dynamic_lag_ours"))} ms (RMS {fmt(f.get("dynamic_rms_ours"))} °/h, against '
         f'{fmt(f.get("dynamic_rms_plain mean"))} °/h for the live plain mean).')
-    say('drift_K_ours', f'- **Correlated drift:** the fused rate random walk K is {fmt(f.get("drift_K_ours"))} °/h/√h '
-        f'against the limit {fmt(f.get("drift_K_limit"))} and {fmt(f.get("drift_K_plain mean"))} for the plain mean.')
+    say('drift_K_ours', f'- **Correlated drift:** the fused rate random walk K is '
+        f'{fmt(f.get("drift_K_ours"))} °/h/√h against the limit {fmt(f.get("drift_K_limit"))} and '
+        f'{fmt(f.get("drift_K_plain mean"))} for the plain mean.')
     parts.append('')
     for name in order:
         if name in ctx.tables:

@@ -209,8 +209,8 @@ def test_a_jump_of_the_clock_between_checks_excludes_nobody():
     assert al.active() == [False, False]
 
 
-@pytest.mark.parametrize('mode', ['reference', 'rate'])
-def test_aligner_then_engine_equals_one_offline_call(mode):
+@pytest.mark.parametrize('mode,hold', [('reference', False), ('reference', True), ('rate', False)])
+def test_aligner_then_engine_equals_one_offline_call(mode, hold):
     """The live path without DDS: messages arrive per sensor in order, sensors interleaved with
     random delays (< max_latency); the aligner's batches fed to the engine with their watermarks
     give the numbers of one offline call on the sorted samples (the same arithmetic: 1e-12)."""
@@ -231,10 +231,16 @@ def test_aligner_then_engine_equals_one_offline_call(mode):
     for i in range(cal.n):
         sel = np.flatnonzero(s == i)
         arrival[sel] = np.maximum.accumulate(arrival[sel[np.argsort(st[sel], kind='stable')]])
-    out = []
+    out, calls = [], 0
     for j in np.argsort(arrival, kind='stable'):
         assert al.push(int(s[j]), int(st[j]), g[j], a[j], int(arrival[j])) == ACCEPTED
-        if (b := al.release()) is not None:
+        if hold:      # the node's policy: release when the next reference sample can be emitted
+            t = al.first_pending(params.reference_sensor)
+            b = al.release(-1 if t is None else t, max_pending=64)
+        else:
+            b = al.release()
+        if b is not None:
+            calls += 1
             out.append(live.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns))
     if (b := al.flush()) is not None:
         out.append(live.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns))
@@ -243,3 +249,5 @@ def test_aligner_then_engine_equals_one_offline_call(mode):
     np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-12)
     np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-12, atol=1e-24)
     np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-12)
+    if hold:    # about one engine call per reference sample, not one per sample
+        assert calls <= 1.1 * len(sim.sensors[0])

@@ -101,6 +101,7 @@ class Aligner:
         """Forget the timeline (buffer, stamps, watermark); counters are kept."""
         self._heap: list[tuple] = []
         self._keys: set[tuple[int, int]] = set()
+        self._pending_of: list[list[int]] = [[] for _ in range(self.n)]   # per-sensor heaps of body stamps
         self._last_body = [_NEG] * self.n
         self._max_body = _NEG
         self._released = _NEG
@@ -174,6 +175,7 @@ class Aligner:
             return LATE
         self._keys.add(key)
         heapq.heappush(self._heap, (body, sensor, stamp_ns, gx, gy, gz, ax, ay, az))
+        heapq.heappush(self._pending_of[sensor], body)
         if body > last:
             self._last_body[sensor] = body
             st.last_stamp_ns = stamp_ns
@@ -233,12 +235,25 @@ class Aligner:
 
     # ------------------------------------------------------------------ output
 
-    def release(self) -> Batch | None:
-        """Pop every buffered sample at or below the watermark; None when the watermark did not move."""
+    def first_pending(self, sensor: int) -> int | None:
+        """Body stamp of the oldest buffered sample of ``sensor`` (None if none)."""
+        h = self._pending_of[sensor]
+        return h[0] if h else None
+
+    def release(self, until_ns: int | None = None, max_pending: int | None = None) -> Batch | None:
+        """Pop every buffered sample at or below the watermark; None when the watermark did not move.
+
+        ``until_ns``: hold the release until the watermark reaches it (the next time an output can
+        be emitted: releasing earlier only costs engine calls), unless more than ``max_pending``
+        samples are buffered. ``-1`` holds with no output time known.
+        """
         if not self._dirty:
             return None
-        self._dirty = False
         w = self.watermark()
+        if until_ns is not None and (w < until_ns or until_ns < 0) and (
+                max_pending is None or len(self._heap) <= max_pending):
+            return None                  # still dirty: re-examined at the next call
+        self._dirty = False
         if w <= self._released:
             return None
         self._released = w
@@ -255,10 +270,11 @@ class Aligner:
         return self._pop_until(w)
 
     def _pop_until(self, w: int) -> Batch:
-        heap, keys, out = self._heap, self._keys, []
+        heap, keys, pend, out = self._heap, self._keys, self._pending_of, []
         while heap and heap[0][0] <= w:
             e = heapq.heappop(heap)
             keys.discard((e[0], e[1]))
+            heapq.heappop(pend[e[1]])
             out.append(e)
         m = len(out)
         if m == 0:

@@ -252,6 +252,7 @@ class FusionNode(Node):
         n = self.cal.n
         self.offsets_ns = [int(v) for v in self.engine.body_stamp(np.arange(n), np.zeros(n, np.int64))]
         self.aligner = self._make_aligner(self.settings)
+        self._max_pending = max(256, 64 * n)    # samples held at most while waiting for an output time
         self._now_ns = self.get_clock().now().nanoseconds
         self.zero = ZeroRate(self.settings.zero_rate_window_s)
         self.n_out = 0
@@ -368,7 +369,15 @@ class FusionNode(Node):
         self._drain()
 
     def _drain(self, flush: bool = False) -> None:
-        b = self.aligner.flush() if flush else self.aligner.release()
+        if flush:
+            b = self.aligner.flush()
+        elif self.params.output_mode == 'reference':
+            # hold until the next reference sample can be emitted: earlier releases only cost
+            # engine calls (asynchronous sensors would otherwise need one call per sample)
+            t = self.aligner.first_pending(self.params.reference_sensor)
+            b = self.aligner.release(-1 if t is None else t, self._max_pending)
+        else:
+            b = self.aligner.release()
         if b is None:
             return
         t0 = time.perf_counter_ns()

@@ -78,6 +78,13 @@ def test_predict_cli(exe, tmp_path, four):
     line = [ln for ln in r.stdout.splitlines() if ln.startswith('bias stability (1 s')][0]
     expected = predict(cal, 0.1, 16).bias_stability[1.0][0] / DEG_H
     assert f'{expected:.4g}' in line
+    # "how many gyros do I need?": the smallest N whose predicted 1-s bias stability meets X
+    r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--duration', '300',
+                        '--target-deg-per-h', '8'], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    n = int(r.stdout.strip().splitlines()[-1].split(': ')[1].split()[0])
+    bs = [predict(cal, 0.1, k, duration_s=300.0).bias_stability[1.0].max() / DEG_H for k in (n - 1, n)]
+    assert bs[1] <= 8.0 < bs[0]
     r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--sensors', '1'],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip() == 'fuse_bag: error: --sensors must be >= 2, got 1'

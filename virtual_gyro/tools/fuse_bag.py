@@ -341,6 +341,9 @@ def build_predict_parser() -> argparse.ArgumentParser:
     ap.add_argument('--params', metavar='FUSION.yaml', help='fusion parameters')
     ap.add_argument('--duration', type=float, default=3600.0, metavar='S',
                     help='record length for the bias stability (default 3600 s)')
+    ap.add_argument('--target-deg-per-h', type=float, metavar='X',
+                    help='also find the smallest array (2..128 sensors like the calibration\'s) whose '
+                         'predicted 1-s bias stability is <= X °/h on every axis')
     return ap
 
 
@@ -381,6 +384,33 @@ def _predict_main(argv: Sequence[str]) -> int:
     print(f'output bandwidth (-3 dB): {bw_txt}; lag behind a ramp: {pr.lag_s.mean() * 1e3:.4g} ms '
           f'(ramp error = angular acceleration x lag); steady-state σ_ν = '
           f'{dh(pr.omega_stddev).mean():.4g} °/h')
+    if args.target_deg_per_h is not None:
+        if not (math.isfinite(args.target_deg_per_h) and args.target_deg_per_h > 0):
+            raise UserError(f'--target-deg-per-h must be > 0, got {args.target_deg_per_h:g}')
+        kw = dict(duration_s=args.duration, mode=params.model_mode,
+                  fold_bias_instability=params.fold_bias_instability,
+                  use_white_correlation=params.use_white_correlation, rate_model=params.rate_model,
+                  jerk_noise_density=params.jerk_noise_density, tau=[1.0])
+
+        def bs1(n: int) -> float:
+            return float(dh(predict(cal, q, n, **kw).bias_stability[1.0]).max())
+        target = args.target_deg_per_h
+        hi = 2                  # the bias stability falls with N: doubling, then bisection
+        while hi < 128 and bs1(hi) > target:
+            hi = min(2 * hi, 128)
+        lo = max(2, hi // 2)
+        if bs1(hi) > target:
+            print(f'target {target:g} °/h: not reached with {hi} sensors '
+                  f'({bs1(hi):.4g} °/h; the common-mode drift over the record sets a floor)')
+        else:
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if bs1(mid) <= args.target_deg_per_h:
+                    hi = mid
+                else:
+                    lo = mid + 1
+            print(f'target {args.target_deg_per_h:g} °/h (1-s bias stability): {lo} sensors '
+                  f'({bs1(lo):.4g} °/h)')
     return 0
 
 

@@ -31,10 +31,12 @@ TERM_NAMES = ('quantization', 'noise_density', 'bias_instability', 'random_walk'
 #: power-law noise type of each term (the α of S_y ∝ f^α): white PM, white FM, flicker FM,
 #: random-walk FM; the rate ramp is treated like random-walk FM for EDF and correlation
 _ALPHA = (2, 0, -1, -2, -2)
-#: decay of the correlation between σ² estimates at τ1 < τ2, (τ1/τ2)^β, per term
-#: (measured on simulated white, flicker and random-walk rate noise with 10 points a decade)
-_BETA = (3.0, 0.9, 0.55, 0.2, 0.2)
-_FLOOR = 2.0 * math.log(2.0) / math.pi  # 0.4413: (0.664)² for the flicker floor
+#: correlation between σ² estimates at τ1, τ2 for each pure term: exp(−a·|ln(τ2/τ1)|^p), PSD
+#: for p ≤ 2; (a, p) fitted to simulated white, flicker and random-walk rate noise on this grid
+#: (correlations 0.52/0.16/0.0, 0.70/0.31/0.09, 0.88/0.67/0.45 at ratios 2/4/10)
+_KERNEL = ((3.0, 1.0), (1.0, 1.3), (0.68, 1.55), (0.24, 1.5), (0.24, 1.5))
+_FLOOR = 2.0 * math.log(2.0) / math.pi
+_DETERMINISTIC_EDF = 1e12  # 0.4413: (0.664)² for the flicker floor
 #: cluster sizes at or above this use a phase decimated by a power of two (partial overlap)
 _FULL_OVERLAP_MAX = 32
 _Z95 = 1.959963984540054
@@ -256,32 +258,45 @@ def edf_oavar(n_phase: np.ndarray | float, m: np.ndarray | float, alpha: int) ->
 
 
 def term_edf(ac: AllanCovariance) -> np.ndarray:
-    """(T, 5) EDF of each pure-term σ² estimate, summed over the segments."""
+    """(T, 5) EDF of each pure-term σ² estimate, summed over the segments.
+
+    The rate ramp R is a deterministic trend (IEEE Std 952): its share of σ² does not
+    fluctuate by itself (EDF → ∞); only its cross term with the noise does (see :func:`_mix`).
+    """
     out = np.zeros((len(ac.m), len(TERM_KEYS)))
     for n in ac.seg_n:
         for t, alpha in enumerate(_ALPHA):
             out[:, t] += edf_oavar(n + 1, ac.m, alpha)
+    out[:, 4] = _DETERMINISTIC_EDF
     return np.maximum(out, 1.0)
 
 
 def _mix(parts: np.ndarray, edf_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """EDF of a sum of independent terms (parts (T, 5) of σ²) and normalized weights g (T, 5).
 
-    Var(σ̂²) ≈ 2σ⁴ (Σ_t f_t/√EDF_t)², f_t the share of term t in σ².
+    For the random terms, Var(σ̂²_n) ≈ 2σ⁴ s², s = Σ_t f_t/√EDF_t (f_t the share of term t in
+    σ²). The deterministic rate ramp (share f_R) adds only its cross term with the noise,
+    2·(2σ_R²σ_n²)/EDF_n², EDF_n = (1 − f_R)²/s² being the EDF of the random part.
     """
     tot = parts.sum(axis=1, keepdims=True)
     f = np.where(tot > 0, parts / np.where(tot > 0, tot, 1.0), 0.2)
     a = f / np.sqrt(edf_t)
+    a[:, 4] = 0.0
     s = a.sum(axis=1)
-    return 1.0 / s**2, a / s[:, None]
+    f_r = np.minimum(f[:, 4], 1.0 - 1e-12)
+    cross = 2.0 * f_r * s**4 / (1.0 - f_r) ** 3
+    a[:, 4] = np.sqrt(cross)
+    w = a / a.sum(axis=1, keepdims=True)
+    return 1.0 / (s**2 + cross), w
 
 
 def _kernel(tau: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """(T, T) model correlation between σ² estimates (a PSD mixture of exponential kernels)."""
+    """(T, T) model correlation between σ² estimates (a PSD mixture of stretched-exponential
+    kernels in log τ, one per term, mixed by the terms' shares ``g``)."""
     lr = np.abs(np.log(tau)[:, None] - np.log(tau)[None, :])
     out = np.zeros_like(lr)
-    for t, beta in enumerate(_BETA):
-        k = np.exp(-beta * lr)
+    for t, (a, p) in enumerate(_KERNEL):
+        k = np.exp(-a * lr**p)
         if _ALPHA[t] == 2:  # white PM: estimates share the Σx² term (corr ≈ 0.5 at any τ ratio)
             k = 0.5 + 0.5 * k
         r = np.sqrt(g[:, t])

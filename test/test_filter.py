@@ -127,11 +127,22 @@ def fast_sim(duration=60.0, drop=0.0, seed=5):
     return simulate_array(cfg, seed=seed)
 
 
+def mixed_rate_sim(duration=30.0, seed=2):
+    """100, 200 (phase 2.5 ms, rotated) and 50 Hz (phase 4 ms): a period of 7 epochs per 20 ms."""
+    strong = {'random_walk_deg_per_h_per_sqrt_h': 6000.0, 'bias_instability': 0.0, 'rate_ramp': 0.0}
+    cfg = SimulationConfig.from_dict({
+        'duration_s': duration, 'sensor_count': 3, 'profile': 'dynamic',
+        'sensors': [{'rate_hz': 100.0, 'gyro': strong},
+                    {'rate_hz': 200.0, 'phase_s': 0.0025, 'gyro': strong, 'rotation': [0.5, 0.5, 0.5, 0.5]},
+                    {'rate_hz': 50.0, 'phase_s': 0.004, 'gyro': strong}]})
+    return simulate_array(cfg, seed=seed)
+
+
 @pytest.mark.parametrize('drop,rate_model', [(0.0, 'random_walk'), (1e-4, 'random_walk'),
-                                             (0.0, 'acceleration')])
+                                             (0.0, 'acceleration'), ('mixed', 'random_walk')])
 def test_fast_path_equals_exact(drop, rate_model):
     """The frozen periodic gains (entered at 1e-8 convergence, left at each dropout) == exact path."""
-    sim = fast_sim(drop=drop)
+    sim = mixed_rate_sim() if drop == 'mixed' else fast_sim(drop=drop)
     cal = calibration_from_simulation(sim)
     res = []
     nis = []
@@ -144,7 +155,9 @@ def test_fast_path_equals_exact(drop, rate_model):
     # no drops: converged after ~16 bias time constants (~1400 epochs), then frozen to the end;
     # with drops the exact path re-converges after each one before freezing again
     share = h1['fast_epochs'] / (h1['fast_epochs'] + h1['exact_epochs'])
-    assert share > (0.6 if drop == 0 else 0.05), share
+    assert share > (0.05 if drop == 1e-4 else 0.6), share
+    if drop != 1e-4:   # (with drops it may end on the exact path)
+        assert h1['period_epochs'] == (7 if drop == 'mixed' else 1)
     assert h2['fast_epochs'] == 0
     assert np.array_equal(o1.stamp_ns, o2.stamp_ns)
     assert np.abs(o1.omega - o2.omega).max() < 1e-9

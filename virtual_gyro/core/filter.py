@@ -192,7 +192,11 @@ class ConvergenceMonitor:
         self.count = 0
 
     def _find_period(self) -> int:
-        """Distance to the previous epoch with the same key (≤ max_period), from a key index."""
+        """The smallest p ≤ max_period for which the recent keys repeat with period p (checked
+        over up to two periods: a key may occur more than once within one period), else 0.
+
+        A key index gives a cheap reject when the key has not occurred recently (jittered stamps).
+        """
         key, n = self.keys[-1], self.count
         last = self.seen.get(key)
         self.seen[key] = n
@@ -200,7 +204,12 @@ class ConvergenceMonitor:
             self.seen = {key: n}
         if last is None or n - last > self.max_period:
             return 0
-        return n - last
+        k = self.keys
+        for p in range(n - last, min(self.max_period, len(k) - 1) + 1):
+            m = min(len(k) - p, 2 * p)
+            if k[-1 - p] == key and k[len(k) - m:] == k[len(k) - m - p:len(k) - p]:
+                return p
+        return 0
 
     def push(self, key: tuple[int, int], item: tuple, P: np.ndarray) -> Periodic | None:
         """Record one exact epoch; returns the frozen :class:`Periodic` when converged."""

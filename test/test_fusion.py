@@ -310,3 +310,17 @@ def test_no_drift_terms_fall_back_to_inverse_variance_weights():
     out = fuse_all(eng, sim.sensors)
     assert np.isfinite(out.omega).all() and np.isfinite(out.omega_cov).all()
     assert over_3sigma(out, truth_at(sim, out.stamp_ns)) <= 0.01
+
+
+def test_nan_samples_are_dropped_not_published():
+    cfg = SimulationConfig.from_dict({'duration_s': 5.0, 'sensor_count': 3})
+    sim = simulate_array(cfg, seed=9)
+    cal = calibration_from_simulation(sim)
+    sim.sensors[1].gyro[100:110] = np.nan
+    sim.sensors[2].accel[200] = np.inf
+    eng = FusionEngine(cal, FusionParams())
+    out = fuse_all(eng, sim.sensors)
+    assert np.isfinite(out.omega).all() and np.isfinite(out.omega_cov).all() and np.isfinite(out.accel).all()
+    dropped = [s['dropped'] for s in eng.health()['sensors']]
+    assert dropped == [0, 10, 1]
+    assert len(out) == len(sim.sensors[0])

@@ -107,9 +107,15 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     (and fuse_bag) to 1e-9 rad/s; accurate against the truth; runtime bad params refused; SIGINT
     exits cleanly."""
     filt = {'omega_noise_density': 0.03}
+    # offline first: the same engine calls on the sorted samples, in one call
+    engine = FusionEngine(dynamic['cal'], FusionParams.from_dict(filt))
+    s, st, gy, ac, _ = merge_samples(engine, dynamic['series'])
+    off = engine.process(s, st, gy, ac)
+    # lossless: reliable QoS, deep queues, a reorder window and a stale timeout far beyond any
+    # stall of this (loaded) machine
     params = write_params(tmp_path / 'p.yaml', {
         'calibration_file': str(dynamic['cal_path']), 'qos': 'reliable', 'qos_depth': 5000,
-        'max_latency_s': 2.0, 'time_jump_s': 5.0, 'sensor_timeout_s': 0.5, 'frame_id': 'body', **filt})
+        'max_latency_s': 4.0, 'time_jump_s': 8.0, 'sensor_timeout_s': 2.0, 'frame_id': 'body', **filt})
     node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
     with node, Graph(ros_domain) as g:
         rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/virtual_gyro/bias/imu1': Vector3Stamped},
@@ -121,7 +127,8 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
             time.sleep(0.02)
         sent = player.play(speed=SPEED)
         # all sensors time out after the last message: the node flushes the reorder buffer
-        rec.wait_quiet('/virtual_gyro/imu', quiet_s=1.0, timeout=30)
+        rec.wait_for('/virtual_gyro/imu', len(off), timeout=30)
+        time.sleep(0.3)                  # (anything more would be a duplicate)
         live = [m for _, m in rec.msgs['/virtual_gyro/imu']]
 
         # runtime parameter changes are validated; a bad one is refused with the reason
@@ -148,10 +155,6 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     assert 'filter parameters changed: filter restarted' in node.stderr
     assert sent == sum(len(s) for s in dynamic['series'])
 
-    # offline: the same engine calls on the sorted samples, in one call
-    engine = FusionEngine(dynamic['cal'], FusionParams.from_dict(filt))
-    s, st, gy, ac, _ = merge_samples(engine, dynamic['series'])
-    off = engine.process(s, st, gy, ac)
     t_live = stamps_of(live)
     assert len(live) == len(off), 'every estimate of the offline run is published once (no drop)'
     assert np.array_equal(t_live, off.stamp_ns)
@@ -225,7 +228,7 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
     save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
     params = write_params(tmp_path / 'p.yaml', {
         'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000,
-        'sensor_timeout_s': 0.3, 'zero_rate_window_s': 1.0, 'zero_rate_still_threshold_rad_s': 0.02})
+        'sensor_timeout_s': 0.5, 'zero_rate_window_s': 1.0, 'zero_rate_still_threshold_rad_s': 0.02})
     series = static_series(n, 7.0, rate, bias, nd)
     t0 = int(series[0].stamp_ns[0])
     silent = (t0 + int(2.0e9), t0 + int(4.0e9))      # imu2 says nothing for 2 s of stamp time

@@ -198,6 +198,15 @@ def limits(cal: Calibration) -> dict[str, np.ndarray]:
     return {'noise_density': white, 'random_walk': rrw}
 
 
+def weighted_random_walk(cal: Calibration, w: np.ndarray) -> float:
+    """(wᵀQw)^½ on the x axis for fixed weights w (Σw = 1) of aligned sensors, Q_ij = ρ_ij K_i K_j:
+    the rate random walk of a weighted mean (rad/s²/√Hz)."""
+    k = np.array([s.gyro.random_walk[0] for s in cal.sensors])
+    q = cal.gyro_random_walk_correlation[0] * np.outer(k, k)
+    w = np.asarray(w, float) / np.sum(w)
+    return float(np.sqrt(w @ q @ w))
+
+
 _RUNNERS = {'best single': best_single, 'plain mean': plain_mean,
             'inverse-variance mean': inverse_variance_mean, 'robot_localization-style': rl_style,
             'paper': paper_filter, 'ours': ours, 'ours + RTS': ours_smoothed, 'ours, α state': ours_alpha}

@@ -161,7 +161,7 @@ def dynamic_sim(duration: float, seed: int = 9) -> SimulatedArray:
     return simulate_array(SimulationConfig.from_dict(d), seed=seed)
 
 
-#: correlated-drift scenario: 6 gyros, #4 and #5 3x noisier (N and K), uneven ρ (PSD)
+#: correlated-drift scenario: 6 gyros, #4 and #5 drift 3x more (K), uneven ρ (PSD)
 DRIFT_RHO = np.array([
     [1.0, 0.6, 0.6, 0.3, -0.2, 0.0],
     [0.6, 1.0, 0.6, 0.3, -0.2, 0.0],
@@ -176,8 +176,7 @@ DRIFT_N, DRIFT_K = 0.36, 270.0
 
 
 def drift_sim(duration: float, seed: int = 3) -> SimulatedArray:
-    noisy = {'gyro': {'noise_density_deg_per_sqrt_h': 3 * DRIFT_N,
-                      'random_walk_deg_per_h_per_sqrt_h': 3 * DRIFT_K}}
+    noisy = {'gyro': {'random_walk_deg_per_h_per_sqrt_h': 3 * DRIFT_K}}
     d = {'duration_s': duration, 'sensor_count': 6, 'random_walk_correlation': DRIFT_RHO.tolist(),
          'defaults': {'gyro': {'bias_instability_deg_per_h': 0, 'rate_ramp_deg_per_h2': 0,
                                'noise_density_deg_per_sqrt_h': DRIFT_N,
@@ -201,6 +200,14 @@ def fault_sim(duration: float, seed: int = 5) -> tuple[SimulatedArray, int]:
 
 
 # ---------------------------------------------------------------------------- sections
+
+def predict_bs(cal: Calibration, duration: float) -> list[float]:
+    """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes)."""
+    from virtual_gyro.core.fusion import FusionParams
+    from virtual_gyro.core.predict import predict
+    pr = predict(cal, FusionParams().omega_noise_density, duration_s=duration)
+    return [float(from_si(np.mean(pr.bias_stability[w]), 'deg_per_h')) for w in (0.01, 1.0)]
+
 
 def section_static(ctx: Ctx) -> None:
     from virtual_gyro.nodes.calibration_node import calibrate
@@ -257,6 +264,8 @@ def section_static(ctx: Ctx) -> None:
     f = fst['ours']
     rows.append(['**virtual gyro (ours)**', f.bias_stability[0.01], f.bias_stability[1.0]])
     gain = float(bs1.mean() / f.bias_stability[1.0])
+    pr = predict_bs(cal, dur)
+    rows.append(['predicted (`fuse_bag predict`, from the calibration)', *pr])
     rows.append(['gain (mean / fused); √16 = 4', float(bs001.mean() / f.bias_stability[0.01]), gain])
     ctx.facts.update(table4_single_bs1=float(bs1.mean()), table4_fused_bs1=f.bias_stability[1.0],
                      table4_gain=gain)
@@ -275,6 +284,7 @@ def section_static(ctx: Ctx) -> None:
     m4 = float(bs1[:4].mean())
     rows.append(['**mean of the 4 gyros**', float(bs001[:4].mean()), m4])
     rows.append(['**virtual gyro (ours)**', f4.bias_stability[0.01], f4.bias_stability[1.0]])
+    rows.append(['predicted (`fuse_bag predict`, from the calibration)', *predict_bs(cal4, dur)])
     rows.append(['gain; √4 = 2', float(bs001[:4].mean() / f4.bias_stability[0.01]),
                  m4 / f4.bias_stability[1.0]])
     ctx.facts['table5_gain'] = m4 / f4.bias_stability[1.0]
@@ -382,6 +392,12 @@ def section_drift(ctx: Ctx) -> None:
     lim = M.limits(cal)
     k_lim = float(from_si(np.sqrt(np.mean(lim['random_walk'] ** 2)), 'deg_per_h_per_sqrt_h'))
     n_lim = float(from_si(np.sqrt(np.mean(lim['noise_density'] ** 2)), 'deg_per_sqrt_h'))
+    n = cal.n
+    nd = np.array([c.gyro.noise_density[0] for c in cal.sensors])
+    best = int(np.argmin(nd))
+    k_theory = {name: float(from_si(M.weighted_random_walk(cal, w), 'deg_per_h_per_sqrt_h')) for name, w in (
+        ('best single', np.eye(n)[best]), ('plain mean', np.ones(n)), ('inverse-variance mean', nd ** -2.0),
+        ('robot_localization-style', nd ** -2.0))}
     rows = []
     curves = {}
     for o in outs:
@@ -391,21 +407,22 @@ def section_drift(ctx: Ctx) -> None:
         ft = fit_terms(e, 1.0 / o.rate_hz, 'N,K')
         kf = float(from_si(ft['K'], 'deg_per_h_per_sqrt_h'))
         nf = float(from_si(ft['N'], 'deg_per_sqrt_h'))
-        rows.append([o.name + (f' ({o.note})' if o.note else ''), nf, kf, kf / k_lim, s.adev[100.0],
-                     s.rms_error])
+        rows.append([o.name + (f' ({o.note})' if o.note else ''), nf, kf, k_theory.get(o.name, k_lim),
+                     kf / k_lim, s.adev[100.0], s.rms_error])
         ctx.facts[f'drift_K_{o.name}'] = kf
     ctx.facts['drift_K_limit'] = k_lim
-    rows.append(['limits (1ᵀR⁻¹1)⁻¹, (1ᵀQ⁻¹1)⁻¹', n_lim, k_lim, 1.0, '-', '-'])
+    rows.append(['limits (1ᵀR⁻¹1)⁻¹, (1ᵀQ⁻¹1)⁻¹', n_lim, k_lim, k_lim, 1.0, '-', '-'])
     ctx.table('drift_methods', f'Correlated drift, unequal sensors: 6 gyros, {span(dur)}',
-              md_table(['method', 'N fit °/√h', 'K fit °/h/√h', 'K / limit', 'σ(100 s) °/h', 'RMS err °/h'],
+              md_table(['method', 'N fit °/√h', 'K fit °/h/√h', 'K theory', 'K fit / limit', 'σ(100 s) °/h',
+                        'RMS err °/h'],
                        rows),
-              f'Gyros 4 and 5 are 3× noisier (N = {3 * DRIFT_N:g} °/√h, K = {3 * DRIFT_K:g} °/h/√h; '
-              f'the others '
-              f'{DRIFT_N:g} and {DRIFT_K:g}: 10× Table 1\'s K, so that the drift dominates beyond ~1 s); the '
+              f'Gyros 4 and 5 drift 3× more (K = {3 * DRIFT_K:g} °/h/√h against {DRIFT_K:g}, which is 10× '
+              f'Table 1\'s K, so that the drift dominates beyond ~1 s; N = {DRIFT_N:g} °/√h for all); the '
               'rate-random-walk drivers are correlated with uneven ρ from -0.2 to 0.6 (bench/results.py '
               '`DRIFT_RHO`); no B or R, so the long-τ drift is the K term alone. N and K: IEEE Std 952 fit '
-              'of the error (τ ≥ 0.2 s). The calibration is the simulation\'s truth (correlations need ≥ 6 h '
-              'of data to identify, issue 3).', took)
+              'of the error (τ ≥ 0.2 s). K theory: (wᵀQw)^½ for a fixed-weight mean, the limit '
+              '(1ᵀQ⁻¹1)^-½ for the filters, whose DC gain is the minimum-variance weights. The calibration '
+              'is the simulation\'s truth (correlations need ≥ 6 h of data to identify, issue 3).', took)
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -661,43 +678,82 @@ def section_real(ctx: Ctx) -> None:
 
 # ---------------------------------------------------------------------------- RESULTS.md
 
+#: the Results section: (heading, text with {fact} fields, tables); a paragraph whose facts are
+#: missing (section not run) is left out, its tables too
+DOC = [
+    ('The paper\'s tables, reproduced on simulation',
+     'The paper\'s Table 1 array (16 static gyros at 100 Hz, N = 0.36 °/√h, B = 7.5 °/h, '
+     'K = 27 °/h/√h, R = 34 °/h²) is simulated by `simulate`\'s core, identified by '
+     '`calibration_node`\'s core and fused with '
+     'the identified calibration. The 1-s bias stability goes from {table4_single_bs1} °/h (mean single '
+     'gyro) to {table4_fused_bs1} °/h, a gain of {table4_gain} against √16 = 4 '
+     '(the paper: ~22.7 → 5.62 °/h). With 4 gyros the gain is {table5_gain} (√4 = 2).',
+     ['static_table2', 'static_table4', 'static_table5']),
+    ('Methods on the same scenarios',
+     'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '
+     'identical, uncorrelated gyros, all averaging methods reach the white-noise limit; the paper\'s '
+     'filter, '
+     'with its low ω process noise, smooths the short τ (RMS error {static_rms_paper} °/h against '
+     '{static_rms_ours} °/h for ours). In motion it pays for that with a lag of {dynamic_lag_paper} ms and '
+     'an RMS error of {dynamic_rms_paper} °/h; ours lags {dynamic_lag_ours} ms (RMS {dynamic_rms_ours} °/h, '
+     'the live plain mean of the latest samples {dynamic_rms_plain mean} °/h, the offline RTS smoother '
+     '{dynamic_rms_ours + RTS} °/h). With unequal, correlated drift the fused rate random walk is '
+     '{drift_K_ours} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and {drift_K_plain mean} for the '
+     'plain mean. A faulty sensor corrupts every method equally (RMS error after the step: ours '
+     '{fault_after_ours} °/h, plain mean {fault_after_plain mean} °/h): fault detection (issue 6) is not in '
+     'the engine yet, so "ours with fault detection" is not in these tables.',
+     ['static_methods', 'dynamic_methods', 'drift_methods', 'fault_methods']),
+    ('Allan deviation against allantools, and speed',
+     'Each speed row is a ratio to a baseline timed in the same run, on the same data, collected from the '
+     'output of the bench scripts (kept beside the tables as `docs/results/bench_*.txt`).',
+     ['speed']),
+    ('Real data: the MIMU4444 8-IMU board',
+     'Two real recordings (`../shared/realdata/`, MIT licence): in the still windows the fused noise is '
+     '{real_ratio_mimu4444_exp1_ours} of a single IMU (plain mean {real_ratio_mimu4444_exp1_plain mean}, '
+     'ideal for 8 equal independent IMUs 0.354). Splitting the board into two 4-IMU virtual gyros gives a '
+     'variance gain of {split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
+     '(no ground truth needed).',
+     ['real_noise', 'real_split', 'real_mounting']),
+]
+
+
 def write_results_doc(ctx: Ctx, path: Path) -> None:
     f = ctx.facts
-    order = ['static_table2', 'static_table4', 'static_table5', 'static_methods', 'dynamic_methods',
-             'drift_methods', 'fault_methods', 'speed', 'real_noise', 'real_split', 'real_mounting']
     parts = ['## Results', '',
-             'Every table and plot below is regenerated by `make bench` (`bash bench/run_all.sh`, which runs '
-             'every script in `bench/` and then `python bench/results.py`); each table names the command '
-             'that produced it and the machine it ran on. `test/test_results.py` re-runs short versions and '
-             'checks that the direction of each result holds.', '']
+             'Every table and plot below is regenerated by `make bench` (`bash bench/run_all.sh`: every '
+             'script '
+             'in `bench/`, then `python bench/results.py`); each table names the command that produced it '
+             'and the machine it ran on, and each number in the text comes from the same run '
+             '(`docs/results/facts.json`). `test/test_results.py` re-runs short versions and checks that the '
+             'direction of each result still holds.', '']
 
-    def say(key: str, text: str) -> None:
-        if key in f:
-            parts.append(text)
+    class _Facts(dict):
+        def __missing__(self, key):
+            raise KeyError(key)
 
-    say('table4_gain', f'- **Paper reproduction (16 static gyros):** the 1-s bias stability goes from '
-        f'{fmt(f.get("table4_single_bs1"))} °/h (mean single gyro) to {fmt(f.get("table4_fused_bs1"))} °/h '
-        f'fused, a gain of {fmt(f.get("table4_gain"))} (√16 = 4; the paper: ~22.7 → 5.62 °/h).')
-    say('table5_gain', f'- **4 gyros:** gain {fmt(f.get("table5_gain"))} (√4 = 2).')
-    say('dynamic_lag_paper', f'- **Dynamic test:** the paper\'s low ω process noise lags by '
-        f'{fmt(f.get("dynamic_lag_paper"))} ms (RMS error {fmt(f.get("dynamic_rms_paper"))} °/h); ours lags '
-        f'{fmt(f.get("dynamic_lag_ours"))} ms (RMS {fmt(f.get("dynamic_rms_ours"))} °/h, against '
-        f'{fmt(f.get("dynamic_rms_plain mean"))} °/h for the live plain mean).')
-    say('drift_K_ours', f'- **Correlated drift:** the fused rate random walk K is '
-        f'{fmt(f.get("drift_K_ours"))} °/h/√h against the limit {fmt(f.get("drift_K_limit"))} and '
-        f'{fmt(f.get("drift_K_plain mean"))} for the plain mean.')
-    parts.append('')
-    for name in order:
-        if name in ctx.tables:
-            parts.append(ctx.tables[name])
-            parts.append('')
-    plots = [p for p in ('static16_allan_error.png', 'dynamic_fig9.png', 'drift_allan_methods.png')
-             if (ctx.out / p).exists()]
+    vals = _Facts({k: fmt(v) if isinstance(v, float) else v for k, v in f.items()})
+    for head, text, tables in DOC:
+        have = [t for t in tables if t in ctx.tables]
+        if not have:
+            continue
+        parts += [f'### {head}', '']
+        try:
+            parts += [re.sub(r'\{([^{}]+)\}', lambda m: str(vals[m.group(1)]), text), '']
+        except KeyError:
+            pass
+        for t in have:
+            parts += [ctx.tables[t].replace('### ', '#### ', 1), '']
+    plots = [(p, cap) for p, cap in (
+        ('static16_allan_error.png', 'Allan deviation of the 16 inputs against the fused output; rate and '
+         'error time series (static)'),
+        ('dynamic_fig9.png', 'Dynamic test, paper Fig. 9 style: rate and error'),
+        ('drift_allan_methods.png', 'Correlated drift: the methods against the limits'))
+        if (ctx.out / p).exists()]
     if plots:
-        parts.append('### Plots\n')
+        parts += ['### Plots', '']
         rel = os.path.relpath(ctx.out, path.parent)
-        for p in plots:
-            parts.append(f'![{p}]({rel}/{p})\n')
+        for p, cap in plots:
+            parts += [f'![{cap}]({rel}/{p})', '', f'*{cap}.*', '']
     write_text_atomic(path, '\n'.join(parts) + '\n')
 
 

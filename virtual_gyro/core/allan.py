@@ -161,6 +161,7 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
     cross_idx = tuple(range(c)) if cross is True else tuple(int(i) for i in (cross or ()))
     kc = len(cross_idx)
     sub = np.asarray(cross_idx, dtype=np.intp)
+    leading = cross_idx == tuple(range(kc))  # the cross channels come first: a slice, no copy
     n_max = max(len(s[0]) for s in segs)
     if m is None:
         m = cluster_sizes(n_max)
@@ -194,12 +195,11 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
             g = np.zeros((kc, kc))
             for b0 in range(0, n_d, _BLOCK):
                 b1 = min(n_d, b0 + _BLOCK)
-                d = t[b0 + 2 * q:b1 + 2 * q] - t[b0 + q:b1 + q]
-                d -= t[b0 + q:b1 + q]
-                d += t[b0:b1]
+                lag = t[b0 + q:b1 + 2 * q] - t[b0:b1 + q]  # θ_{k+q} − θ_k
+                d = lag[q:] - lag[:-q]                      # θ_{k+2q} − 2θ_{k+q} + θ_k
                 acc += np.einsum('ij,ij->j', d, d)
                 if kc:
-                    dk = d[:, sub]
+                    dk = d[:, :kc] if leading else d[:, sub]
                     g += dk.T @ dk
             return k, n_d, acc, g
 

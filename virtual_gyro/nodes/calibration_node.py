@@ -182,7 +182,9 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     if shared:  # per sensor, gyro and accel blocks side by side: no copy unless gaps are filled
         segs_all = [list(zip(timing.uniform_segments(r0, s.gyro), timing.uniform_segments(r0, s.accel),
                              strict=True)) for s, _r in usable]
-        joint = [[blk for i in range(n) for blk in segs_all[i][k]] for k in range(len(r0.segments))]
+        # every gyro first (the covariance channels, a leading slice), then every accelerometer
+        joint = [[segs_all[i][k][0] for i in range(n)] + [segs_all[i][k][1] for i in range(n)]
+                 for k in range(len(r0.segments))]
         gyro_segs_all = [[g for g, _a in segs] for segs in segs_all]
     else:
         segs_all = [timing.uniform_segments(rep, np.hstack([s.gyro, s.accel])) for s, rep in usable]
@@ -190,16 +192,16 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     if shared:
         if progress:
             progress('Allan variance (all sensors)')
-        jac = allan.allan_covariance(joint, r0.dt_s, cross=[6 * i + a for i in range(n) for a in range(3)])
+        jac = allan.allan_covariance(joint, r0.dt_s, cross=range(3 * n))
         jfits = [allan.fit_allan(jac, c, keys) for c in range(6 * n)]
 
     results = []
     for i, (s, rep) in enumerate(usable):
         segs = segs_all[i]
         if shared:
-            ac = allan.AllanCovariance(jac.tau, jac.m, jac.dt, jac.avar[:, 6 * i:6 * i + 6], jac.count,
-                                       jac.seg_n)
-            fits = jfits[6 * i:6 * i + 6]
+            cols = [3 * i, 3 * i + 1, 3 * i + 2, 3 * n + 3 * i, 3 * n + 3 * i + 1, 3 * n + 3 * i + 2]
+            ac = allan.AllanCovariance(jac.tau, jac.m, jac.dt, jac.avar[:, cols], jac.count, jac.seg_n)
+            fits = [jfits[c] for c in cols]
         else:
             if progress:
                 progress(f'Allan variance {s.topic}')
@@ -231,7 +233,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             np.fill_diagonal(m_[a], 0.0)
     cac = None
     if shared:
-        cac, cfits, chan = jac, jfits, (lambda i, a: 6 * i + a)
+        cac, cfits = jac, jfits
     elif n > 1:
         if progress:
             progress('Allan covariance')
@@ -246,12 +248,11 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         else:
             cac = allan.allan_covariance(grid, results[0].timing.dt_s, cross=True)
             cfits = [allan.fit_allan(cac, c, keys) for c in range(3 * n)]
-            chan = (lambda i, a: 3 * i + a)  # noqa: E731
     if cac is not None:
         for a in range(3):
             for i in range(n):
                 for j in range(i + 1, n):
-                    ci, cj = chan(i, a), chan(j, a)
+                    ci, cj = 3 * i + a, 3 * j + a  # both layouts put the gyros first
                     cf = allan.fit_cross(cac, ci, cj, cfits[ci], cfits[cj])
                     for mat, sd, k in ((rho_rw, rho_rw_sd, 3), (rho_wh, rho_wh_sd, 1)):
                         mat[a, i, j] = mat[a, j, i] = cf.rho[k]

@@ -554,6 +554,7 @@ def _main(argv: Sequence[str] | None) -> int:
         source['end_offset_s'] = float(args.end)
     cr = calibrate(series, terms=terms, source=source, echo=True, progress=step if bar else None)
     if bar is not None:
+        bar.update(bar.total - bar.n)  # the shared-grid path takes fewer steps
         bar.close()
     try:
         if args.output:

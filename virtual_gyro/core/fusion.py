@@ -15,8 +15,9 @@ Published quantities (see the README's "What the covariance means"):
 - ``omega``: ν = ω + c, the virtual gyro's rate. c, the minimum-variance common-mode bias of the
   array, is unobservable without an external reference (reduced model) and is part of the output.
 - ``omega_cov`` = P_νν + σ_c²·I, σ_c = ``common_mode_bias_stddev`` (default: the virtual gyro's
-  predicted bias instability from the calibration). Use 0 for a downstream estimator that has its
-  own gyro-bias state (e.g. robot_localization's IMU bias in a 15-state filter).
+  predicted bias instability from the calibration). robot_localization has no gyro-bias state and
+  takes each message as an independent measurement: keep the default there. Use 0 for a
+  downstream estimator with its own gyro-bias state (an INS/VIO filter), which then estimates c.
 - ``accel``: inverse-variance weighted mean of the latest accelerometer sample of each sensor,
   rotated to the body frame, calibrated bias removed; lever-arm effects are ignored.
 - ``biases``: per sensor, in its own frame, its calibrated turn-on bias plus its estimated

@@ -147,7 +147,7 @@ def _nan_bag(path: Path, n_bad: int, n: int = 3000):
     quat = ts.types['geometry_msgs/msg/Quaternion']
     rng = np.random.default_rng(0)
     cov = np.zeros(9)
-    # SQLite3: reading an MCAP written by rosbags trips a BufferError in io/bag.py (reported)
+    # SQLite3 on purpose: this also covers reading a rosbags-written SQLite3 bag end to end
     with Writer(path, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
         conn = w.add_connection('/imu0/data', imu_t.__msgtype__, typestore=ts)
         for k in range(n):

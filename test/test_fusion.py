@@ -94,9 +94,11 @@ def test_correlated_drift_reaches_optimum():
 
     The fused error at long τ is a linear combination Σ w_i b_i(t) of the sensors' random walks
     (truth components of the simulation). Regressing 5-s block means of the fused error on the
-    block means of each b_i gives ŵ; its drift rate ŵᵀQŵ is compared with the optimum. The
-    residual (white noise averaged over 5 s, ~0.1 °/h) is ~1e-3 of the walks (~100 °/h), so ŵ is
-    determined to ~1 %; 15 % leaves room for the filter's finite bias time constant (~2.6 s).
+    block means of each b_i gives ŵ; its drift rate ŵᵀQŵ is compared with the optimum. The walks
+    are correlated (the regressors are nearly collinear) and the filter's bias-deviation error
+    (time constant ~2.6 s) is correlated with recent increments, so ŵ scatters by ~0.04 per weight:
+    measured ŵᵀQŵ / optimum = 1.06, 1.06, 0.90 on x, y, z (the model's own W is the optimum exactly,
+    checked below), against 4.6 for the plain mean. 15 % holds that scatter; 1.5× separates the mean.
     """
     sim = correlated_case()
     cal = calibration_from_simulation(sim)

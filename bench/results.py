@@ -515,7 +515,13 @@ def section_speed(ctx: Ctx) -> None:
                          'bench/live_latency.py'])
             rows.append(['fusion_node CPU (16 × 400 Hz)', f'{mn.group(1)}%', 'bare raw subscriber',
                          f'{mn.group(2)}×', f'dropped epochs {mn.group(5)}/{mn.group(6)}'])
-    body = md_table(['what', 'ours', 'baseline (same run)', 'ratio', 'source'], rows) if rows else \
+    for r in rows:
+        src = r[4].split(' ')[0] if r[4].startswith('bench/') else 'bench/live_latency.py'
+        txt = _read(ctx, Path(src).stem) or ''
+        m = re.search(r'# load average at start: (\S+)', txt)
+        r.append(m.group(1) if m else '-')
+    body = md_table(['what', 'ours', 'baseline (same run)', 'ratio', 'source', 'load avg at start'], rows) \
+        if rows else \
         '(no bench output found: run `bash bench/run_all.sh`)'
     agree = ''
     txt = _read(ctx, 'calibration')
@@ -528,7 +534,10 @@ def section_speed(ctx: Ctx) -> None:
                      f'overlapping difference (m < 32), {m.group(3)} at m ≥ 32, where ours decimates the '
                      f'phase by m/16-m/32 (bench/calibration.py).')
             ctx.facts['allan_agreement'] = m.group(2)
-    ctx.table('speed', 'Speed: each figure against its baseline, measured in the same run', body, agree)
+    note = (agree + ' ' if agree else '') + ('The machine is shared: the load average at the start of each '
+                                             'script is given, and a live-node row measured under load '
+                                             'says more about the load than about the node.')
+    ctx.table('speed', 'Speed: each figure against its baseline, measured in the same run', body, note)
 
 
 # ---------------------------------------------------------------------------- real data

@@ -17,7 +17,8 @@ run() {  # run NAME CMD...: stdout+stderr to $OUT/bench_NAME.txt, echoed
   local name=$1; shift
   echo "== $name: $*"
   local t0=$SECONDS
-  if "$@" > "$OUT/bench_$name.txt.tmp" 2>&1; then
+  echo "# load average at start: $(cut -d' ' -f1-3 /proc/loadavg) ($(nproc) cores)" > "$OUT/bench_$name.txt.tmp"
+  if "$@" >> "$OUT/bench_$name.txt.tmp" 2>&1; then
     mv "$OUT/bench_$name.txt.tmp" "$OUT/bench_$name.txt"
   else
     echo "   $name FAILED (exit $?), output in $OUT/bench_$name.txt"

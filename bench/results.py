@@ -356,16 +356,16 @@ def section_dynamic(ctx: Ctx) -> None:
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5))
     win = lambda o: (o.stamp_ns - t_base) * 1e-9 < min(dur, 20.0)  # noqa: E731
     tr = (sim.truth.stamp_ns - t_base) * 1e-9
-    sel = tr < min(dur, 20.0)
     ax = axes[0]
-    ax.plot(tr[sel], from_si(sim.truth.gyro[sel, 2], 'deg_per_s'), 'k--', lw=1, label='truth (z)')
+    z0, z1 = 4.0, min(dur, 6.0)          # a 2-s zoom: the lag is visible
+    zoom = lambda t: (t >= z0) & (t < z1)  # noqa: E731
+    ax.plot(tr[zoom(tr)], from_si(sim.truth.gyro[zoom(tr), 2], 'deg_per_s'), 'k--', lw=1.2, label='truth (z)')
     for name, c in (('best single', '0.6'), ('paper', 'C3'), ('ours', 'C0')):
         o = by[name]
-        w = win(o)
-        ax.plot((o.stamp_ns[w] - t_base) * 1e-9, from_si(o.omega[w, 2], 'deg_per_s'), color=c, lw=0.8,
-                label=name)
+        t = (o.stamp_ns - t_base) * 1e-9
+        ax.plot(t[zoom(t)], from_si(o.omega[zoom(t), 2], 'deg_per_s'), color=c, lw=0.9, label=name)
     ax.set_ylabel('rate z (°/s)')
-    ax.set_title('Dynamic test (paper Fig. 9 style): rate')
+    ax.set_title(f'Dynamic test (paper Fig. 9 style): rate, t = {z0:g}-{z1:g} s')
     ax.legend(loc='upper right')
     ax = axes[1]
     for name, c in (('plain mean', 'C2'), ('paper', 'C3'), ('ours', 'C0'), ('ours + RTS', 'C1')):

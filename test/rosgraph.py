@@ -187,8 +187,12 @@ class Player:
         self.series = list(series)
         self.pubs = [graph.node.create_publisher(Imu, s.topic, qos or reliable(5000)) for s in self.series]
 
-    def wait_matched(self, timeout: float = 15.0, count: int = 1) -> None:
-        """Wait until every publisher has ``count`` subscribers (DDS discovery)."""
+    def wait_matched(self, timeout: float = 15.0, count: int = 1, settle: float = 0.5) -> None:
+        """Wait until every publisher has ``count`` subscribers (DDS discovery), then ``settle`` s.
+
+        The writer sees the reader first; a volatile reader that has not yet matched the writer
+        on its side misses what is published meanwhile, so give discovery a moment to finish.
+        """
         end = time.monotonic() + timeout
         while any(p.get_subscription_count() < count for p in self.pubs):
             if time.monotonic() > end:
@@ -196,6 +200,7 @@ class Player:
                            if p.get_subscription_count() < count]
                 raise TimeoutError(f'no subscriber on {missing} after {timeout} s')
             time.sleep(0.02)
+        time.sleep(settle)
 
     def schedule(self) -> tuple[np.ndarray, np.ndarray, list[bytes]]:
         """(stamp_ns, sensor, payload) of every message, in (stamp, sensor) order."""

@@ -302,7 +302,9 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
     save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
     params = write_params(tmp_path / 'p.yaml', {
         'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000,
-        'use_sim_time': True, 'sensor_timeout_s': 0.3, 'zero_rate_auto': True, 'zero_rate_window_s': 1.0,
+        # (a generous stale timeout: at 4x real time a stall of this loaded machine would exclude
+        # sensors whose messages are still queued, and their samples would then be late)
+        'use_sim_time': True, 'sensor_timeout_s': 2.0, 'zero_rate_auto': True, 'zero_rate_window_s': 1.0,
         'zero_rate_still_threshold_rad_s': 0.02})
     first = static_series(n, 5.0, rate, bias, nd, seed=1)
     t0 = int(first[0].stamp_ns[0])
@@ -314,7 +316,8 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
         clock = g.node.create_publisher(Clock, '/clock', 10)
         rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray})
         players = [Player(g, first), Player(g, again)]
-        players[0].wait_matched(timeout=30)
+        players[0].wait_matched(timeout=30, settle=0.0)
+        players[1].wait_matched(timeout=30)
         end = time.monotonic() + 10
         while clock.get_subscription_count() < 1 and time.monotonic() < end:
             time.sleep(0.02)

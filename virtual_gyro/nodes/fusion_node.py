@@ -39,6 +39,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -267,12 +268,19 @@ class FusionNode(Node):
         self._prev_diag_ns: int | None = None
 
         qos = _qos(self.settings.qos, self.settings.qos_depth)
-        self.pub = self.create_publisher(Imu, OUTPUT_TOPIC, _qos(self.settings.qos, 100))
-        self.bias_pubs = [self.create_publisher(Vector3Stamped, BIAS_TOPIC + _topic_token(nm), 10)
-                          for nm in self.names]
-        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.subs = [self.create_subscription(Imu, t, partial(self._on_raw, i), qos, raw=True)
-                     for i, t in enumerate(self.topics)]
+        # every QoS event handler is one more entity in each executor wait: keep only the warning
+        # about an incompatible input publisher (rclpy's default adds two per publisher and subscription)
+        no_events = PublisherEventCallbacks(use_default_callbacks=False)
+        self.pub = self.create_publisher(Imu, OUTPUT_TOPIC, _qos(self.settings.qos, 100),
+                                         event_callbacks=no_events)
+        self.bias_pubs = [self.create_publisher(Vector3Stamped, BIAS_TOPIC + _topic_token(nm), 10,
+                                                event_callbacks=no_events) for nm in self.names]
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10, event_callbacks=no_events)
+        self.subs = [self.create_subscription(
+            Imu, t, partial(self._on_raw, i), qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=partial(self._on_incompatible_qos, t), use_default_callbacks=False))
+            for i, t in enumerate(self.topics)]
         self.create_service(Trigger, '~/zero_rate_update', self._srv_zero_rate)
         self.create_service(Trigger, '~/save_bias', self._srv_save_bias)
         self.create_timer(1.0, self._on_diagnostics)
@@ -330,6 +338,11 @@ class FusionNode(Node):
             self.destroy_timer(self._timeout_timer)
             self._timeout_timer = self.create_timer(self._timeout_period(), self._on_timeout_check)
         return SetParametersResult(successful=True)
+
+    def _on_incompatible_qos(self, topic: str, _event: Any) -> None:
+        self.get_logger().warning(
+            f'{topic}: a publisher offers QoS incompatible with qos={self.settings.qos} '
+            f'(e.g. best effort against reliable): none of its messages will arrive')
 
     # ------------------------------------------------------------------ data path
 

@@ -115,6 +115,7 @@ def test_round_trip_and_rosbags_agree(tmp_path, arrays, storage) -> None:
     msgs = rosbags_messages(bag)
     for s in imu:
         assert_matches_msgs(s, msgs[s.topic])
+    assert_fields_subset(bag, got)
     if storage == 'mcap':
         check_with_mcap_library(bag / 'out_0.mcap', {s.topic: len(s) for s in imu} | {'/truth/bias': 100})
 
@@ -188,6 +189,27 @@ def test_reads_bags_written_by_rosbags(tmp_path, variant) -> None:
     for topic in got:
         pairs = sorted(msgs[topic], key=lambda p: p[0])
         assert_matches_msgs(got[topic], pairs)
+    assert_fields_subset(bag, got)
+
+
+def assert_fields_subset(bag: Path, full: dict[str, ImuSeries]) -> None:
+    """``fields=('stamp', 'gyro', 'accel')`` reads those exactly; the rest are the REP 145 defaults."""
+    lean = read_imu_bag(bag, fields=('stamp', 'gyro', 'accel'))
+    assert list(lean) == list(full)
+    for topic, g in lean.items():
+        f = full[topic]
+        for name in ('stamp_ns', 'recv_ns', 'gyro', 'accel'):
+            np.testing.assert_array_equal(getattr(g, name), getattr(f, name), err_msg=f'{topic} {name}')
+        assert g.frame_id == f.frame_id and g.frame_ids == f.frame_ids
+        assert g.orientation.shape == (len(g), 4) and not g.orientation.flags.writeable
+        assert (g.orientation == [0, 0, 0, 1]).all() and (g.orientation_cov[:, 0] == -1).all()
+        assert (g.orientation_cov[:, 1:] == 0).all() and (g.gyro_cov == 0).all() and (g.accel_cov == 0).all()
+    one = read_imu_bag(bag, fields=('gyro_cov',))
+    for topic, g in one.items():
+        np.testing.assert_array_equal(g.gyro_cov, full[topic].gyro_cov)
+        assert (g.accel_cov == 0).all()
+    with pytest.raises(ValueError, match='velocity'):
+        read_imu_bag(bag, fields=('velocity',))
 
 
 def _split_bag(tmp_path: Path, imu: list[ImuSeries], storage: str) -> tuple[Path, list[ImuSeries]]:

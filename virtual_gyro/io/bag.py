@@ -391,6 +391,7 @@ class _Dest:
 
     fields: Fields
     msgtype: str
+    keep: tuple[str, ...] | None = None  # float64 fields to decode (None: all)
     n: int = 0
     pos: int = 0
     names: list[str] = field(default_factory=list)
@@ -399,7 +400,8 @@ class _Dest:
 
     def allocate(self) -> None:
         self.dec = Decoded(np.empty(self.n, np.int64), [], np.zeros(self.n, np.intp),
-                           {name: np.empty((self.n, c)) for name, c in self.fields})
+                           {name: np.empty((self.n, c))
+                            for name, c in imu_cdr.kept_fields(self.fields, self.keep)})
         self.recv = np.empty(self.n, np.int64)
 
     def take(self, k: int) -> tuple[int, int, Decoded]:
@@ -488,7 +490,7 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
                                                                          strict=True)]
         except zstandard.ZstdError as exc:
             raise _Corrupt(f'corrupt compressed message ({exc})') from None
-        dec = imu_cdr.decode_batch(raws, fields, fallback=generic_decoder(dest.msgtype))
+        dec = imu_cdr.decode_batch(raws, fields, fallback=generic_decoder(dest.msgtype), keep=dest.keep)
         _put(dest, out, slice(None), dec)
         return
     size0 = int(sizes[0])
@@ -503,7 +505,7 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
                 dec, ok = imu_cdr.decode_view(view, fields, out=out)
                 dest.add_names(dec.frame_ids, out.frame_index)
             else:
-                dec, ok = imu_cdr.decode_view(view, fields)
+                dec, ok = imu_cdr.decode_view(view, fields, keep=dest.keep)
                 _put(dest, out, sel, dec)
         else:
             ok = np.zeros(st.size, dtype=bool)
@@ -511,7 +513,8 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
             bad = np.flatnonzero(~ok)
             at = bad if sel is None else sel[bad]
             raws = [bytes(buf[s:s + size]) for s in st[bad].tolist()]
-            _put(dest, out, at, imu_cdr.decode_generic(raws, generic_decoder(dest.msgtype), fields))
+            gen = imu_cdr.decode_generic(raws, generic_decoder(dest.msgtype), fields, dest.keep)
+            _put(dest, out, at, gen)
 
 
 @dataclass
@@ -572,10 +575,10 @@ def _mcap_topics(b: memoryview) -> dict[str, _Topic]:
     return out
 
 
-def _read_mcap(bag: _Bag, msgtype: str, names: list[str],
-               progress: bool) -> dict[str, tuple[Decoded, np.ndarray]]:
+def _read_mcap(bag: _Bag, msgtype: str, names: list[str], progress: bool,
+               keep: tuple[str, ...] | None = None) -> dict[str, tuple[Decoded, np.ndarray]]:
     """Two passes: index entries of every file (sizes the outputs), then decode chunk by chunk."""
-    dests = {n: _Dest(_FIELDS[msgtype], msgtype) for n in names}
+    dests = {n: _Dest(_FIELDS[msgtype], msgtype, keep) for n in names}
     with ExitStack() as stack:
         plans = []
         for f in bag.files:
@@ -671,7 +674,8 @@ def _sqlite_topics(conn: sqlite3.Connection) -> tuple[dict[str, _Topic], dict[in
 
 
 def _read_sqlite_file(conn: sqlite3.Connection, want_types: set[str], topics: set[str] | None,
-                      message_compressed: bool, accs: dict[str, _Acc]) -> None:
+                      message_compressed: bool, accs: dict[str, _Acc],
+                      keep: tuple[str, ...] | None = None) -> None:
     rows = conn.execute('SELECT id, name, type FROM topics').fetchall()
     want = {tid: (name, typ) for tid, name, typ in rows
             if typ in want_types and (topics is None or name in topics)}
@@ -694,7 +698,7 @@ def _read_sqlite_file(conn: sqlite3.Connection, want_types: set[str], topics: se
         if not idx.size:
             continue
         payloads = [datas[i] for i in idx.tolist()] if idx.size != len(datas) else datas
-        dec = imu_cdr.decode_batch(payloads, _FIELDS[typ], fallback=generic_decoder(typ))
+        dec = imu_cdr.decode_batch(payloads, _FIELDS[typ], fallback=generic_decoder(typ), keep=keep)
         acc = accs.setdefault(name, _Acc())
         acc.parts.append(dec)
         acc.recv.append(stamps_a[idx])
@@ -747,20 +751,21 @@ def _select(bag: _Bag, msgtype: str, topics: Sequence[str] | None) -> list[str]:
     return list(dict.fromkeys(topics))
 
 
-def _read(bag: _Bag, msgtype: str, names: list[str], progress: bool) -> dict[str, tuple[Decoded, np.ndarray]]:
+def _read(bag: _Bag, msgtype: str, names: list[str], progress: bool,
+          keep: tuple[str, ...] | None = None) -> dict[str, tuple[Decoded, np.ndarray]]:
     if bag.storage == 'mcap':
-        return _read_mcap(bag, msgtype, names, progress)
+        return _read_mcap(bag, msgtype, names, progress, keep)
     accs: dict[str, _Acc] = {}
     for f in bag.files:
         try:
             with _sqlite(f, bag.compression_mode == 'file') as conn:
-                _read_sqlite_file(conn, {msgtype}, set(names), bag.compression_mode == 'message', accs)
+                _read_sqlite_file(conn, {msgtype}, set(names), bag.compression_mode == 'message', accs, keep)
         except (_Corrupt, sqlite3.DatabaseError, struct.error) as exc:
             raise UserError(f'{f}: corrupt bag file ({exc})') from None
     out = {}
     for name in names:
         acc = accs.get(name, _Acc())
-        dec = imu_cdr.concat_decoded(acc.parts, _FIELDS[msgtype])
+        dec = imu_cdr.concat_decoded(acc.parts, _FIELDS[msgtype], keep)
         recv = np.concatenate(acc.recv) if acc.recv else np.zeros(0, np.int64)
         if recv.size > 1 and (np.diff(recv) < 0).any():
             order = np.argsort(recv, kind='stable')
@@ -770,19 +775,32 @@ def _read(bag: _Bag, msgtype: str, names: list[str], progress: bool) -> dict[str
     return out
 
 
+#: what ``read_imu_bag(fields=...)`` can name (stamps, gyro and accel are always read)
+IMU_FIELD_NAMES = ('stamp', 'gyro', 'accel', 'orientation', 'orientation_cov', 'gyro_cov', 'accel_cov')
+
+
 def read_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = None, *,
                  start_ns: int | None = None, end_ns: int | None = None,
-                 progress: bool = False) -> dict[str, ImuSeries]:
+                 progress: bool = False, fields: Sequence[str] | None = None) -> dict[str, ImuSeries]:
     """Read sensor_msgs/Imu topics of a rosbag2 (directory, .mcap or .db3) into :class:`ImuSeries`.
 
     ``topics`` None reads every Imu topic in sorted order, else the given ones in that order.
     Messages are in log (receive) order; ``recv_ns`` is the bag's log time. ``start_ns``/``end_ns``
-    keep messages whose *header* stamp is in ``[start_ns, end_ns)``.
+    keep messages whose *header* stamp is in ``[start_ns, end_ns)``. ``fields`` (names from
+    :data:`IMU_FIELD_NAMES`; None: all) limits the decoding: stamps, gyro and accel are always read,
+    orientation and covariances only when named, else they are read-only broadcast views of the
+    REP 145 defaults (identity, ``orientation_cov[0] = -1``, zero covariances).
     """
+    keep = None
+    if fields is not None:
+        bad = [f for f in fields if f not in IMU_FIELD_NAMES]
+        if bad:
+            raise ValueError(f'unknown Imu field(s) {bad}; choose from {", ".join(IMU_FIELD_NAMES)}')
+        keep = tuple(n for n, _ in IMU_FIELDS if n in ('gyro', 'accel') or n in fields)
     bag = _open_bag(path)
     names = _select(bag, IMU_TYPE, topics)
     out = {}
-    for name, (dec, recv) in _read(bag, IMU_TYPE, names, progress).items():
+    for name, (dec, recv) in _read(bag, IMU_TYPE, names, progress, keep).items():
         if start_ns is not None or end_ns is not None:
             keep = np.ones(len(dec), dtype=bool)
             if start_ns is not None:

@@ -141,9 +141,17 @@ def _layout_of(dt: np.dtype, fields: Fields) -> tuple[int, int, int]:
     return off, size, dt.fields[fields[0][0]][1] - off
 
 
-def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded | None = None
-                ) -> tuple[Decoded, np.ndarray]:
+def kept_fields(fields: Fields, keep: Sequence[str] | None) -> list[tuple[str, int]]:
+    """The float64 fields of ``fields`` named in ``keep`` (None: all), in wire order."""
+    return list(fields) if keep is None else [(n, c) for n, c in fields if n in keep]
+
+
+def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded | None = None,
+                keep: Sequence[str] | None = None) -> tuple[Decoded, np.ndarray]:
     """Decode a 1-D array viewed with a little-endian :func:`stamped_dtype` (any offset/itemsize).
+
+    ``fields`` is the wire layout; only the float64 fields named in ``keep`` (None: all; with
+    ``out``: those of ``out.values``) are copied out.
 
     Big-endian rows (encapsulation ``00 00``) are re-read through the byte-swapped dtype. Returns the
     decoded rows and a boolean mask of the rows that fit the fixed layout: rows outside it are
@@ -158,7 +166,7 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
     little = (e0 == 0) & (e1 == 1)
     if out is None:
         out = Decoded(np.empty(k, dtype=np.int64), [], np.empty(k, dtype=np.intp),
-                      {name: np.empty((k, c)) for name, c in fields})
+                      {name: np.empty((k, c)) for name, c in kept_fields(fields, keep)})
     stamp, vals = out.stamp_ns, out.values
     if little.all():
         big = np.zeros(k, dtype=bool)
@@ -181,8 +189,8 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
         else:
             stamp[sel] = part['sec'].astype(np.int64) * 1_000_000_000 + part['nanosec']
         strlen[sel] = part['strlen']
-        for name, _ in fields:
-            vals[name][sel] = part[name]
+        for name, v in vals.items():
+            v[sel] = part[name]
     ok = little | big
     # the string length must give exactly this body offset (else the layout is different)
     ok &= ((12 + strlen + 7) & ~7) + 4 == body
@@ -200,42 +208,44 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
     return Decoded(stamp, names, out.frame_index, vals), ok
 
 
-def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS) -> tuple[Decoded, np.ndarray]:
+def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS,
+                keep: Sequence[str] | None = None) -> tuple[Decoded, np.ndarray]:
     """Decode a (k, size) uint8 array holding one payload per row; see :func:`decode_view`."""
     rows = np.ascontiguousarray(rows)
     dt = fixed_dtype(rows.shape[1], fields)
     if dt is None:
         raise ValueError(f'{rows.shape[1]}-byte payloads do not fit the fixed layout')
-    return decode_view(rows.view(dt).reshape(rows.shape[0]), fields)
+    return decode_view(rows.view(dt).reshape(rows.shape[0]), fields, keep=keep)
 
 
 def decode_generic(payloads: Sequence[bytes], fallback: Callable[[bytes], tuple] | None,
-                   fields: Fields = IMU_FIELDS) -> Decoded:
+                   fields: Fields = IMU_FIELDS, keep: Sequence[str] | None = None) -> Decoded:
     """Decode payloads one by one with ``fallback(raw) -> (stamp_ns, frame_id, {field: values})``."""
     if fallback is None:
         raise ValueError('payload does not fit the fixed CDR layout and no fallback decoder was given')
     k = len(payloads)
     stamp = np.empty(k, dtype=np.int64)
-    out = {name: np.empty((k, c)) for name, c in fields}
+    out = {name: np.empty((k, c)) for name, c in kept_fields(fields, keep)}
     frame_list: list[str] = []
     for i, raw in enumerate(payloads):
         st, frame, vals = fallback(raw)
         stamp[i] = st
         frame_list.append(frame)
-        for name, _ in fields:
-            out[name][i] = vals[name]
+        for name, v in out.items():
+            v[i] = vals[name]
     names = sorted(set(frame_list))
     lookup = {n: i for i, n in enumerate(names)}
     index = np.array([lookup[f] for f in frame_list], dtype=np.intp)
     return Decoded(stamp, names or [''], index, out)
 
 
-def concat_decoded(parts: Sequence[Decoded], fields: Fields = IMU_FIELDS) -> Decoded:
+def concat_decoded(parts: Sequence[Decoded], fields: Fields = IMU_FIELDS,
+                   keep: Sequence[str] | None = None) -> Decoded:
     """Concatenate decoded batches (frame-id tables merged)."""
     parts = [p for p in parts if len(p)]
     if not parts:
         return Decoded(np.zeros(0, np.int64), [''], np.zeros(0, np.intp),
-                       {n: np.zeros((0, c)) for n, c in fields})
+                       {n: np.zeros((0, c)) for n, c in kept_fields(fields, keep)})
     if len(parts) == 1:
         return parts[0]
     names = sorted({n for p in parts for n in p.frame_ids})
@@ -243,7 +253,7 @@ def concat_decoded(parts: Sequence[Decoded], fields: Fields = IMU_FIELDS) -> Dec
     index = np.concatenate([np.array([lookup[n] for n in p.frame_ids], dtype=np.intp)[p.frame_index]
                             for p in parts])
     return Decoded(np.concatenate([p.stamp_ns for p in parts]), names, index,
-                   {n: np.concatenate([p.values[n] for p in parts]) for n, _ in fields})
+                   {n: np.concatenate([p.values[n] for p in parts]) for n in parts[0].values})
 
 
 def take_decoded(d: Decoded, sel: np.ndarray) -> Decoded:
@@ -252,12 +262,15 @@ def take_decoded(d: Decoded, sel: np.ndarray) -> Decoded:
 
 
 def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FIELDS, *,
-                 fallback: Callable[[bytes], tuple] | None = None) -> Decoded:
-    """Decode many stamped payloads: group by size, one numpy view per group, fallback for the rest."""
+                 fallback: Callable[[bytes], tuple] | None = None,
+                 keep: Sequence[str] | None = None) -> Decoded:
+    """Decode many stamped payloads: group by size, one numpy view per group, fallback for the rest.
+
+    Only the float64 fields named in ``keep`` (None: all of ``fields``) are decoded."""
     k = len(payloads)
     sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=k)
     if k == 0:
-        return concat_decoded([], fields)
+        return concat_decoded([], fields, keep)
     order_parts: list[np.ndarray] = []
     parts: list[Decoded] = []
     for size in np.unique(sizes).tolist():
@@ -268,16 +281,16 @@ def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FI
             else:
                 blob = b''.join([payloads[i] for i in idx.tolist()])
             rows = np.frombuffer(blob, dtype=np.uint8).reshape(idx.size, size)
-            dec, ok = decode_rows(rows, fields)
+            dec, ok = decode_rows(rows, fields, keep)
             parts.append(dec if ok.all() else take_decoded(dec, ok))
             order_parts.append(idx[ok])
             bad = idx[~ok]
         else:
             bad = idx
         if bad.size:
-            parts.append(decode_generic([bytes(payloads[i]) for i in bad.tolist()], fallback, fields))
+            parts.append(decode_generic([bytes(payloads[i]) for i in bad.tolist()], fallback, fields, keep))
             order_parts.append(bad)
-    merged = concat_decoded(parts, fields)
+    merged = concat_decoded(parts, fields, keep)
     order = np.concatenate(order_parts)
     if np.array_equal(order, np.arange(k)):
         return merged
@@ -286,14 +299,25 @@ def decode_batch(payloads: Sequence[bytes | memoryview], fields: Fields = IMU_FI
     return take_decoded(merged, inv)
 
 
+#: what an Imu field that was not decoded reads as (REP 145: no orientation; unknown covariances)
+_IMU_DEFAULTS = {'orientation': (0.0, 0.0, 0.0, 1.0), 'orientation_cov': (-1.0,) + (0.0,) * 8,
+                 'gyro_cov': (0.0,) * 9, 'accel_cov': (0.0,) * 9}
+
+
 def decoded_to_imu(d: Decoded, topic: str, recv_ns: np.ndarray | None = None) -> ImuSeries:
-    """An :class:`ImuSeries` from decoded Imu fields."""
+    """An :class:`ImuSeries` from decoded Imu fields.
+
+    Orientation and covariance fields that were not decoded are read-only broadcast views of
+    :data:`_IMU_DEFAULTS` (no memory per message); gyro and accel must be present."""
     counts = np.bincount(d.frame_index, minlength=len(d.frame_ids)) if len(d) else np.ones(1, int)
     frame_id = d.frame_ids[int(np.argmax(counts))]
     frame_ids = None
     if len(d) and (counts > 0).sum() > 1:
         frame_ids = [d.frame_ids[i] for i in d.frame_index.tolist()]
-    v = d.values
+    v = dict(d.values)
+    for name, default in _IMU_DEFAULTS.items():
+        if name not in v:
+            v[name] = np.broadcast_to(np.array(default), (len(d), len(default)))
     s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=d.stamp_ns, gyro=v['gyro'], accel=v['accel'],
                   recv_ns=recv_ns, orientation=v['orientation'], orientation_cov=v['orientation_cov'],
                   gyro_cov=v['gyro_cov'], accel_cov=v['accel_cov'])

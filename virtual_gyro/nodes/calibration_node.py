@@ -159,8 +159,9 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         if progress:
             progress(f'mounting {s.topic}')
         if i == 0:
-            mounts.append(mounting.MountingEstimate(True, np.array([1.0, 0, 0, 0]), 0.0, 0.0, 0.0,
-                                                    len(s), 'reference sensor'))
+            mounts.append(mounting.MountingEstimate(
+                estimable=True, rotation=np.array([1.0, 0, 0, 0]), time_offset_s=0.0, angle_sd_deg=0.0,
+                time_offset_sd_s=0.0, n_samples=len(s), reason='reference sensor'))
             continue
         ti = (s.stamp_ns - epoch) * 1e-9
         mounts.append(mounting.estimate_mounting(t0, s0.gyro, ti, s.gyro, ref_noise=ref_noise))
@@ -504,7 +505,7 @@ def _main(argv: Sequence[str] | None) -> int:
     counts = list_imu_topics(args.bag)
     total = sum(counts.values()) if args.topics is None else sum(counts.get(t, 0) for t in args.topics)
     show = args.progress or (sys.stderr.isatty() and total > 300_000)
-    data = read_imu_bag(args.bag, args.topics, progress=show)
+    data = read_imu_bag(args.bag, args.topics, progress=show, fields=('stamp', 'gyro', 'accel'))
     series = list(data.values())
     if args.topics is None:
         truth = [s.topic for s in series if s.topic.startswith(TRUTH_PREFIX)]

@@ -87,3 +87,23 @@ def test_real_mimu4444_mounting():
         expected = even if k % 2 == 0 else ident
         assert mounting.rotation_angle_deg(est.rotation, expected) < 2.0, (name, est.rotation)
         assert abs(est.time_offset_s) < 1.0 / 62.5  # shared stamps
+
+
+def test_shared_clock_offset_is_written_as_zero():
+    """One clock for both sensors: the estimate is noise (µs) and must come out exactly 0,
+    so that fusion keeps the epochs synchronous; a real 5-ms offset survives (>> 3 sd)."""
+    rng = np.random.default_rng(7)
+    rate = 100.0
+    t = np.arange(0, 60, 1 / rate)
+    w = np.stack([np.sin(2 * np.pi * f * t + p) for f, p in ((0.3, 0), (0.7, 1), (1.1, 2))], axis=1)
+    noise = 2e-3
+    e0 = mounting.estimate_mounting(t, w + noise * rng.standard_normal(w.shape),
+                                    t, w + noise * rng.standard_normal(w.shape))
+    assert e0.estimable and e0.time_offset_s == 0.0 and e0.time_offset_sd_s > 0
+    shift = 5e-3
+    w_late = np.stack([np.sin(2 * np.pi * f * (t + shift) + p)
+                       for f, p in ((0.3, 0), (0.7, 1), (1.1, 2))], axis=1)
+    # the sensor stamps t are `shift` early: it saw the truth at t + shift
+    e1 = mounting.estimate_mounting(t, w + noise * rng.standard_normal(w.shape),
+                                    t, w_late + noise * rng.standard_normal(w.shape))
+    assert abs(abs(e1.time_offset_s) - shift) < 1e-3

@@ -15,9 +15,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from virtual_gyro.core.quaternion import quaternion_from_matrix as matrix_to_quat_wxyz
+from virtual_gyro.core.quaternion import rotation_matrix as quat_to_matrix
+
+__all__ = ['MountingEstimate', 'estimate_mounting', 'kabsch', 'matrix_to_quat_wxyz', 'noise_std',
+           'quat_to_matrix', 'rotation_angle_deg', 'time_offset']
+
 #: motion needed: the 2nd principal std of ω_0 over this many times the Kabsch residual rms
 MIN_EXCITATION = 10.0
 MIN_MOTION_SAMPLES = 50
+#: a time offset within this many standard errors of 0 is written as 0 (a shared clock gives
+#: µs-level estimates that would only split every epoch of the fusion into N updates)
+OFFSET_SIGNIFICANCE = 3.0
 
 
 @dataclass
@@ -33,6 +42,7 @@ class MountingEstimate:
     residual_rad_s: float = float('nan')
     n_samples: int = 0
     reason: str = ''
+    time_offset_sd_s: float = float('nan')
 
 
 def noise_std(gyro: np.ndarray, block: int = 64) -> float:
@@ -95,36 +105,6 @@ def kabsch(y: np.ndarray, w_ref: np.ndarray) -> np.ndarray:
     return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
 
 
-def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """[w, x, y, z] of a rotation matrix (Shepperd's method), w ≥ 0."""
-    m = np.asarray(r, dtype=float)
-    tr = np.trace(m)
-    cands = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
-    k = int(np.argmax(cands))
-    if k == 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = np.array([s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
-    else:
-        i = k - 1
-        j, k2 = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k2, k2], 1e-300))
-        q = np.zeros(4)
-        q[0] = (m[k2, j] - m[j, k2]) / s
-        q[1 + i] = s / 4
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k2] = (m[k2, i] + m[i, k2]) / s
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a [w, x, y, z] quaternion."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def _golden(f, lo: float, hi: float, tol: float) -> float:
     """Minimum of a unimodal f on [lo, hi] by golden-section search."""
     g = (np.sqrt(5.0) - 1.0) / 2.0
@@ -141,6 +121,16 @@ def _golden(f, lo: float, hi: float, tol: float) -> float:
             d = a + g * (b - a)
             fd = f(d)
     return 0.5 * (a + b)
+
+
+def _offset_sd(cost, off: float, dt: float, n: int) -> float:
+    """Standard error of the least-squares offset: Var = 2 σ² / cost'' with σ² = cost / (3n)."""
+    h = 0.05 * dt
+    c0 = cost(off)
+    curv = (cost(off + h) - 2.0 * c0 + cost(off - h)) / (h * h)
+    if not curv > 0:
+        return float('inf')
+    return float(np.sqrt(2.0 * (c0 / max(3 * n - 4, 1)) / curv))
 
 
 def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np.ndarray,
@@ -177,12 +167,22 @@ def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np
     # refine the offset on the full vectors (rotation held), then the rotation again
     dt = float(np.median(np.diff(t_ref)))
 
+    # Linear interpolation at a fraction f between samples averages the white noise down to
+    # ((1-f)² + f²)·σ²: uncorrected, the cost would favour half-sample offsets. Add that back.
+    sig_g = noise_std(g)
+    t_use = t_ref[use]
+
     def cost(o: float) -> float:
-        yi = np.stack([np.interp(t_ref[use] - o, t, g[:, c]) for c in range(3)], axis=1)
+        yi = np.stack([np.interp(t_use - o, t, g[:, c]) for c in range(3)], axis=1)
         e = (g_ref[use] - g_ref[use].mean(axis=0)) - (yi - yi.mean(axis=0)) @ r.T
-        return float(np.sum(e * e))
+        k = np.clip(np.searchsorted(t, t_use - o) - 1, 0, len(t) - 2)
+        f = np.clip((t_use - o - t[k]) / (t[k + 1] - t[k]), 0.0, 1.0)
+        return float(np.sum(e * e) + 3.0 * sig_g**2 * np.sum(2.0 * f * (1.0 - f)))
 
     off = _golden(cost, off - dt, off + dt, dt * 1e-3)
+    off_sd = _offset_sd(cost, off, dt, int(use.sum()))
+    if abs(off) < OFFSET_SIGNIFICANCE * off_sd:
+        off = 0.0
     gi = np.stack([np.interp(t_ref - off, t, g[:, c]) for c in range(3)], axis=1)
     r = kabsch(gi[use], g_ref[use])
     yc = gi[use] - gi[use].mean(axis=0)
@@ -199,6 +199,7 @@ def estimate_mounting(t_ref: np.ndarray, g_ref: np.ndarray, t: np.ndarray, g: np
     rms_sig = float(np.sqrt(np.mean(np.sum(wc**2, axis=1)) / 3.0))
     sd = np.degrees(rms_res / max(rms_sig, 1e-12) / np.sqrt(use.sum()))
     return MountingEstimate(True, matrix_to_quat_wxyz(r), off, angle_sd_deg=float(sd),
+                            time_offset_sd_s=off_sd,
                             residual_rad_s=rms_res, n_samples=int(use.sum()))
 
 

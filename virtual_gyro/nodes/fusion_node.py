@@ -20,7 +20,15 @@ Parameters: see ``config/virtual_gyro.yaml``. The filter's own parameters are th
 ``FusionParams`` under the same names as in fuse_bag's ``--params`` file.
 """
 
+# ruff: noqa: E402  (the BLAS thread count must be set before numpy is imported)
 from __future__ import annotations
+
+import os
+
+# The filter's matrices are small (3N x 3N): BLAS threads never help them, and on a loaded
+# machine OpenBLAS's spinning threads made each filter update ~10x slower (measured: 13 ms vs
+# 0.8 ms per 16-sensor epoch). An explicit OPENBLAS_NUM_THREADS from the user is kept.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import copy
 import dataclasses

@@ -149,6 +149,9 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
                                             Parameter('omega_noise_density', value=0.05)]))
         assert all(r.successful for r in res.results), [r.reason for r in res.results]
         bias_msgs = [m for _, m in rec.msgs['/virtual_gyro/bias/imu1']]
+        # the platform was moving: the zero-rate update refuses (std of ~0.1-0.5 rad/s >> 0.005)
+        zr = g.service(Trigger, '/fusion_node/zero_rate_update')
+        assert not zr.success and 'platform not still' in zr.message, zr.message
         rc = node.interrupt()
     assert rc == 0, node.stderr
     assert 'Traceback' not in node.stderr + node.stdout

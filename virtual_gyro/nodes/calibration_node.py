@@ -467,11 +467,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _import_plotting() -> None:
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot  # noqa: F401
     from scipy import special  # noqa: F401  (the plot's χ² bands)
+
+    from virtual_gyro.tools.allan_plot import preload
+
+    preload()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

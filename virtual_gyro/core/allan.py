@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -171,6 +172,7 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
     sq = np.zeros((len(m), c))
     gram = np.zeros((len(m), kc, kc))
     count = np.zeros(len(m), dtype=np.int64)
+    scratch: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for seg in segs:
         th = _phases(seg, dt, mean)
         seg_len = len(seg[0])
@@ -193,10 +195,17 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
             n_d = t.shape[0] - 2 * q
             acc = np.zeros(t.shape[1])
             g = np.zeros((kc, kc))
+            # per-thread scratch: fresh multi-MB temporaries per block would each cost page faults
+            lag_buf, d_buf = scratch.get(threading.get_ident(), (None, None))
+            if lag_buf is None or lag_buf.shape[0] < _BLOCK + q:
+                lag_buf = np.empty((_BLOCK + max(q, 64), t.shape[1]))
+                d_buf = np.empty((_BLOCK, t.shape[1]))
+                scratch[threading.get_ident()] = (lag_buf, d_buf)
             for b0 in range(0, n_d, _BLOCK):
                 b1 = min(n_d, b0 + _BLOCK)
-                lag = t[b0 + q:b1 + 2 * q] - t[b0:b1 + q]  # θ_{k+q} − θ_k
-                d = lag[q:] - lag[:-q]                      # θ_{k+2q} − 2θ_{k+q} + θ_k
+                # θ_{k+q} − θ_k, then θ_{k+2q} − 2θ_{k+q} + θ_k
+                lag = np.subtract(t[b0 + q:b1 + 2 * q], t[b0:b1 + q], out=lag_buf[:b1 - b0 + q])
+                d = np.subtract(lag[q:], lag[:-q], out=d_buf[:b1 - b0])
                 acc += np.einsum('ij,ij->j', d, d)
                 if kc:
                     dk = d[:, :kc] if leading else d[:, sub]

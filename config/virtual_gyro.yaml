@@ -14,7 +14,7 @@
     # ---- time alignment
     max_latency_s: 0.05             # s of stamp time the reorder buffer waits for a slow sensor; a message later than that is dropped and counted
     sensor_timeout_s: 0.5           # s on the node clock without a message before a sensor is excluded (stale); it is taken back when it returns
-    time_jump_s: 1.0                # s: a stamp this far behind its sensor's latest is a backwards time jump: the filter resets (must be > max_latency_s)
+    # (a backwards jump of the stamps is reset_on_backwards_s, in the filter block below)
     # ---- outputs
     bias_publish_rate_hz: 10.0      # Hz (stamp time) of virtual_gyro/bias/<sensor name> (Vector3Stamped, rad/s, sensor frame); 0 = with every estimate
     # ---- zero-rate update (common-mode bias; see the services ~/zero_rate_update and ~/save_bias)
@@ -43,3 +43,16 @@
     smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): offline RTS smoother only (fuse_bag --smooth); unused live
     # time_offsets_s: [0.0, 0.005]  # s per sensor (floats, calibration order): override the calibration's time offsets; unset = the calibration's
     # rotations: [1.0, 0.0, 0.0, 0.0, 0.7071, 0.0, 0.0, 0.7071]  # [w, x, y, z] per sensor, flattened (4N floats): override the mountings; unset = the calibration's
+    # -- fault detection and isolation (core/faults.py; the same decisions offline and live; isolation needs >= 3 active sensors)
+    fault_detection: true           # screen every sample against the others (leave-one-out residual) before the filter
+    fault_false_alarm_probability: 1.0e-9  # per sample and test: sets the chi-square(3) thresholds
+    fault_window_samples: 100       # samples of a sensor in the bias-step/ramp test window W
+    fault_baseline_s: 60.0          # s: exponential baseline of each sensor's residual
+    fault_spike_count: 3            # rejected spikes within fault_window_samples that exclude the sensor
+    fault_stuck_samples: 0          # identical consecutive readings that exclude it; 0 = from the calibrated quantization (>= 10)
+    fault_saturation_samples: 5     # consecutive saturated readings that exclude it
+    fault_readmit_samples: 200      # consecutive consistent samples before an excluded sensor is taken back (hysteresis)
+    fault_readmit_probability: 0.01 # the readmission test's chi-square(3) tail
+    fault_max_angular_accel: 10.0   # rad/s^2: motion allowance between asynchronous samples in the residual
+    # gyro_range_rad_s: 34.9        # rad/s: readings at +/- range are saturated; unset = no saturation check
+    reset_on_backwards_s: 1.0       # s: a stamp this far behind its sensor's latest is a backwards time jump: the filter resets (must be > max_latency_s)

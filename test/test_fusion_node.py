@@ -106,7 +106,7 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     """Play the bag into the node without loss: the same fused values as the engine offline
     (and fuse_bag) to 1e-9 rad/s; accurate against the truth; runtime bad params refused; SIGINT
     exits cleanly."""
-    filt = {'omega_noise_density': 0.03}
+    filt = {'omega_noise_density': 0.03, 'reset_on_backwards_s': 8.0}   # (must exceed max_latency_s)
     # offline first: the same engine calls on the sorted samples, in one call
     engine = FusionEngine(dynamic['cal'], FusionParams.from_dict(filt))
     s, st, gy, ac, _ = merge_samples(engine, dynamic['series'])
@@ -115,7 +115,7 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     # stall of this (loaded) machine
     params = write_params(tmp_path / 'p.yaml', {
         'calibration_file': str(dynamic['cal_path']), 'qos': 'reliable', 'qos_depth': 5000,
-        'max_latency_s': 4.0, 'time_jump_s': 8.0, 'sensor_timeout_s': 2.0, 'frame_id': 'body', **filt})
+        'max_latency_s': 4.0, 'sensor_timeout_s': 2.0, 'frame_id': 'body', **filt})
     node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
     with node, Graph(ros_domain) as g:
         rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/virtual_gyro/bias/imu1': Vector3Stamped},

@@ -76,7 +76,6 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     'qos_depth': (10, 'history depth of each input subscription'),
     'max_latency_s': (0.05, 's: longest the reorder buffer waits for a slow sensor; later ones are dropped'),
     'sensor_timeout_s': (0.5, 's on the node clock: a silent sensor is excluded after this'),
-    'time_jump_s': (1.0, "s: a stamp this far behind its sensor's latest is a backwards jump (reset)"),
     'bias_publish_rate_hz': (10.0, 'Hz of stamp time for virtual_gyro/bias/*; 0 = with every estimate'),
     'zero_rate_window_s': (2.0, 's: the still window averaged by ~/zero_rate_update'),
     'zero_rate_auto': (False, 'estimate the common-mode bias whenever the platform looks still'),
@@ -98,7 +97,7 @@ class Settings:
     qos_depth: int
     max_latency_s: float
     sensor_timeout_s: float
-    time_jump_s: float
+    reset_on_backwards_s: float     # the filter parameter of that name: also the aligner's jump test
     bias_publish_rate_hz: float
     zero_rate_window_s: float
     zero_rate_auto: bool
@@ -127,15 +126,16 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
     if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
         raise UserError(f'{source}: key qos_depth: must be an integer >= 1, got {depth!r}')
     lat = _positive(values, 'max_latency_s', source)
-    jump = _positive(values, 'time_jump_s', source)
+    # a backwards jump of the stamps: the filter's own parameter (one name for fuse_bag and the node)
+    jump = _positive(values, 'reset_on_backwards_s', source)
     if jump <= lat:
-        raise UserError(f'{source}: key time_jump_s: must be > max_latency_s ({lat}), got {jump}')
+        raise UserError(f'{source}: key reset_on_backwards_s: must be > max_latency_s ({lat}), got {jump}')
     auto = values['zero_rate_auto']
     if not isinstance(auto, bool):
         raise UserError(f'{source}: key zero_rate_auto: expected true or false, got {auto!r}')
     return Settings(
         frame_id=frame, qos=qos, qos_depth=depth, max_latency_s=lat,
-        sensor_timeout_s=_positive(values, 'sensor_timeout_s', source), time_jump_s=jump,
+        sensor_timeout_s=_positive(values, 'sensor_timeout_s', source), reset_on_backwards_s=jump,
         bias_publish_rate_hz=_positive(values, 'bias_publish_rate_hz', source, allow_zero=True),
         zero_rate_window_s=_positive(values, 'zero_rate_window_s', source),
         zero_rate_auto=auto,
@@ -315,7 +315,7 @@ class FusionNode(Node):
 
     def _make_aligner(self, s: Settings) -> Aligner:
         return Aligner(self.cal.n, self.offsets_ns, round(s.max_latency_s * 1e9),
-                       round(s.sensor_timeout_s * 1e9), round(s.time_jump_s * 1e9))
+                       round(s.sensor_timeout_s * 1e9), round(s.reset_on_backwards_s * 1e9))
 
     def _timeout_period(self) -> float:
         """Period of the node-clock tick that stamps arrivals and checks timeouts (s)."""
@@ -340,7 +340,7 @@ class FusionNode(Node):
             al = self.aligner               # the timeline and the buffer stay
             al.max_latency_ns = round(settings.max_latency_s * 1e9)
             al.sensor_timeout_ns = round(settings.sensor_timeout_s * 1e9)
-            al.time_jump_ns = round(settings.time_jump_s * 1e9)
+            al.time_jump_ns = round(settings.reset_on_backwards_s * 1e9)
             self.zero.window_s = settings.zero_rate_window_s
             self._timeout_timer.cancel()
             self.destroy_timer(self._timeout_timer)
@@ -471,6 +471,14 @@ class FusionNode(Node):
     # ------------------------------------------------------------------ diagnostics
 
     def _on_diagnostics(self) -> None:
+        try:
+            self._publish_diagnostics()
+        except Exception as exc:  # noqa: BLE001 - a report must never stop the fusion
+            self.get_logger().error(f'diagnostics failed: {exc!r}')
+        if self.settings.zero_rate_auto:
+            self._zero_rate(auto=True)
+
+    def _publish_diagnostics(self) -> None:
         now = self.get_clock().now().nanoseconds
         self._log_events()
         # (0 after a sim-time reset: no rate for that period)
@@ -493,7 +501,11 @@ class FusionNode(Node):
             elif not st.seen:
                 s.level, s.message = DiagnosticStatus.WARN, 'no message yet'
             elif _engine_excluded(h):
-                s.level, s.message = DiagnosticStatus.ERROR, 'excluded by the filter (inconsistent)'
+                why = h.get('fault_reason') or 'inconsistent with the others'
+                s.level, s.message = DiagnosticStatus.ERROR, f'excluded by the filter: {why}'
+            elif str(h.get('fault', 'ok')).lower() == 'suspect':
+                s.level = DiagnosticStatus.WARN
+                s.message = f'suspect: {h.get("fault_reason") or "inconsistent with the others"}'
             elif st.rejected > self._prev_rejected[i]:
                 s.level = DiagnosticStatus.WARN
                 s.message = (f'rejected samples in the last {dt:.1f} s: '
@@ -527,6 +539,11 @@ class FusionNode(Node):
             f.level, f.message = DiagnosticStatus.STALE, 'no active sensor'
         elif active < 2:
             f.level, f.message = DiagnosticStatus.WARN, f'only {active} active sensor'
+        elif (hf := health.get('filter', {})).get('excluded_sensors'):
+            f.level = DiagnosticStatus.WARN
+            f.message = f'fault: {", ".join(map(str, hf["excluded_sensors"]))} excluded by the filter'
+        elif hf.get('unisolated_fault'):
+            f.level, f.message = DiagnosticStatus.WARN, 'a fault is detected but cannot be isolated'
         elif self.n_nonfinite:
             f.level, f.message = DiagnosticStatus.WARN, f'{self.n_nonfinite} unpublishable estimates dropped'
         else:
@@ -534,8 +551,6 @@ class FusionNode(Node):
         f.values = _kv(fkv)
         arr.status.append(f)
         self.diag_pub.publish(arr)
-        if self.settings.zero_rate_auto:
-            self._zero_rate(auto=True)
 
     # ------------------------------------------------------------------ services
 
@@ -598,7 +613,10 @@ def _per_sensor_health(health: dict, n: int) -> list[dict]:
 
 
 def _engine_excluded(h: dict) -> bool:
-    v = h.get('excluded')
+    """True when the engine's fault detection has excluded the sensor (health 'fault')."""
+    v = h.get('fault', h.get('excluded'))
+    if isinstance(v, str):
+        return v.lower() == 'excluded'
     return bool(v) if isinstance(v, bool | np.bool_ | int) else False
 
 
@@ -612,7 +630,10 @@ def _kv(d: dict) -> list[KeyValue]:
         if isinstance(v, float | np.floating):
             v = f'{float(v):.6g}'
         elif isinstance(v, np.ndarray | list | tuple):
-            v = _vec(np.asarray(v, dtype=float))
+            try:
+                v = _vec(np.asarray(v, dtype=float))
+            except (TypeError, ValueError):          # e.g. a list of messages or names
+                v = '; '.join(str(x) for x in v)
         out.append(KeyValue(key=str(k), value=str(v)))
     return out
 

@@ -237,12 +237,17 @@ def section_static(ctx: Ctx) -> None:
             cells.append(f'≤ {v}' if ub else v)
         rows.append(cells)
     rows.append(['truth'] + [fmt(float(from_si(truth[t][0, 0], u))) for t, _k, u, _ in units])
-    rows.append(['median ours/truth (48 sensor-axes)'] + [fmt(float(np.median(est[t] / truth[t])))
-                                                          for t, *_ in units])
+    sup = {t: np.array([~s.gyro.upper_bound(t) for s in cal.sensors]) for t, *_ in units}
+    rows.append(['median ours/truth, supported values (count of 48)'] + [
+        f'{fmt(float(np.median((est[t] / truth[t])[sup[t]])))} ({int(sup[t].sum())})' if sup[t].any() else '-'
+        for t, *_ in units])
+    rows.append(['median ours/truth, all 48 (upper bounds included)'] + [
+        fmt(float(np.median(est[t] / truth[t]))) for t, *_ in units])
     rows.append(['95% interval covers the truth'] + [f'{100 * cover[t]:.0f}%' for t, *_ in units])
     heads = ['gyro (x axis)'] + [f'{k} ({sym})' for _t, k, _u, sym in units]
     for t, k, *_ in units:
-        ctx.facts[f'table2_median_{k}'] = float(np.median(est[t] / truth[t]))
+        if sup[t].any():
+            ctx.facts[f'table2_median_{k}'] = float(np.median((est[t] / truth[t])[sup[t]]))
     ctx.table('static_table2', f'Table 2: identified noise terms of 16 gyros, ours against the truth '
               f'({span(dur)} at 100 Hz)', md_table(heads, rows),
               'calibration_node\'s joint weighted IEEE Std 952 fit (`calibrate()`), on the simulated Table-1 '
@@ -253,6 +258,10 @@ def section_static(ctx: Ctx) -> None:
     # Table 4: before/after, 16 gyros, fused with the identified calibration
     t0 = time.perf_counter()
     outs = M.run_methods(cal, sim.sensors)
+    true_cal = calibration_from_simulation(sim)
+    o_true = M.ours(true_cal, sim.sensors)
+    o_true.name = 'ours, true calibration'
+    outs.append(o_true)
     t_f = time.perf_counter() - t0
     singles = [stats_of(o, sim.truth) for o in body_series(cal, sim.sensors)]
     by = {o.name: o for o in outs}
@@ -263,18 +272,27 @@ def section_static(ctx: Ctx) -> None:
     rows.append(['**mean of the 16 gyros**', float(bs001.mean()), float(bs1.mean())])
     f = fst['ours']
     rows.append(['**virtual gyro (ours)**', f.bias_stability[0.01], f.bias_stability[1.0]])
+    ft = fst['ours, true calibration']
+    rows.append(['virtual gyro, fused with the true calibration', ft.bias_stability[0.01],
+                 ft.bias_stability[1.0]])
+    rows.append(['plain mean', fst['plain mean'].bias_stability[0.01], fst['plain mean'].bias_stability[1.0]])
     gain = float(bs1.mean() / f.bias_stability[1.0])
     pr = predict_bs(cal, dur)
     rows.append(['predicted (`fuse_bag predict`, from the calibration)', *pr])
     rows.append(['gain (mean / fused); √16 = 4', float(bs001.mean() / f.bias_stability[0.01]), gain])
     ctx.facts.update(table4_single_bs1=float(bs1.mean()), table4_fused_bs1=f.bias_stability[1.0],
-                     table4_gain=gain)
+                     table4_gain=gain, table4_gain_true_cal=float(bs1.mean() / ft.bias_stability[1.0]),
+                     table4_gain_plain_mean=float(bs1.mean() / fst['plain mean'].bias_stability[1.0]))
     ctx.table('static_table4', 'Table 4: bias stability before and after fusion, 16 static gyros',
               md_table(['series', 'BS(0.01 s) °/h', 'BS(1 s) °/h'], rows),
               'BS(w): the paper\'s bias stability, the standard deviation of the rate averaged over windows '
               'of w, mean over the 3 axes. The paper went from ~22.7 °/h (mean single gyro, 1 s) to '
               '5.62 °/h. Fused with the calibration identified above from the same recording '
-              '(calibrate, then fuse, as a user would).')
+              '(calibrate, then fuse, as a user would); the row below it uses the simulation\'s true noise '
+              'terms and correlations instead. Over a 1-h record this bias stability also holds the drift '
+              'about the record mean (K and the rate ramp R), which averages over the gyros like the white '
+              'noise only in expectation: one realization of 16 ramps of random sign is not exactly 1/4 of '
+              'one. predicted: the steady-state prediction from the identified calibration.')
 
     # Table 5 style: the first 4 gyros
     cal4 = M.subset_calibration(cal, range(4))
@@ -696,6 +714,7 @@ DOC = [
      '`calibration_node`\'s core and fused with '
      'the identified calibration. The 1-s bias stability goes from {table4_single_bs1} °/h (mean single '
      'gyro) to {table4_fused_bs1} °/h, a gain of {table4_gain} against √16 = 4 '
+     '(fused with the true calibration: {table4_gain_true_cal}; the plain mean: {table4_gain_plain_mean}) '
      '(the paper: ~22.7 → 5.62 °/h). With 4 gyros the gain is {table5_gain} (√4 = 2).',
      ['static_table2', 'static_table4', 'static_table5']),
     ('Methods on the same scenarios',

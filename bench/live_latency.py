@@ -302,7 +302,8 @@ def main() -> int:
         tmp = Path(d)
         write_calibration(tmp / 'cal.yaml', a.n, a.rate)
         print(f'load: {a.n} IMUs x {a.rate:g} Hz, {a.duration:g} s measured per phase '
-              f'(after {WARMUP_S:g} s warm-up), ROS_DOMAIN_ID={a.domain}, {os.cpu_count()} cores')
+              f'(after {WARMUP_S:g} s warm-up), ROS_DOMAIN_ID={a.domain}, {os.cpu_count()} cores, '
+              f'machine load average {os.getloadavg()[0]:.2f} before the run')
         bare = measure(a, tmp, 'bare')
         print(f'bare subscriber ({a.n} raw subscriptions): CPU {bare["cpu"] * 100:.1f}% of a core, '
               f'{bare.get("msgs_per_s", 0):.0f} msg/s received, '
@@ -327,6 +328,8 @@ def main() -> int:
                 print(f'  {name}: {st["message"]}; processing p99 {v.get("processing_p99_ms")} ms')
             elif st['level'] != 0:
                 print(f'  {name}: {st["message"]}')
+        print(f'machine load average {os.getloadavg()[0]:.2f} after the run (other processes share the '
+              f'cores: above ~{os.cpu_count() - 1.5:.1f} the figures measure the contention)')
         ok = (node['dropped'] == 0 and node.get('p99', 1e9) <= 5.0 and ratio <= 1.5)
         print('PASS' if ok else 'FAIL')
     return 0

@@ -691,7 +691,8 @@ def section_real(ctx: Ctx) -> None:
               'var gain = mean over the 16 pairs (i ≤ 4 < j) of Var(y_i − y_j), over '
               'Var(fused₁₋₄ − fused₅₋₈), per body axis (still: about each window\'s mean): two single IMUs '
               'against two independent 4-IMU virtual gyros; ideal 4 for equal, independent sensors (more '
-              'for unequal ones, which the fusion weights). No ground truth '
+              'for unequal ones, which the fusion weights). No ground truth is needed, so it works in '
+              'motion too, where the scale-factor and misalignment errors of the '
               'single IMUs (not calibrated here) enter the difference. Motion samples where any IMU is '
               'within 0.5% of its ±2000 °/s range are left out.')
     ctx.table('real_mounting', 'Real data: mounting rotations estimated by calibration_node against the '
@@ -725,7 +726,11 @@ DOC = [
      '{static_rms_ours} °/h for ours). In motion it pays for that with a lag of {dynamic_lag_paper} ms and '
      'an RMS error of {dynamic_rms_paper} °/h; ours lags {dynamic_lag_ours} ms (RMS {dynamic_rms_ours} °/h, '
      'the live plain mean of the latest samples {dynamic_rms_plain mean} °/h, the offline RTS smoother '
-     '{dynamic_rms_ours + RTS} °/h). With unequal, correlated drift the fused rate random walk is '
+     '{dynamic_rms_ours + RTS} °/h). With these asynchronous sensors (2 rates, different phases) the '
+     'default random-walk rate model follows the freshest sample and is barely better than the best '
+     'single gyro ({dynamic_rms_best single} °/h); the angular-acceleration state '
+     '(`rate_model: acceleration`) uses the older samples and reaches {dynamic_rms_ours, α state} °/h. '
+     'With unequal, correlated drift the fused rate random walk is '
      '{drift_K_ours} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and {drift_K_plain mean} for the '
      'plain mean. A faulty sensor corrupts every method equally (RMS error after the step: ours '
      '{fault_after_ours} °/h, plain mean {fault_after_plain mean} °/h): fault detection (issue 6) is not in '
@@ -736,7 +741,8 @@ DOC = [
      'output of the bench scripts (kept beside the tables as `docs/results/bench_*.txt`).',
      ['speed']),
     ('Real data: the MIMU4444 8-IMU board',
-     'Two real recordings (`../shared/realdata/`, MIT licence): in the still windows the fused noise is '
+     'Two real recordings (`../shared/realdata/`, MIT licence). In exp1\'s still windows the fused '
+     'noise is '
      '{real_ratio_mimu4444_exp1_ours} of a single IMU (plain mean {real_ratio_mimu4444_exp1_plain mean}, '
      'ideal for 8 equal independent IMUs 0.354). Splitting the board into two 4-IMU virtual gyros gives a '
      'variance gain of {split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '

@@ -74,6 +74,16 @@ class FusionParams:
       4N numbers): override the calibration's time offsets and mountings; empty = the calibration's.
     - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
       smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
+    - Fault detection and isolation (:mod:`virtual_gyro.core.faults`): ``fault_detection``;
+      ``fault_false_alarm_probability`` (per sample and test; the χ²(3) threshold);
+      ``fault_window_samples`` (the bias-test window W, samples of the sensor);
+      ``fault_baseline_s`` (s, the residual baseline); ``fault_spike_count`` (spikes within W that
+      exclude); ``fault_stuck_samples`` (identical readings that exclude; 0 = from the calibrated
+      quantization, ≥ 10); ``fault_saturation_samples``; ``fault_readmit_samples`` and
+      ``fault_readmit_probability`` (hysteresis); ``fault_max_angular_accel`` (rad/s², the motion
+      allowance between asynchronous samples); ``gyro_range_rad_s`` (rad/s, readings at ± range
+      are saturated; None = no check); ``reset_on_backwards_s`` (s: a stamp this far before the
+      last one resets the filter, a restarted bag or sim time).
     """
 
     omega_noise_density: float = 0.1
@@ -96,6 +106,18 @@ class FusionParams:
     initial_accel_stddev: float = 10.0
     time_offsets_s: tuple[float, ...] = ()
     rotations: tuple[float, ...] = ()
+    fault_detection: bool = True
+    fault_false_alarm_probability: float = 1e-9
+    fault_window_samples: int = 100
+    fault_baseline_s: float = 60.0
+    fault_spike_count: int = 3
+    fault_stuck_samples: int = 0
+    fault_saturation_samples: int = 5
+    fault_readmit_samples: int = 200
+    fault_readmit_probability: float = 0.01
+    fault_max_angular_accel: float = 10.0
+    gyro_range_rad_s: float | None = None
+    reset_on_backwards_s: float = 1.0
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -155,6 +177,23 @@ class FusionParams:
                 raise bad(k, f'must be > 0, got {v!r}')
         if not (self.fast_path_tol > 0):
             raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
+        for k in ('fault_false_alarm_probability', 'fault_readmit_probability'):
+            v = getattr(self, k)
+            if not (0 < v < 1):
+                raise bad(k, f'must be in (0, 1), got {v!r}')
+        for k in ('fault_window_samples', 'fault_spike_count', 'fault_saturation_samples',
+                  'fault_readmit_samples'):
+            if getattr(self, k) < 1:
+                raise bad(k, f'must be >= 1, got {getattr(self, k)!r}')
+        if self.fault_stuck_samples < 0 or self.fault_stuck_samples == 1:
+            raise bad('fault_stuck_samples', f'must be 0 (auto) or >= 2, got {self.fault_stuck_samples!r}')
+        for k in ('fault_baseline_s', 'fault_max_angular_accel', 'reset_on_backwards_s'):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise bad(k, f'must be > 0, got {v!r}')
+        if self.gyro_range_rad_s is not None and not (
+                math.isfinite(self.gyro_range_rad_s) and self.gyro_range_rad_s > 0):
+            raise bad('gyro_range_rad_s', f'must be > 0, got {self.gyro_range_rad_s!r}')
 
     def check_calibration(self, cal: Calibration, source: str = 'params') -> None:
         """Raise if the parameters do not fit the calibration (e.g. the reference sensor index)."""
@@ -287,6 +326,9 @@ class FusionEngine:
         self._H: dict[int, tuple] = {}
         #: offline smoothing: when a list, process() appends (epoch stamps, posteriors, P references)
         self.recorder: list | None = None
+        self.faults = _make_detector(calibration, params, m)
+        self.resets = 0
+        self.warnings: list[str] = []
         self.reset()
 
     # ------------------------------------------------------------------ contract
@@ -315,6 +357,9 @@ class FusionEngine:
         self.last_stamp = np.full(n, -1, dtype=np.int64)
         self.nis_sum = np.zeros(n)
         self.nis_cnt = np.zeros(n, dtype=np.int64)
+        self.nonfinite = np.zeros(n, dtype=np.int64)
+        self.inflation = np.zeros(3)
+        self.faults.reset()
         self.exact_epochs = 0
         self.fast_epochs = 0
         self.next_grid: int | None = None
@@ -328,14 +373,23 @@ class FusionEngine:
                             'dropped': int(self.dropped[i]),
                             'last_stamp_ns': int(self.last_stamp[i]),
                             'nis': float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i]
-                            else float('nan')})
+                            else float('nan'), 'nonfinite': int(self.nonfinite[i]),
+                            **self.faults.health(i)})
         Pw = self.P[m.omega, m.omega]
         return {'sensors': sensors, 'filter': {
             'p_trace': float(np.trace(self.P)), 'omega_stddev': np.sqrt(np.diag(Pw)).tolist(),
             'common_mode_bias_stddev': float(self.sigma_c), 'steady_state': self.periodic is not None,
             'period_epochs': self.periodic.p if self.periodic else 0,
             'exact_epochs': int(self.exact_epochs), 'fast_epochs': int(self.fast_epochs),
-            'model_mode': m.mode, 'weights_from': m.weights_from}}
+            'model_mode': m.mode, 'weights_from': m.weights_from,
+            'fault_detection': bool(self.faults.cfg.enabled),
+            'fault_isolation': bool(self.faults.isolating()),
+            'unisolated_fault': self.faults.unisolated,
+            'unisolated_alarms': int(self.faults.unisolated_alarms),
+            'excluded_sensors': [s.name for i, s in enumerate(self.cal.sensors)
+                                 if self.faults.status[i] != 0],
+            'resets': int(self.resets), 'warnings': list(self.warnings[-10:]),
+            'fault_events': [f'{t} {self.cal.sensors[i].name}: {w}' for t, i, w in self.faults.events[-10:]]}}
 
     # ------------------------------------------------------------------ processing
 
@@ -367,12 +421,41 @@ class FusionEngine:
         accel = np.asarray(accel, dtype=float).reshape(-1, 3)
         if sensor.size and (sensor.min() < 0 or sensor.max() >= self.n):
             raise ValueError(f'sensor index out of range 0..{self.n - 1}')
+        if (self.t_last is not None and body.size
+                and int(body[0]) < self.t_last - int(round(self.params.reset_on_backwards_s * 1e9))):
+            self.warnings.append(f'time jumped back {(self.t_last - int(body[0])) * 1e-9:.3f} s '
+                                 f'(restarted bag or sim time): filter reset')
+            del self.warnings[:-10]
+            self.resets += 1
+            self.reset()
         t_prev = self.t_last
         keep = self._order_filter(sensor, body, gyro, accel)
+        infl = None
+        if self.faults.cfg.enabled and sensor.size:
+            # fault detection and isolation: rejected samples never enter the filter; NaN/Inf
+            # samples (dropped above) are shown to the detector too (in a row, they exclude)
+            fin = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
+            seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
+            sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
+            yb = gyro - self.gyro_bias[sensor]
+            zb = np.einsum('kab,kb->ka', self.model.rot[sensor], yb)
+            ok, inf = self.faults.screen(sensor, body, gyro, zb, bad=~fin)
+            if inf.any() or self.inflation.any():
+                infl = (body, inf, self.inflation.copy())
+            if inf.size:
+                self.inflation = inf[-1].copy()
+            keep = fin
+            ok &= fin
+        else:
+            ok = keep
         sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
-        self.samples_used += np.bincount(sensor, minlength=self.n)
+        ok = ok[keep]
         if sensor.size:
             self.last_stamp[sensor] = np.maximum(self.last_stamp[sensor], body)
+        ref_t = body[sensor == self.params.reference_sensor]
+        if not ok.all():
+            sensor, body, gyro, accel = sensor[ok], body[ok], gyro[ok], accel[ok]
+        self.samples_used += np.bincount(sensor, minlength=self.n)
         y = gyro - self.gyro_bias[sensor]
         acc_body = np.empty_like(accel)
         for i in range(self.n):
@@ -476,7 +559,8 @@ class FusionEngine:
             e += 1
         if self.recorder is not None and E:
             self.recorder.append((ep_stamp.copy(), Xr[1:].copy(), Plist))
-        return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body)
+        return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body,
+                          ref_t, infl)
 
     def _extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ν and its covariance predicted dt seconds past the records (X full state, Pout the
@@ -500,6 +584,7 @@ class FusionEngine:
         """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
         M = sensor.size
         keep = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
+        np.add.at(self.nonfinite, sensor[~keep], 1)
         if M:
             order_ok = np.ones(M, dtype=bool)
             order_ok[1:] = (body[1:] > body[:-1]) | ((body[1:] == body[:-1]) & (sensor[1:] > sensor[:-1]))
@@ -529,19 +614,26 @@ class FusionEngine:
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
 
-    def _emit(self, watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body
-              ) -> EstimateBatch:
-        """Outputs at every pending time ≤ watermark, from the records (state after each epoch)."""
+    def _emit(self, watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body,
+              ref_t=None, infl=None) -> EstimateBatch:
+        """Outputs at every pending time ≤ watermark, from the records (state after each epoch).
+
+        Reference mode: at every (order-checked) sample time of the reference sensor, also when
+        the fault detector rejected that sample (the estimate is then extrapolated)."""
         n = self.n
         E = starts.size
         if self.t_last is None:
             return EstimateBatch.empty(n)
         wm = self.t_last if watermark_ns is None else max(int(watermark_ns), self.t_last)
+        if watermark_ns is None and ref_t is not None and ref_t.size:
+            wm = max(wm, int(ref_t[-1]))
         if self.params.output_mode == 'reference':
             ref = self.params.reference_sensor
-            out_t = ep_stamp[(ep_mask >> ref) & 1 == 1]
+            out_t = ep_stamp[(ep_mask >> ref) & 1 == 1] if ref_t is None else ref_t
             if self.last_emitted is not None:
                 out_t = out_t[out_t > self.last_emitted]
+            if t_prev is None:
+                out_t = out_t[out_t >= (ep_stamp[0] if E else self.t_last)]
         else:
             # grid k·period in exact integer arithmetic: period = num/den ns (den ≤ 1000)
             per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
@@ -591,6 +683,11 @@ class FusionEngine:
         omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
         if self.sigma_c:
             cov[:, [0, 1, 2], [0, 1, 2]] += self.sigma_c ** 2
+        if infl is not None:     # an unisolated fault (2 active sensors): see core/faults.py
+            b_s, inf, inf0 = infl
+            li = np.searchsorted(b_s, out_t, side='right') - 1
+            add = np.where((li >= 0)[:, None], inf[np.maximum(li, 0)], inf0[None])
+            cov[:, [0, 1, 2], [0, 1, 2]] += add
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
         info = self.accel_info
         acc = np.zeros((K, 3))
@@ -733,3 +830,22 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     return EstimateBatch(stamp_ns=causal.stamp_ns, omega=omega, omega_cov=cov, accel=causal.accel,
                          accel_cov=causal.accel_cov, biases=biases)
 
+
+def _make_detector(cal: Calibration, params: FusionParams, model: Model):
+    """The :class:`~virtual_gyro.core.faults.FaultDetector` of these parameters and calibration."""
+    from virtual_gyro.core.faults import FLICKER, FaultConfig, FaultDetector
+    cfg = FaultConfig(
+        enabled=params.fault_detection, false_alarm_probability=params.fault_false_alarm_probability,
+        window_samples=params.fault_window_samples, baseline_s=params.fault_baseline_s,
+        spike_count=params.fault_spike_count, stuck_samples=params.fault_stuck_samples,
+        saturation_samples=params.fault_saturation_samples,
+        readmit_samples=params.fault_readmit_samples,
+        readmit_probability=params.fault_readmit_probability,
+        max_angular_accel=params.fault_max_angular_accel, gyro_range=params.gyro_range_rad_s)
+    tb = params.fault_baseline_s
+    B = np.array([s.gyro.bias_instability for s in cal.sensors])
+    Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
+    drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
+    return FaultDetector(model.rot, np.array([s.gyro.noise_density for s in cal.sensors]),
+                         np.array([s.rate_hz for s in cal.sensors], float), drift,
+                         np.array([s.gyro.quantization for s in cal.sensors]), cfg)

@@ -1,0 +1,464 @@
+"""Fault detection and isolation (FDI) of the array's gyros, ahead of the Kalman filter. Pure numpy.
+
+Every sample that reaches :meth:`FusionEngine.process` passes :meth:`FaultDetector.screen`, in the
+engine's (body stamp, sensor) order, so offline and live take the same decisions. A rejected sample
+never enters the filter; an excluded sensor simply changes the measurement pattern.
+
+**Leave-one-out residual** (a parity-space residual). For sample k of sensor i, in the body frame
+z_i = R_i (y_i − b_i,cal), the others' prediction is their inverse-variance mean
+
+    ẑ_¬i = (Σ_{j≠i} Λ_j)⁻¹ Σ_{j≠i} Λ_j z_j,    Λ_j = (R_j diag(N_j²·rate_j) R_jᵀ)⁻¹,
+
+over the latest accepted sample of every other *active* sensor with stamp ≤ t_k (the same epoch
+included). r = z_i − ẑ_¬i has covariance C = Λ_i⁻¹ + (Σ_{j≠i} Λ_j)⁻¹ + (α_max·age)²·I
+(age = the oldest other sample's lag: 0 for a synchronous array). The faulty sensor cannot hide by
+dragging the estimate: the filter's state is not used.
+
+Tests (thresholds: the χ²(3) upper tail at ``fault_false_alarm_probability`` p per sample and test;
+the overlapping windows are correlated, so p × samples/h is an upper bound on false alarms):
+
+- *spike*: rᵀC⁻¹r > χ²₃(p) → the sample is rejected (delay 0). ``fault_spike_count`` rejections
+  within ``fault_window_samples`` samples of that sensor → the sensor is excluded ('spikes').
+  In an epoch with several failing samples only the largest is rejected, then the others are
+  re-tested without it.
+- *bias step / ramp* (windowed): d = mean of the last W = ``fault_window_samples`` residuals − a
+  baseline (exponential mean over ``fault_baseline_s``, frozen while the sensor is not ok), with
+  covariance C/W + C/(2·T_b·rate) + the calibrated drift over T_b (K_eff²·T_b + 2·(2 ln2/π)·B²
+  + (R·T_b)², IEEE Std 952 terms, ×(1 + 1/(n−1))); dᵀΣ⁻¹d > χ²₃(p) → excluded ('bias').
+  A step s is excluded after ≤ χ²₃(p)^½·σ_r·√W / |s| samples (≤ W when |s| ≥ χ²₃(p)^½·σ_r/√W).
+- *stuck*: ``fault_stuck_samples`` identical consecutive readings (all 3 axes) → excluded ('stuck').
+- *saturation*: any axis |y| ≥ ``gyro_range_rad_s`` → the sample is rejected; ``fault_saturation_
+  samples`` in a row → excluded ('saturated').
+- NaN/Inf never reach the detector (the engine drops and counts them).
+
+**Readmission (hysteresis)**: an excluded sensor keeps being tested against the active ones; it is
+taken back after ``fault_readmit_samples`` consecutive samples with the window statistic below
+χ²₃(``fault_readmit_probability``), no repeat and no saturation. Its filter bias state is kept; its
+covariance grew by the bias random walk while it was out, so it re-converges by itself.
+
+**Isolation needs ≥ 3 active sensors.** With 2 the residuals of both are the same difference: a
+spike or bias fault is *detected but not isolated* — both are kept, ``health()['filter']
+['unisolated_fault']`` names the test, and the published covariance is inflated by d² per axis
+(d = the window discrepancy: with one faulty sensor the fused error is at most |d|). Stuck,
+saturated and NaN sensors are self-evident and still excluded.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import lfilter
+from scipy.stats import chi2
+
+FLICKER = 2.0 * math.log(2.0) / math.pi
+
+OK, EXCLUDED, SUSPECT = 0, 1, 2
+STATUS_NAMES = {OK: 'ok', EXCLUDED: 'excluded', SUSPECT: 'suspect'}
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """The detector's parameters (SI); the ``fault_*`` fields of FusionParams."""
+
+    enabled: bool = True
+    false_alarm_probability: float = 1e-9
+    window_samples: int = 100
+    baseline_s: float = 60.0
+    spike_count: int = 3
+    stuck_samples: int = 0          # 0: derived from the calibrated quantization (≥ 10)
+    saturation_samples: int = 5
+    readmit_samples: int = 200
+    readmit_probability: float = 0.01
+    max_angular_accel: float = 10.0  # rad/s²: the motion allowance between asynchronous samples
+    gyro_range: float | None = None  # rad/s
+
+
+class FaultDetector:
+    """Per-sensor state machine over the leave-one-out residuals (see the module docstring)."""
+
+    BLOCK = 8192
+
+    def __init__(self, rot: np.ndarray, noise_density: np.ndarray, rate_hz: np.ndarray,
+                 drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig) -> None:
+        """rot (N,3,3) sensor→body; noise_density (N,3) rad/s/√Hz; rate_hz (N,); drift_var (N,)
+        the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad)."""
+        self.cfg = cfg
+        n = self.n = rot.shape[0]
+        self.rot = rot
+        cov = np.array([rot[i] @ np.diag(noise_density[i] ** 2 * rate_hz[i]) @ rot[i].T for i in range(n)])
+        self.cov = cov
+        self.info = np.linalg.inv(cov)
+        self.rate = np.asarray(rate_hz, float)
+        self.drift_var = np.asarray(drift_var, float) * (1.0 + 1.0 / max(n - 1, 1))
+        self.thr = float(chi2.isf(cfg.false_alarm_probability, 3))
+        self.thr_readmit = float(chi2.isf(cfg.readmit_probability, 3))
+        self.nb = np.maximum(cfg.baseline_s * self.rate, 1.0)      # baseline length in samples
+        if cfg.stuck_samples > 0:
+            self.stuck_k = np.full(n, int(cfg.stuck_samples))
+        else:
+            # rate quantum δ = Q·√12·rate; P(one axis repeats) ≈ δ/(σ√(4π)) for δ ≪ σ
+            sig = noise_density * np.sqrt(rate_hz)[:, None]
+            delta = quantization * math.sqrt(12.0) * rate_hz[:, None]
+            prep = np.prod(np.minimum(1.0, delta / (sig * math.sqrt(4 * math.pi)) + 1e-300), axis=1)
+            k = np.where(prep < 1.0, np.ceil(np.log(cfg.false_alarm_probability) /
+                                            np.log(np.clip(prep, 1e-300, 0.999999))) + 1, 1e9)
+            self.stuck_k = np.maximum(10, k).astype(np.int64)
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n
+        self.status = np.zeros(n, dtype=np.int64)
+        self.reason = [''] * n
+        self.since = np.full(n, -1, dtype=np.int64)
+        self.exclusions = np.zeros(n, dtype=np.int64)
+        self.rejected = np.zeros(n, dtype=np.int64)      # spike-rejected samples
+        self.saturated = np.zeros(n, dtype=np.int64)
+        self.z_last = np.zeros((n, 3))
+        self.t_last = np.full(n, -1, dtype=np.int64)
+        self.seen = np.zeros(n, dtype=bool)
+        self.buf = [np.zeros((0, 3)) for _ in range(n)]   # last W residuals per sensor
+        self.base = np.zeros((n, 3))
+        self.base_cnt = np.zeros(n)
+        self.g_prev = np.full((n, 3), np.nan)
+        self.rep = np.zeros(n, dtype=np.int64)
+        self.sat_run = np.zeros(n, dtype=np.int64)
+        self.good_run = np.zeros(n, dtype=np.int64)
+        self.spike_hist = [np.zeros(0, dtype=np.int64) for _ in range(n)]  # sample counters of spikes
+        self.count = np.zeros(n, dtype=np.int64)          # samples seen per sensor
+        self.unisolated_alarms = 0
+        self.inflation = np.zeros(3)
+        self.events: list[tuple[int, int, str]] = []     # (stamp, sensor, what), last 1000
+
+    # ------------------------------------------------------------------ API
+
+    def health(self, i: int) -> dict:
+        return {'fault': STATUS_NAMES[int(self.status[i])], 'fault_reason': self.reason[i],
+                'excluded_since_ns': int(self.since[i]), 'exclusions': int(self.exclusions[i]),
+                'rejected_samples': int(self.rejected[i]), 'saturated_samples': int(self.saturated[i])}
+
+    def isolating(self) -> bool:
+        return int(np.sum(self.status != EXCLUDED)) >= 3
+
+    def screen(self, sensor: np.ndarray, body: np.ndarray, raw: np.ndarray, z: np.ndarray,
+               bad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Decide every sample (sorted by (body, sensor)); returns (accept mask, inflation (M,3)).
+
+        ``bad``: samples with NaN/Inf (never accepted; in a row they exclude like saturation)."""
+        M = sensor.size
+        self._bad = np.zeros(M, dtype=bool) if bad is None else np.asarray(bad, dtype=bool)
+        acc = np.ones(M, dtype=bool)
+        infl = np.zeros((M, 3))
+        if not self.cfg.enabled or M == 0:
+            return acc, infl
+        k0 = 0
+        while k0 < M:
+            k1 = min(M, k0 + self.BLOCK)
+            if k1 < M:   # cut between epochs
+                while k1 > k0 + 1 and body[k1] == body[k1 - 1]:
+                    k1 -= 1
+            k0 = self._block(sensor, body, raw, z, acc, infl, k0, k1)
+        return acc, infl
+
+    # ------------------------------------------------------------------ internals
+
+    def _block(self, sensor, body, raw, z, acc, infl, k0: int, k1: int) -> int:
+        """Evaluate [k0, k1) with the current state; commit up to the first event's epoch, apply
+        the event, return where to continue."""
+        cfg = self.cfg
+        n = self.n
+        s = sensor[k0:k1]
+        t = body[k0:k1]
+        g = raw[k0:k1]
+        zz = z[k0:k1]
+        B = s.size
+        a = acc[k0:k1]     # rejections already decided in this block (re-entry after an event)
+        # --- saturation (self-evident, decided per sample)
+        bad = self._bad[k0:k1]
+        if cfg.gyro_range is not None:
+            sat = np.any(np.abs(np.where(bad[:, None], 0.0, g)) >= cfg.gyro_range, axis=1)
+        else:
+            sat = np.zeros(B, dtype=bool)
+        real_sat = sat
+        sat = sat | bad
+        # --- repeats (stuck)
+        prev = np.empty((B, 3))
+        rep_run = np.zeros(B, dtype=np.int64)
+        sat_run = np.zeros(B, dtype=np.int64)
+        cnt = np.zeros(B, dtype=np.int64)
+        idx_of = []
+        for i in range(n):
+            sel = np.flatnonzero(s == i)
+            idx_of.append(sel)
+            if not sel.size:
+                continue
+            gi = g[sel]
+            prev[sel[0]] = self.g_prev[i]
+            prev[sel[1:]] = gi[:-1]
+            eq = np.all(gi == prev[sel], axis=1)
+            rep_run[sel] = _run_lengths(eq, self.rep[i])
+            sat_run[sel] = _run_lengths(sat[sel], self.sat_run[i])
+            cnt[sel] = self.count[i] + 1 + np.arange(sel.size)
+        usable = a & ~sat & (self.status[s] != EXCLUDED)
+        # --- forward fill of every sensor's latest usable body reading (stamp ≤ t, same epoch incl.)
+        Z = np.empty((B, n, 3))
+        T = np.empty((B, n), dtype=np.int64)
+        SEEN = np.empty((B, n), dtype=bool)
+        for j in range(n):
+            uj = idx_of[j][usable[idx_of[j]]]
+            pos = np.searchsorted(t[uj], t, side='right') - 1
+            have = pos >= 0
+            pj = uj[np.maximum(pos, 0)] if uj.size else np.zeros(B, dtype=np.int64)
+            Z[:, j] = np.where(have[:, None], zz[pj] if uj.size else 0.0, self.z_last[j])
+            T[:, j] = np.where(have, t[pj] if uj.size else 0, self.t_last[j])
+            SEEN[:, j] = have | self.seen[j]
+        act = (self.status != EXCLUDED)[None, :] & SEEN
+        others = act.copy()
+        others[np.arange(B), s] = False
+        n_oth = others.sum(axis=1)
+        L = np.einsum('kj,jab->kab', others.astype(float), self.info)
+        ok_ref = n_oth >= 1
+        L[~ok_ref] = np.eye(3)
+        A = np.linalg.inv(L)
+        ref = np.einsum('kab,kb->ka', A, np.einsum('kj,jab,kjb->ka', others.astype(float), self.info, Z))
+        r = zz - ref
+        age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
+        C = self.cov[s] + A + ((cfg.max_angular_accel * age) ** 2)[:, None, None] * np.eye(3)
+        Ci = np.linalg.inv(C)
+        nis = np.einsum('ka,kab,kb->k', r, Ci, r)
+        nis[~ok_ref] = 0.0
+        iso = self.isolating()
+        # --- spike events (only on usable samples of active sensors; never without isolation)
+        spike = usable & ok_ref & (nis > self.thr)
+        spike_first = int(np.flatnonzero(spike)[0]) if (iso and spike.any()) else B
+        # --- windowed test per sensor (on non-rejected, non-saturated samples)
+        wn = np.zeros(B)
+        dwin = np.zeros((B, 3))
+        win_rows = []
+        for i in range(n):
+            sel = idx_of[i]
+            sel = sel[(sel < spike_first) & a[sel] & ~sat[sel] & ok_ref[sel]]
+            win_rows.append(sel)
+            if not sel.size:
+                continue
+            d, w = self._window(i, r[sel])
+            Sig = C[sel] * (1.0 / w + 1.0 / (2.0 * self.nb[i]))[:, None, None] \
+                + self.drift_var[i] * np.eye(3)[None]
+            wn[sel] = np.einsum('ka,kab,kb->k', d, np.linalg.inv(Sig), d)
+            dwin[sel] = d
+        # --- first event
+        st = self.status[s]
+        cand = []
+        if spike_first < B:
+            cand.append((spike_first, 'spike'))
+        if iso:
+            bias = (st != EXCLUDED) & (wn > self.thr)
+            if bias.any():
+                cand.append((int(np.flatnonzero(bias)[0]), 'bias'))
+        else:   # detected, not isolated: the sensor turns 'suspect' (kept, baseline frozen)
+            alarm = (st == OK) & ((usable & ok_ref & (nis > self.thr)) | (wn > self.thr))
+            if alarm.any():
+                k = int(np.flatnonzero(alarm)[0])
+                cand.append((k, 'suspect:' + ('spike' if nis[k] > self.thr else 'bias')))
+        stuck = (st != EXCLUDED) & (rep_run + 1 >= self.stuck_k[s])
+        if stuck.any():
+            cand.append((int(np.flatnonzero(stuck)[0]), 'stuck'))
+        satx = (st != EXCLUDED) & (sat_run >= cfg.saturation_samples)
+        if satx.any():
+            k = int(np.flatnonzero(satx)[0])
+            cand.append((k, 'nonfinite' if bad[k] else 'saturated'))
+        good = (st != OK) & (wn < self.thr_readmit) & (rep_run == 0) & ~sat & ok_ref
+        if not iso:
+            good &= nis < self.thr
+        good_run = np.zeros(B, dtype=np.int64)
+        for i in range(n):
+            if self.status[i] != OK and idx_of[i].size:
+                good_run[idx_of[i]] = _run_lengths(good[idx_of[i]], self.good_run[i])
+        readmit = (st != OK) & (good_run >= cfg.readmit_samples)
+        if readmit.any():
+            cand.append((int(np.flatnonzero(readmit)[0]), 'readmit'))
+        ev_k, ev_kind = min(cand) if cand else (B, '')
+        # --- commit up to the start of the event's epoch
+        e0 = ev_k
+        if ev_k < B:
+            while e0 > 0 and t[e0 - 1] == t[ev_k]:
+                e0 -= 1
+        self._commit(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, idx_of, e0, win_rows)
+        a[:e0] &= usable[:e0]
+        if e0:
+            # suspect sensors (2 active): inflate the published covariance by d² (spike: r²)
+            sus = st[:e0] == SUSPECT
+            cur = np.where(sus[:, None], dwin[:e0] ** 2, 0.0)
+            cur = np.where((sus & (nis[:e0] > self.thr))[:, None], np.maximum(cur, r[:e0] ** 2), cur)
+            infl[k0:k0 + e0] = cur
+            self.unisolated_alarms += int(np.sum(sus & ((nis[:e0] > self.thr) | (wn[:e0] > self.thr))))
+            self.inflation = cur[-1].copy()
+        if ev_k == B:
+            return k0 + B
+        # --- apply the event at ev_k (sample of sensor i)
+        i = int(s[ev_k])
+        stamp = int(t[ev_k])
+        if ev_kind == 'spike':
+            # the largest failing sample of that epoch
+            ep = np.flatnonzero((t == t[ev_k]) & spike)
+            kk = int(ep[np.argmax(nis[ep])])
+            i = int(s[kk])
+            acc[k0 + kk] = False
+            self.rejected[i] += 1
+            hist = np.append(self.spike_hist[i], cnt[kk])
+            hist = hist[hist > cnt[kk] - cfg.window_samples]
+            self.spike_hist[i] = hist
+            self._log(stamp, i, 'spike rejected')
+            if hist.size >= cfg.spike_count:
+                self._exclude(i, stamp, 'spikes')
+        elif ev_kind.startswith('suspect:'):
+            self.status[i] = SUSPECT
+            self.reason[i] = ev_kind.split(':')[1]
+            self.since[i] = stamp
+            self.good_run[i] = 0
+            self._log(stamp, i, f'suspect ({self.reason[i]}): detected, not isolated (2 active sensors)')
+        elif ev_kind == 'readmit':
+            self._log(stamp, i, 'readmitted' if self.status[i] == EXCLUDED else 'consistent again')
+            self.status[i] = OK
+            self.reason[i] = ''
+            self.since[i] = -1
+            self.good_run[i] = 0
+            self.spike_hist[i] = np.zeros(0, dtype=np.int64)
+        else:
+            self._exclude(i, stamp, ev_kind)
+        return k0 + e0
+
+    @property
+    def unisolated(self) -> str:
+        """'' or the test of a fault detected but not isolated (a 'suspect' sensor)."""
+        r = sorted({self.reason[i] for i in range(self.n) if self.status[i] == SUSPECT})
+        return ', '.join(r)
+
+    def _exclude(self, i: int, stamp: int, why: str) -> None:
+        self.status[i] = EXCLUDED
+        self.reason[i] = why
+        self.since[i] = stamp
+        self.exclusions[i] += 1
+        self.good_run[i] = 0
+        self._log(stamp, i, f'excluded ({why})')
+
+    def _log(self, stamp: int, i: int, what: str) -> None:
+        self.events.append((stamp, i, what))
+        if len(self.events) > 1000:
+            del self.events[0]
+
+    def _window(self, i: int, ri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Window mean of the last W residuals minus the baseline before each sample; window sizes."""
+        W = self.cfg.window_samples
+        full = np.vstack([self.buf[i], ri])
+        cs = np.vstack([np.zeros((1, 3)), np.cumsum(full, axis=0)])
+        end = self.buf[i].shape[0] + 1 + np.arange(ri.shape[0])
+        start = np.maximum(0, end - W)
+        m = (cs[end] - cs[start]) / (end - start)[:, None]
+        if self.status[i] == OK:
+            bprev, _ = _ewma(ri, self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+        else:
+            bprev = np.broadcast_to(self.base[i], ri.shape)
+        return m - bprev, (end - start).astype(float)
+
+    def _commit(self, s, t, g, zz, r, usable, sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
+                win_rows) -> None:
+        """Carry the state over samples [0, e0) of the block (no event among them)."""
+        W = self.cfg.window_samples
+        for i in range(self.n):
+            sel = idx_of[i]
+            sel = sel[sel < e0]
+            if not sel.size:
+                continue
+            last = sel[-1]
+            self.g_prev[i] = g[last]
+            self.rep[i] = rep_run[last]
+            self.sat_run[i] = sat_run[last]
+            self.count[i] = cnt[last]
+            self.saturated[i] += int(sat[sel].sum())
+            if self.status[i] != OK:
+                self.good_run[i] = good_run[last]
+            u = sel[usable[sel]]
+            if u.size:
+                self.z_last[i] = zz[u[-1]]
+                self.t_last[i] = t[u[-1]]
+                self.seen[i] = True
+            w = win_rows[i]
+            w = w[w < e0]
+            if not w.size:
+                continue
+            ri = r[w]
+            self.buf[i] = np.vstack([self.buf[i], ri])[-W:]
+            if self.status[i] == OK:
+                _, self.base[i] = _ewma(ri, self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+                self.base_cnt[i] += w.size
+
+
+def _run_lengths(flag: np.ndarray, carry: int) -> np.ndarray:
+    """Length of the run of True ending at each element (carry: the run before element 0)."""
+    flag = np.asarray(flag, dtype=bool)
+    if not flag.size:
+        return np.zeros(0, dtype=np.int64)
+    idx = np.arange(flag.size)
+    last_false = np.where(~flag, idx, -1)
+    np.maximum.accumulate(last_false, out=last_false)
+    run = idx - last_false
+    run = np.where(last_false < 0, run + int(carry), run)
+    return np.where(flag, run, 0).astype(np.int64)
+
+
+def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exponential mean b_k = b_{k-1} + α_k (x_k − b_{k-1}), α_k = max(α, 1/(n0 + k)) (a plain mean
+    while fewer than 1/α samples are in); returns (b before each sample, b after the last)."""
+    m = x.shape[0]
+    b0 = np.asarray(b0, float)
+    k = n0 + 1 + np.arange(m)
+    npl = int(np.sum(1.0 / k > alpha))
+    y = np.empty_like(x)
+    if npl:
+        y[:npl] = (b0 * n0 + np.cumsum(x[:npl], axis=0)) / k[:npl, None]
+    bs = y[npl - 1] if npl else b0
+    if npl < m:
+        y[npl:], _ = lfilter([alpha], [1.0, -(1.0 - alpha)], x[npl:], axis=0,
+                             zi=((1.0 - alpha) * bs)[None, :])
+    before = np.vstack([b0[None, :], y[:-1]])
+    return before, y[-1].copy()
+
+
+FAULT_KINDS = ('spike', 'spike_burst', 'bias_step', 'bias_ramp', 'stuck', 'saturation', 'nan')
+
+
+def inject_fault(gyro: np.ndarray, stamp_ns: np.ndarray, kind: str, t0_s: float, t1_s: float,
+                 sigma: float, gyro_range: float = 0.5, rate_hz: float | None = None) -> np.ndarray:
+    """A copy of one sensor's gyro (M, 3) with fault ``kind`` over [t0, t1) s from its first stamp
+    (for benches and tests). ``sigma``: the sensor's per-sample white-noise σ (rad/s).
+
+    spike: 30σ on x once per second; spike_burst: 30σ every 10 samples; bias_step: 1.5σ on y;
+    bias_ramp: z reaching 3σ after 10 s; stuck: the onset reading held; saturation: x at
+    +``gyro_range``; nan: NaN readings.
+    """
+    g = np.array(gyro, dtype=float, copy=True)
+    t = (np.asarray(stamp_ns) - stamp_ns[0]) * 1e-9
+    on = (t >= t0_s) & (t < t1_s)
+    idx = np.flatnonzero(on)
+    if not idx.size:
+        return g
+    rate = rate_hz or 1.0 / float(np.median(np.diff(t)))
+    if kind == 'spike':
+        g[idx[::max(1, int(round(rate)))], 0] += 30 * sigma
+    elif kind == 'spike_burst':
+        g[idx[::10], 0] += 30 * sigma
+    elif kind == 'bias_step':
+        g[on, 1] += 1.5 * sigma
+    elif kind == 'bias_ramp':
+        g[on, 2] += 3 * sigma * (t[on] - t0_s) / 10.0
+    elif kind == 'stuck':
+        g[on] = g[idx[0]]
+    elif kind == 'saturation':
+        g[on, 0] = gyro_range
+    elif kind == 'nan':
+        g[on] = np.nan
+    else:
+        raise ValueError(f'unknown fault kind {kind!r} (known: {", ".join(FAULT_KINDS)})')
+    return g

@@ -12,6 +12,7 @@ figure is an upper bound). The recorder is a separate process.
 
     python bench/live_latency.py                 # 60 s per phase (3 phases)
     python bench/live_latency.py --duration 10   # quick
+    python bench/live_latency.py --set fault_detection=false   # any extra node parameter
 Run it with the package built (`make build; source install/setup.bash`).
 """
 
@@ -227,9 +228,10 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
         match = 1
     else:
         params = tmp / 'params.yaml'
+        extra = {k: yaml.safe_load(v) for k, _, v in (kv.partition('=') for kv in a.set)}
         params.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
             'calibration_file': str(tmp / 'cal.yaml'), 'input_topics': topics(a.n),
-            'qos': 'sensor_data', 'frame_id': 'base_link'}}}))
+            'qos': 'sensor_data', 'frame_id': 'base_link', **extra}}}))
         env = dict(os.environ, ROS_DOMAIN_ID=str(a.domain))
         subj = subprocess.Popen([fusion_exe(), '--ros-args', '--params-file', str(params)], env=env)
         procs.append(child('recorder', a, rec_out, stop=stop, topic='/virtual_gyro/imu'))
@@ -287,6 +289,8 @@ def main() -> int:
     ap.add_argument('--n', type=int, default=N_SENSORS)
     ap.add_argument('--rate', type=float, default=RATE_HZ)
     ap.add_argument('--domain', type=int, default=150 + os.getpid() % 50)
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='an extra fusion_node parameter, e.g. --set fault_detection=false')
     ap.add_argument('--role', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--out', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--match', type=int, default=N_SENSORS, help=argparse.SUPPRESS)

@@ -318,7 +318,8 @@ def main() -> int:
               f'dropped {relay["dropped"]}/{relay["epochs"]}')
         node = measure(a, tmp, 'fusion')
         ratio = node['cpu'] / bare['cpu'] if bare['cpu'] > 0 else float('inf')
-        print(f'fusion_node: CPU {node["cpu"] * 100:.1f}% ({ratio:.2f}x bare subscriber; target <= 1.5x), '
+        label = f'fusion_node ({", ".join(a.set)})' if a.set else 'fusion_node (default parameters)'
+        print(f'{label}: CPU {node["cpu"] * 100:.1f}% ({ratio:.2f}x bare subscriber; target <= 1.5x), '
               f'latency p50 {node.get("p50", 0):.3f} p99 {node.get("p99", 0):.3f} '
               f'max {node.get("max", 0):.3f} ms (target p99 <= 5 ms), '
               f'dropped epochs {node["dropped"]}/{node["epochs"]} (target 0), exit code {node["rc"]}')

@@ -387,7 +387,9 @@ class FusionEngine:
             'unisolated_fault': self.faults.unisolated,
             'unisolated_alarms': int(self.faults.unisolated_alarms),
             'excluded_sensors': [s.name for i, s in enumerate(self.cal.sensors)
-                                 if self.faults.status[i] != 0],
+                                 if self.faults.status[i] == 1],
+            'suspect_sensors': [s.name for i, s in enumerate(self.cal.sensors)
+                                if self.faults.status[i] == 2],
             'resets': int(self.resets), 'warnings': list(self.warnings[-10:]),
             'fault_events': [f'{t} {self.cal.sensors[i].name}: {w}' for t, i, w in self.faults.events[-10:]]}}
 

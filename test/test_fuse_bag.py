@@ -141,3 +141,74 @@ def test_bad_input_one_line_nothing_written(exe, array_bag, tmp_path, case):
     assert 'Traceback' not in r.stderr
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith('.')] == []
+
+
+def _write_raw_bag(path: Path, series) -> None:
+    """Write ImuSeries with rosbags' own writer, in log order (ours refuses NaN and bad stamps)."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    imu_t, hdr_t = T['sensor_msgs/msg/Imu'], T['std_msgs/msg/Header']
+    time_t = T['builtin_interfaces/msg/Time']
+    v3, quat = T['geometry_msgs/msg/Vector3'], T['geometry_msgs/msg/Quaternion']
+    cov = np.zeros(9)
+    with Writer(path, version=8) as w:
+        conns = [w.add_connection(s.topic, imu_t.__msgtype__, typestore=ts) for s in series]
+        rows = sorted((int(s.recv_ns[k]), i, k) for i, s in enumerate(series) for k in range(len(s)))
+        for log_t, i, k in rows:
+            s = series[i]
+            t = int(s.stamp_ns[k])
+            g, a = s.gyro[k], s.accel[k]
+            msg = imu_t(header=hdr_t(stamp=time_t(sec=t // 10**9, nanosec=t % 10**9), frame_id=s.frame_id),
+                        orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=cov,
+                        angular_velocity=v3(x=g[0], y=g[1], z=g[2]), angular_velocity_covariance=cov,
+                        linear_acceleration=v3(x=a[0], y=a[1], z=a[2]), linear_acceleration_covariance=cov)
+            w.write(conns[i], log_t, ts.serialize_cdr(msg, imu_t.__msgtype__))
+
+
+def test_bad_messages_counted_and_handled(exe, tmp_path):
+    """NaN, zero stamps, duplicates, out-of-order, a restart, a wrong frame_id, a rate change:
+    each counted in the report, the output finite, exit 0 (issue 6)."""
+    from virtual_gyro.core.series import ImuSeries
+    cfg = SimulationConfig.from_dict({'duration_s': 30.0, 'sensor_count': 3})
+    sim = simulate_array(cfg, seed=13)  # 100 Hz
+    cal = calibration_from_simulation(sim)
+    cal_path = tmp_path / 'cal.yaml'
+    save_calibration(cal, cal_path)
+    ser = []
+    for i, s in enumerate(sim.sensors):
+        st = s.stamp_ns.copy()
+        g = np.array(s.gyro, copy=True)
+        a = np.array(s.accel, copy=True)
+        keep = np.ones(len(s), dtype=bool)
+        if i == 0:
+            g[500:510] = np.nan
+            st[[700, 800, 900]] = 0
+        if i == 1:
+            st[1001:1010:2] = st[1000:1009:2]                   # 5 duplicated stamps
+            for k in range(1200, 1210, 2):                      # 5 swapped pairs
+                st[k], st[k + 1] = st[k + 1], st[k]
+        if i == 2:
+            keep[2001::2] = False                               # 100 Hz -> 50 Hz for the last third
+        st[2500:] -= int(20e9)                                  # the recording restarts 20 s back
+        ser.append(ImuSeries(topic=s.topic, frame_id='wrong_frame' if i == 1 else s.frame_id,
+                             stamp_ns=st[keep], gyro=g[keep], accel=a[keep],
+                             recv_ns=s.stamp_ns[keep]))
+    bag = tmp_path / 'bad'
+    _write_raw_bag(bag, ser)
+    out = tmp_path / 'out'
+    rep = tmp_path / 'report.md'
+    r = fuse(exe, bag, out, '--calibration', cal_path, '--report', rep, '--quiet')
+    assert r.returncode == 0, r.stderr
+    text = rep.read_text()
+    for expect in ('sensor imu0: ', '10 NaN/Inf samples', '3 zero/negative stamps', 'sensor imu1: ',
+                   '5 duplicate stamps', 'out-of-order messages', '1 time restarts',
+                   "frame_id 'wrong_frame' does not match", 'sensor imu2: rate 50',
+                   'filter reset'):
+        assert expect in text, (expect, text)
+    fused = read_imu_bag(out, ['/virtual_gyro/imu'])['/virtual_gyro/imu']
+    assert np.isfinite(fused.gyro).all() and np.isfinite(fused.gyro_cov).all()
+    # one estimate per reference sample but the 3 zero stamps (NaN samples still get one,
+    # extrapolated); the overlap after the restart is fused again, from a reset filter
+    assert len(fused) == len(sim.sensors[0]) - 3

@@ -329,6 +329,9 @@ class FusionEngine:
         self.faults = _make_detector(calibration, params, m)
         self.resets = 0
         self.warnings: list[str] = []
+        #: offline input screening counts per sensor (fuse_all; never reset)
+        self.input_counts = [dict.fromkeys(('bad_stamps', 'out_of_order', 'duplicates', 'restarts'), 0)
+                             for _ in range(n)]
         self.reset()
 
     # ------------------------------------------------------------------ contract
@@ -341,7 +344,18 @@ class FusionEngine:
         """Header stamp + the sensor's calibrated time offset, int64 ns."""
         return np.asarray(stamp_ns, dtype=np.int64) + self.offsets_ns[np.asarray(sensor, dtype=np.int64)]
 
-    def reset(self) -> None:
+    def reset(self, counters: bool = True) -> None:
+        """Back to the prior. ``counters=False`` (a time restart) keeps the health counters."""
+        if not counters:
+            keep = {k: np.copy(getattr(self, k)) for k in ('samples_used', 'dropped', 'nonfinite')}
+            keep.update(exact_epochs=self.exact_epochs, fast_epochs=self.fast_epochs)
+            fk = {k: getattr(self.faults, k).copy() for k in ('exclusions', 'rejected', 'saturated')}
+            self.reset()
+            for k, v in keep.items():
+                setattr(self, k, v)
+            for k, v in fk.items():
+                setattr(self.faults, k, v)
+            return
         n = self.n
         self.x = np.zeros(self.model.dim)
         self.P = self.model.P0.copy()
@@ -364,6 +378,12 @@ class FusionEngine:
         self.fast_epochs = 0
         self.next_grid: int | None = None
 
+    def warn(self, text: str) -> None:
+        """Record a warning (health()['filter']['warnings'], the last 10; duplicates once)."""
+        if text not in self.warnings:
+            self.warnings.append(text)
+            del self.warnings[:-10]
+
     def health(self) -> dict:
         """Per-sensor counters and mean NIS (≈ 1 when consistent); filter P trace, σ_ω, fast path."""
         m = self.model
@@ -374,6 +394,7 @@ class FusionEngine:
                             'last_stamp_ns': int(self.last_stamp[i]),
                             'nis': float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i]
                             else float('nan'), 'nonfinite': int(self.nonfinite[i]),
+                            **self.input_counts[i],
                             **self.faults.health(i)})
         Pw = self.P[m.omega, m.omega]
         return {'sensors': sensors, 'filter': {
@@ -425,11 +446,10 @@ class FusionEngine:
             raise ValueError(f'sensor index out of range 0..{self.n - 1}')
         if (self.t_last is not None and body.size
                 and int(body[0]) < self.t_last - int(round(self.params.reset_on_backwards_s * 1e9))):
-            self.warnings.append(f'time jumped back {(self.t_last - int(body[0])) * 1e-9:.3f} s '
-                                 f'(restarted bag or sim time): filter reset')
-            del self.warnings[:-10]
+            self.warn(f'time jumped back {(self.t_last - int(body[0])) * 1e-9:.3f} s '
+                      f'(restarted bag or sim time): filter reset')
             self.resets += 1
-            self.reset()
+            self.reset(counters=False)
         t_prev = self.t_last
         keep = self._order_filter(sensor, body, gyro, accel)
         infl = None
@@ -446,15 +466,19 @@ class FusionEngine:
                 infl = (body, inf, self.inflation.copy())
             if inf.size:
                 self.inflation = inf[-1].copy()
+            # an estimate at every reference sample time, also a NaN or rejected one (extrapolated)
+            ref_t = body[sensor == self.params.reference_sensor]
             keep = fin
             ok &= fin
         else:
             ok = keep
+            ref_t = None
         sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
         ok = ok[keep]
         if sensor.size:
             self.last_stamp[sensor] = np.maximum(self.last_stamp[sensor], body)
-        ref_t = body[sensor == self.params.reference_sensor]
+        if ref_t is None:
+            ref_t = body[sensor == self.params.reference_sensor]
         if not ok.all():
             sensor, body, gyro, accel = sensor[ok], body[ok], gyro[ok], accel[ok]
         self.samples_used += np.bincount(sensor, minlength=self.n)
@@ -587,6 +611,7 @@ class FusionEngine:
         M = sensor.size
         keep = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
         np.add.at(self.nonfinite, sensor[~keep], 1)
+        keep &= body > 0     # a zero or negative stamp (an unset header): dropped, in 'dropped'
         if M:
             order_ok = np.ones(M, dtype=bool)
             order_ok[1:] = (body[1:] > body[:-1]) | ((body[1:] == body[:-1]) & (sensor[1:] > sensor[:-1]))
@@ -737,14 +762,86 @@ def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, .
         dup = np.zeros(s.size, dtype=bool)
         dup[1:] = (body[1:] == body[:-1]) & (s[1:] == s[:-1])
         if dup.any():
+            for i in np.unique(s[dup]):
+                engine.input_counts[int(i)]['duplicates'] += int(np.sum(s[dup] == i))
             keep = ~dup
             s, st, g, a, body = s[keep], st[keep], g[keep], a[keep], body[keep]
     return s, st, g, a, body
 
 
+@dataclass
+class _Part:
+    """A slice of one input series (stamps, gyro, accel) for :func:`fuse_all`."""
+
+    stamp_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+def screen_inputs(engine: FusionEngine, series: Sequence) -> list[list[_Part]]:
+    """Offline input checks, in log order, counted in ``engine.input_counts`` per sensor:
+
+    - zero or negative stamps: dropped ('bad_stamps');
+    - a stamp more than ``reset_on_backwards_s`` before the previous one (a restarted bag or sim
+      time): the series is cut there into segments; segment k of every series is fused after
+      segment k-1, and the engine resets with a warning ('restarts');
+    - smaller backwards steps (out-of-order messages): sorted ('out_of_order');
+    - a rate that differs from the calibration's by > 10 % (median over a segment's first or
+      second half): a warning (the measurement noise assumes the calibrated rate).
+    Returns the segments of each series.
+    """
+    thr = int(round(engine.params.reset_on_backwards_s * 1e9))
+    segs: list[list[_Part]] = []
+    for i, x in enumerate(series):
+        st = np.asarray(x.stamp_ns, dtype=np.int64)
+        g, a = np.asarray(x.gyro, float), np.asarray(x.accel, float)
+        good = st > 0
+        c = engine.input_counts[i]
+        c['bad_stamps'] += int((~good).sum())
+        st, g, a = st[good], g[good], a[good]
+        d = np.diff(st)
+        cut = np.flatnonzero(d < -thr) + 1
+        c['restarts'] += int(cut.size)
+        c['out_of_order'] += int(np.sum((d < 0) & (d >= -thr)))
+        bounds = np.r_[0, cut, st.size]
+        parts = [_Part(st[b0:b1], g[b0:b1], a[b0:b1]) for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True)]
+        segs.append(parts)
+        rate = engine.cal.sensors[i].rate_hz
+        name = engine.cal.sensors[i].name
+        for p in parts:
+            h = len(p) // 2
+            for q in (p.stamp_ns[:h], p.stamp_ns[h:]):
+                dd = np.diff(np.sort(q))
+                dd = dd[dd > 0]
+                if dd.size >= 10:
+                    r = 1e9 / float(np.median(dd))
+                    if abs(r / rate - 1) > 0.1:
+                        engine.warn(f'sensor {name}: rate {r:.4g} Hz in part of the input, the '
+                                    f'calibration says {rate:.4g} Hz (noise model assumes the latter)')
+                        break
+    return segs
+
+
 def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000,
              progress=None) -> EstimateBatch:
-    """Offline: feed all samples in order, in chunks cut between epochs; ``progress(done, total)``."""
+    """Offline: feed all samples in order, in chunks cut between epochs; ``progress(done, total)``.
+
+    The inputs are screened first (:func:`screen_inputs`): a restarted series is fused segment
+    by segment (the engine resets at each restart; the output's stamps then jump back too)."""
+    segs = screen_inputs(engine, series)
+    k = max(len(p) for p in segs) if segs else 0
+    if k > 1:
+        outs = [_fuse_sorted(engine, [p[j] if j < len(p) else _Part(np.zeros(0, np.int64), np.zeros((0, 3)),
+                                                                     np.zeros((0, 3))) for p in segs],
+                             chunk_epochs, progress) for j in range(k)]
+        return EstimateBatch.concat(outs)
+    return _fuse_sorted(engine, [p[0] for p in segs], chunk_epochs, progress)
+
+
+def _fuse_sorted(engine: FusionEngine, series: Sequence, chunk_epochs: int, progress) -> EstimateBatch:
     s, st, g, a, body = merge_samples(engine, series)
     M = s.size
     if M == 0:

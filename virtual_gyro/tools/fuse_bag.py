@@ -269,6 +269,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
     series = [data[t] for t in topics]
     truth = data.get(TRUTH_TOPIC)
     engine = FusionEngine(cal, params)
+    for i, s in enumerate(series):
+        if s.frame_id and s.frame_id != cal.sensors[i].name:
+            engine.warn(f'{s.topic}: frame_id {s.frame_id!r} does not match the calibration '
+                        f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused by topic')
     t0 = time.monotonic()
     out = fuse_all(engine, series, progress=Progress('fuse', show))
     timer('filter')
@@ -291,8 +295,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
     timer('write')
     rows, frows = report_rows(engine, series, fused, truth, curve=bool(args.plot))
     timer('table')
+    from virtual_gyro.tools.fusion_report import fault_lines
+    health = engine.health()
+    for r, hs in zip(rows, health['sensors'], strict=True):
+        if hs['exclusions'] or hs['fault'] != 'ok':
+            r.name = f'{r.name} (excl. {hs["exclusions"]}×)' if hs['exclusions'] else f'{r.name} (suspect)'
     text = table_text(rows + frows)
-    extra = [improvement_line(rows, frows[-1])]
+    extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
     h = engine.health()['filter']
     extra.append(f'{len(final)} estimates on {args.output_topic} -> {args.out}; filter {elapsed:.2f} s '
                  f'({h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the '

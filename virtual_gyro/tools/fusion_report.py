@@ -162,3 +162,35 @@ def plot_fusion(path: str | Path, rows: Sequence[SeriesStats], fused: Sequence[S
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format='png', dpi=90)
     plt.close(fig)
+
+
+def fault_lines(health: dict) -> list[str]:
+    """Report lines of the fault detector and the input screening (from ``FusionEngine.health()``).
+
+    One line per sensor that had an exclusion, a 'suspect' state or rejected/dropped samples; one
+    line if faults can be detected but not isolated (2 active sensors); the engine's warnings.
+    """
+    out = []
+    f = health['filter']
+    for s in health['sensors']:
+        bits = []
+        if s.get('exclusions'):
+            bits.append(f'excluded {s["exclusions"]}× (last: {s["fault_reason"] or "-"}), now {s["fault"]}')
+        elif s.get('fault') == 'suspect':
+            bits.append(f'suspect ({s["fault_reason"]}): a fault detected but not isolated')
+        for key, what in (('rejected_samples', 'spike samples rejected'),
+                          ('saturated_samples', 'saturated samples'), ('nonfinite', 'NaN/Inf samples'),
+                          ('bad_stamps', 'zero/negative stamps'), ('duplicates', 'duplicate stamps'),
+                          ('out_of_order', 'out-of-order messages'), ('restarts', 'time restarts'),
+                          ('dropped', 'samples dropped (late, duplicate, NaN, bad stamp)')):
+            if s.get(key):
+                bits.append(f'{s[key]} {what}')
+        if bits:
+            out.append(f'sensor {s["name"]}: ' + '; '.join(bits))
+    if f.get('fault_detection') and not f.get('fault_isolation', True):
+        out.append('fault isolation: only 2 active sensors, so a fault is detected but not isolated; both '
+                   'are kept and the published covariance is inflated while they disagree'
+                   + (f' (now: {f["unisolated_fault"]})' if f.get('unisolated_fault') else ''))
+    for w in f.get('warnings', []):
+        out.append(f'warning: {w}')
+    return out

@@ -655,9 +655,23 @@ def _spin(args: Sequence[str] | None) -> int:
     return 0
 
 
+USAGE = f"""usage: {PROG} [-h] [--ros-args --params-file PARAMS.yaml -p calibration_file:=CAL.yaml ...]
+
+The live virtual gyro: fuses the array's sensor_msgs/Imu topics into one fused Imu.
+""" + (__doc__ or '').split('\n', 2)[2] + """
+Example:
+  ros2 run virtual_gyro fusion_node --ros-args --params-file config/virtual_gyro.yaml \\
+      -p calibration_file:=cal.yaml
+"""
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point (``ros2 run virtual_gyro fusion_node --ros-args --params-file ...``)."""
-    return run(_spin, PROG, sys.argv if args is None else args)
+    argv = list(sys.argv if args is None else args)
+    own = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
+    if '-h' in own or '--help' in own:
+        return run(lambda _: print(USAGE), PROG)
+    return run(_spin, PROG, argv)
 
 
 if __name__ == '__main__':

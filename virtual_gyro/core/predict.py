@@ -168,7 +168,7 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     B = Vinv @ Sigma @ C.T                     # (d, 3)
     a = (CV.T * B)                             # (d, 3): a_j per axis (diagonal of R(l))
     tau = DEFAULT_TAUS if tau is None else np.asarray(tau, dtype=float)
-    m = np.maximum(1, np.round(tau / T))
+    m = np.unique(np.maximum(1, np.round(tau / T)))  # τ = m·T: one row per cluster size
     tau = m * T
     av_w = np.maximum(_avar_white(m, lam, a), 0.0)
     drift = common_mode_drift(arr, model)

@@ -212,3 +212,49 @@ def test_bad_messages_counted_and_handled(exe, tmp_path):
     # one estimate per reference sample but the 3 zero stamps (NaN samples still get one,
     # extrapolated); the overlap after the restart is fused again, from a reset filter
     assert len(fused) == len(sim.sensors[0]) - 3
+
+
+@pytest.mark.parametrize('case', ['no_bag', 'corrupt_bag', 'size', 'negative', 'ref_sensor',
+                                  'rotations', 'fault_param', 'out_unwritable', 'report_unwritable'])
+def test_bad_files_one_line_nothing_written(exe, array_bag, tmp_path, case):
+    """Issue 6: each bad file or parameter → one line naming the file and key, exit 2, no output.
+    (/proc takes no new file even for root, so it stands for an unwritable directory.)"""
+    d, bag, cal_path, sim, cal = array_bag
+    doc = calibration_to_dict(cal)
+    out = tmp_path / 'out'
+    inp, args = bag, []
+    if case == 'no_bag':
+        inp = tmp_path / 'nope'
+        expect = 'nope: input bag not found'
+    elif case == 'corrupt_bag':
+        inp = tmp_path / 'corrupt.mcap'
+        inp.write_bytes(b'not a bag' * 50)
+        expect = 'corrupt.mcap: not an MCAP or SQLite3 bag file'
+    elif case == 'size':
+        doc['sensors'][1]['gyro']['noise_density'] = [1e-4, 1e-4]
+        expect = 'key sensors[1].gyro.noise_density: expected 3 numbers'
+    elif case == 'negative':
+        doc['sensors'][0]['gyro']['random_walk'] = [-1e-6, 1e-6, 1e-6]
+        expect = 'key sensors[0].gyro.random_walk: values must be >= 0'
+    elif case in ('ref_sensor', 'rotations', 'fault_param'):
+        p = tmp_path / 'p.yaml'
+        p.write_text({'ref_sensor': 'reference_sensor: 3\n', 'rotations': 'rotations: [1, 0, 0, 0]\n',
+                      'fault_param': 'fault_false_alarm_probability: 2\n'}[case])
+        args = ['--params', p]
+        expect = {'ref_sensor': 'p.yaml: key reference_sensor: 3 but the calibration has 3 sensors',
+                  'rotations': 'p.yaml: key rotations: 4 values, expected 4 per sensor',
+                  'fault_param': 'p.yaml: key fault_false_alarm_probability: must be in (0, 1)'}[case]
+    elif case == 'out_unwritable':
+        out = Path('/proc/vg_out')
+        expect = '/proc/vg_out: cannot write in the output directory /proc'
+    else:
+        args = ['--report', '/proc/vg_report.md']
+        expect = '/proc/vg_report.md: cannot write in the report directory /proc'
+    cp = write_cal(tmp_path / 'cal.yaml', doc)
+    r = fuse(exe, inp, out, '--calibration', cp, *args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('fuse_bag: error: '), r.stderr
+    assert expect in lines[0], lines[0]
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith('.')] == []

@@ -150,9 +150,17 @@ class Progress:
 
 
 def _check_output_parent(path: str | Path, what: str) -> None:
+    """The output's directory exists and takes a file (probed before anything is written)."""
+    import tempfile
     parent = Path(path).absolute().parent
     if not parent.is_dir():
         raise UserError(f'{path}: {what} directory {parent} does not exist')
+    try:
+        fd, probe = tempfile.mkstemp(prefix='.fuse_bag_probe.', dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UserError(f'{path}: cannot write in the {what} directory {parent} ({e.strerror})') from None
 
 
 def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequence[str] | None,

@@ -716,7 +716,12 @@ DOC = [
      'the identified calibration. The 1-s bias stability goes from {table4_single_bs1} °/h (mean single '
      'gyro) to {table4_fused_bs1} °/h, a gain of {table4_gain} against √16 = 4 '
      '(fused with the true calibration: {table4_gain_true_cal}; the plain mean: {table4_gain_plain_mean}) '
-     '(the paper: ~22.7 → 5.62 °/h). With 4 gyros the gain is {table5_gain} (√4 = 2).',
+     '(the paper: ~22.7 → 5.62 °/h). The gain is below 4 for two reasons, both visible in the tables: '
+     'over a 1-h record the paper\'s bias stability also holds each gyro\'s drift about the record mean, '
+     'and one realization of 16 drifts does not average to exactly a quarter (so even the plain mean and '
+     'the filter with the true calibration stop short of 4); and with 1 h of data the calibration can only '
+     'bound K and estimates the cross-correlations with noise, which skews the common-mode weights a '
+     'little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
      ['static_table2', 'static_table4', 'static_table5']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '

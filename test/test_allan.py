@@ -293,3 +293,20 @@ def test_bias_stability_of_white_noise():
     bs = allan.bias_stability([y], DT, 1.0)
     assert abs(bs[0] / (2.0 / 10.0) - 1) < 0.05
     assert abs(allan.bias_stability([y], DT, 0.01)[0] / 2.0 - 1) < 0.01
+
+
+def test_chi2_quantile_matches_scipy():
+    # our χ² quantile (no scipy at run time) against scipy's chdtri: Newton on the exact
+    # incomplete gamma tail to ~1e-12 up to ν = 1000 (allow 1e-10), Wilson–Hilferty beyond,
+    # whose relative error there is < 2e-6 for 2.5%..97.5% (allow 3e-6), < 3e-5 at 1e-4 (allow 5e-5)
+    from scipy import special
+
+    nu = np.concatenate([np.logspace(0, 7, 120), [1.0, 2.0, 3.1, 999.0, 1001.0, 1e12]])
+    for q in (1e-4, 0.025, 0.16, 0.5, 0.84, 0.975, 1 - 1e-4):
+        ours = allan.chi2_upper_quantile(nu, q)
+        ref = special.chdtri(nu, q)
+        exact = nu <= 1000
+        np.testing.assert_allclose(ours[exact], ref[exact], rtol=1e-10, err_msg=f'q={q}')
+        tol = 3e-6 if 0.02 < q < 0.98 else 5e-5
+        np.testing.assert_allclose(ours[~exact], ref[~exact], rtol=tol, err_msg=f'q={q}')
+    assert isinstance(allan.chi2_upper_quantile(4.0, 0.5), float)

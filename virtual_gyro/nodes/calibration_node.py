@@ -467,8 +467,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _import_plotting() -> None:
-    from scipy import special  # noqa: F401  (the plot's χ² bands)
-
     from virtual_gyro.tools.allan_plot import preload
 
     preload()

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_gyro.atomic import atomic_path
+from virtual_gyro.core.allan import chi2_interval
 from virtual_gyro.core.units import from_si
 
 #: matplotlib's tab10 / tab20 colour cycles
@@ -90,6 +91,11 @@ def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
     kinds = ((lambda r: r.gyro_fits, lambda x: from_si(x, 'deg_per_h'), '°/h', 'gyro'),
              (lambda r: r.accel_fits, lambda x: x, 'm/s²', 'accel'))[:rows]
     pw = (_W - _LEFT - _RIGHT - 2 * _GAP_X) / 3
+    # every fit's 95% χ² band in one call (the quantile iteration is vectorized)
+    fits = [f for get, *_ in kinds for r in cr.sensors for f in get(r)]
+    ci = chi2_interval(np.concatenate([f.avar for f in fits]), np.concatenate([f.edf for f in fits]))
+    cuts = np.cumsum([len(f.avar) for f in fits])[:-1]
+    bands = {id(f): c for f, c in zip(fits, np.split(ci, cuts), strict=True)}
     for row, (get, conv, unit, what) in enumerate(kinds):
         for a in range(3):
             x0 = (_LEFT + a * (pw + _GAP_X)) * s
@@ -99,7 +105,7 @@ def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
             for i, r in enumerate(cr.sensors):
                 f = get(r)[a]
                 adev = conv(np.sqrt(f.avar))
-                curves.append((i, f.tau, adev, conv(np.sqrt(f.ci)),
+                curves.append((i, f.tau, adev, conv(np.sqrt(bands[id(f)])),
                                conv(np.sqrt(np.maximum(f.model(f.tau), 1e-300)))))
             taus = np.concatenate([c[1] for c in curves])
             devs = np.concatenate([c[2] for c in curves])

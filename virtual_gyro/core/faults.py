@@ -118,7 +118,10 @@ class FaultDetector:
         self.z_last = np.zeros((n, 3))
         self.t_last = np.full(n, -1, dtype=np.int64)
         self.seen = np.zeros(n, dtype=bool)
-        self.buf = [np.zeros((0, 3)) for _ in range(n)]   # last W residuals per sensor
+        W = self.cfg.window_samples
+        self.ring = np.zeros((n, W, 3))       # last W residuals per sensor (ring; unused rows 0)
+        self.rlen = np.zeros(n, dtype=np.int64)
+        self.rhead = np.zeros(n, dtype=np.int64)
         self.base = np.zeros((n, 3))
         self.base_cnt = np.zeros(n)
         self.g_prev = np.full((n, 3), np.nan)
@@ -182,13 +185,20 @@ class FaultDetector:
             sat = np.zeros(B, dtype=bool)
         real_sat = sat
         sat = sat | bad
+        # each sensor at most once (the live node's one-epoch calls): vectorized over the sensors
+        small = B <= n and not np.any(np.bincount(s, minlength=n) > 1)
         # --- repeats (stuck)
         prev = np.empty((B, 3))
         rep_run = np.zeros(B, dtype=np.int64)
         sat_run = np.zeros(B, dtype=np.int64)
         cnt = np.zeros(B, dtype=np.int64)
         idx_of = []
-        for i in range(n):
+        if small:
+            eq = np.all(g == self.g_prev[s], axis=1)
+            rep_run = np.where(eq, self.rep[s] + 1, 0)
+            sat_run = np.where(sat, self.sat_run[s] + 1, 0)
+            cnt = self.count[s] + 1
+        for i in range(0 if small else n):
             sel = np.flatnonzero(s == i)
             idx_of.append(sel)
             if not sel.size:
@@ -205,7 +215,15 @@ class FaultDetector:
         Z = np.empty((B, n, 3))
         T = np.empty((B, n), dtype=np.int64)
         SEEN = np.empty((B, n), dtype=bool)
-        for j in range(n):
+        if small:
+            P = np.full(n, -1, dtype=np.int64)
+            P[s[usable]] = np.flatnonzero(usable)
+            Pj = np.maximum(P, 0)
+            Mk = (P >= 0)[None, :] & (t[Pj][None, :] <= t[:, None])
+            Z = np.where(Mk[:, :, None], zz[Pj][None], self.z_last[None])
+            T = np.where(Mk, t[Pj][None, :], self.t_last[None, :])
+            SEEN = Mk | self.seen[None, :]
+        for j in range(0 if small else n):
             uj = idx_of[j][usable[idx_of[j]]]
             pos = np.searchsorted(t[uj], t, side='right') - 1
             have = pos >= 0
@@ -236,7 +254,21 @@ class FaultDetector:
         wn = np.zeros(B)
         dwin = np.zeros((B, 3))
         win_rows = []
-        for i in range(n):
+        if small:
+            rows = np.flatnonzero((np.arange(B) < spike_first) & a & ~sat & ok_ref)
+            si = s[rows]
+            W = cfg.window_samples
+            full = self.rlen[si] == W
+            w = np.where(full, W, self.rlen[si] + 1).astype(float)
+            m = (self.ring[si].sum(axis=1) - np.where(full[:, None], self.ring[si, self.rhead[si]], 0.0)
+                 + r[rows]) / w[:, None]
+            d = m - self.base[si]
+            Sig = C[rows] * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None] \
+                + self.drift_var[si][:, None, None] * np.eye(3)[None]
+            wn[rows] = np.einsum('ka,kab,kb->k', d, np.linalg.inv(Sig), d)
+            dwin[rows] = d
+            win_rows = rows
+        for i in range(0 if small else n):
             sel = idx_of[i]
             sel = sel[(sel < spike_first) & a[sel] & ~sat[sel] & ok_ref[sel]]
             win_rows.append(sel)
@@ -272,7 +304,9 @@ class FaultDetector:
         if not iso:
             good &= nis < self.thr
         good_run = np.zeros(B, dtype=np.int64)
-        for i in range(n):
+        if small:
+            good_run = np.where(good, self.good_run[s] + 1, 0)
+        for i in range(0 if small else n):
             if self.status[i] != OK and idx_of[i].size:
                 good_run[idx_of[i]] = _run_lengths(good[idx_of[i]], self.good_run[i])
         readmit = (st != OK) & (good_run >= cfg.readmit_samples)
@@ -284,7 +318,12 @@ class FaultDetector:
         if ev_k < B:
             while e0 > 0 and t[e0 - 1] == t[ev_k]:
                 e0 -= 1
-        self._commit(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, idx_of, e0, win_rows)
+        if small:
+            self._commit_small(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, e0,
+                               win_rows)
+        else:
+            self._commit(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
+                         win_rows)
         a[:e0] &= usable[:e0]
         if e0:
             # suspect sensors (2 active): inflate the published covariance by d² (spike: r²)
@@ -351,9 +390,10 @@ class FaultDetector:
     def _window(self, i: int, ri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Window mean of the last W residuals minus the baseline before each sample; window sizes."""
         W = self.cfg.window_samples
-        full = np.vstack([self.buf[i], ri])
+        buf = self._buf(i)
+        full = np.vstack([buf, ri])
         cs = np.vstack([np.zeros((1, 3)), np.cumsum(full, axis=0)])
-        end = self.buf[i].shape[0] + 1 + np.arange(ri.shape[0])
+        end = buf.shape[0] + 1 + np.arange(ri.shape[0])
         start = np.maximum(0, end - W)
         m = (cs[end] - cs[start]) / (end - start)[:, None]
         if self.status[i] == OK:
@@ -361,6 +401,40 @@ class FaultDetector:
         else:
             bprev = np.broadcast_to(self.base[i], ri.shape)
         return m - bprev, (end - start).astype(float)
+
+    def _buf(self, i: int) -> np.ndarray:
+        """Sensor i's last residuals, oldest first."""
+        W = self.cfg.window_samples
+        idx = (self.rhead[i] - self.rlen[i] + np.arange(self.rlen[i])) % W
+        return self.ring[i, idx]
+
+    def _commit_small(self, s, t, g, zz, r, usable, sat, rep_run, sat_run, good_run, cnt, e0,
+                      win_rows) -> None:
+        """:meth:`_commit` when each sensor has at most one sample (vectorized over sensors)."""
+        W = self.cfg.window_samples
+        sel = np.arange(e0)
+        si = s[sel]
+        self.g_prev[si] = g[sel]
+        self.rep[si] = rep_run[sel]
+        self.sat_run[si] = sat_run[sel]
+        self.count[si] = cnt[sel]
+        self.saturated[si] += sat[sel]
+        nok = self.status[si] != OK
+        self.good_run[si[nok]] = good_run[sel][nok]
+        u = sel[usable[sel]]
+        self.z_last[s[u]] = zz[u]
+        self.t_last[s[u]] = t[u]
+        self.seen[s[u]] = True
+        w = win_rows[win_rows < e0]
+        sw = s[w]
+        self.ring[sw, self.rhead[sw]] = r[w]
+        self.rhead[sw] = (self.rhead[sw] + 1) % W
+        self.rlen[sw] = np.minimum(self.rlen[sw] + 1, W)
+        ok = self.status[sw] == OK
+        wo, so = w[ok], sw[ok]
+        al = np.maximum(1.0 / self.nb[so], 1.0 / (self.base_cnt[so] + 1))
+        self.base[so] = self.base[so] + al[:, None] * (r[wo] - self.base[so])
+        self.base_cnt[so] += 1
 
     def _commit(self, s, t, g, zz, r, usable, sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
                 win_rows) -> None:
@@ -389,7 +463,11 @@ class FaultDetector:
             if not w.size:
                 continue
             ri = r[w]
-            self.buf[i] = np.vstack([self.buf[i], ri])[-W:]
+            new = np.vstack([self._buf(i), ri])[-W:]
+            self.ring[i] = 0.0
+            self.ring[i, :new.shape[0]] = new
+            self.rlen[i] = new.shape[0]
+            self.rhead[i] = new.shape[0] % W
             if self.status[i] == OK:
                 _, self.base[i] = _ewma(ri, self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
                 self.base_cnt[i] += w.size

@@ -524,15 +524,18 @@ def section_speed(ctx: Ctx) -> None:
     txt = _read(ctx, 'live_latency')
     if txt:
         mr = re.search(r'bare relay .*?latency p50 ([\d.]+) p99 ([\d.]+)', txt)
-        mn = re.search(r'fusion_node: CPU ([\d.]+)% \(([\d.]+)x bare subscriber.*?latency p50 ([\d.]+) '
-                       r'p99 ([\d.]+).*?dropped epochs (\d+)/(\d+)', txt, re.S)
+        mn = re.search(r'fusion_node[^:\n]*: CPU ([\d.]+)% \(([\d.]+)x bare subscriber.*?latency '
+                       r'p50 ([\d.]+) p99 ([\d.]+).*?dropped epochs (\d+)/(\d+)', txt, re.S)
         if mr and mn:
             rows.append(['fusion_node latency p50 / p99 (ms)', f'{mn.group(3)} / {mn.group(4)}',
                          f'bare relay {mr.group(1)} / {mr.group(2)}',
                          f'{float(mn.group(4)) / max(float(mr.group(2)), 1e-9):.1f}× (p99)',
                          'bench/live_latency.py'])
+            mp = re.search(r'per input message: fusion_node ([\d.]+) us CPU .*?vs bare ([\d.]+) us: '
+                           r'([\d.]+)x', txt)
+            per = f'; per input message {mp.group(1)} vs {mp.group(2)} µs: {mp.group(3)}×' if mp else ''
             rows.append(['fusion_node CPU (16 × 400 Hz)', f'{mn.group(1)}%', 'bare raw subscriber',
-                         f'{mn.group(2)}×', f'dropped epochs {mn.group(5)}/{mn.group(6)}'])
+                         f'{mn.group(2)}×{per}', f'dropped epochs {mn.group(5)}/{mn.group(6)}'])
     for r in rows:
         src = r[4].split(' ')[0] if r[4].startswith('bench/') else 'bench/live_latency.py'
         txt = _read(ctx, Path(src).stem) or ''

@@ -27,3 +27,18 @@ jerk_noise_density: 1.0           # rad/s^3/sqrt(Hz): noise of the angular-accel
 initial_accel_stddev: 10.0        # rad/s^2: prior standard deviation of the angular-acceleration state
 # time_offsets_s: [0.0, 0.0]      # s per sensor: override the calibration's time offsets (header stamp + offset = body time)
 # rotations: [1, 0, 0, 0, 1, 0, 0, 0]  # [w, x, y, z] per sensor, flattened: override the calibration's mountings (TF body -> sensor)
+# Fault detection and isolation (virtual_gyro/core/faults.py): each sample is tested against the other sensors
+# (leave-one-out residual, χ² with 3 dof against the calibrated noise) before it reaches the filter.
+fault_detection: true                 # false = no screening (NaN/Inf samples are still dropped)
+fault_false_alarm_probability: 1.0e-9 # per sample and test: the χ²(3) threshold (44.8); measured: 0 false
+                                      #   exclusions in 1 h of clean 4 × 400 Hz and 16 × 100 Hz data (bench/faults.py)
+fault_window_samples: 100             # samples of the sensor: the bias-step window W (also the spike-count window)
+fault_baseline_s: 60.0                # s: the residual baseline (exponential mean; frozen while a sensor is out)
+fault_spike_count: 3                  # rejected spikes within W samples that exclude the sensor
+fault_stuck_samples: 0                # identical consecutive readings that exclude; 0 = from the calibrated quantization (>= 10)
+fault_saturation_samples: 5           # consecutive readings at ±gyro_range_rad_s (or NaN/Inf) that exclude
+fault_readmit_samples: 200            # hysteresis: consecutive consistent samples before a sensor is taken back
+fault_readmit_probability: 0.01       # the window statistic must stay below χ²(3) at this tail to count as consistent
+fault_max_angular_accel: 10.0         # rad/s^2: motion allowance between samples of different stamps (asynchronous arrays)
+# gyro_range_rad_s: 34.9              # rad/s: the gyro's full scale (±2000 °/s); readings at ±range are saturated; unset = no check
+reset_on_backwards_s: 1.0             # s: a stamp this far behind the last one (restarted bag / sim time) resets the filter

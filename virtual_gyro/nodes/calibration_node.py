@@ -472,7 +472,27 @@ def _import_plotting() -> None:
     preload()
 
 
+def _single_threaded_blas() -> None:
+    """Keep numpy's OpenBLAS to one thread: the analysis runs its own two threads, and idle
+    OpenBLAS workers spin between the many small products (CPU burnt for nothing)."""
+    import ctypes
+    import glob
+
+    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__) + '.libs', '*openblas*')):
+        try:
+            dll = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for name in ('scipy_openblas_set_num_threads64_', 'scipy_openblas_set_num_threads',
+                     'openblas_set_num_threads64_', 'openblas_set_num_threads'):
+            fn = getattr(dll, name, None)
+            if fn is not None:
+                fn(1)
+                return
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    _single_threaded_blas()
     return run(_main, PROG, argv)
 
 

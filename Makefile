@@ -38,8 +38,9 @@ lint: setup
 bags: setup
 	$(ENV) && bash bags/make_bags.sh
 
+# Regenerates every table and plot of the README's Results section (about 15 min on 2 cores).
 bench: setup
-	$(ENV) && bash tools/bench.sh
+	$(ENV) && bash bench/run_all.sh && python bench/splice_results.py
 
 clean:
 	rm -rf build install log

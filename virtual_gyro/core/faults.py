@@ -105,6 +105,7 @@ class FaultDetector:
             k = np.where(prep < 1.0, np.ceil(np.log(cfg.false_alarm_probability) /
                                             np.log(np.clip(prep, 1e-300, 0.999999))) + 1, 1e9)
             self.stuck_k = np.maximum(10, k).astype(np.int64)
+        self._cache: dict[bytes, tuple] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -234,16 +235,24 @@ class FaultDetector:
         act = (self.status != EXCLUDED)[None, :] & SEEN
         others = act.copy()
         others[np.arange(B), s] = False
-        n_oth = others.sum(axis=1)
-        L = np.einsum('kj,jab->kab', others.astype(float), self.info)
-        ok_ref = n_oth >= 1
-        L[~ok_ref] = np.eye(3)
-        A = np.linalg.inv(L)
+        # the matrices depend on the active set only: cached per set (steady state: no inversion)
+        ent = self._entry(act[0]) if bool((act == act[0]).all()) else None
+        if ent is not None:
+            A, ok_ref = ent[0][s], ent[3][s]
+        else:
+            L = np.einsum('kj,jab->kab', others.astype(float), self.info)
+            ok_ref = others.sum(axis=1) >= 1
+            L[~ok_ref] = np.eye(3)
+            A = np.linalg.inv(L)
         ref = np.einsum('kab,kb->ka', A, np.einsum('kj,jab,kjb->ka', others.astype(float), self.info, Z))
         r = zz - ref
         age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
-        C = self.cov[s] + A + ((cfg.max_angular_accel * age) ** 2)[:, None, None] * np.eye(3)
-        Ci = np.linalg.inv(C)
+        sync = not age.any()
+        if ent is not None and sync:
+            C, Ci = ent[1][s], ent[2][s]
+        else:
+            C = self.cov[s] + A + ((cfg.max_angular_accel * age) ** 2)[:, None, None] * np.eye(3)
+            Ci = np.linalg.inv(C)
         nis = np.einsum('ka,kab,kb->k', r, Ci, r)
         nis[~ok_ref] = 0.0
         iso = self.isolating()
@@ -263,9 +272,12 @@ class FaultDetector:
             m = (self.ring[si].sum(axis=1) - np.where(full[:, None], self.ring[si, self.rhead[si]], 0.0)
                  + r[rows]) / w[:, None]
             d = m - self.base[si]
-            Sig = C[rows] * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None] \
-                + self.drift_var[si][:, None, None] * np.eye(3)[None]
-            wn[rows] = np.einsum('ka,kab,kb->k', d, np.linalg.inv(Sig), d)
+            if ent is not None and sync and bool(np.all(w == W)):
+                Si = ent[4][si]
+            else:
+                Si = np.linalg.inv(C[rows] * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None]
+                                   + self.drift_var[si][:, None, None] * np.eye(3)[None])
+            wn[rows] = np.einsum('ka,kab,kb->k', d, Si, d)
             dwin[rows] = d
             win_rows = rows
         for i in range(0 if small else n):
@@ -275,9 +287,12 @@ class FaultDetector:
             if not sel.size:
                 continue
             d, w = self._window(i, r[sel])
-            Sig = C[sel] * (1.0 / w + 1.0 / (2.0 * self.nb[i]))[:, None, None] \
-                + self.drift_var[i] * np.eye(3)[None]
-            wn[sel] = np.einsum('ka,kab,kb->k', d, np.linalg.inv(Sig), d)
+            if ent is not None and sync and bool(np.all(w == cfg.window_samples)):
+                Si = np.broadcast_to(ent[4][i], (sel.size, 3, 3))
+            else:
+                Si = np.linalg.inv(C[sel] * (1.0 / w + 1.0 / (2.0 * self.nb[i]))[:, None, None]
+                                   + self.drift_var[i] * np.eye(3)[None])
+            wn[sel] = np.einsum('ka,kab,kb->k', d, Si, d)
             dwin[sel] = d
         # --- first event
         st = self.status[s]
@@ -401,6 +416,29 @@ class FaultDetector:
         else:
             bprev = np.broadcast_to(self.base[i], ri.shape)
         return m - bprev, (end - start).astype(float)
+
+    def _entry(self, act: np.ndarray) -> tuple:
+        """Per sensor, for this set of active (and seen) sensors: A_i = (Σ_{j≠i} Λ_j)⁻¹, the
+        synchronous residual covariance C_i and C_i⁻¹, whether i has a reference, and the inverse
+        of the full-window covariance. Computed as the per-sample path does, then cached."""
+        key = act.tobytes()
+        ent = self._cache.get(key)
+        if ent is None:
+            n = self.n
+            oth = np.repeat(act[None, :], n, axis=0)
+            oth[np.arange(n), np.arange(n)] = False
+            L = np.einsum('kj,jab->kab', oth.astype(float), self.info)
+            ok = oth.sum(axis=1) >= 1
+            L[~ok] = np.eye(3)
+            A = np.linalg.inv(L)
+            C = self.cov + A + 0.0 * np.eye(3)
+            W = self.cfg.window_samples
+            Sinv = np.linalg.inv(C * (1.0 / np.full(n, float(W)) + 1.0 / (2.0 * self.nb))[:, None, None]
+                                 + self.drift_var[:, None, None] * np.eye(3)[None])
+            if len(self._cache) > 256:
+                self._cache.clear()
+            ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv)
+        return ent
 
     def _buf(self, i: int) -> np.ndarray:
         """Sensor i's last residuals, oldest first."""

@@ -124,6 +124,9 @@ def main() -> int:
             print(f'epochs after warm-up: {len(sent)}, no fused message received')
         print(f'output continuity: largest gap between fused messages {max_gap:.1f} ms '
               f'(nominal period {1e3 / a.rate:.2f} ms)')
+        recv = sum(int(st['values'].get('received', 0)) for st in diag.values())
+        print(f'input messages received by the node (its /diagnostics): {recv} of {len(log) * a.n} published '
+              f'({100 * (1 - recv / max(len(log) * a.n, 1)):.1f}% lost before the node: DDS best effort)')
         drops = {}
         for name, st in diag.items():
             v = st['values']
@@ -131,7 +134,7 @@ def main() -> int:
                       'skipped', 'dropped_epochs'):
                 if k in v and v[k] not in ('0', 0):
                     drops[f'{name.split("/")[-1]}.{k}'] = v[k]
-            if st['level'] != 0 or name.endswith('filter'):
+            if name.endswith('filter'):
                 print(f'  /diagnostics {name}: level {st["level"]}: {st["message"]}')
         print(f'  /diagnostics drop counters (non-zero): {drops or "none"}')
         print(f'node exit: {"CRASHED" if crashed else f"code {rc}"}; stderr tail: '

@@ -37,10 +37,20 @@ taken back after ``fault_readmit_samples`` consecutive samples with the window s
 covariance grew by the bias random walk while it was out, so it re-converges by itself.
 
 **Isolation needs ≥ 3 active sensors.** With 2 the residuals of both are the same difference: a
-spike or bias fault is *detected but not isolated* — both are kept, ``health()['filter']
-['unisolated_fault']`` names the test, and the published covariance is inflated by d² per axis
-(d = the window discrepancy: with one faulty sensor the fused error is at most |d|). Stuck,
-saturated and NaN sensors are self-evident and still excluded.
+spike or bias fault is *detected but not isolated* — both are kept and marked 'suspect' (their
+baselines frozen), ``health()['filter']['unisolated_fault']`` names the test, and the published
+covariance is inflated by d² per axis (d = the window discrepancy, a spike's r: with one faulty
+sensor the fused error is at most |d|) until both are consistent again (the readmission rule).
+Stuck, saturated and NaN sensors are self-evident and still excluded.
+
+Per-sensor health (``FaultDetector.health``): ``fault`` ('ok' | 'excluded' | 'suspect'),
+``fault_reason`` ('spikes', 'bias', 'stuck', 'saturated', 'nonfinite'; 'spike'/'bias' for suspect),
+``excluded_since_ns`` (body stamp; -1 when ok), ``exclusions``, ``rejected_samples`` (spikes),
+``saturated_samples``.
+
+Cost: the matrices depend only on the set of active sensors and are cached per set; a call with
+at most one sample per sensor (the live node's one-epoch calls) is vectorized over the sensors and
+takes the same decisions as one offline call (tested).
 """
 
 from __future__ import annotations

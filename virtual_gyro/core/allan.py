@@ -329,7 +329,7 @@ def _gamma_tails(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         aa, yy = a[ser], y[ser]
         term = 1.0 / aa
         tot = term.copy()
-        for n in range(1, 100_000):
+        for n in range(1, 5000):  # ~6·√a terms near y = a (a ≤ 500 here)
             term = term * yy / (aa + n)
             tot += term
             if not (term >= 1e-16 * tot).any():  # NaN counts as converged
@@ -344,7 +344,7 @@ def _gamma_tails(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = np.full_like(yy, 1.0 / tiny)
         d = 1.0 / b
         h = d.copy()
-        for i in range(1, 100_000):
+        for i in range(1, 5000):
             an = -i * (i - aa)
             b = b + 2.0
             d = an * d + b

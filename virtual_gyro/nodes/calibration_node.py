@@ -88,6 +88,8 @@ def _warn(msg: str, warnings: list[str], echo: bool) -> None:
 
 def _clean(s: ImuSeries, warnings: list[str], echo: bool) -> ImuSeries | None:
     """Drop messages with non-finite gyro/accel; None when too many or too few remain."""
+    if np.isfinite(s.gyro.sum() + s.accel.sum()):  # a NaN or Inf anywhere would propagate
+        return s
     ok = np.isfinite(s.gyro).all(axis=1) & np.isfinite(s.accel).all(axis=1)
     bad = int((~ok).sum())
     if bad == 0:

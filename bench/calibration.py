@@ -42,7 +42,11 @@ def ours(bag: Path, out: Path) -> tuple[float, float]:
     exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'calibration_node'
     cmd = [str(exe)] if exe.exists() else [sys.executable, '-m', 'virtual_gyro.nodes.calibration_node']
     env = dict(os.environ)
-    env['PYTHONPATH'] = str(ROOT) + os.pathsep + env.get('PYTHONPATH', '')
+    # the source tree first; the install's site-packages hold the entry point's metadata (what
+    # `source install/setup.bash` adds)
+    py = f'python{sys.version_info.major}.{sys.version_info.minor}'
+    site = ROOT / 'install' / 'virtual_gyro' / 'lib' / py / 'site-packages'
+    env['PYTHONPATH'] = os.pathsep.join([str(ROOT), str(site), env.get('PYTHONPATH', '')])
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd + [str(bag), '--output', str(out / 'cal.yaml'), '--plot', str(out / 'allan.png'),

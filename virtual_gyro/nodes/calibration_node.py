@@ -493,8 +493,24 @@ def _single_threaded_blas() -> None:
                 return
 
 
+def _keep_freed_memory() -> None:
+    """glibc malloc: serve the many few-MB numpy temporaries from the heap and keep freed memory
+    (instead of a fresh mmap per temporary, each page faulted in again: ~20k faults, 0.2 s)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    mallopt(m_mmap_threshold, 32 << 20)  # glibc's maximum
+    mallopt(m_trim_threshold, 1 << 30)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     _single_threaded_blas()
+    _keep_freed_memory()
     return run(_main, PROG, argv)
 
 

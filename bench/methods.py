@@ -13,20 +13,22 @@ returns a :class:`MethodOutput` in the body frame (calibrated turn-on bias remov
   states carry nothing;
 - ``paper``: the paper's filter (eqs. 9-13): ``model_mode: paper``, Q from K and ρ only, diagonal R,
   a low ω process noise (``PAPER_OMEGA_NOISE``, our reading of the paper's static tuning);
-- ``ours``: ``FusionEngine`` with the default ``FusionParams``;
+- ``ours``: ``FusionEngine`` with the default ``FusionParams`` (fault detection on, issue 6);
+- ``ours, no fault detection``: the same with ``fault_detection: false``;
 - ``ours + RTS``: the offline Rauch-Tung-Striebel smoother (``smooth_all``);
 - ``ours, α state``: ``rate_model: acceleration`` with ``omega_noise_density: 1e-3`` (config/fusion.yaml's
   suggestion), which extrapolates the older samples of asynchronous sensors;
 - ``limits``: the theoretical floors per body axis, (1ᵀR⁻¹1)⁻¹ for the white noise and (1ᵀQ⁻¹1)⁻¹
   for the rate random walk (Vaccaro & Zaki 2017), both as noise densities.
 
-No fault detection is in the engine yet (issue 6): no method here excludes a faulty sensor.
+Only ``ours`` (and ``ours + RTS``, ``ours, α state``) screen the sensors for faults; the other methods
+have no fault detection, as their users have none.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -56,6 +58,8 @@ class MethodOutput:
     omega: np.ndarray
     rate_hz: float
     note: str = ''
+    #: the engine's fault events [(body stamp ns, sensor, what)] (engine methods only)
+    fault_events: list = field(default_factory=list)
 
 
 def subset_calibration(cal: Calibration, idx: Sequence[int]) -> Calibration:
@@ -131,11 +135,15 @@ def inverse_variance_mean(cal: Calibration, series: Sequence[ImuSeries], ref: in
 
 def _engine_output(name: str, cal: Calibration, params: FusionParams, series: Sequence[ImuSeries],
                    smooth: bool = False) -> MethodOutput:
+    events: list = []
     if smooth:
         est = smooth_all(cal, params, series)
     else:
-        est = fuse_all(FusionEngine(cal, params), series)
-    return MethodOutput(name, est.stamp_ns, est.omega, cal.sensors[params.reference_sensor].rate_hz)
+        eng = FusionEngine(cal, params)
+        est = fuse_all(eng, series)
+        events = list(eng.faults.events)
+    return MethodOutput(name, est.stamp_ns, est.omega, cal.sensors[params.reference_sensor].rate_hz,
+                        fault_events=events)
 
 
 def without_drift(cal: Calibration) -> Calibration:
@@ -154,13 +162,13 @@ def rl_style(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams
              ) -> MethodOutput:
     """State ω only; each IMU an independent measurement (no bias states, no white correlation)."""
     p = replace(params or FusionParams(), initial_bias_stddev=RL_BIAS_PRIOR, fold_bias_instability=False,
-                use_white_correlation=False)
+                use_white_correlation=False, fault_detection=False)
     return _engine_output('robot_localization-style', without_drift(cal), p, series)
 
 
 def paper_params(params: FusionParams | None = None) -> FusionParams:
     return replace(params or FusionParams(), model_mode='paper', omega_noise_density=PAPER_OMEGA_NOISE,
-                   fold_bias_instability=False, use_white_correlation=False)
+                   fold_bias_instability=False, use_white_correlation=False, fault_detection=False)
 
 
 def paper_filter(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
@@ -170,6 +178,12 @@ def paper_filter(cal: Calibration, series: Sequence[ImuSeries], params: FusionPa
 
 def ours(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None) -> MethodOutput:
     return _engine_output('ours', cal, params or FusionParams(), series)
+
+
+def ours_no_fdi(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
+                ) -> MethodOutput:
+    p = replace(params or FusionParams(), fault_detection=False)
+    return _engine_output('ours, no fault detection', cal, p, series)
 
 
 def ours_alpha(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
@@ -209,7 +223,8 @@ def weighted_random_walk(cal: Calibration, w: np.ndarray) -> float:
 
 _RUNNERS = {'best single': best_single, 'plain mean': plain_mean,
             'inverse-variance mean': inverse_variance_mean, 'robot_localization-style': rl_style,
-            'paper': paper_filter, 'ours': ours, 'ours + RTS': ours_smoothed, 'ours, α state': ours_alpha}
+            'paper': paper_filter, 'ours': ours, 'ours + RTS': ours_smoothed, 'ours, α state': ours_alpha,
+            'ours, no fault detection': ours_no_fdi}
 
 
 def run_methods(cal: Calibration, series: Sequence[ImuSeries], which: Sequence[str] = METHODS,
@@ -218,7 +233,7 @@ def run_methods(cal: Calibration, series: Sequence[ImuSeries], which: Sequence[s
     out = []
     for name in which:
         fn = _RUNNERS[name]
-        if name in ('robot_localization-style', 'paper', 'ours', 'ours + RTS', 'ours, α state'):
+        if name not in ('best single', 'plain mean', 'inverse-variance mean'):
             out.append(fn(cal, series, params))
         else:
             out.append(fn(cal, series))

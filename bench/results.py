@@ -347,7 +347,7 @@ def section_dynamic(ctx: Ctx) -> None:
     sim = dynamic_sim(dur)
     cal = calibration_from_simulation(sim)
     t0 = time.perf_counter()
-    outs = M.run_methods(cal, sim.sensors, (*M.METHODS, 'ours, α state'))
+    outs = M.run_methods(cal, sim.sensors, (*M.METHODS, 'ours, α state', 'ours, no fault detection'))
     took = time.perf_counter() - t0
     rows = []
     for o in outs:
@@ -461,11 +461,19 @@ def section_drift(ctx: Ctx) -> None:
     plt.close(fig)
 
 
+def exclusions(o: M.MethodOutput, t0_ns: int, sensor: int | None = None) -> tuple[int, float]:
+    """(count of exclusion events after t0 [of ``sensor``; None = of any], delay of the first in ms)."""
+    ev = [(t, i) for t, i, what in o.fault_events if 'excluded' in what and t >= t0_ns
+          and (sensor is None or i == sensor)]
+    return len(ev), ((ev[0][0] - t0_ns) * 1e-6 if ev else math.nan)
+
+
 def section_fault(ctx: Ctx) -> None:
     dur = 300.0 if ctx.quick else 600.0
     sim, t_fault = fault_sim(dur)
     cal = calibration_from_simulation(sim)
-    outs = M.run_methods(cal, sim.sensors)
+    outs = M.run_methods(cal, sim.sensors, (*M.METHODS, 'ours, no fault detection'))
+    t_start = int(sim.sensors[0].stamp_ns[0])
     rows = []
     for o in outs:
         e = error_of(o, sim.truth)
@@ -473,16 +481,29 @@ def section_fault(ctx: Ctx) -> None:
         after = o.stamp_ns >= t_fault + int(10e9)     # 10 s after the step
         rms = lambda x: float(np.sqrt(np.mean(x ** 2)) / DEG_H)  # noqa: E731
         mean_after = float(np.abs(e[after].mean(axis=0)).max() / DEG_H)
-        rows.append([o.name + (f' ({o.note})' if o.note else ''), rms(e[before]), rms(e[after]), mean_after])
+        screened = o.name in ('ours', 'ours, α state')
+        if o.name == 'ours + RTS':       # the smoother runs the same screening (its events are not kept)
+            rows.append([o.name, rms(e[before]), rms(e[after]), mean_after, 'as ours', '-'])
+            ctx.facts[f'fault_after_{o.name}'] = rms(e[after])
+            continue
+        n_hit, delay = exclusions(o, t_fault, 2) if screened else (0, math.nan)
+        n_false = exclusions(o, t_start)[0] - exclusions(o, t_start, 2)[0] if screened else 0
+        rows.append([o.name + (f' ({o.note})' if o.note else ''), rms(e[before]), rms(e[after]), mean_after,
+                     (f'{delay:.0f} ms' if np.isfinite(delay) else 'not excluded') if screened
+                     else 'no screening',
+                     str(n_false) if screened else '-'])
         ctx.facts[f'fault_after_{o.name}'] = rms(e[after])
+        if o.name == 'ours':
+            ctx.facts['fault_delay_ms'] = delay
     ctx.table('fault_methods', f'A sensor fault: +{FAULT_STEP_DEG_S} °/s bias step on gyro 2 of 4 at '
               f't = {dur / 2:g} s', md_table(['method', 'RMS err before °/h', 'RMS err after °/h',
-                                               '|mean err| after °/h'], rows),
-              '**Fault detection is not in the engine yet (issue 6)**, so every method here keeps the faulty '
-              'sensor. "after" starts 10 s after the step. Every fusion takes about a quarter of the step: '
-              'the '
-              'step is far beyond the calibrated drift, so the filters\' bias states cannot absorb it in '
-              'minutes; only the single gyro that happens to be healthy is unaffected.')
+                                               '|mean err| after °/h', 'gyro 2 excluded after',
+                                               'other exclusions'], rows),
+              '"after" starts 10 s after the step. Only our engine screens the sensors (fault detection and '
+              'isolation, issue 6, on by default; `fault_detection: false` for the row without it). Without '
+              'screening every fusion takes about a quarter of the step: it is far beyond the calibrated '
+              'drift, so the filters\' bias states cannot absorb it; only the single gyro that happens to be '
+              'healthy is unaffected.')
 
 
 # ---------------------------------------------------------------------------- speed (collected)
@@ -642,8 +663,8 @@ def section_real(ctx: Ctx) -> None:
         sensors = [replace(s, rotation=REAL_LAYOUT[i]) for i, s in enumerate(cal_still.sensors)]
         cal = replace(cal_still, sensors=sensors)
         params = FusionParams()
-        outs = M.run_methods(cal, series, ('best single', 'plain mean', 'inverse-variance mean', 'ours'),
-                             params)
+        outs = M.run_methods(cal, series, ('best single', 'plain mean', 'inverse-variance mean', 'ours',
+                                           'ours, no fault detection'), params)
         # every output is at sensor 0's stamps (same clock for all 8), so the still mask applies
         singles = [window_std(y, wins) for _b, y in M.body_rates(cal, series)]
         s_mean = np.mean(singles, axis=0)
@@ -651,7 +672,11 @@ def section_real(ctx: Ctx) -> None:
                            *from_si(s_mean, 'deg_per_s'), 1.0])
         for o in outs[1:]:
             sd = window_std(o.omega, wins)
-            noise_rows.append([exp.name, '', o.name, *from_si(sd, 'deg_per_s'), float(np.mean(sd / s_mean))])
+            name = o.name
+            if o.name == 'ours':
+                name += f' ({exclusions(o, 0)[0]} fault exclusions)'
+                ctx.facts[f'real_exclusions_{exp.name}'] = exclusions(o, 0)[0]
+            noise_rows.append([exp.name, '', name, *from_si(sd, 'deg_per_s'), float(np.mean(sd / s_mean))])
             ctx.facts[f'real_ratio_{exp.name}_{o.name}'] = float(np.mean(sd / s_mean))
         noise_rows.append([exp.name, '', 'ideal 1/√8', '-', '-', '-', 1 / math.sqrt(8)])
         # split array: 1-4 against 5-8, over the whole record (motion included) and the still part
@@ -686,7 +711,9 @@ def section_real(ctx: Ctx) -> None:
                        noise_rows),
               'σ: per-sample standard deviation about each still window\'s mean (the board sits in 20 '
               'orientations). Noise terms and turn-on biases: calibration_node on the still samples of the '
-              'same recording; mountings: the board\'s known layout. The white noise is slightly correlated '
+              'same recording; mountings: the board\'s known layout. "ours" runs the default fault '
+              'screening; the exclusions it reports on this clean recording are false alarms. The white '
+              'noise is slightly correlated '
               'between the IMUs (ρ ≈ 0.03-0.1, see the data\'s README), so 1/√8 is not reachable.')
     ctx.table('real_split', 'Real data: split-array consistency (IMUs 1-4 fused against IMUs 5-8)',
               md_table(['recording', 'part', 'length', 'var gain x', 'var gain y', 'var gain z',
@@ -740,9 +767,10 @@ DOC = [
      '(`rate_model: acceleration`) uses the older samples and reaches {dynamic_rms_ours, α state} °/h. '
      'With unequal, correlated drift the fused rate random walk is '
      '{drift_K_ours} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and {drift_K_plain mean} for the '
-     'plain mean. A faulty sensor corrupts every method equally (RMS error after the step: ours '
-     '{fault_after_ours} °/h, plain mean {fault_after_plain mean} °/h): fault detection (issue 6) is not in '
-     'the engine yet, so "ours with fault detection" is not in these tables.',
+     'plain mean. A bias step on one of 4 gyros corrupts every method without fault detection (RMS error '
+     'after the step: plain mean {fault_after_plain mean} °/h, ours without screening '
+     '{fault_after_ours, no fault detection} °/h); ours, with the fault detection of issue 6, excludes the '
+     'gyro {fault_delay_ms} ms after the step (RMS error {fault_after_ours} °/h).',
      ['static_methods', 'dynamic_methods', 'drift_methods', 'fault_methods']),
     ('Allan deviation against allantools, and speed',
      'Each speed row is a ratio to a baseline timed in the same run, on the same data, collected from the '
@@ -750,8 +778,10 @@ DOC = [
      ['speed']),
     ('Real data: the MIMU4444 8-IMU board',
      'Two real recordings (`../shared/realdata/`, MIT licence). In exp1\'s still windows the fused '
-     'noise is '
-     '{real_ratio_mimu4444_exp1_ours} of a single IMU (plain mean {real_ratio_mimu4444_exp1_plain mean}, '
+     'noise is {real_ratio_mimu4444_exp1_ours, no fault detection} of a single IMU without the fault '
+     'screening and {real_ratio_mimu4444_exp1_ours} with it: on this clean recording the default screening '
+     'excludes IMUs {real_exclusions_mimu4444_exp1} times (false alarms, reported to issue 6) '
+     '(plain mean {real_ratio_mimu4444_exp1_plain mean}, '
      'ideal for 8 equal independent IMUs 0.354). Splitting the board into two 4-IMU virtual gyros gives a '
      'variance gain of {split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
      '(no ground truth needed).',

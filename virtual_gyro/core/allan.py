@@ -318,10 +318,10 @@ def _kernel(tau: np.ndarray, g: np.ndarray) -> np.ndarray:
 _WH_NU = 1.0e3
 
 
-def _gamma_tails(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Regularized incomplete gamma (P, Q) at (a, y): series below y = a + 1, Lentz's continued
-    fraction above (each tail computed where it does not cancel)."""
-    pre = np.exp(-y + a * np.log(y) - np.array([math.lgamma(v) for v in a.tolist()]))
+def _gamma_tails(a: np.ndarray, y: np.ndarray, lga: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Regularized incomplete gamma (P, Q) at (a, y), ``lga`` = ln Γ(a): series below y = a + 1,
+    Lentz's continued fraction above (each tail computed where it does not cancel)."""
+    pre = np.exp(-y + a * np.log(y) - lga)
     p = np.zeros_like(y)
     q = np.zeros_like(y)
     ser = y < a + 1.0
@@ -380,12 +380,12 @@ def chi2_upper_quantile(nu: np.ndarray, q: float) -> np.ndarray:
             y[small] = np.minimum(y[small], np.exp((math.log1p(-q) + ga1) / a[small]))
         lga = np.array([math.lgamma(v) for v in a.tolist()])
         for _ in range(60):  # Newton in log y, steps clamped to a factor e
-            _p, qq = _gamma_tails(a, y)
+            _p, qq = _gamma_tails(a, y, lga)
             dens_y = np.exp(-y + a * np.log(y) - lga)  # y · density of the Γ(a) variable
             with np.errstate(divide='ignore', invalid='ignore'):
                 du = np.clip(np.nan_to_num((qq - q) / dens_y, nan=0.0), -1.0, 1.0)
             y = y * np.exp(du)
-            if (np.abs(du) <= 1e-14).all():
+            if (np.abs(du) <= 1e-9).all():  # quadratic convergence: the error left is ~du²
                 break
         x[exact] = 2.0 * y
     return x.reshape(nu.shape) if nu.ndim else x[0]

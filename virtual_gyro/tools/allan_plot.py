@@ -2,7 +2,7 @@
 
 One panel per axis; every sensor's overlapping Allan deviation (dots) with its 95% χ² band
 (shaded) and its fitted IEEE Std 952 model (line), on log-log axes. Gyro in °/h on the top row,
-accelerometer in m/s² on the bottom row. Drawn with Pillow (2x supersampled, then downsampled:
+accelerometer in m/s² on the bottom row. Drawn with Pillow (2x supersampled, then box-averaged:
 anti-aliased lines at a fraction of a plotting library's start-up cost), written atomically.
 """
 
@@ -134,7 +134,7 @@ def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
     _legend(draw, [r.calibration.name for r in cr.sensors], pal, f_leg, w, s)
     draw.text((w / 2, 8 * s), 'overlapping Allan deviation (dots, 95% χ² band) and the fitted IEEE Std 952 '
               'model (lines)', fill='black', font=f_lab, anchor='ma')
-    out = img.resize((_W, h // s), Image.Resampling.LANCZOS)
+    out = img.reduce(s)  # s×s box average: the anti-aliasing
     with atomic_path(path) as tmp:
         out.save(tmp, format='PNG', compress_level=3)
 

@@ -280,7 +280,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     total = sum(bag_topics[t] for t in want)
     show = not args.no_progress and total > 200_000
     timer = _Timer()
-    data = read_imu_bag(args.inp, want, progress=show)
+    data = read_imu_bag(args.inp, want, progress=show, fields=('stamp', 'gyro', 'accel'))
     timer('read')
     series = [data[t] for t in topics]
     truth = data.get(TRUTH_TOPIC)

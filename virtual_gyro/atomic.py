@@ -12,12 +12,21 @@ from pathlib import Path
 from virtual_gyro.errors import UserError
 
 
-def _check_parent(path: Path) -> None:
-    parent = path.parent
+def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool = False) -> None:
+    """Fail early, in one line, when ``path`` (a file, or with ``directory`` a folder to write
+    into) cannot be written: its folder is missing or refuses a probe file (works as root too)."""
+    p = Path(path).absolute()
+    if p.is_dir() and not directory:
+        raise UserError(f'{p}: is a directory, expected a file path for the {what}')
+    parent = p if directory and p.is_dir() else p.parent
     if not parent.is_dir():
-        raise UserError(f'{path}: output directory {parent} does not exist')
-    if not os.access(parent, os.W_OK):
-        raise UserError(f'{path}: output directory {parent} is not writable')
+        raise UserError(f'{p}: directory {parent} does not exist')
+    try:
+        fd, probe = tempfile.mkstemp(prefix='.probe.', dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UserError(f'{p}: cannot write the {what} in {parent} ({exc.strerror})') from None
 
 
 @contextmanager
@@ -28,7 +37,8 @@ def atomic_path(path: str | os.PathLike[str], *, overwrite: bool = True) -> Iter
     exception the temporary is removed, so no half-written output is left behind.
     """
     final = Path(path).absolute()
-    _check_parent(final)
+    if not final.parent.is_dir():
+        raise UserError(f'{final}: directory {final.parent} does not exist')
     if final.exists() and not overwrite:
         raise UserError(f'{final}: already exists')
     tmpdir = Path(tempfile.mkdtemp(prefix=f'.{final.name}.', suffix='.tmp', dir=final.parent))

@@ -16,7 +16,6 @@ import argparse
 import math
 import os
 import sys
-import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from virtual_gyro.atomic import write_text_atomic
+from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
 from virtual_gyro.core import allan, mounting, timing
 from virtual_gyro.core.calibration import (
@@ -434,21 +433,9 @@ def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
 # ---------------------------------------------------------------------------- command line
 
 def _writable(path: str | None, what: str) -> None:
-    """Fail before the analysis when ``path`` cannot be written (probes with a temp file)."""
-    if path is None:
-        return
-    p = Path(path).absolute()
-    if p.is_dir() and what != 'directory':
-        raise UserError(f'{p}: is a directory, expected a file path for the {what}')
-    parent = p if what == 'directory' and p.is_dir() else p.parent
-    if not parent.is_dir():
-        raise UserError(f'{p}: directory {parent} does not exist')
-    try:
-        fd, probe = tempfile.mkstemp(prefix='.probe.', dir=parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise UserError(f'{p}: cannot write the {what} in {parent} ({exc.strerror})') from None
+    """Fail before the analysis when ``path`` cannot be written."""
+    if path is not None:
+        check_writable(path, what, directory=what == 'directory')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -41,7 +41,10 @@ def atomic_path(path: str | os.PathLike[str], *, overwrite: bool = True) -> Iter
         raise UserError(f'{final}: directory {final.parent} does not exist')
     if final.exists() and not overwrite:
         raise UserError(f'{final}: already exists')
-    tmpdir = Path(tempfile.mkdtemp(prefix=f'.{final.name}.', suffix='.tmp', dir=final.parent))
+    try:
+        tmpdir = Path(tempfile.mkdtemp(prefix=f'.{final.name}.', suffix='.tmp', dir=final.parent))
+    except OSError as exc:
+        raise UserError(f'{final}: cannot write in {final.parent} ({exc.strerror})') from None
     tmp = tmpdir / final.name
     try:
         yield tmp

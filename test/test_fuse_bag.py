@@ -246,10 +246,10 @@ def test_bad_files_one_line_nothing_written(exe, array_bag, tmp_path, case):
                   'fault_param': 'p.yaml: key fault_false_alarm_probability: must be in (0, 1)'}[case]
     elif case == 'out_unwritable':
         out = Path('/proc/vg_out')
-        expect = '/proc/vg_out: cannot write in the output directory /proc'
+        expect = '/proc/vg_out: cannot write the output bag in /proc'
     else:
         args = ['--report', '/proc/vg_report.md']
-        expect = '/proc/vg_report.md: cannot write in the report directory /proc'
+        expect = '/proc/vg_report.md: cannot write the report in /proc'
     cp = write_cal(tmp_path / 'cal.yaml', doc)
     r = fuse(exe, inp, out, '--calibration', cp, *args)
     assert r.returncode == 2

@@ -13,11 +13,10 @@ from virtual_gyro.errors import UserError
 
 
 def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool = False) -> None:
-    """Fail early, in one line, when ``path`` (a file, or with ``directory`` a folder to write
-    into) cannot be written: its folder is missing or refuses a probe file (works as root too)."""
+    """Fail early, in one line, when ``path`` (an output to create or replace, or with
+    ``directory`` an existing folder to write into) cannot be written: its folder is missing or
+    refuses a probe file (works as root too)."""
     p = Path(path).absolute()
-    if p.is_dir() and not directory:
-        raise UserError(f'{p}: is a directory, expected a file path for the {what}')
     parent = p if directory and p.is_dir() else p.parent
     if not parent.is_dir():
         raise UserError(f'{p}: directory {parent} does not exist')

@@ -117,7 +117,10 @@ def _open_bag(path: str | os.PathLike[str]) -> _Bag:
                 ident = str(meta.get('storage_identifier', ''))
                 mode = str(meta.get('compression_mode', '') or '').lower()
             except (yaml.YAMLError, KeyError, TypeError, UnicodeDecodeError) as exc:
-                raise UserError(f'{meta_path}: not a rosbag2 metadata file ({exc})') from None
+                mark = getattr(exc, 'problem_mark', None)
+                why = (f'invalid YAML at line {mark.line + 1}' if mark else
+                       f'missing key {exc}' if isinstance(exc, KeyError) else ' '.join(str(exc).split()))
+                raise UserError(f'{meta_path}: not a rosbag2 metadata file ({why})') from None
             files = [p / r for r in rel]
             for f in files:
                 if not f.is_file():

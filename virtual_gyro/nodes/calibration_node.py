@@ -434,8 +434,11 @@ def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
 
 def _writable(path: str | None, what: str) -> None:
     """Fail before the analysis when ``path`` cannot be written."""
-    if path is not None:
-        check_writable(path, what, directory=what == 'directory')
+    if path is None:
+        return
+    if what != 'directory' and Path(path).is_dir():
+        raise UserError(f'{Path(path).absolute()}: is a directory, expected a file path for the {what}')
+    check_writable(path, what, directory=what == 'directory')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -46,7 +46,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
-from virtual_gyro.atomic import write_text_atomic
+from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
 from virtual_gyro.core.calibration import Calibration, load_calibration
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
@@ -157,20 +157,6 @@ class Progress:
         sys.stderr.flush()
 
 
-def _check_output_parent(path: str | Path, what: str) -> None:
-    """The output's directory exists and takes a file (probed before anything is written)."""
-    import tempfile
-    parent = Path(path).absolute().parent
-    if not parent.is_dir():
-        raise UserError(f'{path}: {what} directory {parent} does not exist')
-    try:
-        fd, probe = tempfile.mkstemp(prefix='.fuse_bag_probe.', dir=parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise UserError(f'{path}: cannot write in the {what} directory {parent} ({e.strerror})') from None
-
-
 def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequence[str] | None,
                    inp: str) -> list[str]:
     """The input topic of each calibration sensor; errors name the topic / key."""
@@ -263,7 +249,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         raise UserError(f'{args.inp}: input bag not found')
     if Path(args.out).absolute() == Path(args.inp).absolute():
         raise UserError(f'{args.out}: output must differ from the input bag')
-    _check_output_parent(args.out, 'output')
+    check_writable(args.out, 'output bag', directory=False)
     out_p = Path(args.out)
     if out_p.exists() and not out_p.is_dir():
         raise UserError(f'{out_p}: exists and is not a directory (a rosbag2 is a directory)')
@@ -271,7 +257,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         raise UserError(f'{out_p}: exists and is not a rosbag2 directory; refusing to replace it')
     for opt, what in ((args.report, 'report'), (args.plot, 'plot')):
         if opt:
-            _check_output_parent(opt, what)
+            check_writable(opt, what)
     from virtual_gyro.io.bag import list_imu_topics, read_imu_bag, write_imu_bag
 
     bag_topics = list_imu_topics(args.inp)

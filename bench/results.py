@@ -49,7 +49,7 @@ from virtual_gyro.tools.fusion_report import SeriesStats, series_stats  # noqa: 
 
 DEG_H = float(to_si(1.0, 'deg_per_h'))
 REALDATA = ROOT.parent / 'shared' / 'realdata'
-SECTIONS = ('static', 'dynamic', 'drift', 'fault', 'speed', 'real')
+SECTIONS = ('static', 'dynamic', 'drift', 'fault', 'speed', 'reliability', 'real')
 
 
 # ---------------------------------------------------------------------------- machine, tables
@@ -582,6 +582,19 @@ def section_speed(ctx: Ctx) -> None:
     ctx.table('speed', 'Speed: each figure against its baseline, measured in the same run', body, note)
 
 
+def section_reliability(ctx: Ctx) -> None:
+    """bench/faults.py and bench/soak.py (issue 6): their output as printed, ROS log lines left out."""
+    for name, title in (('faults', 'Fault detection on simulation (`bench/faults.py --quick`)'),
+                        ('soak', 'Soak: 16 IMUs × 400 Hz into fusion_node (`bench/soak.py --duration 30`)')):
+        txt = _read(ctx, name)
+        if txt is None:
+            continue
+        keep = [ln for ln in txt.splitlines() if not re.match(r'\s*\[(INFO|WARN|ERROR|DEBUG)\]', ln)]
+        ctx.table(f'reliability_{name}', title, '```\n' + '\n'.join(keep).strip() + '\n```',
+                  f'The output of the script, run by bench/run_all.sh in the same `make bench` '
+                  f'(docs/results/bench_{name}.txt).')
+
+
 # ---------------------------------------------------------------------------- real data
 
 REAL_TOPICS = [f'/mimu4444/imu{i}/data' for i in range(1, 9)]
@@ -776,6 +789,9 @@ DOC = [
      'Each speed row is a ratio to a baseline timed in the same run, on the same data, collected from the '
      'output of the bench scripts (kept beside the tables as `docs/results/bench_*.txt`).',
      ['speed']),
+    ('Reliability: fault detection and soak',
+     'The fault-detection and soak scripts of issue 6, as they printed in this run.',
+     ['reliability_faults', 'reliability_soak']),
     ('Real data: the MIMU4444 8-IMU board',
      'Two real recordings (`../shared/realdata/`, MIT licence). In exp1\'s still windows the fused '
      'noise is {real_ratio_mimu4444_exp1_ours, no fault detection} of a single IMU without the fault '

@@ -33,11 +33,15 @@ if [[ -n "$QUICK" ]]; then
   run calibration  $PY bench/calibration.py --minutes 5
   run fusion       $PY bench/fusion.py --duration 300
   run live_latency $PY bench/live_latency.py --duration 5
+  run faults       $PY bench/faults.py --quick
+  run soak         $PY bench/soak.py --duration 10
   $PY bench/results.py --quick --out "$OUT"
 else
   run bag_io       $PY bench/bag_io.py --repeat 3
   run calibration  $PY bench/calibration.py --minutes 60
   run fusion       $PY bench/fusion.py --duration 3600 --baseline-samples 200000
   run live_latency $PY bench/live_latency.py --duration 20
+  run faults       $PY bench/faults.py --quick
+  run soak         $PY bench/soak.py --duration 30
   $PY bench/results.py
 fi

@@ -405,7 +405,11 @@ def section_drift(ctx: Ctx) -> None:
     sim = drift_sim(dur)
     cal = calibration_from_simulation(sim)
     t0 = time.perf_counter()
-    outs = M.run_methods(cal, sim.sensors)
+    outs = M.run_methods(cal, sim.sensors, (*M.METHODS, 'ours, no fault detection'))
+    for o in outs:
+        if o.name == 'ours':
+            ctx.facts['drift_exclusions'] = exclusions(o, 0)[0]
+            o.note = f'{exclusions(o, 0)[0]} fault exclusions'
     took = time.perf_counter() - t0
     lim = M.limits(cal)
     k_lim = float(from_si(np.sqrt(np.mean(lim['random_walk'] ** 2)), 'deg_per_h_per_sqrt_h'))
@@ -779,8 +783,11 @@ DOC = [
      'single gyro ({dynamic_rms_best single} °/h); the angular-acceleration state '
      '(`rate_model: acceleration`) uses the older samples and reaches {dynamic_rms_ours, α state} °/h. '
      'With unequal, correlated drift the fused rate random walk is '
-     '{drift_K_ours} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and {drift_K_plain mean} for the '
-     'plain mean. A bias step on one of 4 gyros corrupts every method without fault detection (RMS error '
+     '{drift_K_ours, no fault detection} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and '
+     '{drift_K_plain mean} for the plain mean; with the default fault screening on, the screening '
+     'excludes gyros {drift_exclusions} times on this clean but strongly drifting array (false alarms, '
+     'reported to issue 6) and K rises to {drift_K_ours}. '
+     'A bias step on one of 4 gyros corrupts every method without fault detection (RMS error '
      'after the step: plain mean {fault_after_plain mean} °/h, ours without screening '
      '{fault_after_ours, no fault detection} °/h); ours, with the fault detection of issue 6, excludes the '
      'gyro {fault_delay_ms} ms after the step (RMS error {fault_after_ours} °/h).',

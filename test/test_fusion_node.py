@@ -267,7 +267,12 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
     stale_msg = status(diags[first_stale][1], ': imu2')
     assert 'excluded' in stale_msg.message
     kv = {v.key: v.value for v in stale_msg.values}
-    assert kv['active'] == 'False' and float(kv['rate_hz']) < rate / 2
+    assert kv['active'] == 'False'
+    # its 1-s rate window falls while it is silent (the first stale status may come only
+    # sensor_timeout_s = 0.5 s into the silence, when the window still holds ~rate/2 samples)
+    stale_rates = [float({v.key: v.value for v in status(m, ': imu2').values}['rate_hz'])
+                   for (_, m), lv in zip(diags, levels, strict=True) if lv == DiagnosticStatus.STALE[0]]
+    assert min(stale_rates) < rate / 2, stale_rates
     # the others stay OK meanwhile, and the filter reports 2 of 3 sensors
     assert level(status(diags[first_stale][1], ': imu0')) == 0
     assert 'OK: 2/3' in status(diags[first_stale][1], ': filter').message

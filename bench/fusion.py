@@ -29,38 +29,19 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from filterpy.kalman import KalmanFilter  # noqa: E402
-
 from virtual_gyro.core.calibration import save_calibration  # noqa: E402
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all, merge_samples  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
 from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.filterpy_reference import filterpy_reference  # noqa: E402
 from virtual_gyro.io.bag import read_imu_bag, write_imu_bag  # noqa: E402
 
 
 def filterpy_loop(engine: FusionEngine, s, st, g, limit: int | None):
-    """Per-sample filterpy: predict (Q = Qc·Δt, F = I) then update with that sample's H, R."""
-    m = engine.model
-    kf = KalmanFilter(dim_x=m.dim, dim_z=3)
-    kf.x = np.zeros((m.dim, 1))
-    kf.P = m.P0.copy()
-    kf.F = np.eye(m.dim)
-    body = engine.body_stamp(s, st)
-    y = g - engine.gyro_bias[s]
-    M = s.size if limit is None else min(limit, s.size)
-    xs = np.empty((M, 3))
-    om = m.omega
-    t_last = body[0]
+    """The per-sample filterpy loop, timed; ω after each sample."""
     t0 = time.perf_counter()
-    for k in range(M):
-        dt = (body[k] - t_last) * 1e-9
-        if dt > 0:
-            kf.Q = m.Qc * dt
-            kf.predict()
-        t_last = body[k]
-        kf.update(y[k].reshape(3, 1), R=m.R[s[k]], H=m.H[s[k]])
-        xs[k] = kf.x[om, 0]
-    return time.perf_counter() - t0, body[:M], xs
+    body, xs = filterpy_reference(engine, s, st, g, limit)
+    return time.perf_counter() - t0, body, xs[:, engine.model.omega]
 
 
 def main() -> int:

@@ -16,6 +16,7 @@ from virtual_gyro.core.filter import affine_scan, update
 from virtual_gyro.core.fusion import FusionEngine, FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.filterpy_reference import filterpy_reference
 
 
 def merged(sim, engine):
@@ -40,29 +41,6 @@ def async_sim(duration=8.0, seed=3):
     return simulate_array(cfg, seed=seed)
 
 
-def filterpy_reference(model, engine, s, st, g):
-    """A plain per-sample filterpy loop on the same matrices; x after each sample."""
-    kf = KalmanFilter(dim_x=model.dim, dim_z=3)
-    kf.x = np.zeros((model.dim, 1))
-    kf.P = model.P0.copy()
-    kf.F = np.eye(model.dim)
-    body = engine.body_stamp(s, st)
-    y = g - engine.gyro_bias[s]
-    xs = np.empty((s.size, model.dim))
-    t_last = body[0]
-    for k in range(s.size):
-        dt = (body[k] - t_last) * 1e-9
-        if dt > 0:
-            Phi, Qd = model.transition(dt)
-            kf.F = np.eye(model.dim) if Phi is None else Phi
-            kf.Q = Qd
-            kf.predict()
-        t_last = body[k]
-        kf.update(y[k].reshape(3, 1), R=model.R[s[k]], H=model.H[s[k]])
-        xs[k] = kf.x[:, 0]
-    return body, xs
-
-
 @pytest.mark.parametrize('mode,rate_model', [('reduced', 'random_walk'), ('paper', 'random_walk'),
                                              ('reduced', 'acceleration')])
 def test_engine_matches_filterpy_async(mode, rate_model):
@@ -72,7 +50,7 @@ def test_engine_matches_filterpy_async(mode, rate_model):
     eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False, rate_model=rate_model))
     s, st, g, a = merged(sim, eng)
     out = eng.process(s, st, g, a)
-    body, xs = filterpy_reference(eng.model, eng, s, st, g)
+    body, xs = filterpy_reference(eng, s, st, g)
     # reference-mode outputs: the state after the last sample with body stamp <= t
     idx = np.searchsorted(body, out.stamp_ns, side='right') - 1
     assert len(out) == np.count_nonzero(s == 0)

@@ -214,6 +214,16 @@ def _publishing(pub: subprocess.Popen, started: Path) -> bool:
     return started.exists()
 
 
+def epoch_latencies(pub_out: str | Path, rec_out: str | Path, skip: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sent epochs after the first ``skip``, latency in ms of each one that arrived): from the
+    publisher's (stamp, last input ns) log and the recorder's (stamp, arrival ns) log."""
+    sent = np.load(pub_out)[skip:]
+    got = np.load(rec_out)
+    arrival = dict(zip(got[:, 0].tolist(), got[:, 1].tolist(), strict=True))
+    lat = np.array([arrival[st] - t for st, t in sent.tolist() if st in arrival], dtype=float) * 1e-6
+    return sent, lat
+
+
 def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     """One phase: start the subject (+ recorder), publish for a.duration, measure CPU and latency."""
     stop = tmp / f'{subject}.stop'
@@ -271,12 +281,7 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
             res['msgs_per_s'] = msgs / (w1 - w0)
     if subject == 'bare':
         return res
-    log = np.load(pub_out)
-    rec = np.load(rec_out)
-    warm = int(WARMUP_S * a.rate)
-    sent = log[warm:]
-    got = dict(zip(rec[:, 0].tolist(), rec[:, 1].tolist(), strict=True))
-    lat = np.array([got[s] - t for s, t in sent.tolist() if s in got], dtype=float) * 1e-6
+    sent, lat = epoch_latencies(pub_out, rec_out, int(WARMUP_S * a.rate))
     res.update(epochs=len(sent), received=len(lat), dropped=len(sent) - len(lat))
     if len(lat):
         res.update(p50=float(np.percentile(lat, 50)), p99=float(np.percentile(lat, 99)), max=float(lat.max()))

@@ -98,12 +98,10 @@ def main() -> int:
         growth = after[-1, 1] - after[0, 1]
         rec_growth = after[-1, 2] - after[0, 2]
         cpu = (after[-1, 3] - after[0, 3]) / max(after[-1, 0] - after[0, 0], 1e-9)
+        skip = int(warm * a.rate)
+        sent, lat = ll.epoch_latencies(pub_out, rec_out, skip)
         log = np.load(pub_out)
         got = np.load(rec_out)
-        skip = int(warm * a.rate)
-        sent = log[skip:]
-        arrival = dict(zip(got[:, 0].tolist(), got[:, 1].tolist(), strict=True))
-        lat = np.array([arrival[s] - t for s, t in sent.tolist() if s in arrival], dtype=float) * 1e-6
         dropped = len(sent) - len(lat)
         arr = np.sort(got[:, 1]) * 1e-9
         inside = arr[(arr >= log[skip, 1] * 1e-9) & (arr <= log[-1, 1] * 1e-9)] if len(sent) else arr

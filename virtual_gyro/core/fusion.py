@@ -144,37 +144,30 @@ class FusionParams:
         out.validate(source)
         return out
 
+    #: fields that must be finite and > 0 (None allowed where the field is optional)
+    _POSITIVE = ('omega_noise_density', 'output_rate_hz', 'initial_bias_stddev', 'initial_rate_stddev',
+                 'accel_noise_density', 'smooth_omega_noise_density', 'jerk_noise_density',
+                 'initial_accel_stddev', 'fault_baseline_s', 'fault_max_angular_accel',
+                 'reset_on_backwards_s', 'gyro_range_rad_s')
+
     def validate(self, source: str = 'params') -> None:
         def bad(key: str, why: str) -> UserError:
             return UserError(f'{source}: key {key}: {why}')
-        if not (math.isfinite(self.omega_noise_density) and self.omega_noise_density > 0):
-            raise bad('omega_noise_density', f'must be > 0, got {self.omega_noise_density!r}')
+        for k in self._POSITIVE:
+            v = getattr(self, k)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise bad(k, f'must be > 0, got {v!r}')
         if self.output_mode not in ('reference', 'rate'):
             raise bad('output_mode', f"expected 'reference' or 'rate', got {self.output_mode!r}")
         if self.reference_sensor < 0:
             raise bad('reference_sensor', f'must be >= 0, got {self.reference_sensor}')
-        if not (math.isfinite(self.output_rate_hz) and self.output_rate_hz > 0):
-            raise bad('output_rate_hz', f'must be > 0, got {self.output_rate_hz!r}')
         if self.common_mode_bias_stddev is not None and not (
                 math.isfinite(self.common_mode_bias_stddev) and self.common_mode_bias_stddev >= 0):
             raise bad('common_mode_bias_stddev', f'must be >= 0, got {self.common_mode_bias_stddev!r}')
         if self.model_mode not in ('reduced', 'paper'):
             raise bad('model_mode', f"expected 'reduced' or 'paper', got {self.model_mode!r}")
-        for k in ('initial_bias_stddev', 'initial_rate_stddev'):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v > 0):
-                raise bad(k, f'must be > 0, got {v!r}')
-        if self.accel_noise_density is not None and not (
-                math.isfinite(self.accel_noise_density) and self.accel_noise_density > 0):
-            raise bad('accel_noise_density', f'must be > 0, got {self.accel_noise_density!r}')
-        if not (math.isfinite(self.smooth_omega_noise_density) and self.smooth_omega_noise_density > 0):
-            raise bad('smooth_omega_noise_density', f'must be > 0, got {self.smooth_omega_noise_density!r}')
         if self.rate_model not in ('random_walk', 'acceleration'):
             raise bad('rate_model', f"expected 'random_walk' or 'acceleration', got {self.rate_model!r}")
-        for k in ('jerk_noise_density', 'initial_accel_stddev'):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v > 0):
-                raise bad(k, f'must be > 0, got {v!r}')
         if not (self.fast_path_tol > 0):
             raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
         for k in ('fault_false_alarm_probability', 'fault_readmit_probability'):
@@ -187,13 +180,6 @@ class FusionParams:
                 raise bad(k, f'must be >= 1, got {getattr(self, k)!r}')
         if self.fault_stuck_samples < 0 or self.fault_stuck_samples == 1:
             raise bad('fault_stuck_samples', f'must be 0 (auto) or >= 2, got {self.fault_stuck_samples!r}')
-        for k in ('fault_baseline_s', 'fault_max_angular_accel', 'reset_on_backwards_s'):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v > 0):
-                raise bad(k, f'must be > 0, got {v!r}')
-        if self.gyro_range_rad_s is not None and not (
-                math.isfinite(self.gyro_range_rad_s) and self.gyro_range_rad_s > 0):
-            raise bad('gyro_range_rad_s', f'must be > 0, got {self.gyro_range_rad_s!r}')
 
     def check_calibration(self, cal: Calibration, source: str = 'params') -> None:
         """Raise if the parameters do not fit the calibration (e.g. the reference sensor index)."""

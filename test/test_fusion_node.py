@@ -335,6 +335,9 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
             msg.clock.sec, msg.clock.nanosec = divmod(st, 1_000_000_000)
             clock.publish(msg)
         players[0].play(speed=4.0, on_publish=tick)      # 5 s of sim time in 1.25 s
+        # let the first timeline arrive before the restart: messages of it still in flight on
+        # other topics would otherwise reach the node after the reset, on the wrong timeline
+        rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5, timeout=10)
         players[1].play(speed=4.0, on_publish=tick)
         rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5, timeout=10)
         out = [m for _, m in rec.msgs['/virtual_gyro/imu']]

@@ -200,3 +200,87 @@ def test_epoch_by_epoch_equals_one_call(array4):
             for k in range(0, len(s), 4)]
     assert e1.faults.events and e1.faults.events == e2.faults.events
     assert np.abs(whole.omega - EstimateBatch.concat(outs).omega).max() < 1e-9
+
+
+def _moving_array(seconds=20.0, seed=31):
+    """4 gyros at 400 Hz turning (30 °/s at 0.5 Hz and 60 °/s at 0.2 Hz on x/z, 45 °/s at 0.3 Hz on y)."""
+    cfg = SimulationConfig.from_dict({
+        'duration_s': seconds,
+        'profile': {'type': 'dynamic', 'components': [
+            {'axis': 'x', 'amplitude_deg_per_s': 30, 'frequency_hz': 0.5, 'phase_deg': 0},
+            {'axis': 'y', 'amplitude_deg_per_s': 45, 'frequency_hz': 0.3, 'phase_deg': 40},
+            {'axis': 'z', 'amplitude_deg_per_s': 60, 'frequency_hz': 0.2, 'phase_deg': 80}]}},
+        sensor_count=4, rate_hz=RATE)
+    sim = simulate_array(cfg, seed=seed)
+    return sim, calibration_from_simulation(sim)
+
+
+def _imperfect(sim):
+    """Sensor 1 with a 1% scale-factor error, sensor 3 read 1 ms late (a lag mismatch)."""
+    ser = list(sim.sensors)
+    ser[1] = replace(ser[1], gyro=ser[1].gyro * 1.01)
+    s3 = ser[3]
+    t = s3.stamp_ns.astype(float)
+    late = np.stack([np.interp(t - 1e6, t, s3.gyro[:, a]) for a in range(3)], axis=1)
+    ser[3] = replace(s3, gyro=late)
+    return ser
+
+
+def test_motion_with_scale_factor_and_lag_differences_is_not_a_fault():
+    """Real arrays differ in scale factor and lag; in motion that is a residual of |ω|·1% and
+    |α|·1 ms, i.e. up to ≈ 18σ and 1.5σ of a sample here. The default allowances (2%, 2 ms: twice
+    these errors) keep the screening quiet; without them the same data raises false alarms."""
+    sim, cal = _moving_array()
+    ser = _imperfect(sim)
+    eng = FusionEngine(cal, FusionParams())
+    fuse_all(eng, ser)
+    assert eng.faults.events == []
+    bare = FusionEngine(cal, FusionParams(fault_scale_factor_tolerance=0.0, fault_timing_tolerance_s=0.0))
+    fuse_all(bare, ser)
+    assert any('excluded' in what or 'rejected' in what for _, _, what in bare.faults.events)
+
+
+def test_bias_step_in_motion_is_still_detected():
+    """The allowance scales with the motion and does not blind the test: a 0.2 rad/s step on one
+    gyro while turning at up to ≈ 1.4 rad/s. Window allowance ≈ 2%·|ω| + 2 ms·|α| ≲ 0.03 rad/s,
+    threshold ≈ 6.7 × that = 0.2 at the very worst; the step is excluded within W = 100 samples
+    (about 5 samples at the typical |ω| ≈ 0.6 rad/s)."""
+    sim, cal = _moving_array()
+    ser = _imperfect(sim)
+    s = ser[2]
+    t = (s.stamp_ns - s.stamp_ns[0]) * 1e-9
+    g = s.gyro.copy()
+    g[t >= 8.0, 1] += 0.2
+    ser[2] = replace(s, gyro=g)
+    eng = FusionEngine(cal, FusionParams())
+    out = fuse_all(eng, ser)
+    onset = int(s.stamp_ns[np.searchsorted(t, 8.0)])
+    ev = [(st, i, w) for st, i, w in eng.faults.events if 'excluded' in w]
+    assert ev and ev[0][1] == 2 and ev[0][0] >= onset
+    assert (ev[0][0] - onset) * 1e-9 * RATE <= 100
+    # while it is out, the fused error stays at the 3-sensor level (far below the step)
+    late = out.stamp_ns > onset + int(2e9)
+    err = out.omega[late] - truth_at(sim, out.stamp_ns[late])
+    assert np.abs(err[:, 1]).max() < 0.02
+
+
+def test_quantization_enters_the_per_sample_noise():
+    """R (and the detector's residual covariance) holds the per-sample variance N²·f + 2Q²·f²
+    (white_noise_density): a sensor dominated by quantization is weighted by what it really shows.
+    Measured per-sample variance of a static sensor with only N and Q: 16 000 samples, so the
+    relative standard error of a variance is √(2/16 000) ≈ 1.1%; 5% is > 4 standard errors."""
+    from virtual_gyro.core.model import build_model
+    cfg = SimulationConfig.from_dict({
+        'duration_s': 40.0, 'defaults': {'gyro': {
+            'quantization_arcsec': 20.0, 'noise_density_deg_per_sqrt_h': 0.36,
+            'bias_instability_deg_per_h': 0, 'random_walk_deg_per_h_per_sqrt_h': 0,
+            'rate_ramp_deg_per_h2': 0}}}, sensor_count=3, rate_hz=RATE)
+    sim = simulate_array(cfg, seed=4)
+    cal = calibration_from_simulation(sim)
+    model = build_model(cal, 0.1)
+    for i, s in enumerate(sim.sensors):
+        measured = np.var(s.gyro, axis=0)      # static: the truth is 0, the turn-on bias is the mean
+        expected = np.diag(model.R[i])
+        assert np.all(np.abs(measured / expected - 1) < 0.05), (measured, expected)
+        n_only = cal.sensors[i].gyro.noise_density ** 2 * RATE
+        assert np.all(expected > 1.5 * n_only)      # Q matters here: the test can tell

@@ -7,24 +7,37 @@ never enters the filter; an excluded sensor simply changes the measurement patte
 **Leave-one-out residual** (a parity-space residual). For sample k of sensor i, in the body frame
 z_i = R_i (y_i − b_i,cal), the others' prediction is their inverse-variance mean
 
-    ẑ_¬i = (Σ_{j≠i} Λ_j)⁻¹ Σ_{j≠i} Λ_j z_j,    Λ_j = (R_j diag(N_j²·rate_j) R_jᵀ)⁻¹,
+    ẑ_¬i = (Σ_{j≠i} Λ_j)⁻¹ Σ_{j≠i} Λ_j z_j,    Λ_j = (R_j diag(N_w,j²·rate_j) R_jᵀ)⁻¹,
 
 over the latest accepted sample of every other *active* sensor with stamp ≤ t_k (the same epoch
-included). r = z_i − ẑ_¬i has covariance C = Λ_i⁻¹ + (Σ_{j≠i} Λ_j)⁻¹ + (α_max·age)²·I
-(age = the oldest other sample's lag: 0 for a synchronous array). The faulty sensor cannot hide by
-dragging the estimate: the filter's state is not used.
+included); N_w² = N² + 2Q²·rate is the per-sample white variance of angle random walk and
+quantization (the filter's R). r = z_i − ẑ_¬i has covariance C = Λ_i⁻¹ + (Σ_{j≠i} Λ_j)⁻¹ +
+(max(α_max, |α̂|)·age)²·I (age = the oldest other sample's lag: 0 for a synchronous array). The
+faulty sensor cannot hide by dragging the estimate: the filter's state is not used.
+
+**Motion allowance.** Real gyros differ in scale factor, axis alignment and lag, so in motion the
+residual carries m = s_f·|ẑ| + τ_d·|α̂| that no noise model holds (on the real MIMU4444 board:
+up to ~100σ in hand-held motion). Each test adds m²·I to its covariance (the window test the
+window mean of m: a scale-factor offset does not average out). s_f = ``scale_factor_tolerance``,
+τ_d = ``timing_tolerance_s``, α̂ = the change of ẑ since the sensor's previous sample over its
+interval; |ẑ|² and |Δẑ|² count only beyond 9× their own noise, so a static array gets m = 0 and
+keeps its full sensitivity. In motion a fault must exceed about χ²₃(p)^½·m to be seen.
+
+**Baseline.** Each sensor's residual has a slowly varying mean (bias differences, g-sensitivity):
+an exponential mean over ``fault_baseline_s``, updated only by accepted samples of an 'ok' sensor
+whose m² ≤ tr(C)/(3W) (frozen in motion and while not ok). Both tests use e = r − baseline.
 
 Tests (thresholds: the χ²(3) upper tail at ``fault_false_alarm_probability`` p per sample and test;
 the overlapping windows are correlated, so p × samples/h is an upper bound on false alarms):
 
-- *spike*: rᵀC⁻¹r > χ²₃(p) → the sample is rejected (delay 0). ``fault_spike_count`` rejections
+- *spike*: eᵀ(C + m²I)⁻¹e > χ²₃(p) → the sample is rejected (delay 0). ``fault_spike_count`` rejections
   within ``fault_window_samples`` samples of that sensor → the sensor is excluded ('spikes').
   In an epoch with several failing samples only the largest is rejected, then the others are
   re-tested without it.
-- *bias step / ramp* (windowed): d = mean of the last W = ``fault_window_samples`` residuals − a
-  baseline (exponential mean over ``fault_baseline_s``, frozen while the sensor is not ok), with
-  covariance C/W + C/(2·T_b·rate) + the calibrated drift over T_b (K_eff²·T_b + 2·(2 ln2/π)·B²
-  + (R·T_b)², IEEE Std 952 terms, ×(1 + 1/(n−1))); dᵀΣ⁻¹d > χ²₃(p) → excluded ('bias').
+- *bias step / ramp* (windowed): d = mean of the last W = ``fault_window_samples`` residuals − the
+  baseline, with covariance C/W + C/(2·T_b·rate) + (window mean of m)²·I + the calibrated drift
+  over T_b (K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)², IEEE Std 952 terms, ×(1 + 1/(n−1)));
+  dᵀΣ⁻¹d > χ²₃(p) → excluded ('bias').
   A step s is excluded after ≤ χ²₃(p)^½·σ_r·√W / |s| samples (≤ W when |s| ≥ χ²₃(p)^½·σ_r/√W).
 - *stuck*: ``fault_stuck_samples`` identical consecutive readings (all 3 axes) → excluded ('stuck').
 - *saturation*: any axis |y| ≥ ``gyro_range_rad_s`` → the sample is rejected; ``fault_saturation_
@@ -82,6 +95,8 @@ class FaultConfig:
     readmit_samples: int = 200
     readmit_probability: float = 0.01
     max_angular_accel: float = 10.0  # rad/s²: the motion allowance between asynchronous samples
+    scale_factor_tolerance: float = 0.02  # the residual allowed per rad/s of rate (scale factor, axes)
+    timing_tolerance_s: float = 0.002     # s: the residual allowed per rad/s² (lag/bandwidth mismatch)
     gyro_range: float | None = None  # rad/s
 
 
@@ -92,7 +107,8 @@ class FaultDetector:
 
     def __init__(self, rot: np.ndarray, noise_density: np.ndarray, rate_hz: np.ndarray,
                  drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig) -> None:
-        """rot (N,3,3) sensor→body; noise_density (N,3) rad/s/√Hz; rate_hz (N,); drift_var (N,)
+        """rot (N,3,3) sensor→body; noise_density (N,3) the white density N_w (rad/s/√Hz: the
+        per-sample variance is N_w²·rate); rate_hz (N,); drift_var (N,)
         the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad)."""
         self.cfg = cfg
         n = self.n = rot.shape[0]
@@ -129,8 +145,11 @@ class FaultDetector:
         self.z_last = np.zeros((n, 3))
         self.t_last = np.full(n, -1, dtype=np.int64)
         self.seen = np.zeros(n, dtype=bool)
+        self.ref_last = np.zeros((n, 3))      # the previous reference ẑ_¬i of each sensor, its stamp
+        self.tref_last = np.full(n, -1, dtype=np.int64)
         W = self.cfg.window_samples
         self.ring = np.zeros((n, W, 3))       # last W residuals per sensor (ring; unused rows 0)
+        self.ring_m = np.zeros((n, W))        # their motion allowances m (rad/s)
         self.rlen = np.zeros(n, dtype=np.int64)
         self.rhead = np.zeros(n, dtype=np.int64)
         self.base = np.zeros((n, 3))
@@ -258,12 +277,50 @@ class FaultDetector:
         r = zz - ref
         age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
         sync = not age.any()
+        # --- motion allowance m² (rad²/s²): scale factor × rate, timing × angular acceleration
+        tr_a = np.einsum('kaa->k', A)
+        pref = np.empty((B, 3))
+        ptim = np.empty(B, dtype=np.int64)
+        if small:
+            pref[:] = self.ref_last[s]
+            ptim[:] = self.tref_last[s]
+        for i in range(0 if small else n):
+            q = idx_of[i][ok_ref[idx_of[i]]]
+            if not q.size:
+                continue
+            pref[q[0]], ptim[q[0]] = self.ref_last[i], self.tref_last[i]
+            pref[q[1:]], ptim[q[1:]] = ref[q[:-1]], t[q[:-1]]
+        dtp = (t - ptim) * 1e-9
+        have_prev = (ptim >= 0) & (dtp > 0)
+        # only what stands out of ẑ's noise (3σ; Cov ẑ = A) counts as motion
+        dz2 = np.maximum(0.0, np.sum((ref - pref) ** 2, axis=1) - 18.0 * tr_a)
+        alpha2 = np.where(have_prev, dz2 / np.where(have_prev, dtp, 1.0) ** 2, 0.0)
+        m2 = ((cfg.scale_factor_tolerance ** 2) * np.maximum(0.0, np.sum(ref ** 2, axis=1) - 9.0 * tr_a)
+              + (cfg.timing_tolerance_s ** 2) * alpha2)
+        m2[~ok_ref] = 0.0
+        mot = np.sqrt(m2)
         if ent is not None and sync:
-            C, Ci = ent[1][s], ent[2][s]
+            C = ent[1][s]
         else:
-            C = self.cov[s] + A + ((cfg.max_angular_accel * age) ** 2)[:, None, None] * np.eye(3)
-            Ci = np.linalg.inv(C)
-        nis = np.einsum('ka,kab,kb->k', r, Ci, r)
+            acc2 = np.maximum(cfg.max_angular_accel ** 2, alpha2) * age ** 2
+            C = self.cov[s] + A + acc2[:, None, None] * np.eye(3)
+        moving = bool(m2.any())
+        if ent is not None and sync and not moving:
+            Ci = ent[2][s]
+        else:
+            Ci = np.linalg.inv(C + m2[:, None, None] * np.eye(3))
+        # --- baseline before each sample (exponential mean of the residuals, frozen in motion
+        # and while the sensor is not ok): the spike and window tests are about it
+        still = m2 <= np.einsum('kaa->k', C) / (3.0 * cfg.window_samples)
+        cand = a & ~sat & ok_ref
+        if small:
+            bprev = self.base[s]
+        else:
+            bprev = np.empty((B, 3))
+            for i in range(n):
+                bprev[idx_of[i]] = self._baseline(i, idx_of[i], cand, still, r)
+        e = r - bprev
+        nis = np.einsum('ka,kab,kb->k', e, Ci, e)
         nis[~ok_ref] = 0.0
         iso = self.isolating()
         # --- spike events (only on usable samples of active sensors; never without isolation)
@@ -281,12 +338,10 @@ class FaultDetector:
             w = np.where(full, W, self.rlen[si] + 1).astype(float)
             m = (self.ring[si].sum(axis=1) - np.where(full[:, None], self.ring[si, self.rhead[si]], 0.0)
                  + r[rows]) / w[:, None]
-            d = m - self.base[si]
-            if ent is not None and sync and bool(np.all(w == W)):
-                Si = ent[4][si]
-            else:
-                Si = np.linalg.inv(C[rows] * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None]
-                                   + self.drift_var[si][:, None, None] * np.eye(3)[None])
+            mw = (self.ring_m[si].sum(axis=1) - np.where(full, self.ring_m[si, self.rhead[si]], 0.0)
+                  + mot[rows]) / w
+            d = m - bprev[rows]
+            Si = self._window_info(C[rows], w, si, mw, ent if sync else None)
             wn[rows] = np.einsum('ka,kab,kb->k', d, Si, d)
             dwin[rows] = d
             win_rows = rows
@@ -296,12 +351,9 @@ class FaultDetector:
             win_rows.append(sel)
             if not sel.size:
                 continue
-            d, w = self._window(i, r[sel])
-            if ent is not None and sync and bool(np.all(w == cfg.window_samples)):
-                Si = np.broadcast_to(ent[4][i], (sel.size, 3, 3))
-            else:
-                Si = np.linalg.inv(C[sel] * (1.0 / w + 1.0 / (2.0 * self.nb[i]))[:, None, None]
-                                   + self.drift_var[i] * np.eye(3)[None])
+            m, mw, w = self._window(i, r[sel], mot[sel])
+            d = m - bprev[sel]
+            Si = self._window_info(C[sel], w, np.full(sel.size, i), mw, ent if sync else None)
             wn[sel] = np.einsum('ka,kab,kb->k', d, Si, d)
             dwin[sel] = d
         # --- first event
@@ -345,16 +397,16 @@ class FaultDetector:
                 e0 -= 1
         if small:
             self._commit_small(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, e0,
-                               win_rows)
+                               win_rows, ref, ok_ref, mot, still)
         else:
             self._commit(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
-                         win_rows)
+                         win_rows, ref, ok_ref, mot, still)
         a[:e0] &= usable[:e0]
         if e0:
             # suspect sensors (2 active): inflate the published covariance by d² (spike: r²)
             sus = st[:e0] == SUSPECT
             cur = np.where(sus[:, None], dwin[:e0] ** 2, 0.0)
-            cur = np.where((sus & (nis[:e0] > self.thr))[:, None], np.maximum(cur, r[:e0] ** 2), cur)
+            cur = np.where((sus & (nis[:e0] > self.thr))[:, None], np.maximum(cur, e[:e0] ** 2), cur)
             infl[k0:k0 + e0] = cur
             self.unisolated_alarms += int(np.sum(sus & ((nis[:e0] > self.thr) | (wn[:e0] > self.thr))))
             self.inflation = cur[-1].copy()
@@ -412,20 +464,38 @@ class FaultDetector:
         if len(self.events) > 1000:
             del self.events[0]
 
-    def _window(self, i: int, ri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Window mean of the last W residuals minus the baseline before each sample; window sizes."""
+    def _window(self, i: int, ri: np.ndarray, mi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Means over the last W samples (each sample included) of the residuals and of the motion
+        allowances; the window sizes."""
         W = self.cfg.window_samples
-        buf = self._buf(i)
-        full = np.vstack([buf, ri])
-        cs = np.vstack([np.zeros((1, 3)), np.cumsum(full, axis=0)])
+        buf, mbuf = self._buf(i)
+        cs = np.vstack([np.zeros((1, 3)), np.cumsum(np.vstack([buf, ri]), axis=0)])
+        cm = np.r_[0.0, np.cumsum(np.r_[mbuf, mi])]
         end = buf.shape[0] + 1 + np.arange(ri.shape[0])
         start = np.maximum(0, end - W)
-        m = (cs[end] - cs[start]) / (end - start)[:, None]
-        if self.status[i] == OK:
-            bprev, _ = _ewma(ri, self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
-        else:
-            bprev = np.broadcast_to(self.base[i], ri.shape)
-        return m - bprev, (end - start).astype(float)
+        w = (end - start).astype(float)
+        return (cs[end] - cs[start]) / w[:, None], (cm[end] - cm[start]) / w, w
+
+    def _baseline(self, i: int, rows: np.ndarray, cand: np.ndarray, still: np.ndarray,
+                  r: np.ndarray) -> np.ndarray:
+        """Sensor i's baseline before each of its ``rows``, if every ``cand`` row among them enters
+        the window and the ``still`` ones update the baseline (only while the sensor is ok)."""
+        upd = rows[cand[rows] & still[rows]]
+        if self.status[i] != OK or not upd.size:
+            return np.broadcast_to(self.base[i], (rows.size, 3))
+        before, last = _ewma(r[upd], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+        after = np.vstack([before[1:], last[None]])
+        pos = np.searchsorted(upd, rows, side='left') - 1
+        return np.where((pos >= 0)[:, None], after[np.maximum(pos, 0)], self.base[i])
+
+    def _window_info(self, C: np.ndarray, w: np.ndarray, si: np.ndarray, mw: np.ndarray,
+                     ent: tuple | None) -> np.ndarray:
+        """Inverse covariance of the window statistic d: C/w + C/(2·n_b) + drift + (mean motion
+        allowance)² per axis (a scale-factor offset does not average out)."""
+        if ent is not None and not mw.any() and bool(np.all(w == self.cfg.window_samples)):
+            return ent[4][si]
+        return np.linalg.inv(C * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None]
+                             + (self.drift_var[si] + mw ** 2)[:, None, None] * np.eye(3)[None])
 
     def _entry(self, act: np.ndarray) -> tuple:
         """Per sensor, for this set of active (and seen) sensors: A_i = (Σ_{j≠i} Λ_j)⁻¹, the
@@ -450,14 +520,14 @@ class FaultDetector:
             ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv)
         return ent
 
-    def _buf(self, i: int) -> np.ndarray:
-        """Sensor i's last residuals, oldest first."""
+    def _buf(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor i's last residuals and motion allowances, oldest first."""
         W = self.cfg.window_samples
         idx = (self.rhead[i] - self.rlen[i] + np.arange(self.rlen[i])) % W
-        return self.ring[i, idx]
+        return self.ring[i, idx], self.ring_m[i, idx]
 
     def _commit_small(self, s, t, g, zz, r, usable, sat, rep_run, sat_run, good_run, cnt, e0,
-                      win_rows) -> None:
+                      win_rows, ref, ok_ref, mot, still) -> None:
         """:meth:`_commit` when each sensor has at most one sample (vectorized over sensors)."""
         W = self.cfg.window_samples
         sel = np.arange(e0)
@@ -473,19 +543,23 @@ class FaultDetector:
         self.z_last[s[u]] = zz[u]
         self.t_last[s[u]] = t[u]
         self.seen[s[u]] = True
+        q = sel[ok_ref[sel]]
+        self.ref_last[s[q]] = ref[q]
+        self.tref_last[s[q]] = t[q]
         w = win_rows[win_rows < e0]
         sw = s[w]
         self.ring[sw, self.rhead[sw]] = r[w]
+        self.ring_m[sw, self.rhead[sw]] = mot[w]
         self.rhead[sw] = (self.rhead[sw] + 1) % W
         self.rlen[sw] = np.minimum(self.rlen[sw] + 1, W)
-        ok = self.status[sw] == OK
+        ok = (self.status[sw] == OK) & still[w]
         wo, so = w[ok], sw[ok]
         al = np.maximum(1.0 / self.nb[so], 1.0 / (self.base_cnt[so] + 1))
         self.base[so] = self.base[so] + al[:, None] * (r[wo] - self.base[so])
         self.base_cnt[so] += 1
 
     def _commit(self, s, t, g, zz, r, usable, sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
-                win_rows) -> None:
+                win_rows, ref, ok_ref, mot, still) -> None:
         """Carry the state over samples [0, e0) of the block (no event among them)."""
         W = self.cfg.window_samples
         for i in range(self.n):
@@ -506,19 +580,27 @@ class FaultDetector:
                 self.z_last[i] = zz[u[-1]]
                 self.t_last[i] = t[u[-1]]
                 self.seen[i] = True
+            q = sel[ok_ref[sel]]
+            if q.size:
+                self.ref_last[i] = ref[q[-1]]
+                self.tref_last[i] = t[q[-1]]
             w = win_rows[i]
             w = w[w < e0]
             if not w.size:
                 continue
-            ri = r[w]
-            new = np.vstack([self._buf(i), ri])[-W:]
+            buf, mbuf = self._buf(i)
+            new = np.vstack([buf, r[w]])[-W:]
+            newm = np.r_[mbuf, mot[w]][-W:]
             self.ring[i] = 0.0
+            self.ring_m[i] = 0.0
             self.ring[i, :new.shape[0]] = new
+            self.ring_m[i, :new.shape[0]] = newm
             self.rlen[i] = new.shape[0]
             self.rhead[i] = new.shape[0] % W
-            if self.status[i] == OK:
-                _, self.base[i] = _ewma(ri, self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
-                self.base_cnt[i] += w.size
+            wu = w[still[w]]
+            if self.status[i] == OK and wu.size:
+                _, self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+                self.base_cnt[i] += wu.size
 
 
 def _run_lengths(flag: np.ndarray, carry: int) -> np.ndarray:

@@ -81,9 +81,12 @@ class FusionParams:
       exclude); ``fault_stuck_samples`` (identical readings that exclude; 0 = from the calibrated
       quantization, ≥ 10); ``fault_saturation_samples``; ``fault_readmit_samples`` and
       ``fault_readmit_probability`` (hysteresis); ``fault_max_angular_accel`` (rad/s², the motion
-      allowance between asynchronous samples); ``gyro_range_rad_s`` (rad/s, readings at ± range
-      are saturated; None = no check); ``reset_on_backwards_s`` (s: a stamp this far before the
-      last one resets the filter, a restarted bag or sim time).
+      allowance between asynchronous samples); ``fault_scale_factor_tolerance`` (the residual allowed
+      per rad/s of rate: scale-factor and axis differences, 0.02 = 2%) and
+      ``fault_timing_tolerance_s`` (s, the residual allowed per rad/s² of angular acceleration: lag
+      and bandwidth differences), so that motion is not a fault; ``gyro_range_rad_s`` (rad/s,
+      readings at ± range are saturated; None = no check); ``reset_on_backwards_s`` (s: a stamp
+      this far before the last one resets the filter, a restarted bag or sim time).
     """
 
     omega_noise_density: float = 0.1
@@ -116,6 +119,8 @@ class FusionParams:
     fault_readmit_samples: int = 200
     fault_readmit_probability: float = 0.01
     fault_max_angular_accel: float = 10.0
+    fault_scale_factor_tolerance: float = 0.02
+    fault_timing_tolerance_s: float = 0.002
     gyro_range_rad_s: float | None = None
     reset_on_backwards_s: float = 1.0
 
@@ -178,6 +183,10 @@ class FusionParams:
                   'fault_readmit_samples'):
             if getattr(self, k) < 1:
                 raise bad(k, f'must be >= 1, got {getattr(self, k)!r}')
+        for k in ('fault_scale_factor_tolerance', 'fault_timing_tolerance_s'):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v >= 0):
+                raise bad(k, f'must be >= 0, got {v!r}')
         if self.fault_stuck_samples < 0 or self.fault_stuck_samples == 1:
             raise bad('fault_stuck_samples', f'must be 0 (auto) or >= 2, got {self.fault_stuck_samples!r}')
 
@@ -926,11 +935,14 @@ def _make_detector(cal: Calibration, params: FusionParams, model: Model):
         saturation_samples=params.fault_saturation_samples,
         readmit_samples=params.fault_readmit_samples,
         readmit_probability=params.fault_readmit_probability,
-        max_angular_accel=params.fault_max_angular_accel, gyro_range=params.gyro_range_rad_s)
+        max_angular_accel=params.fault_max_angular_accel,
+        scale_factor_tolerance=params.fault_scale_factor_tolerance,
+        timing_tolerance_s=params.fault_timing_tolerance_s, gyro_range=params.gyro_range_rad_s)
     tb = params.fault_baseline_s
     B = np.array([s.gyro.bias_instability for s in cal.sensors])
     Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
     drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
-    return FaultDetector(model.rot, np.array([s.gyro.noise_density for s in cal.sensors]),
-                         np.array([s.rate_hz for s in cal.sensors], float), drift,
+    rate = np.array([s.rate_hz for s in cal.sensors], float)
+    white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])   # N_w: N and Q (build_model)
+    return FaultDetector(model.rot, white, rate, drift,
                          np.array([s.gyro.quantization for s in cal.sensors]), cfg)

@@ -10,8 +10,10 @@
 with b_i (3,) in the sensor frame. The paper's state is x = [b_1 … b_N, ω] (3N+3). Bias drift per
 second: Cov(ḃ_ia, ḃ_ja) = ρ^a_ij K_ia K_ja (``gyro_random_walk_correlation[a]``); ω is a random
 walk of density ``omega_noise_density`` (rad/s²/√Hz). The measurement of sensor i at its own
-stamp is H_i = [0 … I_3 … 0, R_iᵀ] with noise R_i = diag(N_ia²/dt_i), dt_i = 1/rate_hz
-(the nominal sample period). Continuous process noise ``Qc``: ``P += Qc·Δt`` between stamps.
+stamp is H_i = [0 … I_3 … 0, R_iᵀ] with noise R_i = diag(N_w,ia²/dt_i), dt_i = 1/rate_hz
+(the nominal sample period), N_w² = N² + 2Q²/dt (:func:`white_noise_density`: quantization adds
+to the per-sample variance; with Q = 0 this is the paper's eq. 12). Continuous process noise
+``Qc``: ``P += Qc·Δt`` between stamps.
 
 **Common-mode bias.** With H = [I 1] the direction (b_i += R_iᵀc, ω -= c) is unobservable: in
 ``mode='paper'`` P grows without bound along it (kept only for comparison). ``mode='reduced'``
@@ -122,6 +124,15 @@ def effective_random_walk(N: np.ndarray, K: np.ndarray, B: np.ndarray, Rr: np.nd
     return np.where((K > 0) | (B > 0) | (Rr > 0), keff, 0.0)
 
 
+def white_noise_density(N: np.ndarray, Q: np.ndarray, rate_hz: np.ndarray | float) -> np.ndarray:
+    """N_w = √(N² + 2·Q²·f): the white density with the per-sample variance N_w²·f of angle random
+    walk N plus quantization Q (IEEE Std 952; Q's rate noise (e_k − e_{k−1})/T has variance 2Q²f²)."""
+    f = np.asarray(rate_hz, dtype=float)
+    if f.ndim == 1:
+        f = f[:, None]
+    return np.sqrt(np.asarray(N, float) ** 2 + 2.0 * np.asarray(Q, float) ** 2 * f)
+
+
 def _min_variance_weights(info: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """W = (Eᵀ A E)⁻¹ Eᵀ A and (Eᵀ A E)⁻¹ for an information matrix A (3N×3N)."""
     E = np.tile(np.eye(3), (n, 1))
@@ -146,7 +157,9 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
         raise ValueError(f"rate_model must be 'random_walk' or 'acceleration', got {rate_model!r}")
     n = cal.n
     rot = np.array([rotation_matrix(s.rotation) for s in cal.sensors])
-    Nd = np.array([s.gyro.noise_density for s in cal.sensors])          # (N, 3)
+    Nd = white_noise_density(np.array([s.gyro.noise_density for s in cal.sensors]),
+                             np.array([s.gyro.quantization for s in cal.sensors]),
+                             np.array([s.rate_hz for s in cal.sensors], float))   # (N, 3)
     K = np.array([s.gyro.random_walk for s in cal.sensors])
     if fold_bias_instability:
         B = np.array([s.gyro.bias_instability for s in cal.sensors])
@@ -301,7 +314,8 @@ def epoch_noise(model: Model, cal: Calibration, sensors: tuple[int, ...],
             for q in range(p + 1, k):
                 j = sensors[q]
                 sj = cal.sensors[j]
-                c = rho[:, i, j] * si.gyro.noise_density * sj.gyro.noise_density * min(si.rate_hz, sj.rate_hz)
+                c = rho[:, i, j] * np.sqrt(model.R[i].diagonal() * model.R[j].diagonal()
+                                           / (si.rate_hz * sj.rate_hz)) * min(si.rate_hz, sj.rate_hz)
                 R[3 * p:3 * p + 3, 3 * q:3 * q + 3] = np.diag(c)
                 R[3 * q:3 * q + 3, 3 * p:3 * p + 3] = np.diag(c)
     return R

@@ -97,9 +97,17 @@ def role_publisher(a: argparse.Namespace) -> None:
     rclpy.try_shutdown(context=ctx)
 
 
-def _spin_until_stop(ctx, node, stop: Path, on_check=None) -> None:
+def _executor(ctx):
+    """The executor of the helper processes: VG_BENCH_EXECUTOR = single_threaded (default) or events."""
+    if os.environ.get('VG_BENCH_EXECUTOR', 'single_threaded') == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=ctx)
     from rclpy.executors import SingleThreadedExecutor
-    ex = SingleThreadedExecutor(context=ctx)
+    return SingleThreadedExecutor(context=ctx)
+
+
+def _spin_until_stop(ctx, node, stop: Path, on_check=None) -> None:
+    ex = _executor(ctx)
     ex.add_node(node)
     k = 0
     while True:
@@ -199,12 +207,13 @@ def fusion_exe() -> str:
     return str(Path(get_package_prefix('virtual_gyro')) / 'lib' / 'virtual_gyro' / 'fusion_node')
 
 
-def child(role: str, a: argparse.Namespace, out: Path, **extra) -> subprocess.Popen:
+def child(role: str, a: argparse.Namespace, out: Path, executor: str = 'single_threaded',
+          **extra) -> subprocess.Popen:
     cmd = [sys.executable, __file__, '--role', role, '--domain', str(a.domain), '--n', str(a.n),
            '--rate', str(a.rate), '--out', str(out)]
     for k, v in extra.items():
         cmd += [f'--{k}', str(v)]
-    return subprocess.Popen(cmd)
+    return subprocess.Popen(cmd, env=dict(os.environ, VG_BENCH_EXECUTOR=executor))
 
 
 def _publishing(pub: subprocess.Popen, started: Path) -> bool:
@@ -230,11 +239,12 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     procs = []
     rec_out = tmp / f'{subject}_rec.npy'
     match = a.n
-    if subject == 'bare':
-        subj = child('bare', a, tmp / 'bare.json', stop=stop)
+    if subject.startswith('bare'):     # 'bare' (SingleThreadedExecutor) or 'bare_events'
+        executor = 'events' if subject == 'bare_events' else 'single_threaded'
+        subj = child('bare', a, tmp / f'{subject}.json', executor=executor, stop=stop)
     elif subject == 'relay':
         subj = child('relay', a, tmp / 'relay.out', stop=stop)
-        procs.append(child('recorder', a, rec_out, stop=stop, topic='/bench/relay'))
+        procs.append(child('recorder', a, rec_out, executor='events', stop=stop, topic='/bench/relay'))
         match = 1
     else:
         params = tmp / 'params.yaml'
@@ -243,8 +253,10 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
             'calibration_file': str(tmp / 'cal.yaml'), 'input_topics': topics(a.n),
             'qos': 'sensor_data', 'frame_id': 'base_link', **extra}}}))
         env = dict(os.environ, ROS_DOMAIN_ID=str(a.domain))
-        subj = subprocess.Popen([fusion_exe(), '--ros-args', '--params-file', str(params)], env=env)
-        procs.append(child('recorder', a, rec_out, stop=stop, topic='/virtual_gyro/imu'))
+        prof = ['-m', 'cProfile', '-o', a.profile] if a.profile else []
+        cmd = [sys.executable, *prof, fusion_exe(), '--ros-args', '--params-file', str(params)]
+        subj = subprocess.Popen(cmd, env=env)
+        procs.append(child('recorder', a, rec_out, executor='events', stop=stop, topic='/virtual_gyro/imu'))
     pub_out = tmp / f'{subject}_pub.npy'
     pub = child('publisher', a, pub_out, duration=a.duration + WARMUP_S, match=match)
     while not _publishing(pub, Path(str(pub_out) + '.started')):
@@ -266,8 +278,8 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
         rc = subj.wait()
     res = {'cpu': (c1 - c0) / (w1 - w0), 'rc': rc}
     timeline = None
-    if subject == 'bare':
-        timeline = json.loads((tmp / 'bare.json').read_text())['timeline']
+    if subject.startswith('bare'):
+        timeline = json.loads((tmp / f'{subject}.json').read_text())['timeline']
     diag_file = Path(str(rec_out) + '.diag.json')
     if diag_file.exists():
         d = json.loads(diag_file.read_text())
@@ -279,7 +291,7 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
         if msgs > 0:
             res['cpu_us_per_msg'] = (c1 - c0) / msgs * 1e6
             res['msgs_per_s'] = msgs / (w1 - w0)
-    if subject == 'bare':
+    if subject.startswith('bare'):
         return res
     sent, lat = epoch_latencies(pub_out, rec_out, int(WARMUP_S * a.rate))
     res.update(epochs=len(sent), received=len(lat), dropped=len(sent) - len(lat))
@@ -296,6 +308,7 @@ def main() -> int:
     ap.add_argument('--domain', type=int, default=150 + os.getpid() % 50)
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='an extra fusion_node parameter, e.g. --set fault_detection=false')
+    ap.add_argument('--profile', default=None, metavar='FILE', help="cProfile the node's process into FILE")
     ap.add_argument('--role', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--out', default=None, help=argparse.SUPPRESS)
     ap.add_argument('--match', type=int, default=N_SENSORS, help=argparse.SUPPRESS)
@@ -314,9 +327,10 @@ def main() -> int:
               f'(after {WARMUP_S:g} s warm-up), ROS_DOMAIN_ID={a.domain}, {os.cpu_count()} cores, '
               f'machine load average {os.getloadavg()[0]:.2f} before the run')
         bare = measure(a, tmp, 'bare')
-        print(f'bare subscriber ({a.n} raw subscriptions): CPU {bare["cpu"] * 100:.1f}% of a core, '
-              f'{bare.get("msgs_per_s", 0):.0f} msg/s received, '
-              f'{bare.get("cpu_us_per_msg", 0):.1f} us CPU/msg')
+        bare_ev = measure(a, tmp, 'bare_events')
+        for b, what in ((bare, 'SingleThreadedExecutor'), (bare_ev, 'EventsExecutor')):
+            print(f'bare subscriber ({a.n} raw subscriptions, {what}): CPU {b["cpu"] * 100:.1f}% of a core, '
+                  f'{b.get("msgs_per_s", 0):.0f} msg/s received, {b.get("cpu_us_per_msg", 0):.1f} us CPU/msg')
         relay = measure(a, tmp, 'relay')
         print(f'bare relay (1 topic): CPU {relay["cpu"] * 100:.1f}%, latency p50 {relay.get("p50", 0):.3f} '
               f'p99 {relay.get("p99", 0):.3f} max {relay.get("max", 0):.3f} ms, '
@@ -328,10 +342,13 @@ def main() -> int:
               f'latency p50 {node.get("p50", 0):.3f} p99 {node.get("p99", 0):.3f} '
               f'max {node.get("max", 0):.3f} ms (target p99 <= 5 ms), '
               f'dropped epochs {node["dropped"]}/{node["epochs"]} (target 0), exit code {node["rc"]}')
+        ratio_ev = node['cpu'] / bare_ev['cpu'] if bare_ev['cpu'] > 0 else float('inf')
+        print(f'  against the bare subscriber on the node\'s executor (EventsExecutor): {ratio_ev:.2f}x')
         if 'cpu_us_per_msg' in node and 'cpu_us_per_msg' in bare:
             print(f'  per input message: fusion_node {node["cpu_us_per_msg"]:.1f} us CPU '
                   f'({node["msgs_per_s"]:.0f} msg/s received) vs bare {bare["cpu_us_per_msg"]:.1f} us: '
-                  f'{node["cpu_us_per_msg"] / bare["cpu_us_per_msg"]:.2f}x (the CPU ratio at equal load)')
+                  f'{node["cpu_us_per_msg"] / bare["cpu_us_per_msg"]:.2f}x (the CPU ratio at equal load); '
+                  f'bare on EventsExecutor {bare_ev.get("cpu_us_per_msg", 0):.1f} us')
         for name, st in node.get('diagnostics', {}).items():
             v = st['values']
             if name.endswith('filter'):

@@ -89,6 +89,7 @@ def test_bad_parameters_refused_at_start(exe, tmp_path, ros_domain):
         'reference': ({'calibration_file': cal, 'reference_sensor': 5},
                       'reference_sensor: 5 but the calibration has 2 sensors'),
         'node': ({'calibration_file': cal, 'qos': 'fast'}, "key qos: expected 'sensor_data'"),
+        'executor': ({'calibration_file': cal, 'executor': 'fast'}, 'key executor: expected one of auto'),
     }
     procs = {k: NodeProcess(exe('fusion_node'), write_params(tmp_path / f'{k}.yaml', p), domain=ros_domain)
              for k, (p, _) in cases.items()}
@@ -156,6 +157,7 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     assert rc == 0, node.stderr
     assert 'Traceback' not in node.stderr + node.stdout
     assert 'filter parameters changed: filter restarted' in node.stderr
+    assert 'executor: events' in node.stderr            # 'auto' on the wall clock
     assert sent == sum(len(s) for s in dynamic['series'])
 
     t_live = stamps_of(live)
@@ -344,6 +346,7 @@ def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
         diags = [m for _, m in rec.msgs['/diagnostics']]
         rc = node.interrupt()
     assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+    assert 'executor: single_threaded' in node.stderr   # 'auto' with use_sim_time
     # diagnostics on the sim clock: stamped within the published clock, about 1 per sim second
     # although the 5 s of sim time passed in about 1.25 s of wall time
     d_stamps = stamps_of([d for d in diags]) if diags else np.zeros(0)

@@ -311,6 +311,7 @@ class FusionEngine:
         self.accel_bias = np.array([s.accel.bias for s in calibration.sensors])
         dens = params.accel_noise_density or DEFAULT_ACCEL_NOISE_DENSITY
         self.accel_info = np.empty((n, 3, 3))
+        self._acc_w: dict[bytes, tuple] = {}
         for i, s in enumerate(calibration.sensors):
             nd = np.where(s.accel.noise_density > 0, s.accel.noise_density, dens)
             cov = m.rot[i] @ np.diag(nd ** 2 * s.rate_hz) @ m.rot[i].T
@@ -319,6 +320,7 @@ class FusionEngine:
                         else default_common_mode_bias_stddev(calibration, m))
         self.bias_full = m.bias_map.reshape(n, 3, m.dim)
         self._H: dict[int, tuple] = {}
+        self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
         #: offline smoothing: when a list, process() appends (epoch stamps, posteriors, P references)
         self.recorder: list | None = None
         self.faults = _make_detector(calibration, params, m)
@@ -423,11 +425,16 @@ class FusionEngine:
         """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""
         hr = self._H.get(mask)
         if hr is None:
-            m = self.model
+            if self._HR_all is None:     # every sensor; an epoch's matrices are its rows
+                m = self.model
+                R_all = epoch_noise(m, self.cal, tuple(range(self.n)), self.params.use_white_correlation)
+                self._HR_all = (m.H.reshape(3 * self.n, -1), R_all)
+            H_all, R_all = self._HR_all
             sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
-            H = np.vstack([m.H[i] for i in sensors])
-            R = epoch_noise(m, self.cal, sensors, self.params.use_white_correlation)
-            hr = self._H[mask] = (H, R, sensors)
+            rows = (3 * np.array(sensors)[:, None] + np.arange(3)).reshape(-1)
+            if len(self._H) > 1024:      # lossy links: many patterns; bounded memory
+                self._H.clear()
+            hr = self._H[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
         return hr
 
     def process(self, sensor: np.ndarray, stamp_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
@@ -478,10 +485,7 @@ class FusionEngine:
             sensor, body, gyro, accel = sensor[ok], body[ok], gyro[ok], accel[ok]
         self.samples_used += np.bincount(sensor, minlength=self.n)
         y = gyro - self.gyro_bias[sensor]
-        acc_body = np.empty_like(accel)
-        for i in range(self.n):
-            sel = sensor == i
-            acc_body[sel] = (accel[sel] - self.accel_bias[i]) @ self.model.rot[i].T
+        acc_body = np.einsum('kab,kb->ka', self.model.rot[sensor], accel - self.accel_bias[sensor])
 
         # epochs: runs of equal body stamp (or single samples)
         M = sensor.size
@@ -583,6 +587,18 @@ class FusionEngine:
         return self._emit(watermark_ns, t_prev, sensor, starts, ep_stamp, ep_mask, Xr, Pr, acc_body,
                           ref_t, infl)
 
+    def _accel_weights(self, pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Inverse-variance weights of the body-frame accelerometers in ``pattern`` (cached): the
+        covariance C = (Σ Λ_i)⁻¹, the sensors used, and W (3·n_used, 3) with acc = lat @ W."""
+        key = pattern.tobytes()
+        hit = self._acc_w.get(key)
+        if hit is None:
+            info = self.accel_info[pattern]
+            C = np.linalg.inv(info.sum(axis=0))
+            Wt = np.einsum('ab,ibc->iac', C, info)            # (n_used, 3, 3)
+            hit = self._acc_w[key] = (C, np.flatnonzero(pattern), Wt.transpose(1, 0, 2).reshape(3, -1).T)
+        return hit
+
     def _extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ν and its covariance predicted dt seconds past the records (X full state, Pout the
         out-block of P): Φ = I, or with the acceleration state ν + dt·α."""
@@ -672,8 +688,6 @@ class FusionEngine:
         K = out_t.size
         # accel carry state -> per-epoch latest sample of each sensor
         acc_prev, seen_prev = self.accel_last.copy(), self.accel_seen.copy()
-        ep_of_sample = np.repeat(np.arange(E), np.diff(np.append(starts, sensor.size))) if E \
-            else np.zeros(0, np.int64)
         rec = np.searchsorted(ep_stamp, out_t, side='right')   # record index: 0 = before this call
         # latest accelerometer sample of each sensor as of each record (forward fill)
         lat = np.empty((K, n, 3))
@@ -683,20 +697,22 @@ class FusionEngine:
         if sync:   # every epoch holds every sensor: the latest samples are the epoch's own
             lat[:] = acc_body.reshape(E, n, 3)[rec - 1]
             have[:] = True
-        for i in range(n):
+        if sensor.size:   # each sensor's last sample
+            u, first_rev = np.unique(sensor[::-1], return_index=True)
+            self.accel_last[u] = acc_body[sensor.size - 1 - first_rev]
+            self.accel_seen[u] = True
+        if K and not sync:
+            ep_of_sample = np.repeat(np.arange(E), np.diff(np.append(starts, sensor.size)))
+        for i in range(n if K and not sync else 0):
             sel = np.flatnonzero(sensor == i)
-            if sel.size:
-                self.accel_last[i] = acc_body[sel[-1]]
-                self.accel_seen[i] = True
-            if K and not sync:
-                idx = np.full(E + 1, -1, dtype=np.int64)
-                idx[ep_of_sample[sel] + 1] = sel
-                np.maximum.accumulate(idx, out=idx)
-                li = idx[rec]
-                okp = li >= 0
-                lat[:, i] = np.where(okp[:, None], acc_body[np.maximum(li, 0)] if sel.size else 0.0,
-                                     acc_prev[i])
-                have[:, i] = okp | seen_prev[i]
+            idx = np.full(E + 1, -1, dtype=np.int64)
+            idx[ep_of_sample[sel] + 1] = sel
+            np.maximum.accumulate(idx, out=idx)
+            li = idx[rec]
+            okp = li >= 0
+            lat[:, i] = np.where(okp[:, None], acc_body[np.maximum(li, 0)] if sel.size else 0.0,
+                                 acc_prev[i])
+            have[:, i] = okp | seen_prev[i]
         if K == 0:
             return EstimateBatch.empty(n)
         rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
@@ -704,14 +720,13 @@ class FusionEngine:
         Xo = Xr[rec]
         omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
         if self.sigma_c:
-            cov[:, [0, 1, 2], [0, 1, 2]] += self.sigma_c ** 2
+            cov += (self.sigma_c ** 2) * _EYE3
         if infl is not None:     # an unisolated fault (2 active sensors): see core/faults.py
             b_s, inf, inf0 = infl
             li = np.searchsorted(b_s, out_t, side='right') - 1
             add = np.where((li >= 0)[:, None], inf[np.maximum(li, 0)], inf0[None])
-            cov[:, [0, 1, 2], [0, 1, 2]] += add
+            cov += add[:, :, None] * _EYE3
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
-        info = self.accel_info
         acc = np.zeros((K, 3))
         acov = np.zeros((K, 3, 3))
         patterns = [np.ones(n, dtype=bool)] if have.all() else np.unique(have, axis=0)
@@ -720,11 +735,7 @@ class FusionEngine:
             if not pattern.any():
                 acov[rows] = np.eye(3) * 1e6    # no accelerometer sample yet: unknown
                 continue
-            L = info[pattern].sum(axis=0)
-            C = np.linalg.inv(L)
-            Wt = np.einsum('ab,ibc->iac', C, info[pattern])            # (n_used, 3, 3)
-            used = np.flatnonzero(pattern)
-            Wf = Wt.transpose(1, 0, 2).reshape(3, -1).T
+            C, used, Wf = self._accel_weights(pattern)
             if rows.size == K and used.size == n:
                 acc = lat.reshape(K, -1) @ Wf
             else:
@@ -733,6 +744,9 @@ class FusionEngine:
         self.last_emitted = int(out_t[-1])
         return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
                              accel=acc, accel_cov=acov, biases=biases)
+
+
+_EYE3 = np.eye(3)
 
 
 def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, ...]:

@@ -80,8 +80,12 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     'zero_rate_window_s': (2.0, 's: the still window averaged by ~/zero_rate_update'),
     'zero_rate_auto': (False, 'estimate the common-mode bias whenever the platform looks still'),
     'zero_rate_still_threshold_rad_s': (0.005, 'rad/s: largest per-axis std of the fused rate when still'),
+    'executor': ('auto', "'events' (rclpy.experimental.EventsExecutor: C++, ~3x less CPU per message), "
+                 "'single_threaded' (rclpy's SingleThreadedExecutor) or 'auto' (events, but "
+                 "single_threaded with use_sim_time: the EventsExecutor's timers misfire on /clock)"),
 }
-READ_ONLY = ('input_topics', 'calibration_file', 'qos', 'qos_depth')
+READ_ONLY = ('input_topics', 'calibration_file', 'qos', 'qos_depth', 'executor')
+EXECUTORS = ('auto', 'events', 'single_threaded')
 
 
 def _filter_fields() -> list[dataclasses.Field]:
@@ -102,6 +106,7 @@ class Settings:
     zero_rate_window_s: float
     zero_rate_auto: bool
     zero_rate_still_threshold_rad_s: float
+    executor: str = 'auto'
 
 
 def _positive(values: dict, key: str, source: str, allow_zero: bool = False) -> float:
@@ -130,6 +135,9 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
     jump = _positive(values, 'reset_on_backwards_s', source)
     if jump <= lat:
         raise UserError(f'{source}: key reset_on_backwards_s: must be > max_latency_s ({lat}), got {jump}')
+    executor = values.get('executor', 'auto')
+    if executor not in EXECUTORS:
+        raise UserError(f"{source}: key executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
     auto = values['zero_rate_auto']
     if not isinstance(auto, bool):
         raise UserError(f'{source}: key zero_rate_auto: expected true or false, got {auto!r}')
@@ -138,7 +146,7 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
         sensor_timeout_s=_positive(values, 'sensor_timeout_s', source), reset_on_backwards_s=jump,
         bias_publish_rate_hz=_positive(values, 'bias_publish_rate_hz', source, allow_zero=True),
         zero_rate_window_s=_positive(values, 'zero_rate_window_s', source),
-        zero_rate_auto=auto,
+        zero_rate_auto=auto, executor=executor,
         zero_rate_still_threshold_rad_s=_positive(values, 'zero_rate_still_threshold_rad_s', source))
 
 
@@ -643,9 +651,21 @@ def _spin(args: Sequence[str] | None) -> int:
     node = None
     try:
         node = FusionNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
+        kind = node.settings.executor
+        if kind == 'auto':
+            kind = 'single_threaded' if node.get_parameter('use_sim_time').value else 'events'
+        node.get_logger().info(f'executor: {kind}')
+        if kind == 'events':
+            from rclpy.experimental import EventsExecutor
+            executor = EventsExecutor()
+            executor.add_node(node)
+            # (this EventsExecutor's spin() never runs timers here; spin_once does)
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+        else:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -75,6 +75,17 @@ def test_late_message_is_dropped_and_counted():
     assert al.push(1, 175 * MS, G, A, 11) == ACCEPTED
 
 
+def test_lost_messages_are_counted_from_stamp_gaps():
+    al = Aligner(2, [0, 0], 50 * MS, 200 * MS, periods_ns=[10 * MS, 10 * MS])
+    for k in (0, 1, 2, 5, 6, 9, 8, 10):       # 3, 4 and 7 never come; 9 arrives before 8
+        al.push(0, (100 + 10 * k) * MS, G, A, k)
+    assert al.stats[0].lost == 3
+    # jittered stamps (±2 ms of a 10 ms period: gaps of 6-14 ms) are not losses
+    for k, j in enumerate((0, 2, -2, 2, -2, 0)):
+        al.push(1, (100 + 10 * k + j) * MS, G, A, k)
+    assert al.stats[1].lost == 0
+
+
 def test_duplicates_and_invalid_values_are_rejected():
     al = make(2)
     assert al.push(0, 5 * MS, G, A, 0) == ACCEPTED

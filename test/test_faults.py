@@ -185,9 +185,11 @@ def test_threshold_is_the_chi2_tail():
     assert eng.faults.thr == pytest.approx(chi2.isf(1e-6, 3))
 
 
-def test_epoch_by_epoch_equals_one_call(array4):
-    """The live node's calls (one epoch each: the detector's vectorized small-batch path) take the
-    same decisions and give the same numbers as one offline call (the general path)."""
+@pytest.mark.parametrize('epochs_per_call', [1, 3])
+def test_epoch_by_epoch_equals_one_call(array4, epochs_per_call):
+    """The live node's calls (one or a few epochs each: the detector's vectorized one-sample-per-
+    sensor path, epoch by epoch) take the same decisions and give the same numbers as one offline
+    call (the general path)."""
     from virtual_gyro.core.fusion import merge_samples
     sim, cal, _, _ = array4
     ser, _, _ = faulty(sim, cal, 'spike_burst')
@@ -196,8 +198,9 @@ def test_epoch_by_epoch_equals_one_call(array4):
     whole = fuse_all(e1, ser)
     e2 = FusionEngine(cal, FusionParams())
     s, st, g, a, body = merge_samples(e2, ser)
-    outs = [e2.process(s[k:k + 4], st[k:k + 4], g[k:k + 4], a[k:k + 4], int(body[k + 3]))
-            for k in range(0, len(s), 4)]
+    c = 4 * epochs_per_call
+    outs = [e2.process(s[k:k + c], st[k:k + c], g[k:k + c], a[k:k + c], int(body[min(k + c, len(s)) - 1]))
+            for k in range(0, len(s), c)]
     assert e1.faults.events and e1.faults.events == e2.faults.events
     assert np.abs(whole.omega - EstimateBatch.concat(outs).omega).max() < 1e-9
 

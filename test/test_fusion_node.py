@@ -286,6 +286,10 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
     # the rates of the healthy sensors are right (±20%: the 1-s window holds 100 ± a few samples)
     imu0 = {v.key: v.value for v in status(diags[-1][1], ': imu0').values}
     assert abs(float(imu0['rate_hz']) - rate) < 0.2 * rate
+    # messages that never arrived are counted from the gap in imu2's stamps: 2 s at 100 Hz = 200
+    # missing, less the one its return may need as a late one (reliable QoS: nothing else is lost)
+    assert 199 <= int(last['lost']) <= 200, last['lost']
+    assert int(imu0['lost']) == 0
 
     # zero-rate update: c = the mean fused rate over the 1-s still window ≈ the common bias.
     # Fused white noise over 1 s: 1e-3/sqrt(3) rad/s/√Hz / sqrt(1 s) ≈ 6e-4 rad/s; 3e-3 is 5 σ.

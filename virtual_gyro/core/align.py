@@ -19,6 +19,9 @@ ordered batches for ``FusionEngine.process(..., watermark_ns)``.
   than ``max_latency_ns`` (a sensor in step with the others arrives just after the epoch it missed
   was released: that one sample is dropped). Exclusions and returns are queued in
   :attr:`Aligner.events`.
+- **Lost**: with the sensors' nominal periods (``periods_ns``), a gap of k periods between a
+  sensor's consecutive stamps counts k − 1 messages lost before the node (best-effort transport,
+  a driver's overrun); a message that arrives out of order takes one back.
 - **Backwards jump**: a stamp more than ``time_jump_ns`` behind its sensor's latest stamp (a bag
   restarting, a sim-time reset). :meth:`Aligner.push` returns :data:`JUMP` without taking the
   sample; the caller flushes, resets the engine and the aligner, and pushes the sample again.
@@ -67,6 +70,7 @@ class SensorStats:
     invalid: int = 0
     jumps: int = 0
     exclusions: int = 0
+    lost: int = 0               # messages missing from the stamp sequence (never received)
     active: bool = True
     seen: bool = False
     last_stamp_ns: int = 0      # header stamp of the newest accepted message
@@ -81,9 +85,13 @@ class Aligner:
     """Reorder buffer keyed by (body stamp, sensor); see the module docstring for the rules."""
 
     def __init__(self, n: int, offsets_ns: Sequence[int], max_latency_ns: int,
-                 sensor_timeout_ns: int, time_jump_ns: int | None = None) -> None:
+                 sensor_timeout_ns: int, time_jump_ns: int | None = None,
+                 periods_ns: Sequence[int] | None = None) -> None:
         if len(offsets_ns) != n:
             raise ValueError(f'{len(offsets_ns)} offsets for {n} sensors')
+        if periods_ns is not None and len(periods_ns) != n:
+            raise ValueError(f'{len(periods_ns)} periods for {n} sensors')
+        self.periods_ns = [int(p) for p in periods_ns] if periods_ns is not None else None
         self.n = n
         self.offsets_ns = [int(o) for o in offsets_ns]
         self.max_latency_ns = int(max_latency_ns)
@@ -167,6 +175,12 @@ class Aligner:
         if body == last or key in self._keys:
             st.duplicate += 1
             return DUPLICATE
+        if self.periods_ns is not None and last != _NEG:
+            if body > last:
+                per = self.periods_ns[sensor]
+                st.lost += max(0, (body - last + per // 2) // per - 1)
+            elif st.lost:
+                st.lost -= 1             # counted lost when the later one came first
         if body <= self._released:
             st.late += 1
             if not st.active and body > self._released - self.max_latency_ns:

@@ -187,12 +187,32 @@ class FaultDetector:
             return acc, infl
         k0 = 0
         while k0 < M:
-            k1 = min(M, k0 + self.BLOCK)
-            if k1 < M:   # cut between epochs
-                while k1 > k0 + 1 and body[k1] == body[k1 - 1]:
-                    k1 -= 1
+            k1 = self._chunk_end(sensor, body, k0, M)
             k0 = self._block(sensor, body, raw, z, acc, infl, k0, k1)
         return acc, infl
+
+    def _chunk_end(self, sensor: np.ndarray, body: np.ndarray, k0: int, M: int) -> int:
+        """End of the next chunk: whole epochs. A short call (a live node's one or few epochs) is cut
+        before the first epoch that repeats a sensor, so that each chunk takes the vectorized
+        one-sample-per-sensor path (the same decisions as the general one)."""
+        if M - k0 <= 4 * self.n:
+            seen = 0
+            k = k0
+            start = k0          # first sample of the current epoch
+            while k < M:
+                if k > k0 and body[k] != body[k - 1]:
+                    start = k
+                bit = 1 << int(sensor[k])
+                if seen & bit:
+                    return start if start > k0 else M
+                seen |= bit
+                k += 1
+            return M
+        k1 = min(M, k0 + self.BLOCK)
+        if k1 < M:   # cut between epochs
+            while k1 > k0 + 1 and body[k1] == body[k1 - 1]:
+                k1 -= 1
+        return k1
 
     # ------------------------------------------------------------------ internals
 

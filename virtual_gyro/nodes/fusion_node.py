@@ -280,6 +280,7 @@ class FusionNode(Node):
         self._last_est: EstimateBatch | None = None
         self._prev_counts = [0] * n
         self._prev_rejected = [0] * n
+        self._prev_lost = [0] * n
         self._prev_out = 0
         self._prev_diag_ns: int | None = None
 
@@ -323,7 +324,8 @@ class FusionNode(Node):
 
     def _make_aligner(self, s: Settings) -> Aligner:
         return Aligner(self.cal.n, self.offsets_ns, round(s.max_latency_s * 1e9),
-                       round(s.sensor_timeout_s * 1e9), round(s.reset_on_backwards_s * 1e9))
+                       round(s.sensor_timeout_s * 1e9), round(s.reset_on_backwards_s * 1e9),
+                       periods_ns=[round(1e9 / c.rate_hz) for c in self.cal.sensors])
 
     def _timeout_period(self) -> float:
         """Period of the node-clock tick that stamps arrivals and checks timeouts (s)."""
@@ -519,13 +521,18 @@ class FusionNode(Node):
                 s.message = (f'rejected samples in the last {dt:.1f} s: '
                              f'{st.rejected - self._prev_rejected[i]} (in all {st.late} late, '
                              f'{st.duplicate} duplicate, {st.invalid} invalid)')
+            elif st.lost > self._prev_lost[i]:
+                s.level = DiagnosticStatus.WARN
+                s.message = (f'lost before the node in the last {dt:.1f} s: {st.lost - self._prev_lost[i]} '
+                             f'messages (gaps in the stamps; {st.lost} in all)')
             else:
                 s.level, s.message = DiagnosticStatus.OK, 'OK'
             self._prev_rejected[i] = st.rejected
+            self._prev_lost[i] = st.lost
             kv = {'topic': self.topics[i], 'rate_hz': f'{rate:.2f}',
                   'last_stamp': f'{st.last_stamp_ns * 1e-9:.9f}', 'received': st.received,
                   'accepted': st.accepted, 'late': st.late, 'duplicate': st.duplicate,
-                  'invalid': st.invalid, 'time_jumps': st.jumps, 'exclusions': st.exclusions,
+                  'invalid': st.invalid, 'lost': st.lost, 'time_jumps': st.jumps, 'exclusions': st.exclusions,
                   'active': st.active}
             kv.update({f'filter_{k}': v for k, v in h.items()})
             s.values = _kv(kv)
@@ -537,6 +544,7 @@ class FusionNode(Node):
         proc = np.array(self.proc_ns) if self.proc_ns else np.zeros(1)
         fkv = {'outputs': self.n_out, 'output_rate_hz': f'{out_rate:.2f}', 'active_sensors': active,
                'pending_samples': self.aligner.pending(), 'resets': self.n_resets,
+               'lost_messages': sum(st.lost for st in self.aligner.stats),
                'unpublishable_dropped': self.n_nonfinite,
                'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}',
                'common_mode_bias': _vec(self.zero.offset)}

@@ -559,7 +559,10 @@ def section_speed(ctx: Ctx) -> None:
             mp = re.search(r'per input message: fusion_node ([\d.]+) us CPU .*?vs bare ([\d.]+) us: '
                            r'([\d.]+)x', txt)
             per = f'; per input message {mp.group(1)} vs {mp.group(2)} µs: {mp.group(3)}×' if mp else ''
-            rows.append(['fusion_node CPU (16 × 400 Hz)', f'{mn.group(1)}%', 'bare raw subscriber',
+            me = re.search(r"on the node's executor \(EventsExecutor\): ([\d.]+)x", txt)
+            per += f'; {me.group(1)}× a bare EventsExecutor subscriber' if me else ''
+            rows.append(['fusion_node CPU (16 × 400 Hz)', f'{mn.group(1)}%',
+                         'bare raw subscriber (SingleThreadedExecutor)',
                          f'{mn.group(2)}×{per}', f'dropped epochs {mn.group(5)}/{mn.group(6)}'])
     for r in rows:
         src = r[4].split(' ')[0] if r[4].startswith('bench/') else 'bench/live_latency.py'

@@ -231,3 +231,41 @@ def test_dynamic_bag_mounting_into_yaml(exe, tmp_path):
         assert abs(s.time_offset_s - oi) < 0.01
     assert cal.extra['mounting']['/imu1/data']['estimated'] is True
     assert 'recording has motion' in p.stderr  # the noise terms are flagged as motion-affected
+
+
+def test_motion_then_still_noise_from_the_still_stretches(exe, tmp_path):
+    """Still 60 s, turned by hand for 40 s (≈ 1 rad/s), still 60 s: the mounting comes from the
+    motion, the noise terms and correlations from the 2 still stretches. The common motion is
+    ~1000× the white noise (σ ≈ 1e-3 rad/s per sample): had it entered the analysis, every white
+    correlation would be ≈ 1 and N far off. Truth: uncorrelated white noise, N = 0.36 °/√h.
+    With ~110 s of 100 Hz data the sd of a correlation estimate is ≈ 0.01; |ρ| < 0.06 is 6 sd.
+    The Allan fit of N has a few % of uncertainty here: ±10% is > 3 sd."""
+    t = np.arange(0.0, 160.0, 0.005)
+    on = (t >= 60) & (t < 100)
+    ramp = np.clip(np.minimum(t - 60, 100 - t), 0, 1)         # 1-s fade in and out
+    w = np.stack([np.sin(2 * np.pi * 0.5 * t), np.sin(2 * np.pi * 0.3 * t + 1),
+                  np.cos(2 * np.pi * 0.4 * t)], axis=1)
+    w *= (on * ramp)[:, None]
+    prof = tmp_path / 'profile.csv'
+    np.savetxt(prof, np.column_stack([t, w]), delimiter=',', header='t,wx,wy,wz', comments='')
+    q = [np.array([1.0, 0, 0, 0]), np.array([0.0, 0.7071067811865476, -0.7071067811865476, 0.0]),
+         np.array([0.9238795325112867, 0.0, 0.0, 0.3826834323650898]), np.array([1.0, 0, 0, 0])]
+    c = SimulationConfig.from_dict({'sensor_count': 4, 'duration': 159.0,
+                                    'profile': {'type': 'file', 'file': str(prof)}}, rate_hz=100.0)
+    for s, qi in zip(c.sensors, q, strict=True):
+        s.rotation = qi
+    sim = simulate_array(c, seed=11)
+    bag = tmp_path / 'mixed'
+    write_imu_bag(bag, sim.sensors)
+    out = tmp_path / 'mixed.yaml'
+    p = _run(exe, bag, '--output', out, check_rc=0)
+    assert 'still stretches' in p.stderr
+    cal = load_calibration(out)
+    from virtual_gyro.core.mounting import rotation_angle_deg
+    for s, qi, truth in zip(cal.sensors, q, sim.params, strict=True):
+        assert rotation_angle_deg(s.rotation, qi) < 1.0
+        np.testing.assert_allclose(s.gyro.noise_density, truth.config.gyro.noise_density, rtol=0.10)
+    off = ~np.eye(4, dtype=bool)
+    assert np.abs(cal.gyro_white_correlation[:, off]).max() < 0.06
+    stretches = cal.extra['still_stretches_s']
+    assert len(stretches) == 2 and sum(b - a for a, b in stretches) > 100

@@ -26,7 +26,7 @@ import yaml
 
 from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
-from virtual_gyro.core import allan, mounting, timing
+from virtual_gyro.core import allan, mounting, stillness, timing
 from virtual_gyro.core.calibration import (
     TERMS,
     Calibration,
@@ -48,6 +48,8 @@ MIN_SAMPLES = 200
 BS_WINDOWS_S = (0.01, 1.0)
 #: |ρ_white| above this, and significant, contradicts the paper's diagonal R
 WHITE_RHO_NOTE = 0.05
+#: a recording with motion: its noise analysis uses the still stretches if they hold this much
+STILL_MIN_S = 30.0
 #: Imu topics under this prefix are ground truth (``simulate``), not sensors
 TRUTH_PREFIX = '/truth/'
 
@@ -110,11 +112,15 @@ def _noise_terms(fits: list[allan.AllanFit], bias: np.ndarray) -> NoiseTerms:
 
 def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None = None,
               source: dict | None = None, echo: bool = False,
-              progress: Callable[[str], None] | None = None) -> CalibrationRun:
+              progress: Callable[[str], None] | None = None,
+              _mounts: list[mounting.MountingEstimate] | None = None) -> CalibrationRun:
     """Identify every sensor's noise terms, the array's correlations and the mounting.
 
-    Topics that cannot be used (too short, stamps out of order, mostly NaN) are skipped with a
-    warning; :class:`UserError` when none is usable.
+    A recording with motion gives the mounting; its noise terms, biases and correlations then
+    come from its still stretches (:mod:`virtual_gyro.core.stillness`) when they hold at least
+    ``STILL_MIN_S`` (the motion would otherwise enter them, and every sensor's common motion
+    would look like correlated noise). Topics that cannot be used (too short, stamps out of
+    order, mostly NaN) are skipped with a warning; :class:`UserError` when none is usable.
     """
     keys = allan.parse_terms(terms)
     warnings: list[str] = []
@@ -138,8 +144,9 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
                 raise UserError(msg)
             _warn(msg + '; topic skipped', warnings, echo)
             continue
-        for note in rep.notes:
-            _warn(note, warnings, echo)
+        if _mounts is None:      # (the still-stretch pass: the gaps between stretches are ours)
+            for note in rep.notes:
+                _warn(note, warnings, echo)
         usable.append((s2, rep))
     if not usable:
         if not warnings:
@@ -154,9 +161,9 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     # mounting relative to sensor 0, from the raw stamps
     s0 = usable[0][0]
     t0 = (s0.stamp_ns - epoch) * 1e-9
-    mounts = []
+    mounts = list(_mounts) if _mounts is not None else []
     ref_noise = mounting.noise_std(s0.gyro) if n > 1 else None
-    for i, (s, _rep) in enumerate(usable):
+    for i, (s, _rep) in enumerate(usable if _mounts is None else ()):
         if progress:
             progress(f'mounting {s.topic}')
         if i == 0:
@@ -169,9 +176,18 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     moving = any(m.estimable for m in mounts[1:])
     if n > 1 and not moving:
         _warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
-    if moving:
-        _warn('the recording has motion: the Allan analysis assumes a still sensor, so the noise '
-              'terms include the motion (use --start/--end to select a static stretch)', warnings, echo)
+    if moving and _mounts is None:
+        still = stillness.still_intervals(s0.stamp_ns, s0.gyro)
+        still_s = sum(b - a for a, b in still) * 1e-9
+        if still_s >= STILL_MIN_S:
+            if progress:
+                progress('still stretches')
+            sub = calibrate([s.slice(stillness.in_intervals(s.stamp_ns, still)) for s, _ in usable],
+                            terms=terms, source=source, echo=False, progress=progress, _mounts=mounts)
+            return _with_full_record(sub, usable, warnings, still, still_s, echo)
+        _warn(f'the recording has motion and only {still_s:.0f} s of still stretches (need '
+              f'{STILL_MIN_S:g} s): the noise terms include the motion (use --start/--end to select '
+              'a static stretch)', warnings, echo)
 
     # one shared grid (same clock, no mounting to undo): one pass gives every variance and the
     # gyro covariances; otherwise per sensor, then the body-frame gyros on sensor 0's grid
@@ -281,7 +297,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             top = np.nanmax(np.abs(wh))
             notes.append(f'white noise is correlated between sensors (|rho| up to {top:.3f} '
                          f'in {int(sig.sum())} axis-pairs): the paper\'s diagonal R does not hold')
-    if moving:
+    if moving and _mounts is None:
         notes.append('recording has motion: correlations are of the body-frame rates on sensor 0\'s grid '
                      'and include the common motion, not only the sensor noise')
     for r in results:
@@ -329,6 +345,29 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
                       gyro_white_correlation=corr_wh, source=src, notes=notes + warnings, extra=extra)
     return CalibrationRun(calibration=cal, sensors=results, rho_rw=rho_rw, rho_rw_sd=rho_rw_sd,
                           rho_white=rho_wh, rho_white_sd=rho_wh_sd, warnings=warnings)
+
+
+def _with_full_record(sub: CalibrationRun, usable: list, warnings: list[str],
+                      still: list[tuple[int, int]], still_s: float, echo: bool) -> CalibrationRun:
+    """The still-stretch pass's result, described as of the whole recording: its timing, its
+    time span, its warnings, and a note of where the noise came from."""
+    note = (f'the recording has motion: noise terms, biases and correlations from its '
+            f'{len(still)} still stretches ({still_s:.0f} s); mounting from the whole recording')
+    _warn(note, warnings, echo)
+    cal = sub.calibration
+    reps = {s.topic: rep for s, rep in usable}
+    full = {s.topic: s for s, _ in usable}
+    for r in sub.sensors:
+        r.timing = reps[r.series.topic]
+        r.series = full[r.series.topic]
+    cal.extra['timing'] = {t: rep.as_dict() for t, rep in reps.items()}
+    cal.extra['still_stretches_s'] = [[a * 1e-9, b * 1e-9] for a, b in still]
+    t_first = min(int(s.stamp_ns[0]) for s, _ in usable)
+    t_last = max(int(s.stamp_ns[-1]) for s, _ in usable)
+    cal.source.update(start_s=t_first * 1e-9, end_s=t_last * 1e-9, duration_s=(t_last - t_first) * 1e-9)
+    cal.notes = [x for x in cal.notes if x not in sub.warnings] + warnings + sub.warnings
+    sub.warnings[:0] = warnings
+    return sub
 
 
 def _f(x: float) -> float | None:

@@ -732,7 +732,7 @@ def section_real(ctx: Ctx) -> None:
               'σ: per-sample standard deviation about each still window\'s mean (the board sits in 20 '
               'orientations). Noise terms and turn-on biases: calibration_node on the still samples of the '
               'same recording; mountings: the board\'s known layout. "ours" runs the default fault '
-              'screening; the exclusions it reports on this clean recording are false alarms. The white '
+              'screening; an exclusion on this clean recording would be a false alarm. The white '
               'noise is slightly correlated '
               'between the IMUs (ρ ≈ 0.03-0.1, see the data\'s README), so 1/√8 is not reachable.')
     ctx.table('real_split', 'Real data: split-array consistency (IMUs 1-4 fused against IMUs 5-8)',
@@ -787,9 +787,8 @@ DOC = [
      '(`rate_model: acceleration`) uses the older samples and reaches {dynamic_rms_ours, α state} °/h. '
      'With unequal, correlated drift the fused rate random walk is '
      '{drift_K_ours, no fault detection} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and '
-     '{drift_K_plain mean} for the plain mean; with the default fault screening on, the screening '
-     'excludes gyros {drift_exclusions} times on this clean but strongly drifting array (false alarms, '
-     'reported to issue 6) and K rises to {drift_K_ours}. '
+     '{drift_K_plain mean} for the plain mean; with the default fault screening on, it is {drift_K_ours} '
+     '(exclusions on this clean but strongly drifting array: {drift_exclusions}). '
      'A bias step on one of 4 gyros corrupts every method without fault detection (RMS error '
      'after the step: plain mean {fault_after_plain mean} °/h, ours without screening '
      '{fault_after_ours, no fault detection} °/h); ours, with the fault detection of issue 6, excludes the '
@@ -804,12 +803,13 @@ DOC = [
      ['reliability_faults', 'reliability_soak']),
     ('Real data: the MIMU4444 8-IMU board',
      'Two real recordings (`../shared/realdata/`, MIT licence). In exp1\'s still windows the fused '
-     'noise is {real_ratio_mimu4444_exp1_ours, no fault detection} of a single IMU without the fault '
-     'screening and {real_ratio_mimu4444_exp1_ours} with it: on this clean recording the default screening '
-     'excludes IMUs {real_exclusions_mimu4444_exp1} times (false alarms, reported to issue 6) '
-     '(plain mean {real_ratio_mimu4444_exp1_plain mean}, '
-     'ideal for 8 equal independent IMUs 0.354). Splitting the board into two 4-IMU virtual gyros gives a '
-     'variance gain of {split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
+     'noise is {real_ratio_mimu4444_exp1_ours} of a single IMU with the default fault screening '
+     '({real_exclusions_mimu4444_exp1} exclusions on this clean recording, whose IMUs differ in scale '
+     'factor and lag: the screening\'s motion allowance) and {real_ratio_mimu4444_exp1_ours, no fault '
+     'detection} without it (plain mean {real_ratio_mimu4444_exp1_plain mean}, ideal for 8 equal '
+     'independent IMUs 0.354; the filter weights the unequal IMUs by their per-sample noise). '
+     'Splitting the board into two 4-IMU virtual gyros gives a variance gain of '
+     '{split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
      '(no ground truth needed).',
      ['real_noise', 'real_split', 'real_mounting']),
 ]

@@ -34,7 +34,7 @@ if [[ -n "$QUICK" ]]; then
   run fusion       $PY bench/fusion.py --duration 300
   run live_latency $PY bench/live_latency.py --duration 5
   run faults       $PY bench/faults.py --quick
-  run soak         $PY bench/soak.py --duration 10
+  run soak         $PY bench/soak.py --duration 15
   $PY bench/results.py --quick --out "$OUT"
 else
   run bag_io       $PY bench/bag_io.py --repeat 3

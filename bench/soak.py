@@ -66,7 +66,7 @@ def main() -> int:
                                 stdout=subprocess.DEVNULL, stderr=open(tmp / 'node.err', 'w'))
         stop = tmp / 'stop'
         rec_out = tmp / 'rec.npy'
-        rec = ll.child('recorder', a, rec_out, stop=stop, topic='/virtual_gyro/imu')
+        rec = ll.child('recorder', a, rec_out, executor='events', stop=stop, topic='/virtual_gyro/imu')
         pub_out = tmp / 'pub.npy'
         pub = ll.child('publisher', a, pub_out, duration=a.duration, match=a.n)
         while not ll._publishing(pub, Path(str(pub_out) + '.started')):
@@ -128,8 +128,8 @@ def main() -> int:
         drops = {}
         for name, st in diag.items():
             v = st['values']
-            for k in ('late', 'duplicate', 'invalid', 'dropped', 'rejected', 'overruns', 'queue_drops',
-                      'skipped', 'dropped_epochs'):
+            for k in ('late', 'duplicate', 'invalid', 'lost', 'lost_messages', 'dropped', 'rejected',
+                      'overruns', 'queue_drops', 'skipped', 'dropped_epochs'):
                 if k in v and v[k] not in ('0', 0):
                     drops[f'{name.split("/")[-1]}.{k}'] = v[k]
             if name.endswith('filter'):
@@ -137,9 +137,10 @@ def main() -> int:
         print(f'  /diagnostics drop counters (non-zero): {drops or "none"}')
         print(f'node exit: {"CRASHED" if crashed else f"code {rc}"}; stderr tail: '
               f'{(tmp / "node.err").read_text().strip()[-300:] or "-"}')
-        ok = not crashed and rc == 0 and growth <= 5.0 and (a.stress or dropped == 0)
+        # nothing measured (a run no longer than the warm-up, no output) is no pass
+        ok = not crashed and rc == 0 and growth <= 5.0 and (a.stress or dropped == 0) and len(lat) > 0
         if a.stress:
-            ok = ok and max_gap < 1000.0 and len(lat) > 0
+            ok = ok and max_gap < 1000.0
         print('PASS' if ok else 'FAIL')
     return 0
 

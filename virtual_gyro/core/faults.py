@@ -293,7 +293,14 @@ class FaultDetector:
             ok_ref = others.sum(axis=1) >= 1
             L[~ok_ref] = np.eye(3)
             A = np.linalg.inv(L)
-        ref = np.einsum('kab,kb->ka', A, np.einsum('kj,jab,kjb->ka', others.astype(float), self.info, Z))
+        oth = others.astype(float)
+        if small:
+            info_z = np.einsum('kj,jab,kjb->ka', oth, self.info, Z)
+        else:           # one matrix product per sensor: much faster on long blocks
+            info_z = np.zeros((B, 3))
+            for j in range(n):
+                info_z += oth[:, j, None] * (Z[:, j] @ self.info[j].T)
+        ref = np.einsum('kab,kb->ka', A, info_z)
         r = zz - ref
         age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
         sync = not age.any()

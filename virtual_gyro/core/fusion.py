@@ -462,7 +462,7 @@ class FusionEngine:
             seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
             sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
             yb = gyro - self.gyro_bias[sensor]
-            zb = np.einsum('kab,kb->ka', self.model.rot[sensor], yb)
+            zb = _rotate(self.model.rot, sensor, yb)
             ok, inf = self.faults.screen(sensor, body, gyro, zb, bad=~fin)
             if inf.any() or self.inflation.any():
                 infl = (body, inf, self.inflation.copy())
@@ -485,7 +485,7 @@ class FusionEngine:
             sensor, body, gyro, accel = sensor[ok], body[ok], gyro[ok], accel[ok]
         self.samples_used += np.bincount(sensor, minlength=self.n)
         y = gyro - self.gyro_bias[sensor]
-        acc_body = np.einsum('kab,kb->ka', self.model.rot[sensor], accel - self.accel_bias[sensor])
+        acc_body = _rotate(self.model.rot, sensor, accel - self.accel_bias[sensor])
 
         # epochs: runs of equal body stamp (or single samples)
         M = sensor.size
@@ -747,6 +747,19 @@ class FusionEngine:
 
 
 _EYE3 = np.eye(3)
+
+
+def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rot[sensor[k]] @ v[k] for every sample: one einsum for a few samples (a live epoch), one
+    matrix product per sensor for many (an offline block)."""
+    n = rot.shape[0]
+    if sensor.size <= 4 * n:
+        return np.einsum('kab,kb->ka', rot[sensor], v)
+    out = np.empty_like(v)
+    for i in range(n):
+        sel = sensor == i
+        out[sel] = v[sel] @ rot[i].T
+    return out
 
 
 def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, ...]:

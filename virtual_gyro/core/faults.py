@@ -236,7 +236,7 @@ class FaultDetector:
         real_sat = sat
         sat = sat | bad
         # each sensor at most once (the live node's one-epoch calls): vectorized over the sensors
-        small = B <= n and not np.any(np.bincount(s, minlength=n) > 1)
+        small = B <= n and len(set(s.tolist())) == B
         # --- repeats (stuck)
         prev = np.empty((B, 3))
         rep_run = np.zeros(B, dtype=np.int64)
@@ -287,7 +287,7 @@ class FaultDetector:
         # the matrices depend on the active set only: cached per set (steady state: no inversion)
         ent = self._entry(act[0]) if bool((act == act[0]).all()) else None
         if ent is not None:
-            A, ok_ref = ent[0][s], ent[3][s]
+            A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
         else:
             L = np.einsum('kj,jab->kab', others.astype(float), self.info)
             ok_ref = others.sum(axis=1) >= 1
@@ -305,7 +305,8 @@ class FaultDetector:
         age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
         sync = not age.any()
         # --- motion allowance m² (rad²/s²): scale factor × rate, timing × angular acceleration
-        tr_a = np.einsum('kaa->k', A)
+        if ent is None:
+            tr_a = np.einsum('kaa->k', A)
         pref = np.empty((B, 3))
         ptim = np.empty(B, dtype=np.int64)
         if small:
@@ -429,7 +430,7 @@ class FaultDetector:
             self._commit(s, t, g, zz, r, usable, real_sat, rep_run, sat_run, good_run, cnt, idx_of, e0,
                          win_rows, ref, ok_ref, mot, still)
         a[:e0] &= usable[:e0]
-        if e0:
+        if e0 and bool(np.any(st[:e0] == SUSPECT)):
             # suspect sensors (2 active): inflate the published covariance by d² (spike: r²)
             sus = st[:e0] == SUSPECT
             cur = np.where(sus[:, None], dwin[:e0] ** 2, 0.0)
@@ -437,6 +438,8 @@ class FaultDetector:
             infl[k0:k0 + e0] = cur
             self.unisolated_alarms += int(np.sum(sus & ((nis[:e0] > self.thr) | (wn[:e0] > self.thr))))
             self.inflation = cur[-1].copy()
+        elif e0:
+            self.inflation = np.zeros(3)
         if ev_k == B:
             return k0 + B
         # --- apply the event at ev_k (sample of sensor i)
@@ -544,7 +547,7 @@ class FaultDetector:
                                  + self.drift_var[:, None, None] * np.eye(3)[None])
             if len(self._cache) > 256:
                 self._cache.clear()
-            ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv)
+            ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv, np.einsum('kaa->k', A))
         return ent
 
     def _buf(self, i: int) -> tuple[np.ndarray, np.ndarray]:

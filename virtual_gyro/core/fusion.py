@@ -697,7 +697,10 @@ class FusionEngine:
         if sync:   # every epoch holds every sensor: the latest samples are the epoch's own
             lat[:] = acc_body.reshape(E, n, 3)[rec - 1]
             have[:] = True
-        if sensor.size:   # each sensor's last sample
+        if sync and E == 1:   # one epoch of every sensor, in sensor order
+            self.accel_last[:] = acc_body
+            self.accel_seen[:] = True
+        elif sensor.size:   # each sensor's last sample
             u, first_rev = np.unique(sensor[::-1], return_index=True)
             self.accel_last[u] = acc_body[sensor.size - 1 - first_rev]
             self.accel_seen[u] = True

@@ -182,7 +182,9 @@ class ConvergenceMonitor:
 
     def reset(self) -> None:
         self.keys: list[tuple[int, int]] = []
-        self.recent: list[tuple] = []   # per epoch (sensors, K, H, S_inv_blocks, P_post, Φ or None)
+        # the last max_period epochs (sensors, K, H, S_inv_blocks, P_post, Φ or None): a period is at
+        # most that long, and each item holds several (3N)² matrices (≈ 70 kB at N = 16)
+        self.recent: list[tuple] = []
         self.p = 0
         self.streak = 0
         self.snap: np.ndarray | None = None
@@ -218,7 +220,8 @@ class ConvergenceMonitor:
         self.count += 1
         if len(self.keys) > self.history:
             del self.keys[: len(self.keys) - self.history]
-            del self.recent[: len(self.recent) - self.history]
+        if len(self.recent) > self.max_period:
+            del self.recent[: len(self.recent) - self.max_period]
         if self.p and len(self.keys) > self.p and key == self.keys[-1 - self.p]:
             self.streak += 1
             self.seen[key] = self.count

@@ -290,6 +290,10 @@ class EstimateBatch:
 class FusionEngine:
     """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
 
+    #: entries of each matrix cache (transition per Δt, H/R per sensor pattern): each holds
+    #: (3N)² floats (18 kB at N = 16), so a lossy or jittered input must not grow them unbounded
+    CACHE_ENTRIES = 64
+
     def __init__(self, calibration: Calibration, params: FusionParams) -> None:
         params.validate()
         params.check_calibration(calibration)
@@ -416,7 +420,7 @@ class FusionEngine:
     def _transition(self, dt_ns: int) -> tuple:
         tr = self._trans.get(dt_ns)
         if tr is None:
-            if len(self._trans) > 4096:
+            if len(self._trans) > self.CACHE_ENTRIES:   # jittered stamps: every Δt is new
                 self._trans.clear()
             tr = self._trans[dt_ns] = self.model.transition(dt_ns * 1e-9)
         return tr
@@ -432,7 +436,7 @@ class FusionEngine:
             H_all, R_all = self._HR_all
             sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
             rows = (3 * np.array(sensors)[:, None] + np.arange(3)).reshape(-1)
-            if len(self._H) > 1024:      # lossy links: many patterns; bounded memory
+            if len(self._H) > self.CACHE_ENTRIES:      # lossy links: many patterns
                 self._H.clear()
             hr = self._H[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
         return hr

@@ -70,6 +70,7 @@ def role_publisher(a: argparse.Namespace) -> None:
     rng = np.random.default_rng(0)
     period_ns = round(1e9 / a.rate)
     chunk = int(a.rate)                      # one second of messages encoded at a time
+    sg, sa = GYRO_DENSITY * np.sqrt(a.rate), ACCEL_DENSITY * np.sqrt(a.rate)   # per-sample σ
     t0_stamp = time.time_ns() // period_ns * period_ns
     n_epochs = int(a.duration * a.rate)
     log = np.zeros((n_epochs, 2), dtype=np.int64)
@@ -80,8 +81,8 @@ def role_publisher(a: argparse.Namespace) -> None:
         m = min(chunk, n_epochs - k)
         stamps = t0_stamp + (k + np.arange(m, dtype=np.int64)) * period_ns
         payloads = [encode_imu_batch(ImuSeries(
-            topic=t, frame_id=f'imu{i}', stamp_ns=stamps, gyro=rng.normal(0, 0.01, (m, 3)),
-            accel=rng.normal(0, 0.05, (m, 3)) + [0, 0, 9.81])) for i, t in enumerate(topics(a.n))]
+            topic=t, frame_id=f'imu{i}', stamp_ns=stamps, gyro=rng.normal(0, sg, (m, 3)),
+            accel=rng.normal(0, sa, (m, 3)) + [0, 0, 9.81])) for i, t in enumerate(topics(a.n))]
         for j in range(m):
             due = t_start + (k + j) * period_ns
             while (now := time.monotonic_ns()) < due:
@@ -189,14 +190,20 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+#: the load's white noise densities (rad/s/√Hz, m/s²/√Hz): the calibration and the publisher agree,
+#: so the fault detector sees consistent sensors (as on a real, calibrated array)
+GYRO_DENSITY = 0.36 * np.pi / 180 / 60     # 0.36 °/√h
+ACCEL_DENSITY = 1e-3
+
+
 def write_calibration(path: Path, n: int, rate: float) -> None:
     from virtual_gyro.core.calibration import Calibration, NoiseTerms, SensorCalibration, save_calibration
     deg_h = np.pi / 180 / 3600
     sensors = [SensorCalibration(
         name=f'imu{i}', topic=t, rate_hz=rate,
-        gyro=NoiseTerms(noise_density=np.full(3, 0.36 * np.pi / 180 / 60),
+        gyro=NoiseTerms(noise_density=np.full(3, GYRO_DENSITY),
                         random_walk=np.full(3, 27 * deg_h / 60), bias_instability=np.full(3, 7.5 * deg_h)),
-        accel=NoiseTerms(noise_density=np.full(3, 1e-3)))
+        accel=NoiseTerms(noise_density=np.full(3, ACCEL_DENSITY)))
         for i, t in enumerate(topics(n))]
     save_calibration(Calibration(sensors, Calibration.identity_correlation(n),
                                  Calibration.identity_correlation(n), source={'bench': 'live_latency'}), path)

@@ -16,7 +16,7 @@ initial_rate_stddev: 1.0          # rad/s: prior standard deviation of the rate 
 fold_bias_instability: true       # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
 # accel_noise_density: 0.002      # m/s^2/sqrt(Hz) for sensors whose calibration has no accelerometer noise density; unset = 2e-3
 fast_path: true                   # frozen periodic gains once P has converged (exact to rounding; left wherever the pattern changes)
-fast_path_tol: 1.0e-8             # relative distance of P to its periodic fixed point before the fast path is entered
+fast_path_tol: 1.0e-5             # relative distance of P to its periodic fixed point before the fast path is entered
                                   #   (measured effect: ~1e-17 rad/s on ω, ~1e-14 rad/s on the biases)
 batch_synchronous: true           # samples with the same body stamp form one stacked update (the same estimate, fewer operations)
 smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth)

@@ -35,7 +35,7 @@
     fold_bias_instability: true     # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
     # accel_noise_density: 0.002    # m/s^2/sqrt(Hz) for sensors whose calibration has none; unset = 2e-3
     fast_path: true                 # frozen periodic gains once P has converged (exact to rounding)
-    fast_path_tol: 1.0e-8           # relative distance of P to its periodic fixed point before the fast path is entered
+    fast_path_tol: 1.0e-5           # relative distance of P to its periodic fixed point before the fast path is entered
     batch_synchronous: true         # samples with the same body stamp form one stacked update
     use_white_correlation: true     # stacked updates use the calibration's white-noise cross-correlation
     rate_model: random_walk         # random_walk = the paper's rate state; acceleration = add an angular-acceleration state

@@ -119,7 +119,7 @@ def mixed_rate_sim(duration=30.0, seed=2):
 @pytest.mark.parametrize('drop,rate_model', [(0.0, 'random_walk'), (1e-4, 'random_walk'),
                                              (0.0, 'acceleration'), ('mixed', 'random_walk')])
 def test_fast_path_equals_exact(drop, rate_model):
-    """The frozen periodic gains (entered at 1e-8 convergence, left at each dropout) == exact path."""
+    """The frozen periodic gains (entered at 1e-5 convergence, left at each dropout) == exact path."""
     sim = mixed_rate_sim() if drop == 'mixed' else fast_sim(drop=drop)
     cal = calibration_from_simulation(sim)
     res = []

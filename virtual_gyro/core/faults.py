@@ -152,6 +152,8 @@ class FaultDetector:
         self.ring_m = np.zeros((n, W))        # their motion allowances m (rad/s)
         self.rlen = np.zeros(n, dtype=np.int64)
         self.rhead = np.zeros(n, dtype=np.int64)
+        self.rsum = np.zeros((n, 3))          # running sums of ring and ring_m (refreshed per wrap)
+        self.rsum_m = np.zeros(n)
         self.base = np.zeros((n, 3))
         self.base_cnt = np.zeros(n)
         self.g_prev = np.full((n, 3), np.nan)
@@ -262,10 +264,27 @@ class FaultDetector:
             cnt[sel] = self.count[i] + 1 + np.arange(sel.size)
         usable = a & ~sat & (self.status[s] != EXCLUDED)
         # --- forward fill of every sensor's latest usable body reading (stamp ≤ t, same epoch incl.)
-        Z = np.empty((B, n, 3))
-        T = np.empty((B, n), dtype=np.int64)
-        SEEN = np.empty((B, n), dtype=bool)
-        if small:
+        # one epoch (the live node's call): every row sees the same latest readings
+        one = small and bool(t[0] == t[-1])
+        if not one:
+            Z = np.empty((B, n, 3))
+            T = np.empty((B, n), dtype=np.int64)
+            SEEN = np.empty((B, n), dtype=bool)
+        if one:
+            Zc, Tc, Sc = self.z_last.copy(), self.t_last.copy(), self.seen.copy()
+            su = s[usable]
+            Zc[su] = zz[usable]
+            Tc[su] = t[0]
+            Sc[su] = True
+            act_c = (self.status != EXCLUDED) & Sc
+            others = act_c[None, :] & (np.arange(n)[None, :] != s[:, None])
+            ent = self._entry(act_c)
+            A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
+            # Σ_{j≠i} Λ_j z_j = Σ_j Λ_j z_j − Λ_i z_i
+            lz = np.einsum('jab,jb->ja', self.info, np.where(act_c[:, None], Zc, 0.0))
+            info_z = lz.sum(axis=0)[None, :] - lz[s]
+            age = np.where(others, t[0] - Tc[None, :], 0).max(axis=1) * 1e-9
+        elif small:
             P = np.full(n, -1, dtype=np.int64)
             P[s[usable]] = np.flatnonzero(usable)
             Pj = np.maximum(P, 0)
@@ -281,28 +300,29 @@ class FaultDetector:
             Z[:, j] = np.where(have[:, None], zz[pj] if uj.size else 0.0, self.z_last[j])
             T[:, j] = np.where(have, t[pj] if uj.size else 0, self.t_last[j])
             SEEN[:, j] = have | self.seen[j]
-        act = (self.status != EXCLUDED)[None, :] & SEEN
-        others = act.copy()
-        others[np.arange(B), s] = False
-        # the matrices depend on the active set only: cached per set (steady state: no inversion)
-        ent = self._entry(act[0]) if bool((act == act[0]).all()) else None
-        if ent is not None:
-            A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
-        else:
-            L = np.einsum('kj,jab->kab', others.astype(float), self.info)
-            ok_ref = others.sum(axis=1) >= 1
-            L[~ok_ref] = np.eye(3)
-            A = np.linalg.inv(L)
-        oth = others.astype(float)
-        if small:
-            info_z = np.einsum('kj,jab,kjb->ka', oth, self.info, Z)
-        else:           # one matrix product per sensor: much faster on long blocks
-            info_z = np.zeros((B, 3))
-            for j in range(n):
-                info_z += oth[:, j, None] * (Z[:, j] @ self.info[j].T)
+        if not one:
+            act = (self.status != EXCLUDED)[None, :] & SEEN
+            others = act.copy()
+            others[np.arange(B), s] = False
+            # the matrices depend on the active set only: cached per set (steady state: no inversion)
+            ent = self._entry(act[0]) if bool((act == act[0]).all()) else None
+            if ent is not None:
+                A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
+            else:
+                L = np.einsum('kj,jab->kab', others.astype(float), self.info)
+                ok_ref = others.sum(axis=1) >= 1
+                L[~ok_ref] = np.eye(3)
+                A = np.linalg.inv(L)
+            oth = others.astype(float)
+            if small:
+                info_z = np.einsum('kj,jab,kjb->ka', oth, self.info, Z)
+            else:           # one matrix product per sensor: much faster on long blocks
+                info_z = np.zeros((B, 3))
+                for j in range(n):
+                    info_z += oth[:, j, None] * (Z[:, j] @ self.info[j].T)
+            age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
         ref = np.einsum('kab,kb->ka', A, info_z)
         r = zz - ref
-        age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
         sync = not age.any()
         # --- motion allowance m² (rad²/s²): scale factor × rate, timing × angular acceleration
         if ent is None:
@@ -362,12 +382,10 @@ class FaultDetector:
             rows = np.flatnonzero((np.arange(B) < spike_first) & a & ~sat & ok_ref)
             si = s[rows]
             W = cfg.window_samples
-            full = self.rlen[si] == W
-            w = np.where(full, W, self.rlen[si] + 1).astype(float)
-            m = (self.ring[si].sum(axis=1) - np.where(full[:, None], self.ring[si, self.rhead[si]], 0.0)
-                 + r[rows]) / w[:, None]
-            mw = (self.ring_m[si].sum(axis=1) - np.where(full, self.ring_m[si, self.rhead[si]], 0.0)
-                  + mot[rows]) / w
+            w = np.minimum(self.rlen[si] + 1, W).astype(float)
+            # the slot at the head is the oldest residual when the ring is full, else unused (0)
+            m = (self.rsum[si] - self.ring[si, self.rhead[si]] + r[rows]) / w[:, None]
+            mw = (self.rsum_m[si] - self.ring_m[si, self.rhead[si]] + mot[rows]) / w
             d = m - bprev[rows]
             Si = self._window_info(C[rows], w, si, mw, ent if sync else None)
             wn[rows] = np.einsum('ka,kab,kb->k', d, Si, d)
@@ -578,10 +596,18 @@ class FaultDetector:
         self.tref_last[s[q]] = t[q]
         w = win_rows[win_rows < e0]
         sw = s[w]
-        self.ring[sw, self.rhead[sw]] = r[w]
-        self.ring_m[sw, self.rhead[sw]] = mot[w]
-        self.rhead[sw] = (self.rhead[sw] + 1) % W
+        hd = self.rhead[sw]
+        self.rsum[sw] += r[w] - self.ring[sw, hd]
+        self.rsum_m[sw] += mot[w] - self.ring_m[sw, hd]
+        self.ring[sw, hd] = r[w]
+        self.ring_m[sw, hd] = mot[w]
+        hd = (hd + 1) % W
+        self.rhead[sw] = hd
         self.rlen[sw] = np.minimum(self.rlen[sw] + 1, W)
+        wrap = sw[hd == 0]
+        if wrap.size:      # re-sum once per W samples: the running sums do not drift
+            self.rsum[wrap] = self.ring[wrap].sum(axis=1)
+            self.rsum_m[wrap] = self.ring_m[wrap].sum(axis=1)
         ok = (self.status[sw] == OK) & still[w]
         wo, so = w[ok], sw[ok]
         al = np.maximum(1.0 / self.nb[so], 1.0 / (self.base_cnt[so] + 1))
@@ -627,6 +653,8 @@ class FaultDetector:
             self.ring_m[i, :new.shape[0]] = newm
             self.rlen[i] = new.shape[0]
             self.rhead[i] = new.shape[0] % W
+            self.rsum[i] = new.sum(axis=0)
+            self.rsum_m[i] = newm.sum()
             wu = w[still[w]]
             if self.status[i] == OK and wu.size:
                 _, self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])

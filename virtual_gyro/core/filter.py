@@ -7,8 +7,9 @@
   x_{m+1} = A x_m + u_m, and :func:`run_periodic` evaluates it for many periods at once
   (a Hillis-Steele scan of the affine recursion, in blocks). It is an exact-to-rounding
   replacement of the time-varying filter because it is entered only when P is within
-  ``tol`` (default 1e-8, relative) of its periodic fixed point; measured effect on ω: ~1e-17 rad/s,
-  on the biases ~1e-14 rad/s (the slow bias modes carry the remaining P error).
+  ``tol`` (default 1e-5, relative) of its periodic fixed point; measured effect on ω: ~1e-16 rad/s,
+  on the biases ~7e-11 rad/s (the slow bias modes carry the remaining P error; 1e-8 gives ~2e-14
+  but stays on the exact path about 1.5x longer: 28 k instead of 18 k epochs at 16 x 400 Hz).
 - Transitions: Φ = I for the paper's random-walk rate; with the angular-acceleration state each
   phase carries its Φ_j and F_j = (I - K_j H_j) Φ_j. The RTS smoother is
   :func:`virtual_gyro.core.fusion.smooth_all` (it needs the engine's records).
@@ -174,7 +175,7 @@ class ConvergenceMonitor:
     the contraction ρ = λ_max(A)^{2C}: dist ≤ 10·δ·ρ/(1-ρ). It fires when dist < ``tol``.
     """
 
-    def __init__(self, max_period: int = 64, tol: float = 1e-8, history: int = 1024) -> None:
+    def __init__(self, max_period: int = 64, tol: float = 1e-5, history: int = 1024) -> None:
         self.max_period = max_period
         self.tol = tol
         self.history = history

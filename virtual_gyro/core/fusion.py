@@ -100,7 +100,7 @@ class FusionParams:
     fold_bias_instability: bool = True
     accel_noise_density: float | None = None
     fast_path: bool = True
-    fast_path_tol: float = 1e-8
+    fast_path_tol: float = 1e-5
     batch_synchronous: bool = True
     smooth_omega_noise_density: float = 0.01
     use_white_correlation: bool = True

@@ -133,8 +133,12 @@ def main() -> int:
                 if k in v and v[k] not in ('0', 0):
                     drops[f'{name.split("/")[-1]}.{k}'] = v[k]
             if name.endswith('filter'):
-                print(f'  /diagnostics {name}: level {st["level"]}: {st["message"]}')
+                print(f'  /diagnostics {name}: level {st["level"]}: {st["message"]}; '
+                      f'executor {v.get("executor", "?")}')
         print(f'  /diagnostics drop counters (non-zero): {drops or "none"}')
+        for line in (tmp / 'node.err').read_text().splitlines():
+            if "executor" in line.lower() or "OVR" in line:
+                print(f"  node log: {line.strip()[:300]}")
         print(f'node exit: {"CRASHED" if crashed else f"code {rc}"}; stderr tail: '
               f'{(tmp / "node.err").read_text().strip()[-300:] or "-"}')
         # nothing measured (a run no longer than the warm-up, no output) is no pass

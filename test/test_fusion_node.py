@@ -305,6 +305,45 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
         np.testing.assert_allclose(s.gyro.bias, bias, atol=3e-3)
 
 
+def test_input_overrun_leaves_the_events_executor(exe, ros_domain, tmp_path):
+    """'auto' starts on the EventsExecutor; when more than 25% of the input is lost for 5 s it
+    switches to the SingleThreadedExecutor (the EventsExecutor's event queue grows without bound
+    under an overrun, and its timers starve), and the node goes on fusing and reporting."""
+    n, rate, nd = 3, 100.0, 1e-3
+    save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
+    params = write_params(tmp_path / 'p.yaml', {
+        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000})
+    series = static_series(n, 11.0, rate, np.zeros(3), nd)
+    t0 = int(series[0].stamp_ns[0])
+    lossy = t0 + int(2.0e9)          # from 2 s on, every other message never arrives: 50% lost
+    period = round(1e9 / rate)
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    with node, Graph(ros_domain) as g:
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray})
+        player = Player(g, series)
+        player.wait_matched(timeout=30)
+        player.play(speed=1.0, skip=lambda i, st: st >= lossy and ((st - t0) // period) % 2 == 1)
+        rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5)
+        diags = list(rec.msgs['/diagnostics'])
+        out = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+        rc = node.interrupt()
+    assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+    assert 'executor: events' in node.stderr
+    assert 'input overrun' in node.stderr and 'switching to the SingleThreadedExecutor' in node.stderr
+
+    def executor_of(msg):
+        f = next(s for s in msg.status if s.name.endswith(': filter'))
+        return {v.key: v.value for v in f.values}['executor']
+    kinds = [executor_of(m) for _, m in diags]
+    assert kinds[0] == 'events', kinds
+    switched = [k for k in kinds if k == 'single_threaded (input overrun)']
+    # 5 lossy seconds (from 2 s) before the switch at about 7-8 s, and it keeps reporting after
+    assert 1 <= len(switched) <= 5, kinds
+    # and it kept fusing through the switch: an estimate for every received epoch but a few
+    # (9 lossy s at 50 Hz + 2 s at 100 Hz = 650 epochs)
+    assert len(out) >= 600, len(out)
+
+
 def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):
     """use_sim_time: /clock drives the diagnostics timer (and timeouts); a backwards jump of the
     stamps (a bag restarting) resets the filter and the output resumes; the automatic

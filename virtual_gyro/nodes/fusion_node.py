@@ -82,8 +82,13 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     'zero_rate_still_threshold_rad_s': (0.005, 'rad/s: largest per-axis std of the fused rate when still'),
     'executor': ('auto', "'events' (rclpy.experimental.EventsExecutor: C++, ~3x less CPU per message), "
                  "'single_threaded' (rclpy's SingleThreadedExecutor) or 'auto' (events, but "
-                 "single_threaded with use_sim_time: the EventsExecutor's timers misfire on /clock)"),
+                 "single_threaded with use_sim_time: the EventsExecutor's timers misfire on /clock; "
+                 "and switching to single_threaded on an input overrun: the EventsExecutor's event "
+                 "queue would grow without bound)"),
 }
+#: input overrun (see _check_overrun): then 'auto' leaves the EventsExecutor
+OVERRUN_SHARE = 0.25
+OVERRUN_TICKS = 5
 READ_ONLY = ('input_topics', 'calibration_file', 'qos', 'qos_depth', 'executor')
 EXECUTORS = ('auto', 'events', 'single_threaded')
 
@@ -283,6 +288,13 @@ class FusionNode(Node):
         self._prev_lost = [0] * n
         self._prev_out = 0
         self._prev_diag_ns: int | None = None
+        #: the executor actually spinning the node (set by the entry point), and the overrun check
+        self.executor_kind = ''
+        self.overrun = False
+        self._overrun_ticks = 0
+        self._prev_io = (0, 0)
+        self._overrun_check = time.monotonic()
+        self._n_msgs = 0
 
         qos = _qos(self.settings.qos, self.settings.qos_depth)
         # every QoS event handler is one more entity in each executor wait: keep only the warning
@@ -365,6 +377,9 @@ class FusionNode(Node):
     # ------------------------------------------------------------------ data path
 
     def _on_raw(self, i: int, raw: bytes) -> None:
+        self._n_msgs += 1
+        if not self._n_msgs & 63:
+            self._check_overrun()
         try:
             stamp, frame, gyro, accel = decode_imu_one(raw)
         except ValueError:
@@ -488,6 +503,23 @@ class FusionNode(Node):
         if self.settings.zero_rate_auto:
             self._zero_rate(auto=True)
 
+    def _check_overrun(self) -> None:
+        """Input overrun: more than OVERRUN_SHARE of the expected messages lost (stamp gaps) in each
+        of OVERRUN_TICKS seconds in a row. Checked from the data path (every 64 messages, at most
+        once per second of wall time): an overrun EventsExecutor starves its timers."""
+        now = time.monotonic()
+        if now - self._overrun_check < 1.0:
+            return
+        self._overrun_check = now
+        lost = sum(st.lost for st in self.aligner.stats)
+        got = sum(st.accepted for st in self.aligner.stats)
+        d_lost, d_got = lost - self._prev_io[0], got - self._prev_io[1]
+        self._prev_io = (lost, got)
+        heavy = d_lost > OVERRUN_SHARE * (d_lost + d_got) and d_lost > 0
+        self._overrun_ticks = self._overrun_ticks + 1 if heavy else 0
+        if self._overrun_ticks >= OVERRUN_TICKS:
+            self.overrun = True
+
     def _publish_diagnostics(self) -> None:
         now = self.get_clock().now().nanoseconds
         self._log_events()
@@ -546,7 +578,7 @@ class FusionNode(Node):
                'pending_samples': self.aligner.pending(), 'resets': self.n_resets,
                'lost_messages': sum(st.lost for st in self.aligner.stats),
                'unpublishable_dropped': self.n_nonfinite,
-               'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}',
+               'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}', 'executor': self.executor_kind,
                'common_mode_bias': _vec(self.zero.offset)}
         fkv.update({k: v for k, v in health.items() if not isinstance(v, list | dict)})
         if isinstance(health.get('filter'), dict):
@@ -663,14 +695,28 @@ def _spin(args: Sequence[str] | None) -> int:
         if kind == 'auto':
             kind = 'single_threaded' if node.get_parameter('use_sim_time').value else 'events'
         node.get_logger().info(f'executor: {kind}')
+        node.executor_kind = kind
         if kind == 'events':
             from rclpy.experimental import EventsExecutor
             executor = EventsExecutor()
             executor.add_node(node)
+            fallback = node.settings.executor == 'auto'
             # (this EventsExecutor's spin() never runs timers here; spin_once does)
             while rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)
-        else:
+                if node.overrun and fallback:
+                    # it queues one event per arriving message, without bound (ros2/rclcpp#2771,
+                    # #3213): an input it cannot keep up with grows the process's memory forever
+                    node.get_logger().warning(
+                        f'input overrun: more than {OVERRUN_SHARE:.0%} of the messages lost for '
+                        f'{OVERRUN_TICKS} s; the EventsExecutor queues an event per message without '
+                        'bound, switching to the SingleThreadedExecutor (memory stays flat, losses '
+                        'are counted on /diagnostics)')
+                    executor.remove_node(node)
+                    executor.shutdown()
+                    kind = node.executor_kind = 'single_threaded (input overrun)'
+                    break
+        if kind != 'events':
             executor = SingleThreadedExecutor()
             executor.add_node(node)
             executor.spin()

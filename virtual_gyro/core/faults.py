@@ -156,6 +156,7 @@ class FaultDetector:
         self.rsum_m = np.zeros(n)
         self.base = np.zeros((n, 3))
         self.base_cnt = np.zeros(n)
+        self._base_after: dict[int, tuple[int, np.ndarray]] = {}
         self.g_prev = np.full((n, 3), np.nan)
         self.rep = np.zeros(n, dtype=np.int64)
         self.sat_run = np.zeros(n, dtype=np.int64)
@@ -263,13 +264,12 @@ class FaultDetector:
             sat_run[sel] = _run_lengths(sat[sel], self.sat_run[i])
             cnt[sel] = self.count[i] + 1 + np.arange(sel.size)
         usable = a & ~sat & (self.status[s] != EXCLUDED)
-        # --- forward fill of every sensor's latest usable body reading (stamp ≤ t, same epoch incl.)
-        # one epoch (the live node's call): every row sees the same latest readings
+        # --- every sensor's latest usable body reading as of each row (stamp ≤ t, same epoch incl.)
+        # and info_z = Σ_{j≠i} Λ_j z_j over the active others. Two shortcuts where each row's
+        # readings are those of its own epoch, Σ_{j≠i} = Σ_j − Λ_i z_i: one epoch (the live
+        # node's calls), and whole synchronous epochs with every active sensor usable (offline).
         one = small and bool(t[0] == t[-1])
-        if not one:
-            Z = np.empty((B, n, 3))
-            T = np.empty((B, n), dtype=np.int64)
-            SEEN = np.empty((B, n), dtype=bool)
+        width = 0 if small else self._sync_width(s, t, usable)
         if one:
             Zc, Tc, Sc = self.z_last.copy(), self.t_last.copy(), self.seen.copy()
             su = s[usable]
@@ -280,27 +280,37 @@ class FaultDetector:
             others = act_c[None, :] & (np.arange(n)[None, :] != s[:, None])
             ent = self._entry(act_c)
             A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
-            # Σ_{j≠i} Λ_j z_j = Σ_j Λ_j z_j − Λ_i z_i
             lz = np.einsum('jab,jb->ja', self.info, np.where(act_c[:, None], Zc, 0.0))
             info_z = lz.sum(axis=0)[None, :] - lz[s]
             age = np.where(others, t[0] - Tc[None, :], 0).max(axis=1) * 1e-9
-        elif small:
-            P = np.full(n, -1, dtype=np.int64)
-            P[s[usable]] = np.flatnonzero(usable)
-            Pj = np.maximum(P, 0)
-            Mk = (P >= 0)[None, :] & (t[Pj][None, :] <= t[:, None])
-            Z = np.where(Mk[:, :, None], zz[Pj][None], self.z_last[None])
-            T = np.where(Mk, t[Pj][None, :], self.t_last[None, :])
-            SEEN = Mk | self.seen[None, :]
-        for j in range(0 if small else n):
-            uj = idx_of[j][usable[idx_of[j]]]
-            pos = np.searchsorted(t[uj], t, side='right') - 1
-            have = pos >= 0
-            pj = uj[np.maximum(pos, 0)] if uj.size else np.zeros(B, dtype=np.int64)
-            Z[:, j] = np.where(have[:, None], zz[pj] if uj.size else 0.0, self.z_last[j])
-            T[:, j] = np.where(have, t[pj] if uj.size else 0, self.t_last[j])
-            SEEN[:, j] = have | self.seen[j]
-        if not one:
+        elif width:
+            act_c = np.zeros(n, dtype=bool)
+            act_c[s[:width]] = True
+            ent = self._entry(act_c)
+            A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
+            lz = np.matmul(self.info[s[:width]][None], zz.reshape(-1, width, 3, 1))[..., 0]
+            info_z = (lz.sum(axis=1)[:, None, :] - lz).reshape(B, 3)
+            age = np.zeros(B)
+        else:
+            Z = np.empty((B, n, 3))
+            T = np.empty((B, n), dtype=np.int64)
+            SEEN = np.empty((B, n), dtype=bool)
+            if small:
+                P = np.full(n, -1, dtype=np.int64)
+                P[s[usable]] = np.flatnonzero(usable)
+                Pj = np.maximum(P, 0)
+                Mk = (P >= 0)[None, :] & (t[Pj][None, :] <= t[:, None])
+                Z = np.where(Mk[:, :, None], zz[Pj][None], self.z_last[None])
+                T = np.where(Mk, t[Pj][None, :], self.t_last[None, :])
+                SEEN = Mk | self.seen[None, :]
+            for j in range(0 if small else n):
+                uj = idx_of[j][usable[idx_of[j]]]
+                pos = np.searchsorted(t[uj], t, side='right') - 1
+                have = pos >= 0
+                pj = uj[np.maximum(pos, 0)] if uj.size else np.zeros(B, dtype=np.int64)
+                Z[:, j] = np.where(have[:, None], zz[pj] if uj.size else 0.0, self.z_last[j])
+                T[:, j] = np.where(have, t[pj] if uj.size else 0, self.t_last[j])
+                SEEN[:, j] = have | self.seen[j]
             act = (self.status != EXCLUDED)[None, :] & SEEN
             others = act.copy()
             others[np.arange(B), s] = False
@@ -365,6 +375,7 @@ class FaultDetector:
             bprev = self.base[s]
         else:
             bprev = np.empty((B, 3))
+            self._base_after = {}
             for i in range(n):
                 bprev[idx_of[i]] = self._baseline(i, idx_of[i], cand, still, r)
         e = r - bprev
@@ -493,6 +504,25 @@ class FaultDetector:
             self._exclude(i, stamp, ev_kind)
         return k0 + e0
 
+    def _sync_width(self, s: np.ndarray, t: np.ndarray, usable: np.ndarray) -> int:
+        """Sensors per epoch if the block is whole epochs of the same sensors, every sample usable
+        and every active sensor heard of among them (no row uses an older reading), else 0."""
+        B = s.size
+        if not usable.all():
+            return 0
+        brk = np.flatnonzero(t[1:] != t[:-1])
+        m = int(brk[0]) + 1 if brk.size else B
+        if m < 2 or B % m:
+            return 0
+        S2, T2 = s.reshape(-1, m), t.reshape(-1, m)
+        if not (bool((S2 == S2[0]).all()) and bool((T2 == T2[:, :1]).all())):
+            return 0
+        present = np.zeros(self.n, dtype=bool)
+        present[S2[0]] = True
+        if bool(np.any((self.status != EXCLUDED) & self.seen & ~present)):
+            return 0
+        return m
+
     @property
     def unisolated(self) -> str:
         """'' or the test of a fault detected but not isolated (a 'suspect' sensor)."""
@@ -532,6 +562,7 @@ class FaultDetector:
         if self.status[i] != OK or not upd.size:
             return np.broadcast_to(self.base[i], (rows.size, 3))
         before, last = _ewma(r[upd], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+        self._base_after[i] = (upd.size, last)     # the commit's result when the block has no event
         after = np.vstack([before[1:], last[None]])
         pos = np.searchsorted(upd, rows, side='left') - 1
         return np.where((pos >= 0)[:, None], after[np.maximum(pos, 0)], self.base[i])
@@ -657,7 +688,11 @@ class FaultDetector:
             self.rsum_m[i] = newm.sum()
             wu = w[still[w]]
             if self.status[i] == OK and wu.size:
-                _, self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+                hit = self._base_after.get(i) if e0 == s.size else None
+                if hit is not None and hit[0] == wu.size:
+                    self.base[i] = hit[1]
+                else:
+                    _, self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
                 self.base_cnt[i] += wu.size
 
 

@@ -267,6 +267,37 @@ def test_bias_step_in_motion_is_still_detected():
     assert np.abs(err[:, 1]).max() < 0.02
 
 
+def test_quiet_epochs_take_the_full_paths_decisions(monkeypatch):
+    """The live node's steady state (one epoch of every sensor, nothing to decide) skips the event
+    bookkeeping; in motion, with imperfect sensors, a spike burst and a bias step, it gives the
+    same events and bit-identical estimates as the full one-epoch path, and it is the common case."""
+    from virtual_gyro.core.faults import FaultDetector
+    from virtual_gyro.core.fusion import merge_samples
+    sim, cal = _moving_array(seconds=12.0)
+    ser = _imperfect(sim)
+    s2 = ser[2]
+    t = (s2.stamp_ns - s2.stamp_ns[0]) * 1e-9
+    g = inject_fault(s2.gyro, s2.stamp_ns, 'spike_burst', 3.0, 4.0, 0.01, rate_hz=RATE)
+    g[t >= 8.0, 1] += 0.2
+    ser[2] = replace(s2, gyro=g)
+    runs = []
+    for quiet in (True, False):
+        if not quiet:
+            monkeypatch.setattr(FaultDetector, '_quiet_epoch', lambda *_a: False)
+        eng = FusionEngine(cal, FusionParams())
+        s, st, gg, a, body = merge_samples(eng, ser)
+        outs = [eng.process(s[k:k + 4], st[k:k + 4], gg[k:k + 4], a[k:k + 4], int(body[k + 3]))
+                for k in range(0, len(s), 4)]
+        runs.append((EstimateBatch.concat(outs), list(eng.faults.events), eng.faults.quiet_epochs))
+    (o1, ev1, q1), (o2, ev2, q2) = runs
+    assert ev1 and ev1 == ev2
+    whats = [w for _, _, w in ev1]
+    assert 'spike rejected' in whats and 'readmitted' in whats, whats
+    assert sum('excluded' in w for w in whats) >= 2, whats     # the burst, then the step
+    assert np.array_equal(o1.omega, o2.omega) and np.array_equal(o1.omega_cov, o2.omega_cov)
+    assert q2 == 0 and q1 > 0.5 * len(outs), (q1, len(outs))
+
+
 def test_quantization_enters_the_per_sample_noise():
     """R (and the detector's residual covariance) holds the per-sample variance N²·f + 2Q²·f²
     (white_noise_density): a sensor dominated by quantization is weighted by what it really shows.

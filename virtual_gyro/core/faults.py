@@ -164,6 +164,7 @@ class FaultDetector:
         self.spike_hist = [np.zeros(0, dtype=np.int64) for _ in range(n)]  # sample counters of spikes
         self.count = np.zeros(n, dtype=np.int64)          # samples seen per sensor
         self.unisolated_alarms = 0
+        self.quiet_epochs = 0          # epochs decided by _quiet_epoch
         self.inflation = np.zeros(3)
         self.events: list[tuple[int, int, str]] = []     # (stamp, sensor, what), last 1000
 
@@ -187,6 +188,8 @@ class FaultDetector:
         acc = np.ones(M, dtype=bool)
         infl = np.zeros((M, 3))
         if not self.cfg.enabled or M == 0:
+            return acc, infl
+        if M == self.n and self._quiet_epoch(sensor, body, raw, z):   # the live steady state
             return acc, infl
         k0 = 0
         while k0 < M:
@@ -348,13 +351,7 @@ class FaultDetector:
                 continue
             pref[q[0]], ptim[q[0]] = self.ref_last[i], self.tref_last[i]
             pref[q[1:]], ptim[q[1:]] = ref[q[:-1]], t[q[:-1]]
-        dtp = (t - ptim) * 1e-9
-        have_prev = (ptim >= 0) & (dtp > 0)
-        # only what stands out of ẑ's noise (3σ; Cov ẑ = A) counts as motion
-        dz2 = np.maximum(0.0, np.sum((ref - pref) ** 2, axis=1) - 18.0 * tr_a)
-        alpha2 = np.where(have_prev, dz2 / np.where(have_prev, dtp, 1.0) ** 2, 0.0)
-        m2 = ((cfg.scale_factor_tolerance ** 2) * np.maximum(0.0, np.sum(ref ** 2, axis=1) - 9.0 * tr_a)
-              + (cfg.timing_tolerance_s ** 2) * alpha2)
+        m2, alpha2 = self._motion(ref, pref, t - ptim, ptim >= 0, tr_a)
         m2[~ok_ref] = 0.0
         mot = np.sqrt(m2)
         if ent is not None and sync:
@@ -504,6 +501,62 @@ class FaultDetector:
             self._exclude(i, stamp, ev_kind)
         return k0 + e0
 
+    def _motion(self, ref: np.ndarray, pref: np.ndarray, dt_ns: np.ndarray, have: np.ndarray,
+                tr_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Motion allowance m² = (s_f·|ẑ|)² + (τ_d·|α̂|)² and α̂² (rad²/s⁴), from the reference ẑ,
+        the previous one (dt_ns before; ``have``: there is one) and tr Cov ẑ: only what stands
+        out of ẑ's noise (3σ) counts as motion."""
+        cfg = self.cfg
+        dtp = dt_ns * 1e-9
+        have_prev = have & (dtp > 0)
+        dz2 = np.maximum(0.0, np.sum((ref - pref) ** 2, axis=1) - 18.0 * tr_a)
+        alpha2 = np.where(have_prev, dz2 / np.where(have_prev, dtp, 1.0) ** 2, 0.0)
+        m2 = ((cfg.scale_factor_tolerance ** 2) * np.maximum(0.0, np.sum(ref ** 2, axis=1) - 9.0 * tr_a)
+              + (cfg.timing_tolerance_s ** 2) * alpha2)
+        return m2, alpha2
+
+    def _quiet_epoch(self, s: np.ndarray, t: np.ndarray, g: np.ndarray, zz: np.ndarray) -> bool:
+        """One epoch of every sensor (in order), all ok and seen, with nothing to decide: the
+        one-epoch path's arithmetic without its event bookkeeping (the same values, committed
+        by :meth:`_commit_small`). False when it is not such an epoch: then :meth:`_block` runs."""
+        cfg = self.cfg
+        n = self.n
+        if (n < 3 or t[0] != t[-1] or bool(self._bad.any()) or bool(self.status.any())
+                or not bool(self.seen.all())):
+            return False
+        if cfg.gyro_range is not None and bool((np.abs(g) >= cfg.gyro_range).any()):
+            return False
+        rep_run = np.where(np.all(g == self.g_prev, axis=1), self.rep + 1, 0)
+        if bool((rep_run + 1 >= self.stuck_k).any()):
+            return False
+        ent = self._entry(np.ones(n, dtype=bool))
+        A, C, tr_a = ent[0], ent[1], ent[5]
+        lz = np.einsum('jab,jb->ja', self.info, zz)
+        ref = np.einsum('kab,kb->ka', A, lz.sum(axis=0)[None, :] - lz)
+        r = zz - ref
+        m2, _ = self._motion(ref, self.ref_last, t - self.tref_last, self.tref_last >= 0, tr_a)
+        mot = np.sqrt(m2)
+        Ci = np.linalg.inv(C + m2[:, None, None] * np.eye(3)) if bool(m2.any()) else ent[2]
+        e = r - self.base
+        if bool((np.einsum('ka,kab,kb->k', e, Ci, e) > self.thr).any()):
+            return False
+        W = cfg.window_samples
+        ar = np.arange(n)
+        w = np.minimum(self.rlen + 1, W).astype(float)
+        m = (self.rsum - self.ring[ar, self.rhead] + r) / w[:, None]
+        mw = (self.rsum_m - self.ring_m[ar, self.rhead] + mot) / w
+        d = m - self.base
+        Si = self._window_info(C, w, ar, mw, ent)
+        if bool((np.einsum('ka,kab,kb->k', d, Si, d) > self.thr).any()):
+            return False
+        still = m2 <= ent[6] / (3.0 * W)
+        yes, zero = np.ones(n, dtype=bool), np.zeros(n, dtype=np.int64)
+        self._commit_small(s, t, g, zz, r, yes, np.zeros(n, dtype=bool), rep_run, zero, zero,
+                           self.count + 1, n, ar, ref, yes, mot, still)
+        self.inflation = np.zeros(3)
+        self.quiet_epochs += 1
+        return True
+
     def _sync_width(self, s: np.ndarray, t: np.ndarray, usable: np.ndarray) -> int:
         """Sensors per epoch if the block is whole epochs of the same sensors, every sample usable
         and every active sensor heard of among them (no row uses an older reading), else 0."""
@@ -596,7 +649,8 @@ class FaultDetector:
                                  + self.drift_var[:, None, None] * np.eye(3)[None])
             if len(self._cache) > 256:
                 self._cache.clear()
-            ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv, np.einsum('kaa->k', A))
+            ent = self._cache[key] = (A, C, np.linalg.inv(C), ok, Sinv, np.einsum('kaa->k', A),
+                                      np.einsum('kaa->k', C))
         return ent
 
     def _buf(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -464,7 +464,8 @@ class FusionEngine:
             # samples (dropped above) are shown to the detector too (in a row, they exclude)
             fin = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
             seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
-            sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
+            if not seen.all():
+                sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
             yb = gyro - self.gyro_bias[sensor]
             zb = _rotate(self.model.rot, sensor, yb)
             ok, inf = self.faults.screen(sensor, body, gyro, zb, bad=~fin)
@@ -479,8 +480,9 @@ class FusionEngine:
         else:
             ok = keep
             ref_t = None
-        sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
-        ok = ok[keep]
+        if not keep.all():
+            sensor, body, gyro, accel = sensor[keep], body[keep], gyro[keep], accel[keep]
+            ok = ok[keep]
         if sensor.size:
             self.last_stamp[sensor] = np.maximum(self.last_stamp[sensor], body)
         if ref_t is None:
@@ -625,7 +627,8 @@ class FusionEngine:
         """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
         M = sensor.size
         keep = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
-        np.add.at(self.nonfinite, sensor[~keep], 1)
+        if not keep.all():
+            np.add.at(self.nonfinite, sensor[~keep], 1)
         keep &= body > 0     # a zero or negative stamp (an unset header): dropped, in 'dropped'
         if M:
             order_ok = np.ones(M, dtype=bool)
@@ -640,7 +643,8 @@ class FusionEngine:
                 keep &= ~((body == lo) & self._in_last_epoch(sensor))
             if self.last_emitted is not None:
                 keep &= body > self.last_emitted
-        np.add.at(self.dropped, sensor[~keep], 1)
+        if not keep.all():
+            np.add.at(self.dropped, sensor[~keep], 1)
         return keep
 
     def _in_last_epoch(self, sensor: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import qos_profile_sensor_data
 from rosgraph import Graph, NodeProcess, Player, Recorder, reliable, write_params
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
@@ -306,26 +307,32 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
 
 
 def test_input_overrun_leaves_the_events_executor(exe, ros_domain, tmp_path):
-    """'auto' starts on the EventsExecutor; when more than 25% of the input is lost for 5 s it
-    switches to the SingleThreadedExecutor (the EventsExecutor's event queue grows without bound
-    under an overrun, and its timers starve), and the node goes on fusing and reporting."""
-    n, rate, nd = 3, 100.0, 1e-3
+    """'auto' starts on the EventsExecutor; an input it cannot keep up with (its thread never idles
+    and more than 25% of the messages are lost, for 5 s) makes it switch to the
+    SingleThreadedExecutor (the EventsExecutor's event queue grows without bound under an overrun,
+    and its timers starve), and the node goes on fusing and reporting. Losses alone (a lossy
+    link) do not."""
+    n, rate, nd = 4, 1000.0, 1e-3
     save_calibration(simple_calibration(n, rate, nd, 1e-6), tmp_path / 'cal.yaml')
     params = write_params(tmp_path / 'p.yaml', {
-        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'reliable', 'qos_depth': 2000})
-    series = static_series(n, 11.0, rate, np.zeros(3), nd)
+        'calibration_file': str(tmp_path / 'cal.yaml'), 'qos': 'sensor_data', 'qos_depth': 5})
+    series = static_series(n, 100.0, rate, np.zeros(3), nd)
     t0 = int(series[0].stamp_ns[0])
-    lossy = t0 + int(2.0e9)          # from 2 s on, every other message never arrives: 50% lost
     period = round(1e9 / rate)
     node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
     with node, Graph(ros_domain) as g:
-        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray})
-        player = Player(g, series)
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/diagnostics': DiagnosticArray},
+                       qos=qos_profile_sensor_data)
+        player = Player(g, series, qos=qos_profile_sensor_data)
         player.wait_matched(timeout=30)
-        player.play(speed=1.0, skip=lambda i, st: st >= lossy and ((st - t0) // period) % 2 == 1)
-        rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5)
+        # 3 s of a lossy link at the nominal rate (half the messages never sent): the node idles
+        player.play(speed=1.0, skip=lambda i, st: st >= t0 + int(3e9) or ((st - t0) // period) % 2 == 1)
+        lossy = list(rec.msgs['/diagnostics'])
+        # then 97 s of stamps at 10x real time (≈ 10 s of 40 k messages/s): far more than it takes
+        player.play(speed=10.0, skip=lambda i, st: st < t0 + int(3e9))
+        time.sleep(1.5)
         diags = list(rec.msgs['/diagnostics'])
-        out = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+        n_out = len(rec.msgs['/virtual_gyro/imu'])
         rc = node.interrupt()
     assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
     assert 'executor: events' in node.stderr
@@ -334,14 +341,11 @@ def test_input_overrun_leaves_the_events_executor(exe, ros_domain, tmp_path):
     def executor_of(msg):
         f = next(s for s in msg.status if s.name.endswith(': filter'))
         return {v.key: v.value for v in f.values}['executor']
+    assert lossy and all(executor_of(m) == 'events' for _, m in lossy), [executor_of(m) for _, m in lossy]
     kinds = [executor_of(m) for _, m in diags]
-    assert kinds[0] == 'events', kinds
-    switched = [k for k in kinds if k == 'single_threaded (input overrun)']
-    # 5 lossy seconds (from 2 s) before the switch at about 7-8 s, and it keeps reporting after
-    assert 1 <= len(switched) <= 5, kinds
-    # and it kept fusing through the switch: an estimate for every received epoch but a few
-    # (9 lossy s at 50 Hz + 2 s at 100 Hz = 650 epochs)
-    assert len(out) >= 600, len(out)
+    # after the switch the timers run again: diagnostics keep coming, and so did the output
+    assert kinds.count('single_threaded (input overrun)') >= 1, kinds
+    assert n_out > 1000, n_out
 
 
 def test_sim_time_backwards_jump_and_auto_zero_rate(exe, ros_domain, tmp_path):

@@ -88,6 +88,7 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
 }
 #: input overrun (see _check_overrun): then 'auto' leaves the EventsExecutor
 OVERRUN_SHARE = 0.25
+OVERRUN_BUSY = 0.97
 OVERRUN_TICKS = 5
 READ_ONLY = ('input_topics', 'calibration_file', 'qos', 'qos_depth', 'executor')
 EXECUTORS = ('auto', 'events', 'single_threaded')
@@ -294,6 +295,7 @@ class FusionNode(Node):
         self._overrun_ticks = 0
         self._prev_io = (0, 0)
         self._overrun_check = time.monotonic()
+        self._busy_s = _thread_busy_s()
         self._n_msgs = 0
 
         qos = _qos(self.settings.qos, self.settings.qos_depth)
@@ -504,18 +506,22 @@ class FusionNode(Node):
             self._zero_rate(auto=True)
 
     def _check_overrun(self) -> None:
-        """Input overrun: more than OVERRUN_SHARE of the expected messages lost (stamp gaps) in each
-        of OVERRUN_TICKS seconds in a row. Checked from the data path (every 64 messages, at most
-        once per second of wall time): an overrun EventsExecutor starves its timers."""
+        """Input overrun: in each of OVERRUN_TICKS seconds in a row, the executor thread never idled
+        (running or waiting for a CPU ≥ OVERRUN_BUSY of the time) and more than OVERRUN_SHARE of
+        the expected messages were lost (stamp gaps). Losses alone may be the link's or a stall's.
+        Checked from the data path (every 64 messages, at most once per second of wall time): an
+        overrun EventsExecutor starves its timers."""
         now = time.monotonic()
         if now - self._overrun_check < 1.0:
             return
-        self._overrun_check = now
+        busy_s = _thread_busy_s()
+        busy = (busy_s - self._busy_s) / (now - self._overrun_check)
+        self._overrun_check, self._busy_s = now, busy_s
         lost = sum(st.lost for st in self.aligner.stats)
         got = sum(st.accepted for st in self.aligner.stats)
         d_lost, d_got = lost - self._prev_io[0], got - self._prev_io[1]
         self._prev_io = (lost, got)
-        heavy = d_lost > OVERRUN_SHARE * (d_lost + d_got) and d_lost > 0
+        heavy = busy >= OVERRUN_BUSY and d_lost > OVERRUN_SHARE * (d_lost + d_got) and d_lost > 0
         self._overrun_ticks = self._overrun_ticks + 1 if heavy else 0
         if self._overrun_ticks >= OVERRUN_TICKS:
             self.overrun = True
@@ -628,6 +634,17 @@ class FusionNode(Node):
         resp.success, resp.message = True, f'gyro biases written to {self.cal_path}{note}'
         self.get_logger().info(resp.message)
         return resp
+
+
+def _thread_busy_s() -> float:
+    """Seconds the calling thread has been running or runnable (waiting for a CPU): Linux
+    schedstat; elsewhere its CPU time."""
+    try:
+        with open('/proc/thread-self/schedstat') as f:
+            run_ns, wait_ns, _ = f.read().split()
+        return (int(run_ns) + int(wait_ns)) * 1e-9
+    except (OSError, ValueError):
+        return time.thread_time()
 
 
 def calibration_with_bias(cal: Calibration, biases: np.ndarray, rot: np.ndarray,

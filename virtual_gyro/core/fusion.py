@@ -775,18 +775,44 @@ def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, .
     Returns (sensor, header stamp, gyro, accel, body stamp), ready for :meth:`FusionEngine.process`.
     Duplicate (body stamp, sensor) samples are kept once (the first in log order).
     """
-    if len(series) != engine.n:
-        raise ValueError(f'expected {engine.n} series, got {len(series)}')
+    return _merge(engine, series)[:5]
+
+
+def _merge(engine: FusionEngine, series: Sequence) -> tuple:
+    """:func:`merge_samples` plus the sample index of every epoch start when known (else None).
+
+    Inputs stamped in lock step (the same strictly increasing body stamps on every sensor, as a
+    synchronously sampled array gives) are interleaved without a sort; anything else takes the
+    sort by (body stamp, sensor) below. Both give the same arrays.
+    """
+    n = engine.n
+    if len(series) != n:
+        raise ValueError(f'expected {n} series, got {len(series)}')
+    sts = [np.asarray(x.stamp_ns, dtype=np.int64) for x in series]
+    bodies = [st + engine.offsets_ns[i] for i, st in enumerate(sts)]   # = engine.body_stamp
+    sync = _lockstep(bodies)
+    if sync:
+        L = bodies[0].size
+        s = np.tile(np.arange(n, dtype=np.int64), L)
+        st = np.stack(sts, axis=1).reshape(-1)
+        g, a = _interleave([x.gyro for x in series]), _interleave([x.accel for x in series])
+        body = np.repeat(bodies[0], n)
+        return s, st, g, a, body, np.arange(0, L * n, n)
     s = np.concatenate([np.full(len(x), i, dtype=np.int64) for i, x in enumerate(series)])
-    st = np.concatenate([x.stamp_ns for x in series]).astype(np.int64)
-    g = np.concatenate([x.gyro for x in series])
-    a = np.concatenate([x.accel for x in series])
-    body = engine.body_stamp(s, st)
-    if body.size and engine.n < 64 and int(body.max()) - int(body.min()) < (1 << 56):
-        o = np.argsort(((body - body.min()) << 6) | s, kind='stable')   # each series is mostly sorted
+    st = np.concatenate(sts)
+    body = np.concatenate(bodies)
+    if body.size and n < 64 and int(body.max()) - int(body.min()) < (1 << 56):
+        key = body - body.min()
+        key <<= 6
+        key |= s
+        o = np.argsort(key, kind='stable')   # each series is mostly sorted: timsort merges the runs
+        del key
     else:
         o = np.lexsort((s, body))
-    s, st, g, a, body = s[o], st[o], g[o], a[o], body[o]
+    g = np.concatenate([x.gyro for x in series])
+    a = np.concatenate([x.accel for x in series])
+    s, st, body = s[o], st[o], body[o]
+    g, a = np.take(g, o, axis=0), np.take(a, o, axis=0)
     if s.size > 1:
         dup = np.zeros(s.size, dtype=bool)
         dup[1:] = (body[1:] == body[:-1]) & (s[1:] == s[:-1])
@@ -795,7 +821,31 @@ def merge_samples(engine: FusionEngine, series: Sequence) -> tuple[np.ndarray, .
                 engine.input_counts[int(i)]['duplicates'] += int(np.sum(s[dup] == i))
             keep = ~dup
             s, st, g, a, body = s[keep], st[keep], g[keep], a[keep], body[keep]
-    return s, st, g, a, body
+    return s, st, g, a, body, None
+
+
+def _interleave(rows: Sequence[np.ndarray]) -> np.ndarray:
+    """Row k of every array, in turn: ``np.stack(rows, axis=1).reshape(-1, C)``, copying whole rows."""
+    v = [np.asarray(r) for r in rows]
+    dt = np.result_type(*v)
+    c = v[0].shape[1]
+    if all(r.dtype == dt and r.ndim == 2 and r.shape[1] == c and r.flags.c_contiguous for r in v):
+        row = np.dtype([('r', dt, (c,))])      # one item per row: a row is copied as one block
+        return np.stack([r.view(row).reshape(-1) for r in v], axis=1).view(dt).reshape(-1, c)
+    out = np.empty((v[0].shape[0], len(v), c), dtype=dt)
+    for i, r in enumerate(v):
+        out[:, i] = r
+    return out.reshape(-1, c)
+
+
+def _lockstep(bodies: Sequence[np.ndarray]) -> bool:
+    """True if every sensor has the same strictly increasing body stamps (and there are some)."""
+    b0 = bodies[0]
+    if b0.size == 0 or any(b.size != b0.size for b in bodies):
+        return False
+    if not (b0[1:] > b0[:-1]).all():
+        return False
+    return all(np.array_equal(b, b0) for b in bodies[1:])
 
 
 @dataclass
@@ -829,29 +879,52 @@ def screen_inputs(engine: FusionEngine, series: Sequence) -> list[list[_Part]]:
         g, a = np.asarray(x.gyro, float), np.asarray(x.accel, float)
         good = st > 0
         c = engine.input_counts[i]
-        c['bad_stamps'] += int((~good).sum())
-        st, g, a = st[good], g[good], a[good]
+        bad = st.size - int(np.count_nonzero(good))
+        c['bad_stamps'] += bad
+        if bad:
+            st, g, a = st[good], g[good], a[good]
         d = np.diff(st)
-        cut = np.flatnonzero(d < -thr) + 1
-        c['restarts'] += int(cut.size)
-        c['out_of_order'] += int(np.sum((d < 0) & (d >= -thr)))
+        back = d < 0
+        if back.any():
+            cut = np.flatnonzero(d < -thr) + 1
+            c['restarts'] += int(cut.size)
+            c['out_of_order'] += int(np.count_nonzero(back & (d >= -thr)))
+        else:
+            cut = np.zeros(0, np.int64)
         bounds = np.r_[0, cut, st.size]
         parts = [_Part(st[b0:b1], g[b0:b1], a[b0:b1]) for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True)]
         segs.append(parts)
         rate = engine.cal.sensors[i].rate_hz
         name = engine.cal.sensors[i].name
-        for p in parts:
+        for b0, b1, p in zip(bounds[:-1].tolist(), bounds[1:].tolist(), parts, strict=True):
             h = len(p) // 2
-            for q in (p.stamp_ns[:h], p.stamp_ns[h:]):
-                dd = np.diff(np.sort(q))
+            for q0, q1 in ((b0, b0 + h), (b0 + h, b1)):
+                dd = _sorted_steps(st, d, back, q0, q1)
                 dd = dd[dd > 0]
                 if dd.size >= 10:
-                    r = 1e9 / float(np.median(dd))
+                    r = 1e9 / _median(dd)
                     if abs(r / rate - 1) > 0.1:
                         engine.warn(f'sensor {name}: rate {r:.4g} Hz in part of the input, the '
                                     f'calibration says {rate:.4g} Hz (noise model assumes the latter)')
                         break
     return segs
+
+
+def _sorted_steps(st: np.ndarray, d: np.ndarray, back: np.ndarray, q0: int, q1: int) -> np.ndarray:
+    """``np.diff(np.sort(st[q0:q1]))``; the steps ``d = np.diff(st)`` as they are if that part is sorted."""
+    if q1 - q0 < 2:
+        return d[:0]
+    if not back[q0:q1 - 1].any():
+        return d[q0:q1 - 1]
+    return np.diff(np.sort(st[q0:q1]))
+
+
+def _median(v: np.ndarray) -> float:
+    """``float(np.median(v))`` (a constant ``v``, the usual steady rate, without the partition)."""
+    lo, hi = v.min(), v.max()
+    if lo == hi:
+        return float(np.median(v[:1]))
+    return float(np.median(v))
 
 
 def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000,
@@ -871,11 +944,11 @@ def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000
 
 
 def _fuse_sorted(engine: FusionEngine, series: Sequence, chunk_epochs: int, progress) -> EstimateBatch:
-    s, st, g, a, body = merge_samples(engine, series)
+    s, st, g, a, body, starts = _merge(engine, series)
     M = s.size
     if M == 0:
         return EstimateBatch.empty(engine.n)
-    cuts = np.flatnonzero(np.diff(body) != 0) + 1
+    cuts = np.flatnonzero(np.diff(body) != 0) + 1 if starts is None else starts[1:]
     bounds = np.r_[0, cuts[chunk_epochs - 1::chunk_epochs], M]
     bounds = np.unique(bounds)
     parts = []

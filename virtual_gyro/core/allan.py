@@ -662,11 +662,11 @@ def bias_stability(segments: Sequence[np.ndarray], dt: float, window_s: float) -
     for seg in segments:
         seg = np.asarray(seg, dtype=float).reshape(len(seg), -1)
         nw = len(seg) // k
-        if nw:
-            means.append(seg[: nw * k].reshape(nw, k, -1).mean(axis=1))
+        if nw:   # (a window of one sample is its own mean: no copy)
+            means.append(seg[:nw] if k == 1 else seg[: nw * k].reshape(nw, k, -1).mean(axis=1))
     if not means:
         return np.full(np.asarray(segments[0]).reshape(len(segments[0]), -1).shape[1], np.nan)
-    allm = np.concatenate(means, axis=0)
+    allm = means[0] if len(means) == 1 else np.concatenate(means, axis=0)
     if len(allm) < 2:
         return np.full(allm.shape[1], np.nan)
     return allm.std(axis=0, ddof=1)

@@ -14,6 +14,7 @@ import os
 import sqlite3
 import struct
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
@@ -874,7 +875,7 @@ def _outs(path: Path, imu: Sequence[ImuSeries], vectors: Sequence[Vector3Series]
             raise UserError(f'{path}: topic {o.topic}: given twice')
         seen.add(o.topic)
         for name, v in o.values.items():
-            if not np.isfinite(v).all():
+            if not np.isfinite(v[:1] if v.ndim == 2 and v.strides[0] == 0 else v).all():
                 raise UserError(f'{path}: topic {o.topic}: {name} holds NaN or infinite values; '
                                 'refusing to write')
         try:
@@ -910,9 +911,54 @@ def _w_map_str(d: dict[str, str]) -> bytes:
     return _U32.pack(len(body)) + body
 
 
+_SEP = '=' * 80 + '\n'
+_HEADER_DEFS = (_SEP + 'MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n'
+                + _SEP + 'MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n')
+_VECTOR3_DEF = _SEP + 'MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n'
+#: (message definition, RIHS01 hash) of the written types, as rosbags' Jazzy typestore gives them
+#: (test_bag_io checks they still match): writing then needs no typestore (~0.1 s to import)
+_TYPE_INFO = {
+    IMU_TYPE: (
+        'std_msgs/Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n'
+        'geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n'
+        'geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n'
+        + _HEADER_DEFS + _SEP + 'MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n'
+        + _VECTOR3_DEF,
+        'RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b'),
+    VECTOR3_TYPE: (
+        'std_msgs/Header header\ngeometry_msgs/Vector3 vector\n' + _HEADER_DEFS + _VECTOR3_DEF,
+        'RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a'),
+}
+
+
+@cache
 def _type_info(msgtype: str) -> tuple[str, str]:
+    """(ros2msg definition, RIHS01 type hash) of a message type."""
+    if msgtype in _TYPE_INFO:
+        return _TYPE_INFO[msgtype]
     ts = _typestore()
     return ts.generate_msgdef(msgtype, ros_version=2)[0], ts.hash_rihs01(msgtype)
+
+
+def _compress_workers() -> int:
+    """Threads compressing chunks while the next is built: two on a multi-core machine."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return 2 if n > 1 else 1
+
+
+def _record_template(o: _Out, dt: np.dtype, channel: int) -> tuple[np.ndarray, list[str]]:
+    """The bytes shared by every record of ``o`` (header, encapsulation, frame_id and the constant
+    fields: broadcast views, e.g. REP 145 orientation defaults) and the names of the other fields."""
+    const = {n: v[:1] for n, v in o.values.items() if v.ndim == 2 and len(v) and v.strides[0] == 0}
+    t = np.zeros(1, dtype=dt)
+    t['op'] = 0x05
+    t['reclen'] = _PREFIX - 9 + o.size
+    t['channel'] = channel
+    imu_cdr.fill_stamped(t, np.zeros(1, np.int64), o.frame_id, const)
+    return t.view(np.uint8).copy(), [n for n in o.values if n not in const]
 
 
 def _write_mcap(dst: Path, outs: list[_Out], metadata_text: str, chunk_bytes: int, compression: str | None,
@@ -938,64 +984,80 @@ def _write_mcap(dst: Path, outs: list[_Out], metadata_text: str, chunk_bytes: in
                            side='left') + 1 if ends.size else np.zeros(0, np.int64)
     bounds = np.unique(np.concatenate([[0], cuts, [tix.size]])).tolist() if tix.size else [0]
     dtypes = [_record_dtype(o.size, o.fields) for o in outs]
-    same = len(set(dtypes)) == 1
-    comp = zstandard.ZstdCompressor(level=level) if compression == 'zstd' else None
-    comp_name = 'zstd' if comp else ''
-    scratch = (_Scratch(), _Scratch())  # chunk j is built while chunk j - 1 is compressed
+    templates = [_record_template(o, dt, ti + 1) for ti, (o, dt) in enumerate(zip(outs, dtypes, strict=True))]
+    comp_name = 'zstd' if compression == 'zstd' else ''
+    workers = _compress_workers() if comp_name else 1
+    local = threading.local()
+    # chunk j is built in scratch[j % (workers + 1)] while the workers compress the `workers` before it
+    scratch = [_Scratch() for _ in range(workers + 1)]
 
-    def records(ti: int, rows: np.ndarray, logs: np.ndarray) -> np.ndarray:
-        """Complete MCAP Message records (header + CDR payload) of rows of topic ``ti``."""
+    def fill(rec: np.ndarray, rec_bytes: np.ndarray, ti: int, rows: np.ndarray, logs: np.ndarray) -> None:
+        """Complete MCAP Message records (header + CDR payload) of rows of topic ``ti`` into ``rec``
+        (``rec_bytes``: the same memory as (k, itemsize) uint8)."""
         o = outs[ti]
+        tmpl, variable = templates[ti]
         k = rows.size
         sl = slice(int(rows[0]), int(rows[-1]) + 1) if int(rows[-1]) - int(rows[0]) + 1 == k else rows
-        rec = np.empty(k, dtype=dtypes[ti])  # (every byte is covered by a field)
-        rec['op'] = 0x05
-        rec['reclen'] = _PREFIX - 9 + o.size
-        rec['channel'] = ti + 1
+        rec_bytes[:] = tmpl    # the constant bytes (every byte is covered by a field)
         rec['seq'] = rows
         rec['log'] = logs
         rec['pub'] = logs
-        imu_cdr.fill_stamped(rec, o.stamp_ns[sl], o.frame_id, {n: v[sl] for n, v in o.values.items()})
-        return rec
+        sec, nsec = imu_cdr.split_stamp(o.stamp_ns[sl])
+        rec['sec'] = sec
+        rec['nanosec'] = nsec
+        for n in variable:
+            rec[n] = o.values[n][sl]
 
     def build(j: int, a: int, z: int) -> tuple[np.ndarray, list]:
         """The uncompressed records of messages a..z (global order) and their per-channel index."""
         t_c, r_c, l_c = tix[a:z], rix[a:z], log[a:z]
         pos = np.concatenate([[0], ends[a:z - 1] - (ends[a - 1] if a else 0)]).astype(np.int64)
         usize = int(ends[z - 1] - (ends[a - 1] if a else 0))
-        buf = scratch[j % 2].get('chunk', usize)
-        rows2d = buf.reshape(-1, int(rsize[0])) if same else None
+        buf = scratch[j % len(scratch)].get('chunk', usize)
+        one = t_c.size and int(t_c[0]) == int(t_c[-1]) and (t_c == t_c[0]).all()
         index_parts = []
-        for ti in np.unique(t_c).tolist():
-            sel = np.flatnonzero(t_c == ti)
-            rec = records(ti, r_c[sel], l_c[sel])
+        for ti in ([int(t_c[0])] if one else np.unique(t_c).tolist()):
+            sel = slice(None) if one else np.flatnonzero(t_c == ti)
             p = pos[sel]
-            if same:
-                rows2d[sel] = rec.view(np.uint8).reshape(sel.size, -1)  # (uint8 rows: fast fancy copy)
+            k = p.size
+            rs = int(rsize[ti])
+            step = int(p[1] - p[0]) if k > 1 else rs
+            if k == 1 or (step >= rs and bool((np.diff(p) == step).all())):
+                # evenly spaced records (one topic, or topics in turn): filled in place in the chunk
+                at = buf[int(p[0]):]
+                rec = np.ndarray((k,), dtype=dtypes[ti], buffer=at, strides=(step,))
+                fill(rec, np.lib.stride_tricks.as_strided(at, shape=(k, rs), strides=(step, 1)),
+                     ti, r_c[sel], l_c[sel])
             else:
-                rs = int(rsize[ti])
+                rec = np.empty(k, dtype=dtypes[ti])
+                fill(rec, rec.view(np.uint8).reshape(k, rs), ti, r_c[sel], l_c[sel])
                 win = np.lib.stride_tricks.as_strided(buf, shape=(usize - rs + 1, rs), strides=(1, 1))
-                win[p] = rec.view(np.uint8).reshape(sel.size, rs)
+                win[p] = rec.view(np.uint8).reshape(k, rs)
             index_parts.append((ti + 1, np.stack([l_c[sel], p], axis=1).astype('<u8')))
         return buf, index_parts
 
     def squeeze(buf: np.ndarray) -> bytes | np.ndarray:
-        return comp.compress(buf) if comp else buf
+        if not comp_name:
+            return buf
+        comp = getattr(local, 'comp', None)
+        if comp is None:   # one compressor per worker thread (they are not thread-safe)
+            comp = local.comp = zstandard.ZstdCompressor(level=level)
+        return comp.compress(buf)
 
     chunk_index = []
-    with open(dst, 'wb') as fh, ThreadPoolExecutor(1) as pool:
+    with open(dst, 'wb') as fh, ThreadPoolExecutor(workers) as pool:
         fh.write(MCAP_MAGIC)
         fh.write(_w_rec(0x01, _w_str('ros2') + _w_str('virtual_gyro')))
         fh.write(schema_recs + channel_recs)
         spans = list(zip(bounds[:-1], bounds[1:], strict=True))
         queue: list = []
-        for j in range(len(spans) + 1):
-            if j < len(spans):  # build chunk j while the worker compresses chunk j - 1
+        for j in range(len(spans) + workers):
+            if j < len(spans):  # build chunk j while the workers compress the ones before it
                 a, z = spans[j]
                 buf, index_parts = build(j, a, z)
                 queue.append((pool.submit(squeeze, buf), buf.size, index_parts,
                               int(log[a:z].min()), int(log[a:z].max())))
-            if len(queue) < 2 and j < len(spans):
+            if not queue or (len(queue) < workers + 1 and j < len(spans)):
                 continue
             fut, usize, index_parts, t0, t1 = queue.pop(0)
             data = fut.result()

@@ -181,9 +181,12 @@ def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequenc
 def fused_series(out: EstimateBatch, topic: str, frame_id: str) -> ImuSeries:
     """The fused estimates as an Imu topic (REP 145: orientation_covariance[0] = -1)."""
     k = len(out)
+    # the constant fields as read-only broadcast views: no memory per message, written from one row
     return ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=out.stamp_ns, gyro=out.omega,
                      accel=out.accel, recv_ns=out.stamp_ns, gyro_cov=out.omega_cov.reshape(k, 9),
-                     accel_cov=out.accel_cov.reshape(k, 9))
+                     accel_cov=out.accel_cov.reshape(k, 9),
+                     orientation=np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (k, 4)),
+                     orientation_cov=np.broadcast_to(np.array([-1.0] + [0.0] * 8), (k, 9)))
 
 
 def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str],
@@ -198,9 +201,23 @@ def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str],
 
 
 def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
+    """The truth rate (M, 3) linearly interpolated at ``stamps`` (int64 ns)."""
+    if _at_truth_stamps(truth, stamps):
+        return np.asarray(truth.gyro, dtype=float)   # what np.interp gives at its own nodes
     t = (truth.stamp_ns - truth.stamp_ns[0]).astype(float)
     q = (np.asarray(stamps) - truth.stamp_ns[0]).astype(float)
     return np.stack([np.interp(q, t, truth.gyro[:, a]) for a in range(3)], axis=1)
+
+
+def _at_truth_stamps(truth: ImuSeries, stamps: np.ndarray) -> bool:
+    """True if ``stamps`` are the truth's own (strictly increasing, finite rates): no interpolation."""
+    ts = truth.stamp_ns
+    stamps = np.asarray(stamps)
+    if stamps.shape != ts.shape or ts.size < 2 or not np.array_equal(stamps, ts):
+        return False
+    if int(ts[-1]) - int(ts[0]) >= 1 << 53 or not (ts[1:] > ts[:-1]).all():
+        return False
+    return bool(np.isfinite(truth.gyro).all())
 
 
 def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[str, EstimateBatch],
@@ -215,7 +232,7 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
     rows = []
     for i, s in enumerate(series):
         yb = (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T
-        body = engine.body_stamp(np.full(len(s), i), s.stamp_ns)
+        body = np.asarray(s.stamp_ns, dtype=np.int64) + engine.offsets_ns[i]   # engine.body_stamp
         err = yb - interp_truth(truth, body) if truth is not None else None
         rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
                                  1.0 / cal.sensors[i].rate_hz, err, curve))

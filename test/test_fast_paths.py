@@ -148,3 +148,22 @@ def test_interp_truth_shortcut(sim) -> None:
     tq = (q - truth.stamp_ns[0]).astype(float)
     np.testing.assert_array_equal(interp_truth(truth, q),
                                   np.stack([np.interp(tq, t, truth.gyro[:, a]) for a in range(3)], axis=1))
+
+
+@pytest.mark.parametrize('fork', [True, False])
+def test_input_rows_in_a_child_are_the_same(sim, monkeypatch, fork) -> None:
+    from virtual_gyro.tools.fuse_bag import input_rows, start_input_rows
+    s, cal = sim
+    if not fork:
+        monkeypatch.setenv('VG_NO_FORK', '1')
+    eng = FusionEngine(cal, FusionParams())
+    got = start_input_rows(eng, s.sensors, s.truth, curve=True)()
+    want = input_rows(eng, s.sensors, s.truth, curve=True)
+    assert [r.name for r in got] == [r.name for r in want]
+    for g, w in zip(got, want, strict=True):
+        for k in w.adev:
+            np.testing.assert_array_equal(g.adev[k], w.adev[k])      # (nan where too short)
+        for k in w.bias_stability:
+            np.testing.assert_array_equal(g.bias_stability[k], w.bias_stability[k])
+        assert (g.rms_error, g.max_error) == (w.rms_error, w.max_error)
+        np.testing.assert_array_equal(g.adev_curve, w.adev_curve)

@@ -40,7 +40,7 @@ import argparse  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -227,6 +227,12 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
     With a truth topic the statistics are of the error against it (so motion does not enter the
     Allan deviation); without, of the rate itself (a static recording, as in the paper).
     """
+    return input_rows(engine, series, truth, curve), fused_rows(engine, fused, truth, curve)
+
+
+def input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+               curve: bool = True) -> list:
+    """The table rows of the inputs (see :func:`report_rows`); needs only the calibration."""
     from virtual_gyro.tools.fusion_report import series_stats
     cal = engine.cal
     rows = []
@@ -236,13 +242,76 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
         err = yb - interp_truth(truth, body) if truth is not None else None
         rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
                                  1.0 / cal.sensors[i].rate_hz, err, curve))
+    return rows
+
+
+def fused_rows(engine: FusionEngine, fused: dict[str, EstimateBatch], truth: ImuSeries | None,
+               curve: bool = True) -> list:
+    """The table rows of the fused outputs (see :func:`report_rows`)."""
+    from virtual_gyro.tools.fusion_report import series_stats
+    cal = engine.cal
     frows = []
     p = engine.params
     dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
     for name, out in fused.items():
         err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
         frows.append(series_stats(name, out.omega if err is None else err, dt, err, curve))
-    return rows, frows
+    return frows
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+                     curve: bool = True) -> Callable[[], list]:
+    """:func:`input_rows` in a forked child while this process runs the filter (one core each).
+
+    Returns a function that gives the rows: the child's, or, where fork is not available, a
+    single core, or the child failed, computed then and there.
+    """
+    def here() -> list:
+        return input_rows(engine, series, truth, curve)
+
+    if _cores() < 2 or os.environ.get('VG_NO_FORK'):
+        return here
+    import multiprocessing as mp
+    try:
+        ctx = mp.get_context('fork')
+        recv, send = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=_send_input_rows, args=(send, engine, series, truth, curve), daemon=True)
+        child.start()
+    except (ValueError, OSError):
+        return here
+    send.close()
+
+    def result() -> list:
+        try:
+            rows = recv.recv()
+        except (EOFError, OSError):
+            rows = None
+        finally:
+            recv.close()
+            child.join(timeout=5)
+            if child.is_alive():
+                child.kill()
+        return rows if isinstance(rows, list) else here()
+
+    return result
+
+
+def _send_input_rows(conn, engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+                     curve: bool) -> None:
+    """The forked child of :func:`start_input_rows`."""
+    try:
+        rows = input_rows(engine, series, truth, curve)
+    except BaseException:     # the parent computes them itself
+        rows = None
+    conn.send(rows)
+    conn.close()
 
 
 def covariance_coverage(out: EstimateBatch, truth: ImuSeries) -> float:
@@ -292,6 +361,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         if s.frame_id and s.frame_id != cal.sensors[i].name:
             engine.warn(f'{s.topic}: frame_id {s.frame_id!r} does not match the calibration '
                         f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused by topic')
+    pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
     out = fuse_all(engine, series, progress=Progress('fuse', show))
     timer('filter')
@@ -312,7 +382,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
                   vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
     from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
     timer('write')
-    rows, frows = report_rows(engine, series, fused, truth, curve=bool(args.plot))
+    rows, frows = pending_rows(), fused_rows(engine, fused, truth, curve=bool(args.plot))
     timer('table')
     from virtual_gyro.tools.fusion_report import fault_lines
     health = engine.health()

@@ -167,3 +167,38 @@ def test_input_rows_in_a_child_are_the_same(sim, monkeypatch, fork) -> None:
             np.testing.assert_array_equal(g.bias_stability[k], w.bias_stability[k])
         assert (g.rms_error, g.max_error) == (w.rms_error, w.max_error)
         np.testing.assert_array_equal(g.adev_curve, w.adev_curve)
+
+
+@pytest.mark.parametrize('frame', ['', 'a', 'imu0', 'imu_lnk', 'imu_link', 'base_link', 'x' * 15, 'y' * 16,
+                                   'z' * 31, 'w' * 40, 'é_unicode'])
+def test_uniform_decode_matches_the_general_one(frame) -> None:
+    from virtual_gyro.io import imu_cdr
+    rng = np.random.default_rng(2)
+    n = 50
+    s = ImuSeries(topic='/t', frame_id=frame, stamp_ns=np.arange(n, dtype=np.int64) * 7_000_001 - 10**9,
+                  gyro=rng.normal(size=(n, 3)), accel=rng.normal(size=(n, 3)))
+    payloads = imu_cdr.encode_imu_batch(s)
+    size = len(payloads[0])
+    rows = np.frombuffer(b''.join(payloads), dtype=np.uint8).reshape(n, size).copy()
+    variants = {'same': rows}
+    other = rows.copy()
+    if frame:
+        other[7, 16] ^= 1                      # one row with another frame_id
+        variants['other_frame'] = other
+    nul = rows.copy()
+    nul[3, 16 + len(frame.encode())] = 0x41    # a row whose NUL is not a NUL
+    variants['no_nul'] = nul
+    dt = imu_cdr.fixed_dtype(size)
+    keep = ('gyro', 'accel')
+    for name, r in variants.items():
+        view = r.view(dt).reshape(n)
+        want, ok_w = imu_cdr.decode_view(view, keep=keep)
+        out = imu_cdr.Decoded(np.empty(n, np.int64), [], np.empty(n, np.intp),
+                              {k: np.empty((n, 3)) for k in keep})
+        got, ok_g = imu_cdr.decode_view(view, out=out)
+        np.testing.assert_array_equal(ok_g, ok_w)
+        np.testing.assert_array_equal(got.stamp_ns[ok_w], want.stamp_ns)
+        names = [got.frame_ids[i] for i in got.frame_index[ok_w]]
+        assert names == [want.frame_ids[i] for i in want.frame_index]
+        for k in keep:
+            np.testing.assert_array_equal(got.values[k][ok_w], want.values[k], err_msg=f'{frame} {name}')

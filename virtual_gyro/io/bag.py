@@ -436,9 +436,12 @@ class _Dest:
         return d, recv
 
 
-def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, dt: np.dtype) -> np.ndarray:
-    """Payloads of ``size`` bytes at ``starts`` viewed as ``dt`` (zero-copy when evenly spaced)."""
+def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, dt: np.dtype, step: int = 0) -> np.ndarray:
+    """Payloads of ``size`` bytes at ``starts`` viewed as ``dt`` (zero-copy when evenly spaced;
+    ``step``: their known spacing)."""
     k = starts.size
+    if step >= size:
+        return np.ndarray((k,), dtype=dt, buffer=buf, offset=int(starts[0]), strides=(step,))
     if k > 1:
         step = np.diff(starts)
         d = int(step[0])
@@ -451,23 +454,27 @@ def _payload_view(buf: np.ndarray, starts: np.ndarray, size: int, dt: np.dtype) 
 _MSG_HEAD = np.dtype({'names': ['op', 'len'], 'formats': ['u1', '<u8'], 'offsets': [0, 1], 'itemsize': 9})
 
 
-def _record_lengths(buf: np.ndarray, offs: np.ndarray) -> np.ndarray:
-    """Lengths of the Message records at ``offs``, checked against the chunk (zero-copy if evenly spaced)."""
+def _record_lengths(buf: np.ndarray, offs: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Lengths of the Message records at ``offs``, checked against the chunk (zero-copy if evenly
+    spaced), with the common length (0 if they differ) and the common spacing (0 if uneven)."""
     k = offs.size
-    o0, o1 = int(offs.min()), int(offs.max())
+    step = np.diff(offs)
+    d = int(step[0]) if k > 1 else 0
+    even = d >= 9 and bool((step == d).all())
+    o0, o1 = (int(offs[0]), int(offs[-1])) if even else (int(offs.min()), int(offs.max()))
     if o0 < 0 or o1 + 31 > buf.size:
         raise _Corrupt('message index points outside its chunk')
-    step = np.diff(offs)
-    if k > 1 and (step == step[0]).all() and step[0] >= 9:
-        head = np.ndarray((k,), dtype=_MSG_HEAD, buffer=buf, offset=int(offs[0]), strides=(int(step[0]),))
+    if even:
+        head = np.ndarray((k,), dtype=_MSG_HEAD, buffer=buf, offset=o0, strides=(d,))
         ops, lens = head['op'], head['len']
     else:
         ops, lens = buf[offs], _gather8(buf, offs + 1)
     l0 = int(lens[0])
     uniform = bool((lens == l0).all())
-    if (ops != 0x05).any() or (lens < 22).any() or o1 + 9 + (l0 if uniform else int(lens.max())) > buf.size:
+    if ((l0 < 22) if uniform else bool((lens < 22).any())) or (ops != 0x05).any() \
+            or o1 + 9 + (l0 if uniform else int(lens.max())) > buf.size:
         raise _Corrupt('message index does not match the chunk records')
-    return lens
+    return lens, (l0 if uniform else 0), (d if even else 0)
 
 
 def _put(dest: _Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> None:
@@ -483,7 +490,7 @@ def _put(dest: _Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> Non
 def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
                 message_compressed: bool = False) -> None:
     """Decode the Message records at ``offs`` of one channel in ``buf`` into ``out`` (views of dest)."""
-    lens = _record_lengths(buf, offs)
+    lens, l0, step = _record_lengths(buf, offs)
     sizes = lens.astype(np.int64) - 22
     starts = offs + 31
     fields = dest.fields
@@ -498,13 +505,12 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
         _put(dest, out, slice(None), dec)
         return
     size0 = int(sizes[0])
-    groups = [(None, size0)] if (sizes == size0).all() else [(np.flatnonzero(sizes == s), s)
-                                                               for s in np.unique(sizes).tolist()]
+    groups = [(None, size0)] if l0 else [(np.flatnonzero(sizes == s), s) for s in np.unique(sizes).tolist()]
     for sel, size in groups:
         st = starts if sel is None else starts[sel]
         dt = imu_cdr.fixed_dtype(size, fields)
         if dt is not None:
-            view = _payload_view(buf, st, size, dt)
+            view = _payload_view(buf, st, size, dt, step if sel is None else 0)
             if sel is None:
                 dec, ok = imu_cdr.decode_view(view, fields, out=out)
                 dest.add_names(dec.frame_ids, out.frame_index)

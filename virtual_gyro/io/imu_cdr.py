@@ -161,6 +161,10 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
     dt_le = view_le.dtype
     off, size, body = _layout_of(dt_le, fields)
     k = view_le.shape[0]
+    if out is not None and k:
+        fast = _decode_uniform(view_le, out, body)
+        if fast is not None:
+            return fast
     encap = view_le['encap']
     e0, e1 = encap[:, 0], encap[:, 1]
     little = (e0 == 0) & (e1 == 1)
@@ -206,6 +210,49 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
     out.frame_index[:] = 0
     out.frame_index[keep] = idx
     return Decoded(stamp, names, out.frame_index, vals), ok
+
+
+@lru_cache(maxsize=256)
+def _probe_dtype(dt_le: np.dtype, words: int) -> np.dtype | None:
+    """The encapsulation id (u16) and the first ``words`` u64 of the frame_id region of ``dt_le``
+    items (None if they would not fit in an item)."""
+    off = dt_le.fields['encap'][1]
+    if off + 16 + 8 * words > dt_le.itemsize:
+        return None
+    return np.dtype({'names': ['id', 'head'], 'formats': ['<u2', ('<u8', (words,))],
+                     'offsets': [off, off + 16], 'itemsize': dt_le.itemsize})
+
+
+def _decode_uniform(view_le: np.ndarray, out: Decoded, body: int) -> tuple[Decoded, np.ndarray] | None:
+    """:func:`decode_view` for the usual batch (all little-endian, one frame_id of at most 31
+    bytes): a few whole-array checks instead of the per-row masks; None when the batch is not
+    like that (the general code then decodes it)."""
+    strlen = view_le['strlen']
+    s0 = int(strlen[0])
+    if not 1 <= s0 <= 32 or ((12 + s0 + 7) & ~7) + 4 != body:
+        return None
+    words = (s0 + 7) // 8
+    pdt = _probe_dtype(view_le.dtype, words)
+    if pdt is None:
+        return None
+    probe = view_le.view(pdt)
+    if not ((probe['id'] == _ID_LE).all() and (strlen == s0).all()):
+        return None
+    head = probe['head']                        # (k, words): the characters and the NUL, then more
+    mask = np.full(words, np.uint64(0xFFFF_FFFF_FFFF_FFFF))
+    if s0 % 8:
+        mask[-1] = np.uint64((1 << (8 * (s0 % 8))) - 1)
+    first = head[0] & mask
+    if not ((head & mask) == first).all():
+        return None
+    stamp = out.stamp_ns
+    np.multiply(view_le['sec'], np.int64(1_000_000_000), out=stamp)
+    stamp += view_le['nanosec']
+    for name, v in out.values.items():
+        v[...] = view_le[name]
+    out.frame_index[:] = 0
+    name = first.astype('<u8').tobytes()[:s0 - 1].decode('utf-8', errors='replace')
+    return Decoded(stamp, [name], out.frame_index, out.values), np.ones(view_le.shape[0], dtype=bool)
 
 
 def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS,

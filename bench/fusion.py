@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as fuse_bag does (small matrices)
+os.environ.setdefault('NUMPY_MADVISE_HUGEPAGE', '0')   # as fuse_bag does (no THP compaction stalls)
 
 import argparse  # noqa: E402
 import platform  # noqa: E402

@@ -35,6 +35,10 @@ import os
 # The filter's work is many small matrix products; OpenBLAS threads only spin on them (measured:
 # 4x the CPU time on 2 cores). One BLAS thread unless the user asked otherwise; set before numpy.
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+# numpy asks for transparent huge pages on every array over 4 MB; where the kernel compacts memory
+# for them on the spot (defrag = madvise, as on the benchmark VM) each fresh array stalls: merging
+# the inputs took 0.5-0.7 s instead of 0.1-0.25 s, the whole run 1-2 s more. Off unless asked for.
+os.environ.setdefault('NUMPY_MADVISE_HUGEPAGE', '0')
 
 import argparse  # noqa: E402
 import math  # noqa: E402

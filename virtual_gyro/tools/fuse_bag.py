@@ -35,12 +35,16 @@ import os
 # The filter's work is many small matrix products; OpenBLAS threads only spin on them (measured:
 # 4x the CPU time on 2 cores). One BLAS thread unless the user asked otherwise; set before numpy.
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+# numpy asks for transparent huge pages on every array over 4 MB; where the kernel compacts memory
+# for them on the spot (defrag = madvise, as on the benchmark VM) each fresh array stalls: merging
+# the inputs took 0.5-0.7 s instead of 0.1-0.25 s, the whole run 1-2 s more. Off unless asked for.
+os.environ.setdefault('NUMPY_MADVISE_HUGEPAGE', '0')
 
 import argparse  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -181,9 +185,12 @@ def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequenc
 def fused_series(out: EstimateBatch, topic: str, frame_id: str) -> ImuSeries:
     """The fused estimates as an Imu topic (REP 145: orientation_covariance[0] = -1)."""
     k = len(out)
+    # the constant fields as read-only broadcast views: no memory per message, written from one row
     return ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=out.stamp_ns, gyro=out.omega,
                      accel=out.accel, recv_ns=out.stamp_ns, gyro_cov=out.omega_cov.reshape(k, 9),
-                     accel_cov=out.accel_cov.reshape(k, 9))
+                     accel_cov=out.accel_cov.reshape(k, 9),
+                     orientation=np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (k, 4)),
+                     orientation_cov=np.broadcast_to(np.array([-1.0] + [0.0] * 8), (k, 9)))
 
 
 def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str],
@@ -198,9 +205,23 @@ def bias_series(out: EstimateBatch, cal: Calibration, frames: Sequence[str],
 
 
 def interp_truth(truth: ImuSeries, stamps: np.ndarray) -> np.ndarray:
+    """The truth rate (M, 3) linearly interpolated at ``stamps`` (int64 ns)."""
+    if _at_truth_stamps(truth, stamps):
+        return np.asarray(truth.gyro, dtype=float)   # what np.interp gives at its own nodes
     t = (truth.stamp_ns - truth.stamp_ns[0]).astype(float)
     q = (np.asarray(stamps) - truth.stamp_ns[0]).astype(float)
     return np.stack([np.interp(q, t, truth.gyro[:, a]) for a in range(3)], axis=1)
+
+
+def _at_truth_stamps(truth: ImuSeries, stamps: np.ndarray) -> bool:
+    """True if ``stamps`` are the truth's own (strictly increasing, finite rates): no interpolation."""
+    ts = truth.stamp_ns
+    stamps = np.asarray(stamps)
+    if stamps.shape != ts.shape or ts.size < 2 or not np.array_equal(stamps, ts):
+        return False
+    if int(ts[-1]) - int(ts[0]) >= 1 << 53 or not (ts[1:] > ts[:-1]).all():
+        return False
+    return bool(np.isfinite(truth.gyro).all())
 
 
 def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[str, EstimateBatch],
@@ -210,22 +231,91 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
     With a truth topic the statistics are of the error against it (so motion does not enter the
     Allan deviation); without, of the rate itself (a static recording, as in the paper).
     """
+    return input_rows(engine, series, truth, curve), fused_rows(engine, fused, truth, curve)
+
+
+def input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+               curve: bool = True) -> list:
+    """The table rows of the inputs (see :func:`report_rows`); needs only the calibration."""
     from virtual_gyro.tools.fusion_report import series_stats
     cal = engine.cal
     rows = []
     for i, s in enumerate(series):
         yb = (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T
-        body = engine.body_stamp(np.full(len(s), i), s.stamp_ns)
+        body = np.asarray(s.stamp_ns, dtype=np.int64) + engine.offsets_ns[i]   # engine.body_stamp
         err = yb - interp_truth(truth, body) if truth is not None else None
         rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
                                  1.0 / cal.sensors[i].rate_hz, err, curve))
+    return rows
+
+
+def fused_rows(engine: FusionEngine, fused: dict[str, EstimateBatch], truth: ImuSeries | None,
+               curve: bool = True) -> list:
+    """The table rows of the fused outputs (see :func:`report_rows`)."""
+    from virtual_gyro.tools.fusion_report import series_stats
+    cal = engine.cal
     frows = []
     p = engine.params
     dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
     for name, out in fused.items():
         err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
         frows.append(series_stats(name, out.omega if err is None else err, dt, err, curve))
-    return rows, frows
+    return frows
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+                     curve: bool = True) -> Callable[[], list]:
+    """:func:`input_rows` in a forked child while this process runs the filter (one core each).
+
+    Returns a function that gives the rows: the child's, or, where fork is not available, a
+    single core, or the child failed, computed then and there.
+    """
+    def here() -> list:
+        return input_rows(engine, series, truth, curve)
+
+    if _cores() < 2 or os.environ.get('VG_NO_FORK'):
+        return here
+    import multiprocessing as mp
+    try:
+        ctx = mp.get_context('fork')
+        recv, send = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=_send_input_rows, args=(send, engine, series, truth, curve), daemon=True)
+        child.start()
+    except (ValueError, OSError):
+        return here
+    send.close()
+
+    def result() -> list:
+        try:
+            rows = recv.recv()
+        except (EOFError, OSError):
+            rows = None
+        finally:
+            recv.close()
+            child.join(timeout=5)
+            if child.is_alive():
+                child.kill()
+        return rows if isinstance(rows, list) else here()
+
+    return result
+
+
+def _send_input_rows(conn, engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
+                     curve: bool) -> None:
+    """The forked child of :func:`start_input_rows`."""
+    try:
+        rows = input_rows(engine, series, truth, curve)
+    except BaseException:     # the parent computes them itself
+        rows = None
+    conn.send(rows)
+    conn.close()
 
 
 def covariance_coverage(out: EstimateBatch, truth: ImuSeries) -> float:
@@ -275,6 +365,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         if s.frame_id and s.frame_id != cal.sensors[i].name:
             engine.warn(f'{s.topic}: frame_id {s.frame_id!r} does not match the calibration '
                         f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused by topic')
+    pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
     out = fuse_all(engine, series, progress=Progress('fuse', show))
     timer('filter')
@@ -295,7 +386,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
                   vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
     from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
     timer('write')
-    rows, frows = report_rows(engine, series, fused, truth, curve=bool(args.plot))
+    rows, frows = pending_rows(), fused_rows(engine, fused, truth, curve=bool(args.plot))
     timer('table')
     from virtual_gyro.tools.fusion_report import fault_lines
     health = engine.health()

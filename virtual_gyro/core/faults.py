@@ -72,8 +72,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 FLICKER = 2.0 * math.log(2.0) / math.pi
 
@@ -118,8 +117,8 @@ class FaultDetector:
         self.info = np.linalg.inv(cov)
         self.rate = np.asarray(rate_hz, float)
         self.drift_var = np.asarray(drift_var, float) * (1.0 + 1.0 / max(n - 1, 1))
-        self.thr = float(chi2.isf(cfg.false_alarm_probability, 3))
-        self.thr_readmit = float(chi2.isf(cfg.readmit_probability, 3))
+        self.thr = float(chdtri(3, cfg.false_alarm_probability))     # the χ²(3) upper tail
+        self.thr_readmit = float(chdtri(3, cfg.readmit_probability))
         self.nb = np.maximum(cfg.baseline_s * self.rate, 1.0)      # baseline length in samples
         if cfg.stuck_samples > 0:
             self.stuck_k = np.full(n, int(cfg.stuck_samples))
@@ -775,6 +774,7 @@ def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> tuple[np.nd
         y[:npl] = (b0 * n0 + np.cumsum(x[:npl], axis=0)) / k[:npl, None]
     bs = y[npl - 1] if npl else b0
     if npl < m:
+        from scipy.signal import lfilter  # (scipy.signal costs ~0.2 s to import: only when needed)
         y[npl:], _ = lfilter([alpha], [1.0, -(1.0 - alpha)], x[npl:], axis=0,
                              zi=((1.0 - alpha) * bs)[None, :])
     before = np.vstack([b0[None, :], y[:-1]])

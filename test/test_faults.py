@@ -318,3 +318,19 @@ def test_quantization_enters_the_per_sample_noise():
         assert np.all(np.abs(measured / expected - 1) < 0.05), (measured, expected)
         n_only = cal.sensors[i].gyro.noise_density ** 2 * RATE
         assert np.all(expected > 1.5 * n_only)      # Q matters here: the test can tell
+
+
+@pytest.mark.parametrize('alpha', [1.0 / 24000, 1.0 / 6000, 0.01, 0.5])
+def test_fixed_exponential_mean_equals_the_recursion(alpha):
+    """The detector's baseline over a block (closed form in runs) equals the plain recursion
+    y_k = (1 − α) y_{k−1} + α x_k to 1e-12 of the data's scale, for slow and fast means."""
+    from virtual_gyro.core.faults import _ewma_fixed
+    rng = np.random.default_rng(5)
+    x = rng.normal(0.3, 1.0, (20000, 3))
+    y0 = np.array([1.0, -2.0, 0.5])
+    ref = np.empty_like(x)
+    y = y0.copy()
+    for k in range(x.shape[0]):
+        y = (1.0 - alpha) * y + alpha * x[k]
+        ref[k] = y
+    assert np.abs(_ewma_fixed(x, alpha, y0) - ref).max() < 1e-12

@@ -774,11 +774,24 @@ def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> tuple[np.nd
         y[:npl] = (b0 * n0 + np.cumsum(x[:npl], axis=0)) / k[:npl, None]
     bs = y[npl - 1] if npl else b0
     if npl < m:
-        from scipy.signal import lfilter  # (scipy.signal costs ~0.2 s to import: only when needed)
-        y[npl:], _ = lfilter([alpha], [1.0, -(1.0 - alpha)], x[npl:], axis=0,
-                             zi=((1.0 - alpha) * bs)[None, :])
+        y[npl:] = _ewma_fixed(x[npl:], alpha, bs)
     before = np.vstack([b0[None, :], y[:-1]])
     return before, y[-1].copy()
+
+
+def _ewma_fixed(x: np.ndarray, alpha: float, y0: np.ndarray) -> np.ndarray:
+    """y_k = (1 − α) y_{k−1} + α x_k from y_0, for k = 1..m, as y_k = aᵏ (y_0 + α Σ_{j≤k} a⁻ʲ x_j)
+    (a = 1 − α) in runs short enough that a⁻ʲ stays ≤ 1e4 (rounding ≲ 1e-12 relative)."""
+    a = 1.0 - alpha
+    run = x.shape[0] if a >= 1.0 else max(1, int(math.log(1e4) / -math.log(a)))
+    out = np.empty_like(x)
+    y = np.asarray(y0, dtype=float)
+    for s0 in range(0, x.shape[0], run):
+        xb = x[s0:s0 + run]
+        p = a ** np.arange(1, xb.shape[0] + 1, dtype=float)
+        out[s0:s0 + xb.shape[0]] = p[:, None] * (y + alpha * np.cumsum(xb / p[:, None], axis=0))
+        y = out[s0 + xb.shape[0] - 1]
+    return out
 
 
 FAULT_KINDS = ('spike', 'spike_burst', 'bias_step', 'bias_ramp', 'stuck', 'saturation', 'nan')

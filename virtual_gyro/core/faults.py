@@ -361,6 +361,10 @@ class FaultDetector:
         moving = bool(m2.any())
         if ent is not None and sync and not moving:
             Ci = ent[2][s]
+        elif ent is not None and sync:     # invert only where the motion allowance enters
+            Ci = ent[2][s]
+            mv = m2 > 0
+            Ci[mv] = np.linalg.inv(C[mv] + m2[mv, None, None] * np.eye(3))
         else:
             Ci = np.linalg.inv(C + m2[:, None, None] * np.eye(3))
         # --- baseline before each sample (exponential mean of the residuals, frozen in motion
@@ -623,8 +627,15 @@ class FaultDetector:
                      ent: tuple | None) -> np.ndarray:
         """Inverse covariance of the window statistic d: C/w + C/(2·n_b) + drift + (mean motion
         allowance)² per axis (a scale-factor offset does not average out)."""
-        if ent is not None and not mw.any() and bool(np.all(w == self.cfg.window_samples)):
-            return ent[4][si]
+        if ent is None:
+            return self._window_inv(C, w, si, mw)
+        odd = (mw != 0) | (w != self.cfg.window_samples)
+        out = ent[4][si]
+        if odd.any():            # invert only where the window is short or motion enters
+            out[odd] = self._window_inv(C[odd], w[odd], si[odd], mw[odd])
+        return out
+
+    def _window_inv(self, C: np.ndarray, w: np.ndarray, si: np.ndarray, mw: np.ndarray) -> np.ndarray:
         return np.linalg.inv(C * (1.0 / w + 1.0 / (2.0 * self.nb[si]))[:, None, None]
                              + (self.drift_var[si] + mw ** 2)[:, None, None] * np.eye(3)[None])
 

@@ -766,10 +766,13 @@ def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:
     n = rot.shape[0]
     if sensor.size <= 4 * n:
         return np.einsum('kab,kb->ka', rot[sensor], v)
+    ident = [bool((rot[i] == _EYE3).all()) for i in range(n)]
+    if all(ident):          # an array mounted alike (the usual board): nothing to turn
+        return v.copy()
     out = np.empty_like(v)
     for i in range(n):
         sel = sensor == i
-        out[sel] = v[sel] @ rot[i].T
+        out[sel] = v[sel] if ident[i] else v[sel] @ rot[i].T
     return out
 
 

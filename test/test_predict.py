@@ -45,12 +45,14 @@ def test_predicted_allan_matches_simulation(four):
 
 
 def test_steady_state_equals_engine(four):
-    """The DARE steady state is the P the engine converges to (its frozen fast-path P)."""
+    """The DARE steady state is the P the engine converges to (its frozen fast-path P, entered
+    within fast_path_tol of the fixed point, relative to √(P_ii P_jj) element by element)."""
     sim, cal, eng, out = four
     assert eng.periodic is not None and eng.periodic.p == 1
     m = build_model(cal, 0.1)
     Pm, Pp, K, H, R = steady_state(m, 0.01)
-    assert np.abs(Pp - eng.periodic.P_post[0]).max() < 1e-9 * np.abs(Pp).max()
+    scale = np.sqrt(np.outer(np.diag(Pp), np.diag(Pp)))
+    assert (np.abs(Pp - eng.periodic.P_post[0]) / scale).max() < eng.params.fast_path_tol
     om = m.omega
     assert np.allclose(np.sqrt(np.diag(out.omega_cov[-1]) - eng.sigma_c ** 2), np.sqrt(np.diag(Pp[om, om])),
                        rtol=1e-6)

@@ -592,7 +592,9 @@ def section_speed(ctx: Ctx) -> None:
 def section_reliability(ctx: Ctx) -> None:
     """bench/faults.py and bench/soak.py (issue 6): their output as printed, ROS log lines left out."""
     for name, title in (('faults', 'Fault detection on simulation (`bench/faults.py --quick`)'),
-                        ('soak', 'Soak: 16 IMUs × 400 Hz into fusion_node (`bench/soak.py --duration 30`)')):
+                        ('soak', 'Soak: 16 IMUs × 400 Hz into fusion_node (`bench/soak.py --duration 30`)'),
+                        ('soak_stress', 'Stress: 16 IMUs × 1 kHz into fusion_node '
+                                        '(`bench/soak.py --stress --duration 30`)')):
         txt = _read(ctx, name)
         if txt is None:
             continue
@@ -800,7 +802,7 @@ DOC = [
      ['speed']),
     ('Reliability: fault detection and soak',
      'The fault-detection and soak scripts of issue 6, as they printed in this run.',
-     ['reliability_faults', 'reliability_soak']),
+     ['reliability_faults', 'reliability_soak', 'reliability_soak_stress']),
     ('Real data: the MIMU4444 8-IMU board',
      'Two real recordings (`../shared/realdata/`, MIT licence). In exp1\'s still windows the fused '
      'noise is {real_ratio_mimu4444_exp1_ours} of a single IMU with the default fault screening '

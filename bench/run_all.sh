@@ -35,13 +35,15 @@ if [[ -n "$QUICK" ]]; then
   run live_latency $PY bench/live_latency.py --duration 5
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 15
+  run soak_stress  $PY bench/soak.py --stress --duration 15
   $PY bench/results.py --quick --out "$OUT"
 else
   run bag_io       $PY bench/bag_io.py --repeat 3
   run calibration  $PY bench/calibration.py --minutes 60
   run fusion       $PY bench/fusion.py --duration 3600 --baseline-samples 200000
-  run live_latency $PY bench/live_latency.py --duration 20
+  run live_latency $PY bench/live_latency.py --duration 60
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 30
+  run soak_stress  $PY bench/soak.py --stress --duration 30
   $PY bench/results.py
 fi

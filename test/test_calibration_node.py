@@ -233,13 +233,8 @@ def test_dynamic_bag_mounting_into_yaml(exe, tmp_path):
     assert 'recording has motion' in p.stderr  # the noise terms are flagged as motion-affected
 
 
-def test_motion_then_still_noise_from_the_still_stretches(exe, tmp_path):
-    """Still 60 s, turned by hand for 40 s (≈ 1 rad/s), still 60 s: the mounting comes from the
-    motion, the noise terms and correlations from the 2 still stretches. The common motion is
-    ~1000× the white noise (σ ≈ 1e-3 rad/s per sample): had it entered the analysis, every white
-    correlation would be ≈ 1 and N far off. Truth: uncorrelated white noise, N = 0.36 °/√h.
-    With ~110 s of 100 Hz data the sd of a correlation estimate is ≈ 0.01; |ρ| < 0.06 is 6 sd.
-    The Allan fit of N has a few % of uncertainty here: ±10% is > 3 sd."""
+def _still_motion_still(tmp_path, seed=11):
+    """4 gyros (3 mountings), still 60 s, turned by hand for 40 s (≈ 1 rad/s), still 60 s, 100 Hz."""
     t = np.arange(0.0, 160.0, 0.005)
     on = (t >= 60) & (t < 100)
     ramp = np.clip(np.minimum(t - 60, 100 - t), 0, 1)         # 1-s fade in and out
@@ -254,7 +249,41 @@ def test_motion_then_still_noise_from_the_still_stretches(exe, tmp_path):
                                     'profile': {'type': 'file', 'file': str(prof)}}, rate_hz=100.0)
     for s, qi in zip(c.sensors, q, strict=True):
         s.rotation = qi
-    sim = simulate_array(c, seed=11)
+    return simulate_array(c, seed=seed), q
+
+
+def test_still_stretches_by_majority_when_one_sensor_vibrates(exe, tmp_path):
+    """The still stretches are the times most sensors call still: sensor 0 on a mount vibrating at
+    7 Hz (0.01 rad/s on x, ≈ 7× its per-sample noise in every 1-s window) is never still by itself,
+    yet the other three find the two 60-s holds (as calibration with sensor 0's verdict alone
+    would not: it would take the noise from the whole recording, motion included)."""
+    from dataclasses import replace
+    sim, _q = _still_motion_still(tmp_path)
+    s0 = sim.sensors[0]
+    tt = (s0.stamp_ns - s0.stamp_ns[0]) * 1e-9
+    g = s0.gyro.copy()
+    g[:, 0] += 0.01 * np.sin(2 * np.pi * 7.0 * tt)
+    sensors = [replace(s0, gyro=g), *sim.sensors[1:]]
+    bag = tmp_path / 'vibrating'
+    write_imu_bag(bag, sensors)
+    out = tmp_path / 'vibrating.yaml'
+    p = _run(exe, bag, '--output', out, check_rc=0)
+    assert 'still stretches' in p.stderr
+    cal = load_calibration(out)
+    stretches = cal.extra['still_stretches_s']
+    assert len(stretches) == 2 and sum(b - a for a, b in stretches) > 100
+    off = ~np.eye(3, dtype=bool)            # the three steady sensors: no common motion in them
+    assert np.abs(cal.gyro_white_correlation[:, 1:, 1:][:, off]).max() < 0.06
+
+
+def test_motion_then_still_noise_from_the_still_stretches(exe, tmp_path):
+    """Still 60 s, turned by hand for 40 s (≈ 1 rad/s), still 60 s: the mounting comes from the
+    motion, the noise terms and correlations from the 2 still stretches. The common motion is
+    ~1000× the white noise (σ ≈ 1e-3 rad/s per sample): had it entered the analysis, every white
+    correlation would be ≈ 1 and N far off. Truth: uncorrelated white noise, N = 0.36 °/√h.
+    With ~110 s of 100 Hz data the sd of a correlation estimate is ≈ 0.01; |ρ| < 0.06 is 6 sd.
+    The Allan fit of N has a few % of uncertainty here: ±10% is > 3 sd."""
+    sim, q = _still_motion_still(tmp_path)
     bag = tmp_path / 'mixed'
     write_imu_bag(bag, sim.sensors)
     out = tmp_path / 'mixed.yaml'

@@ -5,6 +5,8 @@ Pure numpy. The common motion of an array is in every sensor alike, so one senso
 ``factor`` × its per-sample white noise (estimated from first differences in the quietest blocks,
 :func:`virtual_gyro.core.mounting.noise_std`). Still windows that join into runs of at least
 ``min_run_s`` are kept, trimmed by ``trim_s`` at each end (the ends of a hold carry the settling).
+For an array, :func:`majority` keeps the times most sensors call still: one sensor's own verdict
+can fail (a vibrating mount, or a noise estimate the first differences get wrong).
 """
 
 from __future__ import annotations
@@ -55,3 +57,19 @@ def in_intervals(stamp_ns: np.ndarray, intervals: list[tuple[int, int]]) -> np.n
     for a, b in intervals:
         m |= (t >= a) & (t < b)
     return m
+
+
+def majority(per_sensor: list[list[tuple[int, int]]]) -> list[tuple[int, int]]:
+    """The (start, end) intervals inside the still intervals of more than half of the sensors."""
+    edges = [(a, 1) for iv in per_sensor for a, _ in iv] + [(b, -1) for iv in per_sensor for _, b in iv]
+    edges.sort()                                    # at a shared time, ends (-1) before starts
+    need = len(per_sensor) // 2 + 1
+    out, count, start = [], 0, 0
+    for t, d in edges:
+        before = count
+        count += d
+        if before < need <= count:
+            start = t
+        elif count < need <= before and t > start:
+            out.append((start, t))
+    return out

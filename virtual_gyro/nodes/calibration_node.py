@@ -177,7 +177,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     if n > 1 and not moving:
         _warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
     if moving and _mounts is None:
-        still = stillness.still_intervals(s0.stamp_ns, s0.gyro)
+        still = stillness.majority([stillness.still_intervals(s.stamp_ns, s.gyro) for s, _ in usable])
         still_s = sum(b - a for a, b in still) * 1e-9
         if still_s >= STILL_MIN_S:
             if progress:

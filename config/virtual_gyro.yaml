@@ -21,7 +21,7 @@
     zero_rate_window_s: 2.0         # s of fused output averaged when ~/zero_rate_update is called (the platform must be still over it)
     zero_rate_auto: false           # true: re-estimate the common-mode bias every second whenever the last window looks still
     zero_rate_still_threshold_rad_s: 0.005  # rad/s: the window counts as still if the std of the fused rate is below this on every axis
-    executor: auto                  # events = rclpy.experimental.EventsExecutor (C++ event loop: ~3x less CPU per message); single_threaded = rclpy's SingleThreadedExecutor; auto = events, or single_threaded with use_sim_time (the EventsExecutor's timers misfire on /clock), switching to single_threaded when the input overruns the node (for 5 s its thread never idles and > 25% of the messages are lost: the EventsExecutor's event queue grows without bound then) (read-only)
+    executor: auto                  # events = rclpy.experimental.EventsExecutor (C++ event loop: ~3x less CPU per message); single_threaded = rclpy's SingleThreadedExecutor; auto = events, or single_threaded with use_sim_time (the EventsExecutor's timers misfire on /clock), switching to single_threaded when the input overruns the node (in 5 of 6 s its thread hardly idles, >= 90% running or runnable, and > 25% of the messages are lost: the EventsExecutor's event queue grows without bound then) (read-only)
     # ---- the filter (FusionParams; the same keys and defaults as config/fusion.yaml for fuse_bag --params;
     #      validated by FusionParams.from_dict; a change at runtime restarts the filter)
     omega_noise_density: 0.1        # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state (larger = wider bandwidth, less lag, less smoothing)

@@ -307,8 +307,8 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
 
 
 def test_input_overrun_leaves_the_events_executor(exe, ros_domain, tmp_path):
-    """'auto' starts on the EventsExecutor; an input it cannot keep up with (its thread never idles
-    and more than 25% of the messages are lost, for 5 s) makes it switch to the
+    """'auto' starts on the EventsExecutor; an input it cannot keep up with (its thread hardly idles
+    and more than 25% of the messages are lost, in 5 of 6 s) makes it switch to the
     SingleThreadedExecutor (the EventsExecutor's event queue grows without bound under an overrun,
     and its timers starve), and the node goes on fusing and reporting. Losses alone (a lossy
     link) do not."""

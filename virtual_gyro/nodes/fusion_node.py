@@ -88,8 +88,9 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
 }
 #: input overrun (see _check_overrun): then 'auto' leaves the EventsExecutor
 OVERRUN_SHARE = 0.25
-OVERRUN_BUSY = 0.97
+OVERRUN_BUSY = 0.9
 OVERRUN_TICKS = 5
+OVERRUN_WINDOW = 6
 READ_ONLY = ('input_topics', 'calibration_file', 'qos', 'qos_depth', 'executor')
 EXECUTORS = ('auto', 'events', 'single_threaded')
 
@@ -292,7 +293,7 @@ class FusionNode(Node):
         #: the executor actually spinning the node (set by the entry point), and the overrun check
         self.executor_kind = ''
         self.overrun = False
-        self._overrun_ticks = 0
+        self._overrun_ticks: deque[bool] = deque(maxlen=OVERRUN_WINDOW)
         self._prev_io = (0, 0)
         self._overrun_check = time.monotonic()
         self._busy_s = _thread_busy_s()
@@ -506,9 +507,10 @@ class FusionNode(Node):
             self._zero_rate(auto=True)
 
     def _check_overrun(self) -> None:
-        """Input overrun: in each of OVERRUN_TICKS seconds in a row, the executor thread never idled
-        (running or waiting for a CPU ≥ OVERRUN_BUSY of the time) and more than OVERRUN_SHARE of
-        the expected messages were lost (stamp gaps). Losses alone may be the link's or a stall's.
+        """Input overrun: in OVERRUN_TICKS of the last OVERRUN_WINDOW seconds the executor thread
+        hardly idled (running or waiting for a CPU ≥ OVERRUN_BUSY of the time) and more than
+        OVERRUN_SHARE of the expected messages were lost (stamp gaps). Losses alone may be the
+        link's or a stall's; a thread with time to spare sleeps in the executor's wait.
         Checked from the data path (every 64 messages, at most once per second of wall time): an
         overrun EventsExecutor starves its timers."""
         now = time.monotonic()
@@ -522,8 +524,8 @@ class FusionNode(Node):
         d_lost, d_got = lost - self._prev_io[0], got - self._prev_io[1]
         self._prev_io = (lost, got)
         heavy = busy >= OVERRUN_BUSY and d_lost > OVERRUN_SHARE * (d_lost + d_got) and d_lost > 0
-        self._overrun_ticks = self._overrun_ticks + 1 if heavy else 0
-        if self._overrun_ticks >= OVERRUN_TICKS:
+        self._overrun_ticks.append(heavy)
+        if sum(self._overrun_ticks) >= OVERRUN_TICKS:
             self.overrun = True
 
     def _publish_diagnostics(self) -> None:
@@ -725,10 +727,10 @@ def _spin(args: Sequence[str] | None) -> int:
                     # it queues one event per arriving message, without bound (ros2/rclcpp#2771,
                     # #3213): an input it cannot keep up with grows the process's memory forever
                     node.get_logger().warning(
-                        f'input overrun: more than {OVERRUN_SHARE:.0%} of the messages lost for '
-                        f'{OVERRUN_TICKS} s; the EventsExecutor queues an event per message without '
-                        'bound, switching to the SingleThreadedExecutor (memory stays flat, losses '
-                        'are counted on /diagnostics)')
+                        f'input overrun: the node hardly idled and lost more than {OVERRUN_SHARE:.0%} '
+                        f'of the messages in {OVERRUN_TICKS} of {OVERRUN_WINDOW} s; the EventsExecutor '
+                        'queues an event per message without bound, switching to the '
+                        'SingleThreadedExecutor (memory stays flat, losses are counted on /diagnostics)')
                     executor.remove_node(node)
                     executor.shutdown()
                     kind = node.executor_kind = 'single_threaded (input overrun)'

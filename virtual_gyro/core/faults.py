@@ -392,11 +392,7 @@ class FaultDetector:
         if small:
             rows = np.flatnonzero((np.arange(B) < spike_first) & a & ~sat & ok_ref)
             si = s[rows]
-            W = cfg.window_samples
-            w = np.minimum(self.rlen[si] + 1, W).astype(float)
-            # the slot at the head is the oldest residual when the ring is full, else unused (0)
-            m = (self.rsum[si] - self.ring[si, self.rhead[si]] + r[rows]) / w[:, None]
-            mw = (self.rsum_m[si] - self.ring_m[si, self.rhead[si]] + mot[rows]) / w
+            m, mw, w = self._ring_means(si, r[rows], mot[rows])
             d = m - bprev[rows]
             Si = self._window_info(C[rows], w, si, mw, ent if sync else None)
             wn[rows] = np.einsum('ka,kab,kb->k', d, Si, d)
@@ -545,9 +541,7 @@ class FaultDetector:
             return False
         W = cfg.window_samples
         ar = np.arange(n)
-        w = np.minimum(self.rlen + 1, W).astype(float)
-        m = (self.rsum - self.ring[ar, self.rhead] + r) / w[:, None]
-        mw = (self.rsum_m - self.ring_m[ar, self.rhead] + mot) / w
+        m, mw, w = self._ring_means(ar, r, mot)
         d = m - self.base
         Si = self._window_info(C, w, ar, mw, ent)
         if bool((np.einsum('ka,kab,kb->k', d, Si, d) > self.thr).any()):
@@ -609,6 +603,15 @@ class FaultDetector:
         start = np.maximum(0, end - W)
         w = (end - start).astype(float)
         return (cs[end] - cs[start]) / w[:, None], (cm[end] - cm[start]) / w, w
+
+    def _ring_means(self, si: np.ndarray, r: np.ndarray, mot: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_window` for one new sample of each sensor in ``si`` (distinct), from the running
+        sums: the slot at a ring's head is its oldest residual when full, else unused (0)."""
+        w = np.minimum(self.rlen[si] + 1, self.cfg.window_samples).astype(float)
+        m = (self.rsum[si] - self.ring[si, self.rhead[si]] + r) / w[:, None]
+        mw = (self.rsum_m[si] - self.ring_m[si, self.rhead[si]] + mot) / w
+        return m, mw, w
 
     def _baseline(self, i: int, rows: np.ndarray, cand: np.ndarray, still: np.ndarray,
                   r: np.ndarray) -> np.ndarray:

@@ -72,12 +72,40 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import chdtri
+
+from virtual_gyro.core.allan import chi2_upper_quantile
 
 FLICKER = 2.0 * math.log(2.0) / math.pi
 
 OK, EXCLUDED, SUSPECT = 0, 1, 2
 STATUS_NAMES = {OK: 'ok', EXCLUDED: 'excluded', SUSPECT: 'suspect'}
+
+
+def _all3(b: np.ndarray) -> np.ndarray:
+    """``b.all(axis=1)`` for (k, 3) booleans, column-wise (numpy reduces a short last axis slowly)."""
+    return b[:, 0] & b[:, 1] & b[:, 2]
+
+
+def _any3(b: np.ndarray) -> np.ndarray:
+    """``b.any(axis=1)`` for (k, 3) booleans, column-wise."""
+    return b[:, 0] | b[:, 1] | b[:, 2]
+
+
+def _sq(x: np.ndarray) -> np.ndarray:
+    """Row-wise squared norms of (k, 3)."""
+    return np.einsum('ka,ka->k', x, x)
+
+
+def _quad(v: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """v_kᵀ M_k v_k for (k, 3) and (k, 3, 3): one einsum for a few rows, two (faster) on long blocks."""
+    if v.shape[0] < 64:
+        return np.einsum('ka,kab,kb->k', v, M, v)
+    return np.einsum('ka,ka->k', v, np.einsum('kab,kb->ka', M, v))
+
+
+def _chi2_3(q: float) -> float:
+    """The χ²(3) upper-tail quantile (scipy's ``chdtri(3, q)``, without importing scipy)."""
+    return float(chi2_upper_quantile(np.array([3.0]), q)[0])
 
 
 @dataclass(frozen=True)
@@ -117,8 +145,8 @@ class FaultDetector:
         self.info = np.linalg.inv(cov)
         self.rate = np.asarray(rate_hz, float)
         self.drift_var = np.asarray(drift_var, float) * (1.0 + 1.0 / max(n - 1, 1))
-        self.thr = float(chdtri(3, cfg.false_alarm_probability))     # the χ²(3) upper tail
-        self.thr_readmit = float(chdtri(3, cfg.readmit_probability))
+        self.thr = _chi2_3(cfg.false_alarm_probability)     # the χ²(3) upper tail
+        self.thr_readmit = _chi2_3(cfg.readmit_probability)
         self.nb = np.maximum(cfg.baseline_s * self.rate, 1.0)      # baseline length in samples
         if cfg.stuck_samples > 0:
             self.stuck_k = np.full(n, int(cfg.stuck_samples))
@@ -235,7 +263,7 @@ class FaultDetector:
         # --- saturation (self-evident, decided per sample)
         bad = self._bad[k0:k1]
         if cfg.gyro_range is not None:
-            sat = np.any(np.abs(np.where(bad[:, None], 0.0, g)) >= cfg.gyro_range, axis=1)
+            sat = _any3(np.abs(np.where(bad[:, None], 0.0, g)) >= cfg.gyro_range)
         else:
             sat = np.zeros(B, dtype=bool)
         real_sat = sat
@@ -249,7 +277,7 @@ class FaultDetector:
         cnt = np.zeros(B, dtype=np.int64)
         idx_of = []
         if small:
-            eq = np.all(g == self.g_prev[s], axis=1)
+            eq = _all3(g == self.g_prev[s])
             rep_run = np.where(eq, self.rep[s] + 1, 0)
             sat_run = np.where(sat, self.sat_run[s] + 1, 0)
             cnt = self.count[s] + 1
@@ -261,7 +289,7 @@ class FaultDetector:
             gi = g[sel]
             prev[sel[0]] = self.g_prev[i]
             prev[sel[1:]] = gi[:-1]
-            eq = np.all(gi == prev[sel], axis=1)
+            eq = _all3(gi == prev[sel])
             rep_run[sel] = _run_lengths(eq, self.rep[i])
             sat_run[sel] = _run_lengths(sat[sel], self.sat_run[i])
             cnt[sel] = self.count[i] + 1 + np.arange(sel.size)
@@ -291,7 +319,7 @@ class FaultDetector:
             ent = self._entry(act_c)
             A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
             lz = np.matmul(self.info[s[:width]][None], zz.reshape(-1, width, 3, 1))[..., 0]
-            info_z = (lz.sum(axis=1)[:, None, :] - lz).reshape(B, 3)
+            info_z = (np.einsum('kja->ka', lz)[:, None, :] - lz).reshape(B, 3)
             age = np.zeros(B)
         else:
             Z = np.empty((B, n, 3))
@@ -379,7 +407,7 @@ class FaultDetector:
             for i in range(n):
                 bprev[idx_of[i]] = self._baseline(i, idx_of[i], cand, still, r)
         e = r - bprev
-        nis = np.einsum('ka,kab,kb->k', e, Ci, e)
+        nis = _quad(e, Ci)
         nis[~ok_ref] = 0.0
         iso = self.isolating()
         # --- spike events (only on usable samples of active sensors; never without isolation)
@@ -395,7 +423,7 @@ class FaultDetector:
             m, mw, w = self._ring_means(si, r[rows], mot[rows])
             d = m - bprev[rows]
             Si = self._window_info(C[rows], w, si, mw, ent if sync else None)
-            wn[rows] = np.einsum('ka,kab,kb->k', d, Si, d)
+            wn[rows] = _quad(d, Si)
             dwin[rows] = d
             win_rows = rows
         for i in range(0 if small else n):
@@ -407,7 +435,7 @@ class FaultDetector:
             m, mw, w = self._window(i, r[sel], mot[sel])
             d = m - bprev[sel]
             Si = self._window_info(C[sel], w, np.full(sel.size, i), mw, ent if sync else None)
-            wn[sel] = np.einsum('ka,kab,kb->k', d, Si, d)
+            wn[sel] = _quad(d, Si)
             dwin[sel] = d
         # --- first event
         st = self.status[s]
@@ -508,9 +536,9 @@ class FaultDetector:
         cfg = self.cfg
         dtp = dt_ns * 1e-9
         have_prev = have & (dtp > 0)
-        dz2 = np.maximum(0.0, np.sum((ref - pref) ** 2, axis=1) - 18.0 * tr_a)
+        dz2 = np.maximum(0.0, _sq(ref - pref) - 18.0 * tr_a)
         alpha2 = np.where(have_prev, dz2 / np.where(have_prev, dtp, 1.0) ** 2, 0.0)
-        m2 = ((cfg.scale_factor_tolerance ** 2) * np.maximum(0.0, np.sum(ref ** 2, axis=1) - 9.0 * tr_a)
+        m2 = ((cfg.scale_factor_tolerance ** 2) * np.maximum(0.0, _sq(ref) - 9.0 * tr_a)
               + (cfg.timing_tolerance_s ** 2) * alpha2)
         return m2, alpha2
 
@@ -525,7 +553,7 @@ class FaultDetector:
             return False
         if cfg.gyro_range is not None and bool((np.abs(g) >= cfg.gyro_range).any()):
             return False
-        rep_run = np.where(np.all(g == self.g_prev, axis=1), self.rep + 1, 0)
+        rep_run = np.where(_all3(g == self.g_prev), self.rep + 1, 0)
         if bool((rep_run + 1 >= self.stuck_k).any()):
             return False
         ent = self._entry(np.ones(n, dtype=bool))
@@ -597,12 +625,23 @@ class FaultDetector:
         allowances; the window sizes."""
         W = self.cfg.window_samples
         buf, mbuf = self._buf(i)
-        cs = np.vstack([np.zeros((1, 3)), np.cumsum(np.vstack([buf, ri]), axis=0)])
-        cm = np.r_[0.0, np.cumsum(np.r_[mbuf, mi])]
-        end = buf.shape[0] + 1 + np.arange(ri.shape[0])
-        start = np.maximum(0, end - W)
-        w = (end - start).astype(float)
-        return (cs[end] - cs[start]) / w[:, None], (cm[end] - cm[start]) / w, w
+        b, k = buf.shape[0], ri.shape[0]
+        # cumulative sums behind W zeros: the sum over samples (e - W, e] is cs[W + e] - cs[e]
+        cs = np.zeros((W + b + k + 1, 3))
+        np.cumsum(buf, axis=0, out=cs[W + 1:W + 1 + b])
+        if b:
+            ri = ri.copy()
+            ri[0] += cs[W + b]
+        np.cumsum(ri, axis=0, out=cs[W + 1 + b:])
+        cm = np.zeros(W + b + k + 1)
+        np.cumsum(mbuf, out=cm[W + 1:W + 1 + b])
+        if b:
+            mi = mi.copy()
+            mi[0] += cm[W + b]
+        np.cumsum(mi, out=cm[W + 1 + b:])
+        hi, lo = slice(W + b + 1, W + b + 1 + k), slice(b + 1, b + 1 + k)
+        w = np.minimum(b + 1 + np.arange(k), W).astype(float)
+        return (cs[hi] - cs[lo]) / w[:, None], (cm[hi] - cm[lo]) / w, w
 
     def _ring_means(self, si: np.ndarray, r: np.ndarray, mot: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -620,9 +659,13 @@ class FaultDetector:
         upd = rows[cand[rows] & still[rows]]
         if self.status[i] != OK or not upd.size:
             return np.broadcast_to(self.base[i], (rows.size, 3))
-        before, last = _ewma(r[upd], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
-        self._base_after[i] = (upd.size, last)     # the commit's result when the block has no event
-        after = np.vstack([before[1:], last[None]])
+        after = _ewma(r[upd], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+        self._base_after[i] = (upd.size, after[-1].copy())   # the commit's result when the block has no event
+        if upd.size == rows.size:     # every row updates: the baseline before row j is after row j-1
+            out = np.empty_like(after)
+            out[0] = self.base[i]
+            out[1:] = after[:-1]
+            return out
         pos = np.searchsorted(upd, rows, side='left') - 1
         return np.where((pos >= 0)[:, None], after[np.maximum(pos, 0)], self.base[i])
 
@@ -759,7 +802,7 @@ class FaultDetector:
                 if hit is not None and hit[0] == wu.size:
                     self.base[i] = hit[1]
                 else:
-                    _, self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])
+                    self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])[-1].copy()
                 self.base_cnt[i] += wu.size
 
 
@@ -776,9 +819,9 @@ def _run_lengths(flag: np.ndarray, carry: int) -> np.ndarray:
     return np.where(flag, run, 0).astype(np.int64)
 
 
-def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> tuple[np.ndarray, np.ndarray]:
+def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> np.ndarray:
     """Exponential mean b_k = b_{k-1} + α_k (x_k − b_{k-1}), α_k = max(α, 1/(n0 + k)) (a plain mean
-    while fewer than 1/α samples are in); returns (b before each sample, b after the last)."""
+    while fewer than 1/α samples are in); returns b after each sample."""
     m = x.shape[0]
     b0 = np.asarray(b0, float)
     k = n0 + 1 + np.arange(m)
@@ -789,8 +832,7 @@ def _ewma(x: np.ndarray, b0: np.ndarray, alpha: float, n0: float) -> tuple[np.nd
     bs = y[npl - 1] if npl else b0
     if npl < m:
         y[npl:] = _ewma_fixed(x[npl:], alpha, bs)
-    before = np.vstack([b0[None, :], y[:-1]])
-    return before, y[-1].copy()
+    return y
 
 
 def _ewma_fixed(x: np.ndarray, alpha: float, y0: np.ndarray) -> np.ndarray:

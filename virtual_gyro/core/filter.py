@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
 
 def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
@@ -35,19 +34,20 @@ def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.nda
 
 def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`update`, solved by Cholesky (LAPACK dposv, low call overhead); also returns S⁻¹."""
+    """:func:`update`, solved for K and S⁻¹ together (one LU solve, numpy's LAPACK; no scipy
+    import); also returns S⁻¹. Forming K = P Hᵀ · inv(S) instead would lose digits on the poorly
+    conditioned common-mode directions (1e-12 against 1e-15 rad/s in the batch test)."""
     PHt = P @ H.T
     S = H @ PHt + R
     S = 0.5 * (S + S.T)
     m = S.shape[0]
-    rhs = np.empty((m, PHt.shape[0] + m))
-    rhs[:, :PHt.shape[0]] = PHt.T
-    rhs[:, PHt.shape[0]:] = np.eye(m)
-    _c, sol, info = _dposv(S, rhs)
-    if info != 0:      # not positive definite numerically: fall back to LU
-        sol = np.linalg.solve(S, rhs)
-    K = sol[:, :PHt.shape[0]].T
-    Sinv = sol[:, PHt.shape[0]:]
+    d = PHt.shape[0]
+    rhs = np.empty((m, d + m))
+    rhs[:, :d] = PHt.T
+    rhs[:, d:] = np.eye(m)
+    sol = np.linalg.solve(S, rhs)
+    K = sol[:, :d].T
+    Sinv = sol[:, d:]
     innov = y - H @ x
     x = x + K @ innov
     P = P - K @ PHt.T

@@ -30,6 +30,7 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
@@ -460,15 +461,7 @@ class FusionEngine:
         keep = self._order_filter(sensor, body, gyro, accel)
         infl = None
         if self.faults.cfg.enabled and sensor.size:
-            # fault detection and isolation: rejected samples never enter the filter; NaN/Inf
-            # samples (dropped above) are shown to the detector too (in a row, they exclude)
-            fin = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
-            seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
-            if not seen.all():
-                sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
-            yb = gyro - self.gyro_bias[sensor]
-            zb = _rotate(self.model.rot, sensor, yb)
-            ok, inf = self.faults.screen(sensor, body, gyro, zb, bad=~fin)
+            sensor, body, gyro, accel, fin, ok, inf = self._detect(sensor, body, gyro, accel, keep)
             if inf.any() or self.inflation.any():
                 infl = (body, inf, self.inflation.copy())
             if inf.size:
@@ -626,7 +619,7 @@ class FusionEngine:
     def _order_filter(self, sensor, body, gyro, accel) -> np.ndarray:
         """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
         M = sensor.size
-        keep = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
+        keep = _finite_rows(gyro, accel)
         if not keep.all():
             np.add.at(self.nonfinite, sensor[~keep], 1)
         keep &= body > 0     # a zero or negative stamp (an unset header): dropped, in 'dropped'
@@ -646,6 +639,20 @@ class FusionEngine:
         if not keep.all():
             np.add.at(self.dropped, sensor[~keep], 1)
         return keep
+
+    def _detect(self, sensor, body, gyro, accel, keep) -> tuple:
+        """Fault detection and isolation of order-checked samples (``keep``): the samples the
+        detector sees, their finiteness, its accept mask and covariance inflation.
+
+        Rejected samples never enter the filter; NaN/Inf samples (dropped by the order check) are
+        shown to the detector too (in a row, they exclude)."""
+        fin = _finite_rows(gyro, accel)
+        seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
+        if not seen.all():
+            sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]
+        zb = _rotate(self.model.rot, sensor, gyro - self.gyro_bias[sensor])
+        ok, inf = self.faults.screen(sensor, body, gyro, zb, bad=~fin)
+        return sensor, body, gyro, accel, fin, ok, inf
 
     def _in_last_epoch(self, sensor: np.ndarray) -> np.ndarray:
         return self.last_stamp[sensor] == self.t_last
@@ -831,6 +838,13 @@ def _merge(engine: FusionEngine, series: Sequence) -> tuple:
     return s, st, g, a, body, None
 
 
+def _finite_rows(gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    """Rows where every gyro and accel value is finite (column-wise: numpy's reductions along a
+    short last axis are several times slower)."""
+    f = np.isfinite(gyro) & np.isfinite(accel)
+    return f[:, 0] & f[:, 1] & f[:, 2]
+
+
 def _interleave(rows: Sequence[np.ndarray]) -> np.ndarray:
     """Row k of every array, in turn: ``np.stack(rows, axis=1).reshape(-1, C)``, copying whole rows."""
     v = [np.asarray(r) for r in rows]
@@ -935,11 +949,14 @@ def _median(v: np.ndarray) -> float:
 
 
 def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000,
-             progress=None) -> EstimateBatch:
+             progress=None, screen_ahead: bool = False) -> EstimateBatch:
     """Offline: feed all samples in order, in chunks cut between epochs; ``progress(done, total)``.
 
     The inputs are screened first (:func:`screen_inputs`): a restarted series is fused segment
-    by segment (the engine resets at each restart; the output's stamps then jump back too)."""
+    by segment (the engine resets at each restart; the output's stamps then jump back too).
+
+    ``screen_ahead``: on a long record, the fault screening runs one chunk ahead in a forked
+    child (:mod:`~virtual_gyro.core.screen_ahead`), with the same decisions and end state."""
     segs = screen_inputs(engine, series)
     k = max(len(p) for p in segs) if segs else 0
     if k > 1:
@@ -947,17 +964,48 @@ def fuse_all(engine: FusionEngine, series: Sequence, chunk_epochs: int = 200_000
                                                                      np.zeros((0, 3))) for p in segs],
                              chunk_epochs, progress) for j in range(k)]
         return EstimateBatch.concat(outs)
-    return _fuse_sorted(engine, [p[0] for p in segs], chunk_epochs, progress)
+    return _fuse_sorted(engine, [p[0] for p in segs], chunk_epochs, progress, screen_ahead)
 
 
-def _fuse_sorted(engine: FusionEngine, series: Sequence, chunk_epochs: int, progress) -> EstimateBatch:
+#: fewest samples for which :func:`fuse_all`'s ``screen_ahead`` forks (below, a fork costs more)
+SCREEN_AHEAD_MIN_SAMPLES = 200_000
+#: epochs per chunk when screening ahead: the filter waits for the child's first chunk only
+SCREEN_AHEAD_CHUNK_EPOCHS = 20_000
+
+
+def _fuse_sorted(engine: FusionEngine, series: Sequence, chunk_epochs: int, progress,
+                 screen_ahead: bool = False) -> EstimateBatch:
     s, st, g, a, body, starts = _merge(engine, series)
     M = s.size
     if M == 0:
         return EstimateBatch.empty(engine.n)
+    ahead = screen_ahead and engine.faults.cfg.enabled and M >= SCREEN_AHEAD_MIN_SAMPLES
+    if ahead:
+        chunk_epochs = min(chunk_epochs, SCREEN_AHEAD_CHUNK_EPOCHS)
     cuts = np.flatnonzero(np.diff(body) != 0) + 1 if starts is None else starts[1:]
     bounds = np.r_[0, cuts[chunk_epochs - 1::chunk_epochs], M]
     bounds = np.unique(bounds)
+    if ahead:
+        from virtual_gyro.core import screen_ahead as sa
+        before = copy.deepcopy(engine)
+        remote = None
+        try:
+            remote = sa.start(engine, s, g, a, body, bounds)
+            engine.faults = remote
+            out = _fuse_chunks(engine, s, st, g, a, bounds, progress)
+            engine.faults = remote.finish()
+            return out
+        except sa.ScreenAheadFailed as e:
+            if remote is not None:
+                remote.close()
+            vars(engine).clear()
+            vars(engine).update(vars(before))
+            engine.warn(f'{e}; fusing in one process')
+    return _fuse_chunks(engine, s, st, g, a, bounds, progress)
+
+
+def _fuse_chunks(engine: FusionEngine, s, st, g, a, bounds: np.ndarray, progress) -> EstimateBatch:
+    M = s.size
     parts = []
     for i, j in zip(bounds[:-1], bounds[1:], strict=True):
         parts.append(engine.process(s[i:j], st[i:j], g[i:j], a[i:j]))

@@ -40,7 +40,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.quaternion import rotation_matrix
@@ -133,6 +132,27 @@ def white_noise_density(N: np.ndarray, Q: np.ndarray, rate_hz: np.ndarray | floa
     return np.sqrt(np.asarray(N, float) ** 2 + 2.0 * np.asarray(Q, float) ** 2 * f)
 
 
+def block_diag(*blocks: np.ndarray) -> np.ndarray:
+    """The block-diagonal matrix of 2-D ``blocks`` (as ``scipy.linalg.block_diag``, no scipy import)."""
+    mats = [np.atleast_2d(np.asarray(b, dtype=float)) for b in blocks]
+    rows = sum(m.shape[0] for m in mats)
+    cols = sum(m.shape[1] for m in mats)
+    out = np.zeros((rows, cols))
+    r = c = 0
+    for m in mats:
+        out[r:r + m.shape[0], c:c + m.shape[1]] = m
+        r, c = r + m.shape[0], c + m.shape[1]
+    return out
+
+
+def null_space(A: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of {x : A x = 0}, from the SVD (as ``scipy.linalg.null_space``)."""
+    _u, s, vh = np.linalg.svd(A, full_matrices=True)
+    tol = max(A.shape) * np.finfo(float).eps * (s.max() if s.size else 0.0)
+    rank = int(np.sum(s > tol))
+    return vh[rank:].T.copy()
+
+
 def _min_variance_weights(info: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """W = (Eᵀ A E)⁻¹ Eᵀ A and (Eᵀ A E)⁻¹ for an information matrix A (3N×3N)."""
     E = np.tile(np.eye(3), (n, 1))
@@ -175,10 +195,10 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
         idx = np.arange(n) * 3 + a
         Qb[np.ix_(idx, idx)] = rho[a] * np.outer(K[:, a], K[:, a])
     Qb[np.diag_indices(nb)] += (Keff ** 2 - K ** 2).reshape(-1)
-    Rblk = scipy.linalg.block_diag(*rot)                                 # b -> β (body frame)
+    Rblk = block_diag(*rot)                                 # b -> β (body frame)
     Qbeta = Rblk @ Qb @ Rblk.T
     Qbeta = 0.5 * (Qbeta + Qbeta.T)
-    Qx = scipy.linalg.block_diag(Qb, float(omega_noise_density) ** 2 * np.eye(3))
+    Qx = block_diag(Qb, float(omega_noise_density) ** 2 * np.eye(3))
     Rm = np.array([np.diag(Nd[i] ** 2 * cal.sensors[i].rate_hz) for i in range(n)])
     # the common-mode weights: minimum-variance drift, or inverse-variance white noise
     lam = np.linalg.eigvalsh(Qbeta) if nb else np.zeros(1)
@@ -186,7 +206,7 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
         W, cm = _min_variance_weights(np.linalg.inv(Qbeta), n)
         weights_from = 'random_walk'
     else:
-        info = scipy.linalg.block_diag(*[rot[i] @ np.diag(1.0 / Nd[i] ** 2) @ rot[i].T for i in range(n)])
+        info = block_diag(*[rot[i] @ np.diag(1.0 / Nd[i] ** 2) @ rot[i].T for i in range(n)])
         W, _ = _min_variance_weights(info, n)
         cm = W @ Qbeta @ W.T
         weights_from = 'white'
@@ -194,7 +214,7 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
     for i in range(n):
         Hx[i, :, 3 * i:3 * i + 3] = np.eye(3)
         Hx[i, :, nb:] = rot[i].T
-    P0x = scipy.linalg.block_diag(initial_bias_stddev ** 2 * np.eye(nb), initial_rate_stddev ** 2 * np.eye(3))
+    P0x = block_diag(initial_bias_stddev ** 2 * np.eye(nb), initial_rate_stddev ** 2 * np.eye(3))
     if mode == 'paper':
         T = np.eye(nb + 3)
         H = Hx
@@ -202,7 +222,7 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
     else:
         # U: orthonormal basis of {δ : W δ = 0} (3N-3 dims); D = I - E W maps β to deviations
         E = np.tile(np.eye(3), (n, 1))
-        U = scipy.linalg.null_space(W)
+        U = null_space(W)
         D = np.eye(nb) - E @ W
         T = np.zeros((nb, nb + 3))
         T[:nb - 3, :nb] = U.T @ D @ Rblk
@@ -219,9 +239,9 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
     if rate_model == 'acceleration':
         # α: appended to both the paper state and the filter state, mapped by the identity
         d = T.shape[0]
-        T = scipy.linalg.block_diag(T, np.eye(3))
-        Qc = scipy.linalg.block_diag(Qc, np.zeros((3, 3)))
-        P0 = scipy.linalg.block_diag(P0, initial_accel_stddev ** 2 * np.eye(3))
+        T = block_diag(T, np.eye(3))
+        Qc = block_diag(Qc, np.zeros((3, 3)))
+        P0 = block_diag(P0, initial_accel_stddev ** 2 * np.eye(3))
         H = np.concatenate([H, np.zeros((n, 3, 3))], axis=2)
         bias_map = np.hstack([bias_map, np.zeros((nb, 3))])
         assert T.shape[0] == d + 3
@@ -252,7 +272,7 @@ def common_mode_drift(cal: Calibration, model: Model) -> dict[str, np.ndarray]:
     for a in range(3):
         idx = np.arange(n) * 3 + a
         Qb[np.ix_(idx, idx)] = rho[a] * np.outer(K[:, a], K[:, a])
-    Rblk = scipy.linalg.block_diag(*model.rot)
+    Rblk = block_diag(*model.rot)
     Kc2 = np.diag(model.W @ Rblk @ Qb @ Rblk.T @ model.W.T)
     return {'bias_instability': np.sqrt(B), 'random_walk': np.sqrt(np.maximum(Kc2, 0.0)),
             'rate_ramp': np.sqrt(Rr)}

@@ -270,6 +270,11 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+def _may_fork() -> bool:
+    """Work may go to a forked child: two cores or more, and ``VG_NO_FORK`` unset."""
+    return _cores() >= 2 and not os.environ.get('VG_NO_FORK')
+
+
 def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
                      curve: bool = True) -> Callable[[], list]:
     """:func:`input_rows` in a forked child while this process runs the filter (one core each).
@@ -280,7 +285,7 @@ def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: I
     def here() -> list:
         return input_rows(engine, series, truth, curve)
 
-    if _cores() < 2 or os.environ.get('VG_NO_FORK'):
+    if not _may_fork():
         return here
     import multiprocessing as mp
     try:
@@ -309,8 +314,10 @@ def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: I
 
 def _send_input_rows(conn, engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
                      curve: bool) -> None:
-    """The forked child of :func:`start_input_rows`."""
+    """The forked child of :func:`start_input_rows`: at the lowest priority, so that it takes
+    the cores only when the filter and its screening child leave them idle."""
     try:
+        os.nice(19)
         rows = input_rows(engine, series, truth, curve)
     except BaseException:     # the parent computes them itself
         rows = None
@@ -367,7 +374,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
                         f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused by topic')
     pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
-    out = fuse_all(engine, series, progress=Progress('fuse', show))
+    out = fuse_all(engine, series, progress=Progress('fuse', show), screen_ahead=_may_fork())
     timer('filter')
     if len(out) == 0:
         raise UserError(f'{args.inp}: no fused estimate (no sample of the reference sensor '

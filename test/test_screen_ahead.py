@@ -1,0 +1,80 @@
+"""fuse_all's screening ahead in a forked child (fuse_bag's second core) changes nothing.
+
+The child's decisions, events and counters must be exactly those of a one-process run over the
+same chunks, with faults of several kinds in the record, and a child that dies must be noticed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from virtual_gyro.core import screen_ahead as sa
+from virtual_gyro.core.faults import inject_fault
+from virtual_gyro.core.fusion import (
+    SCREEN_AHEAD_CHUNK_EPOCHS,
+    SCREEN_AHEAD_MIN_SAMPLES,
+    FusionEngine,
+    FusionParams,
+    _merge,
+    fuse_all,
+    screen_inputs,
+)
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+
+RATE = 200.0
+
+
+@pytest.fixture(scope='module')
+def faulty_array():
+    """4 gyros × 200 Hz × 280 s (224 k samples): a bias step, spikes and NaN on three of them."""
+    cfg = SimulationConfig.from_dict({'duration_s': 280.0}, sensor_count=4, rate_hz=RATE)
+    sim = simulate_array(cfg, seed=8)
+    cal = calibration_from_simulation(sim)
+    ser = list(sim.sensors)
+    for i, kind, t0, t1 in ((2, 'bias_step', 30.0, 60.0), (1, 'spike_burst', 100.0, 130.0),
+                            (3, 'nan', 200.0, 201.0)):
+        sig = float(cal.sensors[i].gyro.noise_density[0] * np.sqrt(RATE))
+        s = ser[i]
+        ser[i] = replace(s, gyro=inject_fault(s.gyro, s.stamp_ns, kind, t0, t1, sig, rate_hz=RATE))
+    assert sum(len(s) for s in ser) >= SCREEN_AHEAD_MIN_SAMPLES
+    return cal, ser
+
+
+@pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')
+def test_screen_ahead_equals_one_process(faulty_array) -> None:
+    cal, ser = faulty_array
+    one = FusionEngine(cal, FusionParams())
+    want = fuse_all(one, ser, chunk_epochs=SCREEN_AHEAD_CHUNK_EPOCHS)
+    two = FusionEngine(cal, FusionParams())
+    got = fuse_all(two, ser, screen_ahead=True)
+    assert isinstance(two.faults, type(one.faults))           # the real detector is back
+    assert not any('one process' in w for w in two.warnings)  # the child's decisions were used
+    kinds = {w.split(' (')[0] for _, _, w in one.faults.events}
+    assert {'spike rejected', 'excluded', 'readmitted'} <= kinds, kinds
+    assert two.faults.events == one.faults.events
+    assert two.health() == one.health()
+    np.testing.assert_array_equal(got.stamp_ns, want.stamp_ns)
+    np.testing.assert_array_equal(got.omega, want.omega)
+    np.testing.assert_array_equal(got.omega_cov, want.omega_cov)
+    np.testing.assert_array_equal(got.biases, want.biases)
+
+
+@pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')
+def test_a_dead_screening_child_is_noticed(faulty_array) -> None:
+    cal, ser = faulty_array
+    eng = FusionEngine(cal, FusionParams())
+    s, _st, g, a, body, starts = _merge(eng, [p[0] for p in screen_inputs(eng, ser)])
+    bounds = np.r_[0, starts[1000::1000], s.size]
+    remote = sa.start(eng, s, g, a, body, bounds)
+    os.kill(remote.child.pid, signal.SIGKILL)
+    remote.child.join()
+    with pytest.raises(sa.ScreenAheadFailed, match='ended early'):
+        for i, j in zip(bounds[:-1], bounds[1:], strict=True):   # what was sent before the kill, then EOF
+            remote.screen(s[i:j], body[i:j], g[i:j], None, np.zeros(j - i, dtype=bool))
+    remote.close()

@@ -4,10 +4,13 @@ Targets (issue 4): fuse_bag end to end (read, filter, write, table) ≤ 15 s, �
 plain per-sample filterpy ``KalmanFilter`` loop on the same data and matrices, with the same
 estimates to 1e-9 rad/s. Both are measured in this run, on this machine.
 
-    python bench/fusion.py [--duration 3600] [--sensors 4] [--baseline-samples N] [--keep DIR]
+    python bench/fusion.py [--duration 3600] [--sensors 4] [--baseline-samples N] [--repeat 3] [--keep DIR]
 
 ``--baseline-samples`` runs filterpy on the first N samples only and scales its time linearly
 (the loop's cost per sample is constant); the equality is then checked on that prefix.
+``--repeat``: both fuse_bag and the filterpy loop run that many times, and each side's fastest run
+counts (this VM's timings vary by ±30 % from run to run). fuse_bag uses both cores (its fault
+screening and its table run in forked children), so its CPU time is printed too.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ os.environ.setdefault('NUMPY_MADVISE_HUGEPAGE', '0')   # as fuse_bag does (no TH
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
+import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -50,6 +54,7 @@ def main() -> int:
     ap.add_argument('--duration', type=float, default=3600.0)
     ap.add_argument('--sensors', type=int, default=4)
     ap.add_argument('--baseline-samples', type=int, default=None)
+    ap.add_argument('--repeat', type=int, default=3, help='runs of each side; the fastest counts')
     ap.add_argument('--keep', metavar='DIR', help='keep the bags in DIR')
     args = ap.parse_args()
     exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'fuse_bag'
@@ -72,13 +77,20 @@ def main() -> int:
           f'= {n_msgs} messages')
 
     # fuse_bag end to end, the installed executable as a user runs it
-    t0 = time.perf_counter()
-    r = subprocess.run([str(exe), str(bag), str(out), '--calibration', str(cal_path), '--no-progress'],
-                       capture_output=True, text=True, env={**os.environ, 'VG_TIMING': '1'})
-    t_bag = time.perf_counter() - t0
-    if r.returncode:
-        print(r.stderr, file=sys.stderr)
-        return 1
+    runs = []
+    for _ in range(max(1, args.repeat)):
+        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        r = subprocess.run([str(exe), str(bag), str(out), '--calibration', str(cal_path), '--no-progress'],
+                           capture_output=True, text=True, env={**os.environ, 'VG_TIMING': '1'})
+        wall = time.perf_counter() - t0
+        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if r.returncode:
+            print(r.stderr, file=sys.stderr)
+            return 1
+        cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+        runs.append((wall, cpu, r))
+    t_bag, cpu_bag, r = min(runs, key=lambda x: x[0])
     fused = read_imu_bag(out)['/virtual_gyro/imu']
 
     # the filter alone, in process
@@ -90,7 +102,8 @@ def main() -> int:
 
     # the baseline
     s, st, g, _a, _b = merge_samples(eng, sim.sensors)
-    t_fp, body, xs = filterpy_loop(eng, s, st, g, args.baseline_samples)
+    t_fp, body, xs = min((filterpy_loop(eng, s, st, g, args.baseline_samples)
+                          for _ in range(max(1, args.repeat))), key=lambda x: x[0])
     scale = s.size / body.size
     t_fp_full = t_fp * scale
     idx = np.searchsorted(body, fused.stamp_ns, side='right') - 1
@@ -98,7 +111,9 @@ def main() -> int:
     diff = float(np.abs(fused.gyro[ok] - xs[idx[ok]]).max())
     assert np.array_equal(est.stamp_ns, fused.stamp_ns)
 
-    print(f'fuse_bag end to end (read, filter, write, table): {t_bag:.2f} s   (target <= 15 s)')
+    walls = ', '.join(f'{w:.2f}' for w, _, _ in runs)
+    print(f'fuse_bag end to end (read, filter, write, table): {t_bag:.2f} s   (target <= 15 s; '
+          f'fastest of {len(runs)}: {walls} s; CPU {cpu_bag:.2f} s on {os.cpu_count()} cores)')
     phases = [ln for ln in r.stderr.splitlines() if ln.startswith('timing: ')]
     if phases:
         print(f'  fuse_bag phases: {phases[-1][8:]} (the rest: interpreter start and imports)')
@@ -108,9 +123,10 @@ def main() -> int:
     print(f'filterpy per-sample loop ({what}): {t_fp_full:.1f} s, {1e6 * t_fp / body.size:.1f} us/message')
     io = max(t_bag - t_filter, 0.0)
     print(f'ratio filterpy loop / filter: {t_fp_full / t_filter:.1f}x   (target >= 10x)')
-    print(f'ratio end to end, filterpy loop + the same I/O and table ({t_fp_full + io:.1f} s) / fuse_bag: '
-          f'{(t_fp_full + io) / t_bag:.1f}x; filterpy loop alone / fuse_bag end to end: '
-          f'{t_fp_full / t_bag:.1f}x')
+    print(f'ratio filterpy loop alone / fuse_bag end to end: {t_fp_full / t_bag:.1f}x   (target >= 10x); '
+          f'by CPU time: {t_fp_full / cpu_bag:.1f}x')
+    print(f'ratio filterpy loop + the same I/O and table ({t_fp_full + io:.1f} s) / fuse_bag end to end: '
+          f'{(t_fp_full + io) / t_bag:.1f}x')
     print(f'max |omega_fuse_bag - omega_filterpy| = {diff:.3g} rad/s over {int(ok.sum())} estimates '
           f'(target <= 1e-9)')
     return 0 if (diff <= 1e-9) else 1

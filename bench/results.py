@@ -543,9 +543,12 @@ def section_speed(ctx: Ctx) -> None:
         mf = re.search(r'filter alone: ([\d.]+) s', txt)
         mp = re.search(r'filterpy per-sample loop .*?: ([\d.]+) s', txt)
         mr = re.search(r'ratio filterpy loop / filter: ([\d.]+)x', txt)
-        if mb and mf and mp and mr:
+        me = re.search(r'ratio filterpy loop alone / fuse_bag end to end: ([\d.]+)x', txt)
+        if mb and mf and mp and mr and me:
             rows.append(['fuse_bag end to end (s); filter alone', f'{mb.group(1)}; {mf.group(1)}',
-                         f'filterpy loop {mp.group(1)} s', f'{mr.group(1)}× (filter)', 'bench/fusion.py'])
+                         f'filterpy loop {mp.group(1)} s',
+                         f'{me.group(1)}× end to end; {mr.group(1)}× filter',
+                         'bench/fusion.py'])
     txt = _read(ctx, 'live_latency')
     if txt:
         mr = re.search(r'bare relay .*?latency p50 ([\d.]+) p99 ([\d.]+)', txt)

@@ -317,9 +317,16 @@ class FaultDetector:
             act_c = np.zeros(n, dtype=bool)
             act_c[s[:width]] = True
             ent = self._entry(act_c)
-            A, ok_ref, tr_a = ent[0][s], ent[3][s], ent[5][s]
-            lz = np.matmul(self.info[s[:width]][None], zz.reshape(-1, width, 3, 1))[..., 0]
-            info_z = (np.einsum('kja->ka', lz)[:, None, :] - lz).reshape(B, 3)
+            A, ok_ref, tr_a = None, ent[3][s], ent[5][s]
+            # one (E, 3) × (3, 3) product per sensor column (a per-row gather of the matrices costs 3×)
+            zg = zz.reshape(-1, width, 3)
+            lz = np.empty_like(zg)
+            for j, i in enumerate(s[:width].tolist()):
+                np.matmul(zg[:, j], self.info[i].T, out=lz[:, j])
+            info_z = np.einsum('kja->ka', lz)[:, None, :] - lz
+            for j, i in enumerate(s[:width].tolist()):
+                np.matmul(info_z[:, j].copy(), ent[0][i].T, out=lz[:, j])
+            ref = lz.reshape(B, 3)
             age = np.zeros(B)
         else:
             Z = np.empty((B, n, 3))
@@ -361,7 +368,8 @@ class FaultDetector:
                 for j in range(n):
                     info_z += oth[:, j, None] * (Z[:, j] @ self.info[j].T)
             age = np.where(others, t[:, None] - T, 0).max(axis=1) * 1e-9
-        ref = np.einsum('kab,kb->ka', A, info_z)
+        if A is not None:
+            ref = np.einsum('kab,kb->ka', A, info_z)
         r = zz - ref
         sync = not age.any()
         # --- motion allowance m² (rad²/s²): scale factor × rate, timing × angular acceleration
@@ -434,8 +442,11 @@ class FaultDetector:
                 continue
             m, mw, w = self._window(i, r[sel], mot[sel])
             d = m - bprev[sel]
-            Si = self._window_info(C[sel], w, np.full(sel.size, i), mw, ent if sync else None)
-            wn[sel] = _quad(d, Si)
+            if ent is not None and sync and not ((mw != 0) | (w != cfg.window_samples)).any():
+                wn[sel] = np.einsum('ka,ka->k', d @ ent[4][i], d)     # full windows, no motion
+            else:
+                Si = self._window_info(C[sel], w, np.full(sel.size, i), mw, ent if sync else None)
+                wn[sel] = _quad(d, Si)
             dwin[sel] = d
         # --- first event
         st = self.status[s]
@@ -785,9 +796,12 @@ class FaultDetector:
             w = w[w < e0]
             if not w.size:
                 continue
-            buf, mbuf = self._buf(i)
-            new = np.vstack([buf, r[w]])[-W:]
-            newm = np.r_[mbuf, mot[w]][-W:]
+            if w.size >= W:          # the ring holds this block's last W residuals only
+                new, newm = r[w[-W:]], mot[w[-W:]]
+            else:
+                buf, mbuf = self._buf(i)
+                new = np.concatenate([buf, r[w]])[-W:]
+                newm = np.concatenate([mbuf, mot[w]])[-W:]
             self.ring[i] = 0.0
             self.ring_m[i] = 0.0
             self.ring[i, :new.shape[0]] = new

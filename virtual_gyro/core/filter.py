@@ -29,29 +29,34 @@ def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.nda
     The short form is exact for the optimal gain. P is kept symmetric, it converges and is then
     frozen (fast path), so the Joseph form's extra cost buys nothing here (see the 1e7-step test).
     """
-    return update_with_inverse(x, P, H, R, y)[:5]
+    return update_with_inverse(x, P, H, R, y, inverse=False)[:5]
 
 
-def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`update`, solved for K and S⁻¹ together (one LU solve, numpy's LAPACK; no scipy
-    import); also returns S⁻¹. Forming K = P Hᵀ · inv(S) instead would lose digits on the poorly
-    conditioned common-mode directions (1e-12 against 1e-15 rad/s in the batch test)."""
+def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray,
+                        inverse: bool = True) -> tuple[np.ndarray, ...]:
+    """:func:`update`, with K solved from S (one LU solve, numpy's LAPACK; no scipy import); also
+    returns S⁻¹ from the same solve when ``inverse`` (else None). Forming K = P Hᵀ · inv(S) would
+    lose digits on the poorly conditioned common-mode directions (1e-12 against 1e-15 rad/s in the
+    batch test)."""
     PHt = P @ H.T
     S = H @ PHt + R
     S = 0.5 * (S + S.T)
-    m = S.shape[0]
     d = PHt.shape[0]
-    rhs = np.empty((m, d + m))
-    rhs[:, :d] = PHt.T
-    rhs[:, d:] = np.eye(m)
-    sol = np.linalg.solve(S, rhs)
-    K = sol[:, :d].T
-    Sinv = sol[:, d:]
+    if inverse:
+        m = S.shape[0]
+        rhs = np.empty((m, d + m))
+        rhs[:, :d] = PHt.T
+        rhs[:, d:] = np.eye(m)
+        sol = np.linalg.solve(S, rhs)
+        K = sol[:, :d].T
+        Sinv = 0.5 * (sol[:, d:] + sol[:, d:].T)
+    else:
+        K = np.linalg.solve(S, PHt.T).T
+        Sinv = None
     innov = y - H @ x
     x = x + K @ innov
     P = P - K @ PHt.T
-    return x, 0.5 * (P + P.T), K, innov, S, 0.5 * (Sinv + Sinv.T)
+    return x, 0.5 * (P + P.T), K, innov, S, Sinv
 
 
 @dataclass

@@ -556,7 +556,7 @@ class FusionEngine:
                     self.x = Phi @ self.x
                     self.P = Phi @ self.P @ Phi.T + Qd
             self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R,
-                                                                 y[s0:s0 + sz].reshape(-1))
+                                                                 y[s0:s0 + sz].reshape(-1), inverse=sz == 1)
             if sz == 1:
                 blocks = Sinv[None]
                 i0 = sens[0]

@@ -21,6 +21,7 @@ fast_path_tol: 1.0e-5             # relative distance of P to its periodic fixed
 batch_synchronous: true           # samples with the same body stamp form one stacked update (the same estimate, fewer operations)
 smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth)
 use_white_correlation: true       # stacked updates use the calibration's white-noise cross-correlation (correlation.gyro_white)
+pool_noise_estimates: true        # shrink the identified noise terms toward the array's common value as far as the fits' 95% intervals explain their spread (core/calibration.py)
 rate_model: random_walk           # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
                                   #   (extrapolates older samples of slower sensors; try omega_noise_density: 0.001 with it)
 jerk_noise_density: 1.0           # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)

@@ -38,6 +38,7 @@
     fast_path_tol: 1.0e-5           # relative distance of P to its periodic fixed point before the fast path is entered
     batch_synchronous: true         # samples with the same body stamp form one stacked update
     use_white_correlation: true     # stacked updates use the calibration's white-noise cross-correlation
+    pool_noise_estimates: true      # shrink the identified noise terms toward the array's common value as far as the fits' 95% intervals explain their spread (core/calibration.py)
     rate_model: random_walk         # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
     jerk_noise_density: 1.0         # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
     initial_accel_stddev: 10.0      # rad/s^2: prior standard deviation of the angular-acceleration state

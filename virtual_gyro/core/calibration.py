@@ -7,7 +7,7 @@ SI units, lists per axis [x, y, z]. See the README's "Calibration file" section.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -264,3 +264,45 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
     """Write ``cal`` atomically (temp file, then rename)."""
     text = yaml.safe_dump(calibration_to_dict(cal), sort_keys=False, default_flow_style=None, width=120)
     write_text_atomic(path, text)
+
+
+#: the noise terms that :func:`pool_noise_estimates` pools across the sensors
+POOLED_TERMS = ('noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
+
+
+def pool_noise_estimates(cal: Calibration) -> Calibration:
+    """Shrink each sensor's identified noise terms toward the array's common value, as far as the
+    fits' own errors explain their spread (positive-part James–Stein / Efron–Morris, per term and
+    axis, on log values): log v_i → m + λ (log v_i − m), m the mean of log v_i,
+    λ = max(0, 1 − (n−3)/(n−1) · σ̄²/s²), s² the spread of log v_i between the sensors and σ̄² the
+    mean squared error of one fit (from its 95 % interval). Identical sensors get the common value
+    (their fitted scatter is estimation noise, and unequal weights from it cost precision); truly
+    different sensors keep theirs (λ → 1). Left alone: fewer than 4 sensors, and a term or axis
+    where some sensor has no interval or only an upper bound."""
+    n = cal.n
+    if n < 4:
+        return cal
+    new: dict[str, np.ndarray] = {}
+    for term in POOLED_TERMS:
+        v = np.array([getattr(s.gyro, term) for s in cal.sensors], dtype=float)       # (n, 3)
+        ivs = [s.gyro.interval_95.get(term) for s in cal.sensors]
+        if any(iv is None for iv in ivs):
+            continue
+        iv = np.array(ivs, dtype=float)                                               # (n, 3, 2)
+        out = v.copy()
+        for a in range(3):
+            lo, hi = iv[:, a, 0], iv[:, a, 1]
+            if not ((lo > 0).all() and (v[:, a] > 0).all() and (hi > lo).all()):
+                continue
+            lv = np.log(v[:, a])
+            err2 = float(np.mean(((np.log(hi) - np.log(lo)) / (2 * 1.959964)) ** 2))
+            s2 = float(np.var(lv, ddof=1))
+            lam = max(0.0, 1.0 - (n - 3) / (n - 1) * err2 / s2) if s2 > 0 else 0.0
+            m = float(lv.mean())
+            out[:, a] = np.exp(m + lam * (lv - m))
+        new[term] = out
+    if not new:
+        return cal
+    sensors = [replace(s, gyro=replace(s.gyro, **{t: new[t][i] for t in new}))
+               for i, s in enumerate(cal.sensors)]
+    return replace(cal, sensors=sensors)

@@ -38,7 +38,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from virtual_gyro.core.calibration import Calibration
+from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.units import split_unit_key, to_si
@@ -68,6 +68,9 @@ class FusionParams:
     - ``use_white_correlation``: in stacked updates, use the calibration's white-noise
       cross-correlation ``gyro_white_correlation`` between samples at the same stamp (the paper's R
       is diagonal). Sequential (non-batch) updates always treat samples as independent.
+    - ``pool_noise_estimates``: shrink the identified noise terms toward the array's common value
+      as far as the fits' 95 % intervals explain their spread
+      (:func:`~virtual_gyro.core.calibration.pool_noise_estimates`).
     - ``rate_model``: 'random_walk' (the paper's ω, default) or 'acceleration' (an angular
       acceleration state α, driven by ``jerk_noise_density`` in rad/s³/√Hz, prior
       ``initial_accel_stddev`` rad/s²): it extrapolates older samples of slower sensors.
@@ -105,6 +108,7 @@ class FusionParams:
     batch_synchronous: bool = True
     smooth_omega_noise_density: float = 0.01
     use_white_correlation: bool = True
+    pool_noise_estimates: bool = True
     rate_model: str = 'random_walk'
     jerk_noise_density: float = 1.0
     initial_accel_stddev: float = 10.0
@@ -299,6 +303,8 @@ class FusionEngine:
         params.validate()
         params.check_calibration(calibration)
         calibration = params.apply(calibration)
+        if params.pool_noise_estimates:
+            calibration = pool_noise_estimates(calibration)
         self.cal = calibration
         self.params = params
         self.model: Model = build_model(

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg
 
-from virtual_gyro.core.calibration import Calibration, SensorCalibration
+from virtual_gyro.core.calibration import Calibration, SensorCalibration, pool_noise_estimates
 from virtual_gyro.core.model import FLICKER, Model, build_model, common_mode_drift, epoch_noise
 
 DEFAULT_TAUS = np.logspace(-2, 3, 26)
@@ -145,9 +145,10 @@ def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
             tau: np.ndarray | None = None, duration_s: float = 3600.0, use_white_correlation: bool = True,
-            **model_kw) -> Prediction:
-    """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro."""
-    arr = array_calibration(cal, n_sensors)
+            pool: bool = True, **model_kw) -> Prediction:
+    """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro (``pool``:
+    the noise terms pooled as the filter pools them, FusionParams.pool_noise_estimates)."""
+    arr = array_calibration(pool_noise_estimates(cal) if pool else cal, n_sensors)
     model = build_model(arr, omega_noise_density, **model_kw)
     T = 1.0 / arr.sensors[0].rate_hz
     Pm, Pp, K, H, R = steady_state(model, T, arr, use_white_correlation)

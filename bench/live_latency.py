@@ -152,7 +152,7 @@ def role_relay(a: argparse.Namespace) -> None:
 def role_recorder(a: argparse.Namespace) -> None:
     """Record (stamp, arrival monotonic ns) of every message on a.topic; keep the last diagnostics."""
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
     from virtual_gyro.io.imu_cdr import decode_imu_one
@@ -164,7 +164,10 @@ def role_recorder(a: argparse.Namespace) -> None:
     def cb(raw: bytes) -> None:
         t = time.monotonic_ns()
         rec.append((decode_imu_one(raw)[0], t))
-    node.create_subscription(Imu, a.topic, cb, qos_profile_sensor_data, raw=True)
+    # best effort as sensor_data, but a deep reader history: it measures what the subject sends,
+    # not its own queue (sensor_data keeps 5: one 13-ms pause of this process would drop a burst)
+    deep = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST, depth=1000)
+    node.create_subscription(Imu, a.topic, cb, deep, raw=True)
     received: list[tuple[float, int]] = []      # (arrival, messages the node received in all)
 
     def on_diag(m) -> None:

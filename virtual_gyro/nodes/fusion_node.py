@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
@@ -61,6 +61,7 @@ from virtual_gyro.core.calibration import Calibration, load_calibration, save_ca
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams
 from virtual_gyro.core.units import split_unit_key
 from virtual_gyro.errors import UserError
+from virtual_gyro.io.diagnostics_cdr import Status, encode_diagnostic_array
 from virtual_gyro.io.imu_cdr import decode_imu_one, encode_imu_one
 
 PROG = 'fusion_node'
@@ -537,11 +538,10 @@ class FusionNode(Node):
         self._prev_diag_ns = now
         health = self.engine.health() or {}
         per_sensor = _per_sensor_health(health, self.cal.n)
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
+        statuses: list[Status] = []
         name = self.get_fully_qualified_name()
         for i, st in enumerate(self.aligner.stats):
-            s = DiagnosticStatus(name=f'{name}: {self.names[i]}', hardware_id=self.topics[i])
+            s = Status(name=f'{name}: {self.names[i]}', hardware_id=self.topics[i])
             rate = (st.accepted - self._prev_counts[i]) / dt if dt > 0 else 0.0
             self._prev_counts[i] = st.accepted
             h = per_sensor[i]
@@ -576,8 +576,8 @@ class FusionNode(Node):
                   'active': st.active}
             kv.update({f'filter_{k}': v for k, v in h.items()})
             s.values = _kv(kv)
-            arr.status.append(s)
-        f = DiagnosticStatus(name=f'{name}: filter', hardware_id=self.settings.frame_id)
+            statuses.append(s)
+        f = Status(name=f'{name}: filter', hardware_id=self.settings.frame_id)
         out_rate = (self.n_out - self._prev_out) / dt if dt > 0 else 0.0
         self._prev_out = self.n_out
         active = sum(st.active for st in self.aligner.stats)
@@ -605,8 +605,8 @@ class FusionNode(Node):
         else:
             f.level, f.message = DiagnosticStatus.OK, f'OK: {active}/{self.cal.n} sensors'
         f.values = _kv(fkv)
-        arr.status.append(f)
-        self.diag_pub.publish(arr)
+        statuses.append(f)
+        self.diag_pub.publish(encode_diagnostic_array(self.get_clock().now().nanoseconds, statuses))
 
     # ------------------------------------------------------------------ services
 
@@ -691,7 +691,7 @@ def _vec(v: np.ndarray | None) -> str:
     return 'none' if v is None else '[' + ', '.join(f'{x:.6g}' for x in np.ravel(v)) + ']'
 
 
-def _kv(d: dict) -> list[KeyValue]:
+def _kv(d: dict) -> list[tuple[str, str]]:
     out = []
     for k, v in d.items():
         if isinstance(v, float | np.floating):
@@ -701,7 +701,7 @@ def _kv(d: dict) -> list[KeyValue]:
                 v = _vec(np.asarray(v, dtype=float))
             except (TypeError, ValueError):          # e.g. a list of messages or names
                 v = '; '.join(str(x) for x in v)
-        out.append(KeyValue(key=str(k), value=str(v)))
+        out.append((str(k), str(v)))
     return out
 
 

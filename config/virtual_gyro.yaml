@@ -9,7 +9,8 @@
     calibration_file: ''            # calibration YAML from calibration_node (noise, mounting, time offsets); required
     input_topics: ['']              # sensor_msgs/Imu topics, one per calibration sensor, matched by name; [''] = the calibration's topics
     qos: sensor_data                # input and output QoS: sensor_data (best effort, REP 2003) or reliable (bag replay without loss)
-    qos_depth: 10                   # history depth of each input subscription (messages; 10 = 25 ms at 400 Hz)
+    qos_depth: 50                   # history depth of each input subscription (messages; 50 = 125 ms at 400 Hz: a pause of the
+                                    #   node's thread (a host hiccup) loses nothing; sensor_data's own 5 would lose all but 12.5 ms)
     frame_id: base_link             # header.frame_id of virtual_gyro/imu: the body frame the calibration rotations refer to
     # ---- time alignment
     max_latency_s: 0.05             # s of stamp time the reorder buffer waits for a slow sensor; a message later than that is dropped and counted

@@ -74,7 +74,7 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     'calibration_file': ('', 'calibration YAML (noise model, mounting, time offsets)'),
     'frame_id': ('base_link', 'frame_id of the fused Imu (the body frame of the calibration)'),
     'qos': ('sensor_data', "input/output QoS: 'sensor_data' (best effort) or 'reliable'"),
-    'qos_depth': (10, 'history depth of each input subscription'),
+    'qos_depth': (50, 'history depth of each input subscription (messages kept through a pause of the node)'),
     'max_latency_s': (0.05, 's: longest the reorder buffer waits for a slow sensor; later ones are dropped'),
     'sensor_timeout_s': (0.5, 's on the node clock: a silent sensor is excluded after this'),
     'bias_publish_rate_hz': (10.0, 'Hz of stamp time for virtual_gyro/bias/*; 0 = with every estimate'),

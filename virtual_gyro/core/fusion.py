@@ -464,10 +464,10 @@ class FusionEngine:
             self.resets += 1
             self.reset(counters=False)
         t_prev = self.t_last
-        keep = self._order_filter(sensor, body, gyro, accel)
+        keep, fin = self._order_filter(sensor, body, gyro, accel)
         infl = None
         if self.faults.cfg.enabled and sensor.size:
-            sensor, body, gyro, accel, fin, ok, inf = self._detect(sensor, body, gyro, accel, keep)
+            sensor, body, gyro, accel, fin, ok, inf = self._detect(sensor, body, gyro, accel, keep, fin)
             if inf.any() or self.inflation.any():
                 infl = (body, inf, self.inflation.copy())
             if inf.size:
@@ -622,10 +622,12 @@ class FusionEngine:
         cov = Pnn + d * (Pna + Pan) + d ** 2 * Paa + q[None] * d + qj * d ** 3 / 3 * np.eye(3)[None]
         return w, cov
 
-    def _order_filter(self, sensor, body, gyro, accel) -> np.ndarray:
-        """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN."""
+    def _order_filter(self, sensor, body, gyro, accel) -> tuple[np.ndarray, np.ndarray]:
+        """Drop late samples (before the last processed stamp or an emitted output), duplicates, NaN;
+        returns (keep, the finite rows)."""
         M = sensor.size
-        keep = _finite_rows(gyro, accel)
+        fin = _finite_rows(gyro, accel)
+        keep = fin.copy()
         if not keep.all():
             np.add.at(self.nonfinite, sensor[~keep], 1)
         keep &= body > 0     # a zero or negative stamp (an unset header): dropped, in 'dropped'
@@ -644,15 +646,15 @@ class FusionEngine:
                 keep &= body > self.last_emitted
         if not keep.all():
             np.add.at(self.dropped, sensor[~keep], 1)
-        return keep
+        return keep, fin
 
-    def _detect(self, sensor, body, gyro, accel, keep) -> tuple:
-        """Fault detection and isolation of order-checked samples (``keep``): the samples the
-        detector sees, their finiteness, its accept mask and covariance inflation.
+    def _detect(self, sensor, body, gyro, accel, keep, fin) -> tuple:
+        """Fault detection and isolation of order-checked samples (``keep``; ``fin``: the finite
+        rows): the samples the detector sees, their finiteness, its accept mask and covariance
+        inflation.
 
         Rejected samples never enter the filter; NaN/Inf samples (dropped by the order check) are
         shown to the detector too (in a row, they exclude)."""
-        fin = _finite_rows(gyro, accel)
         seen = keep | (~fin & ((body > self.t_last) if self.t_last is not None else True))
         if not seen.all():
             sensor, body, gyro, accel, fin = sensor[seen], body[seen], gyro[seen], accel[seen], fin[seen]

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from virtual_gyro.forked import start_child, stop_child
+
 
 class ScreenAheadFailed(RuntimeError):
     """The child's decisions cannot be used; fuse in one process instead."""
@@ -81,25 +83,16 @@ class Remote:
         return self.det
 
     def close(self) -> None:
-        self.conn.close()
-        self.child.join(timeout=5)
-        if self.child.is_alive():
-            self.child.kill()
-            self.child.join()
+        stop_child(self.conn, self.child)
 
 
 def start(engine: Any, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
           bounds: np.ndarray) -> Remote:
     """Fork the child that screens the chunks ``[bounds[k], bounds[k+1])`` of the merged samples."""
-    import multiprocessing as mp
     try:
-        ctx = mp.get_context('fork')
-        recv, send = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=_child, args=(send, engine, s, g, a, body, bounds), daemon=True)
-        child.start()
+        recv, child = start_child(_child, engine, s, g, a, body, bounds)
     except (ValueError, OSError) as e:
         raise ScreenAheadFailed(f'no fork: {e}') from None
-    send.close()
     return Remote(engine.faults, recv, child)
 
 
@@ -110,8 +103,8 @@ def _child(conn: Any, engine: Any, s: np.ndarray, g: np.ndarray, a: np.ndarray, 
     try:
         for i, j in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
             sensor, b, gg, aa = s[i:j], body[i:j], g[i:j], a[i:j]
-            keep = engine._order_filter(sensor, b, gg, aa)
-            engine._detect(sensor, b, gg, aa, keep)
+            keep, fin = engine._order_filter(sensor, b, gg, aa)
+            engine._detect(sensor, b, gg, aa, keep, fin)
         conn.send(('done', {k: v for k, v in vars(det).items() if k != '_bad'}))
     except BaseException as e:     # reported; the parent fuses in one process
         conn.send(('error', f'{type(e).__name__}: {e}'))

@@ -56,6 +56,7 @@ from virtual_gyro.core.calibration import Calibration, load_calibration
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.errors import UserError
+from virtual_gyro.forked import start_child, stop_child
 
 PROG = 'fuse_bag'
 TRUTH_TOPIC = '/truth/imu'
@@ -287,15 +288,10 @@ def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: I
 
     if not _may_fork():
         return here
-    import multiprocessing as mp
     try:
-        ctx = mp.get_context('fork')
-        recv, send = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=_send_input_rows, args=(send, engine, series, truth, curve), daemon=True)
-        child.start()
+        recv, child = start_child(_send_input_rows, engine, series, truth, curve)
     except (ValueError, OSError):
         return here
-    send.close()
 
     def result() -> list:
         try:
@@ -303,10 +299,7 @@ def start_input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: I
         except (EOFError, OSError):
             rows = None
         finally:
-            recv.close()
-            child.join(timeout=5)
-            if child.is_alive():
-                child.kill()
+            stop_child(recv, child)
         return rows if isinstance(rows, list) else here()
 
     return result

@@ -240,6 +240,15 @@ class FusionNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('fusion_node', **kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            # a refused start leaves no half-made node behind: its DDS participant, destroyed only
+            # at interpreter exit after rclpy's shutdown, could hang the exit
+            self.destroy_node()
+            raise
+
+    def _setup(self) -> None:
         self._unit_keys: list[str] = []
         for name, (default, desc) in NODE_PARAMS.items():
             self.declare_parameter(name, default, ParameterDescriptor(

@@ -576,14 +576,14 @@ class FaultDetector:
         mot = np.sqrt(m2)
         Ci = np.linalg.inv(C + m2[:, None, None] * np.eye(3)) if bool(m2.any()) else ent[2]
         e = r - self.base
-        if bool((np.einsum('ka,kab,kb->k', e, Ci, e) > self.thr).any()):
+        if bool((_quad(e, Ci) > self.thr).any()):
             return False
         W = cfg.window_samples
         ar = np.arange(n)
         m, mw, w = self._ring_means(ar, r, mot)
         d = m - self.base
         Si = self._window_info(C, w, ar, mw, ent)
-        if bool((np.einsum('ka,kab,kb->k', d, Si, d) > self.thr).any()):
+        if bool((_quad(d, Si) > self.thr).any()):
             return False
         still = m2 <= ent[6] / (3.0 * W)
         yes, zero = np.ones(n, dtype=bool), np.zeros(n, dtype=np.int64)

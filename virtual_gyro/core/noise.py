@@ -36,10 +36,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import fft as sfft
-from scipy.spatial.transform import Rotation
 
+from virtual_gyro.core import portable_math
 from virtual_gyro.core.calibration import check_correlation
+from virtual_gyro.core.portable_math import psd_cholesky, times_transpose
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.units import UNITS, from_si, split_unit_key, to_si
 from virtual_gyro.errors import UserError
@@ -84,6 +84,20 @@ def quantization_noise(n: int, dt: float, Q: ArrayLike, rng: np.random.Generator
     return np.diff(e, axis=0) / dt
 
 
+def _regular_length(n: int) -> int:
+    """The smallest 2^a·3^b·5^c ≥ n (a fast FFT length)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35 << max(0, (-(-n // p35) - 1).bit_length())  # p35 times the power of 2 ≥ n/p35
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
 def flicker_rate_noise(n: int, dt: float, B: ArrayLike, rng: np.random.Generator) -> np.ndarray:
     """Bias instability B (rad/s): 1/f rate noise with one-sided PSD B²/(π f), Allan floor 0.664·B.
 
@@ -92,19 +106,19 @@ def flicker_rate_noise(n: int, dt: float, B: ArrayLike, rng: np.random.Generator
     The white noise is drawn directly as its spectrum (independent complex Gaussian bins).
     """
     B = np.atleast_1d(np.asarray(B, dtype=float))
-    length = sfft.next_fast_len(2 * n, real=True)
+    length = _regular_length(2 * n)
     nf = length // 2 + 1
     # the rfft of `length` unit-variance white samples: E|X_k|² = length, real DC and Nyquist bins
     spec = rng.standard_normal((B.size, nf, 2)).view(np.complex128)[..., 0]
     spec *= math.sqrt(length / 2.0)
     if length % 2 == 0:
         spec[:, -1] = spec[:, -1].real * math.sqrt(2.0)
-    f = sfft.rfftfreq(length, dt)
+    f = np.fft.rfftfreq(length, dt)
     gain = np.zeros_like(f)
     # white noise of unit variance has one-sided PSD 2T; the gain turns it into 1/(π f)
     gain[1:] = np.sqrt(1.0 / (math.pi * f[1:] * 2.0 * dt))
     spec *= gain
-    x = sfft.irfft(spec, n=length, axis=-1, overwrite_x=True)[:, :n] * B[:, None]
+    x = np.fft.irfft(spec, n=length, axis=-1)[:, :n] * B[:, None]
     return np.ascontiguousarray(x.T)
 
 
@@ -118,9 +132,9 @@ def brownian_motion(t: np.ndarray, K: np.ndarray, corr: np.ndarray, rng: np.rand
     """
     inc = rng.standard_normal((t.size, K.size))
     if not np.array_equal(corr, np.eye(K.size)):
-        lam, vec = np.linalg.eigh(corr)
-        root = vec * np.sqrt(np.clip(lam, 0.0, None))  # root @ root.T == corr, also when singular
-        inc = inc @ root.T
+        # the unique Cholesky factor (an eigenbasis is arbitrary within a repeated eigenvalue, and
+        # LAPACK kernels pick different ones), applied without BLAS: the same bits on every CPU
+        inc = times_transpose(inc, psd_cholesky(corr))
     sdt = np.sqrt(np.diff(t, prepend=t[0] if t0 is None else t0))
     if sdt.size > 2 and np.all(sdt[2:] == sdt[1]):  # a uniform grid: one scale for all rows
         inc[1:] *= sdt[1] * K
@@ -315,7 +329,7 @@ class ProfileConfig:
         out = np.broadcast_to(self.rate, (t.size, 3)).copy()
         if self.kind == 'dynamic':
             for c in self.components:
-                out[:, c.axis] += c.amplitude * np.sin(2.0 * math.pi * c.frequency * t + c.phase)
+                out[:, c.axis] += c.amplitude * portable_math.sin(2.0 * math.pi * c.frequency * t + c.phase)
         elif self.kind == 'file':
             for a in range(3):
                 out[:, a] = np.interp(t, self.file_t, self.file_omega[:, a])
@@ -413,7 +427,7 @@ def _apply_sensor(sc: SensorConfig, d: Any, prefix: str, path: str | Path | None
         q = np.asarray(_number(vals['rotation'], prefix + 'rotation', path, allow_list=True), dtype=float)
         if q.shape != (4,):
             raise UserError(f'{_where(path, prefix + "rotation")}: expected a quaternion [w, x, y, z]')
-        norm = float(np.linalg.norm(q))
+        norm = portable_math.sqrt_sum_squares(q)
         if abs(norm - 1.0) > 1e-3:
             raise UserError(f'{_where(path, prefix + "rotation")}: quaternion [w, x, y, z] must have '
                             f'unit norm, got {norm:.6g}')
@@ -634,30 +648,31 @@ class SimulatedArray:
 def _spread(x: np.ndarray, spread: float, rng: np.random.Generator) -> np.ndarray:
     if spread <= 0.0:
         return x.copy()
-    return x * np.exp(spread * rng.standard_normal(3))
+    return x * portable_math.exp(spread * rng.standard_normal(3))
 
 
 def _attitude_gravity(prof: ProfileConfig, t_grid: np.ndarray, g: float) -> np.ndarray:
     """Specific force of gravity in the body frame, R_nbᵀ·[0, 0, g], on ``t_grid``; level at t = 0.
 
     The attitude is integrated exactly for ω held at its mid-step value (a cumulative quaternion
-    product, done as a parallel prefix scan).
+    product, done as a parallel prefix scan), in :mod:`portable_math` operations only.
     """
     if prof.kind == 'static' and not np.any(prof.rate):
         return np.broadcast_to([0.0, 0.0, g], (t_grid.size, 3)).copy()
     dt = np.diff(t_grid)
     w_mid = prof.omega(t_grid[:-1] + 0.5 * dt)
     quats = np.empty((t_grid.size, 4))
-    quats[0] = [0.0, 0.0, 0.0, 1.0]
-    quats[1:] = Rotation.from_rotvec(w_mid * dt[:, None]).as_quat()
+    quats[0] = [1.0, 0.0, 0.0, 0.0]
+    quats[1:] = portable_math.quaternion_from_rotvec(w_mid * dt[:, None])
     # Hillis-Steele scan: quats[k] = d_0 d_1 ... d_k (body-frame increments on the right)
     s = 1
     while s < t_grid.size:
-        left = Rotation.from_quat(quats[:-s])
-        right = Rotation.from_quat(quats[s:])
-        quats[s:] = (left * right).as_quat()
+        quats[s:] = portable_math.normalized(portable_math.quaternion_product(quats[:-s], quats[s:]))
         s *= 2
-    return Rotation.from_quat(quats).inv().apply([0.0, 0.0, g])
+    w, x, y, z = quats.T
+    # R_nbᵀ·[0, 0, g] is g times the last row of R_nb
+    return np.stack([g * (2.0 * (x * z - w * y)), g * (2.0 * (y * z + w * x)),
+                     g * (1.0 - 2.0 * (x * x + y * y))], axis=1)
 
 
 def simulate_array(cfg: SimulationConfig, seed: int | None = None, *,
@@ -734,10 +749,11 @@ def simulate_array(cfg: SimulationConfig, seed: int | None = None, *,
         m = tk.size
         dt = 1.0 / sc.rate_hz
         t_s = tk * 1e-9
-        rot = Rotation.from_quat(np.roll(sc.rotation, -1))  # scipy wants [x, y, z, w]
+        # y_sensor = R(q)ᵀ·ω_body for the TF rotation body -> sensor
+        rot_t = portable_math.quaternion_matrix(sc.rotation).T
         omega_b = cfg.profile.omega(t_s)
         gy = sc.gyro
-        gyro = rot.inv().apply(omega_b)
+        gyro = portable_math.times_transpose(omega_b, rot_t)
         parts: dict[str, np.ndarray] = {}
         if np.any(gy.quantization):
             parts['quantization'] = quantization_noise(m, dt, gy.quantization, g_rng[0])
@@ -760,9 +776,9 @@ def simulate_array(cfg: SimulationConfig, seed: int | None = None, *,
         a0 = g_rng[5].standard_normal(3) * ac.turn_on_bias
         if static:
             accel = np.empty((m, 3))
-            accel[:] = rot.inv().apply([0.0, 0.0, cfg.gravity]) + a0
+            accel[:] = portable_math.times_transpose(np.array([[0.0, 0.0, cfg.gravity]]), rot_t)[0] + a0
         else:
-            accel = rot.inv().apply(gravity_at(tk)) + a0
+            accel = portable_math.times_transpose(gravity_at(tk), rot_t) + a0
         if np.any(ac.noise_density):
             accel += white_rate_noise(m, dt, ac.noise_density, g_rng[6])
         if np.any(ac.random_walk):

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def make_bag(path: Path, minutes: float, sensors: int) -> int:
-    from virtual_gyro.core.noise import SimulationConfig, simulate_array
+    from virtual_gyro.core.simulator import SimulationConfig, simulate_array
     from virtual_gyro.io.bag import write_imu_bag
 
     cfg = SimulationConfig.from_dict({'sensor_count': sensors, 'duration': minutes * 60.0})

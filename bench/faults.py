@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from virtual_gyro.core.faults import FAULT_KINDS, inject_fault  # noqa: E402
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
-from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array  # noqa: E402
 
 T0, T1 = 20.0, 40.0
 FAULTY = 2

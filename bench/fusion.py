@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 from virtual_gyro.core.calibration import save_calibration  # noqa: E402
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all, merge_samples  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
-from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array  # noqa: E402
 from virtual_gyro.filterpy_reference import filterpy_reference  # noqa: E402
 from virtual_gyro.io.bag import read_imu_bag, write_imu_bag  # noqa: E402
 

@@ -9,8 +9,10 @@ import allantools
 import numpy as np
 import pytest
 
-from virtual_gyro.core import allan, noise
+from virtual_gyro.core import allan, simulator
 from virtual_gyro.core.calibration import check_correlation
+from virtual_gyro.core.noise_processes import allan_variance_model
+from virtual_gyro.core.simulation_config import GyroErrors
 
 DT = 0.01
 
@@ -20,7 +22,7 @@ def _white(n, sigma, rng, c=1):
 
 
 def _table1_truth():
-    g = noise.GyroErrors()
+    g = GyroErrors()
     return np.array([g.quantization[0], g.noise_density[0], g.bias_instability[0],
                      g.random_walk[0], g.rate_ramp[0]])
 
@@ -98,8 +100,8 @@ def test_segments_pool_like_one_record():
 @pytest.fixture(scope='module')
 def table1_fits():
     """simulate's Table-1 array (16 gyros x 3 axes, 100 Hz, 1 h): 48 independent fits."""
-    cfg = noise.SimulationConfig()
-    sim = noise.simulate_array(cfg, seed=0)
+    cfg = simulator.SimulationConfig()
+    sim = simulator.simulate_array(cfg, seed=0)
     fits = []
     for s in sim.sensors:
         ac = allan.allan_covariance([s.gyro], DT, )
@@ -133,21 +135,21 @@ def test_table1_fitted_curve_is_unbiased(table1_fits):
     t_rec = 3600.0
     f0 = table1_fits[0]
     tau = f0.tau[(f0.tau >= 0.01) & (f0.tau <= t_rec / 10)]
-    true_curve = noise.allan_variance_model(tau, *truth)
+    true_curve = allan_variance_model(tau, *truth)
     ratio = np.array([f.model(tau) / true_curve - 1 for f in table1_fits])
     short = tau <= 10.0
     med = np.median(ratio[:, short], axis=0)
     assert np.all(np.abs(med) <= 0.10), dict(zip(np.round(tau[short], 2), np.round(med, 3), strict=True))
     assert np.all(np.abs(med[tau[short] < 1.0]) < 0.01)  # white-noise dominated: exact
-    cfg = noise.SimulationConfig.from_dict({'defaults': {'rate': 10.0}})
+    cfg = simulator.SimulationConfig.from_dict({'defaults': {'rate': 10.0}})
     long_tau = tau[~short]
     more = [ratio[:, ~short]]
     for seed in (11, 12, 13, 14):
-        for s in noise.simulate_array(cfg, seed=seed).sensors:
+        for s in simulator.simulate_array(cfg, seed=seed).sensors:
             ac = allan.allan_covariance([s.gyro], 0.1)
             for a in range(3):
                 more.append((allan.fit_allan(ac, a).model(long_tau)
-                             / noise.allan_variance_model(long_tau, *truth) - 1)[None, :])
+                             / allan_variance_model(long_tau, *truth) - 1)[None, :])
     pooled = np.concatenate(more, axis=0)
     assert pooled.shape[0] == 240
     med = np.median(pooled, axis=0)
@@ -166,8 +168,8 @@ def test_table1_intervals_cover_truth(table1_fits):
 def test_six_hour_random_walk_median():
     # 6 h of the Table-1 gyros at 10 Hz (τ ≥ 10 s, where K shows, does not depend on the
     # rate): 48 realizations; the issue's bar is the median of K within 10%
-    cfg = noise.SimulationConfig.from_dict({'duration': 6 * 3600.0, 'defaults': {'rate': 10.0}})
-    sim = noise.simulate_array(cfg, seed=1)
+    cfg = simulator.SimulationConfig.from_dict({'duration': 6 * 3600.0, 'defaults': {'rate': 10.0}})
+    sim = simulator.simulate_array(cfg, seed=1)
     truth = _table1_truth()
     ks = []
     for s in sim.sensors:
@@ -244,12 +246,12 @@ def test_random_walk_correlation_six_hours():
     # (measured over 4 seeds; errors ≤ 0.09), so the bar is > 3 sd.
     dens = 1e-3
     k = math.sqrt(3) * dens / 10.0  # N²/τ = K²τ/3 at τ = 10 s
-    cfg = noise.SimulationConfig.from_dict({
+    cfg = simulator.SimulationConfig.from_dict({
         'sensor_count': 3, 'duration': 6 * 3600.0,
         'defaults': {'rate': 10.0, 'gyro': {'noise_density': dens, 'bias_instability': 0.0,
                                             'random_walk': k, 'rate_ramp': 0.0}},
         'random_walk_correlation': {ax: RHO.tolist() for ax in 'xyz'}})
-    sim = noise.simulate_array(cfg, seed=0)
+    sim = simulator.simulate_array(cfg, seed=0)
     rk, sk, rn, _ = _cross(sim.sensors, 0.1)
     iu = np.triu_indices(3, 1)
     mats = []

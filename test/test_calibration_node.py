@@ -11,8 +11,8 @@ import pytest
 import yaml
 
 from virtual_gyro.core.calibration import load_calibration
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.io.bag import write_imu_bag
 
 PROG = 'calibration_node'

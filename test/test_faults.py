@@ -15,7 +15,7 @@ from scipy.stats import chi2
 from virtual_gyro.core.faults import FAULT_KINDS, inject_fault
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 
 T0, T1, FAULTY, RATE = 10.0, 25.0, 2, 400.0
 

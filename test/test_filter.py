@@ -15,7 +15,7 @@ from filterpy.kalman import KalmanFilter
 from virtual_gyro.core.filter import affine_scan, update
 from virtual_gyro.core.fusion import FusionEngine, FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.filterpy_reference import filterpy_reference
 
 

@@ -13,7 +13,7 @@ import yaml
 from virtual_gyro.core.calibration import calibration_to_dict, save_calibration
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag
 
 

@@ -12,8 +12,8 @@ import pytest
 from virtual_gyro.core.allan import bias_stability
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all, smooth_all
 from virtual_gyro.core.model import build_model, calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.core.predict import predict
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.errors import UserError
 
 DEG_H = np.pi / 180 / 3600

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from virtual_gyro.core import mounting, noise
+from virtual_gyro.core import mounting, simulator
 
 REALDATA = Path(__file__).resolve().parents[2] / 'shared' / 'realdata' / 'mimu4444_exp1'
 
@@ -33,12 +33,12 @@ def test_dynamic_array_rotation_and_offset():
     # stamp offsets; the bars: rotations within 1°, offsets within one sample (10 ms)
     rng = np.random.default_rng(3)
     offsets = [0.0, 0.013, -0.027, 0.051]
-    cfg = noise.SimulationConfig.from_dict({'profile': 'dynamic', 'duration': 120.0, 'sensor_count': 4})
+    cfg = simulator.SimulationConfig.from_dict({'profile': 'dynamic', 'duration': 120.0, 'sensor_count': 4})
     for i, s in enumerate(cfg.sensors):
         if i:
             s.rotation = _random_quat(rng)
         s.time_offset_s = offsets[i]
-    sim = noise.simulate_array(cfg, seed=1)
+    sim = simulator.simulate_array(cfg, seed=1)
     epoch = sim.sensors[0].stamp_ns[0]
     t0 = (sim.sensors[0].stamp_ns - epoch) * 1e-9
     for i in range(1, 4):
@@ -52,8 +52,8 @@ def test_dynamic_array_rotation_and_offset():
 
 
 def test_static_array_is_not_estimable():
-    cfg = noise.SimulationConfig.from_dict({'duration': 120.0, 'sensor_count': 2})
-    sim = noise.simulate_array(cfg, seed=2)
+    cfg = simulator.SimulationConfig.from_dict({'duration': 120.0, 'sensor_count': 2})
+    sim = simulator.simulate_array(cfg, seed=2)
     t = (sim.sensors[0].stamp_ns - sim.sensors[0].stamp_ns[0]) * 1e-9
     est = mounting.estimate_mounting(t, sim.sensors[0].gyro, t, sim.sensors[1].gyro)
     assert not est.estimable and 'not estimable' in est.reason

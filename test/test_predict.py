@@ -11,8 +11,8 @@ from virtual_gyro.core.allan import bias_stability, oadev
 from virtual_gyro.core.calibration import save_calibration
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.model import build_model, calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.core.predict import predict, steady_state
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 
 DEG_H = np.pi / 180 / 3600
 

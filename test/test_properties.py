@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from virtual_gyro.core.align import JUMP, Aligner
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, _Part, fuse_all
 from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 
 N = 3
 PERIOD = 10_000_000          # 100 Hz

@@ -25,7 +25,7 @@ from virtual_gyro.core.fusion import (
     screen_inputs,
 )
 from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 
 RATE = 200.0
 

@@ -11,7 +11,7 @@ import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.tools.simulate import SIDECAR_NAME
 from virtual_gyro.tools.simulate import main as simulate_main
 

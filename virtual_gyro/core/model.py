@@ -292,7 +292,7 @@ def default_common_mode_bias_stddev(cal: Calibration, model: Model) -> float:
 
 
 def calibration_from_simulation(sim) -> Calibration:
-    """A calibration document from a :class:`~virtual_gyro.core.noise.SimulatedArray`'s truth.
+    """A calibration document from a :class:`~virtual_gyro.core.simulator.SimulatedArray`'s truth.
 
     Uses the exact drawn parameters (noise terms, mounting, time offset, turn-on biases) and the
     configured rate-random-walk correlation; the white-noise correlation is the identity.

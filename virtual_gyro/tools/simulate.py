@@ -1,6 +1,6 @@
 """``simulate``: a synthetic gyro array (IEEE Std 952 error terms) written as a rosbag2.
 
-A command-line shell over :mod:`virtual_gyro.core.noise`. With no options it writes the paper's
+A command-line shell over :mod:`virtual_gyro.core.simulator`. With no options it writes the paper's
 Table 1 array: 16 static gyros at 100 Hz for 3600 s, N = 0.36 °/√h, B = 7.5 °/h,
 K = 27 °/h/√h, R = 34 °/h².
 
@@ -25,7 +25,7 @@ import yaml
 
 from virtual_gyro.atomic import atomic_path
 from virtual_gyro.cli import run
-from virtual_gyro.core.noise import (
+from virtual_gyro.core.simulator import (
     SimulatedArray,
     SimulationConfig,
     sensor_truth_to_dict,

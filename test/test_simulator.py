@@ -1,5 +1,5 @@
-"""core.noise: each IEEE Std 952 term alone against its Allan formula, the correlated drivers,
-the mounting convention, stamps, drops and the config.
+"""The simulator (core.simulator, core.noise_processes): each IEEE Std 952 term against its Allan formula,
+the correlated drivers, the mounting convention, stamps, drops and the config.
 
 Allan deviations are computed with allantools (an independent estimator). Tolerances come from
 the equivalent degrees of freedom (EDF) of the overlapping Allan variance (NIST SP 1065,
@@ -17,13 +17,8 @@ import allantools
 import numpy as np
 import pytest
 
-from virtual_gyro.core.noise import (
-    FLICKER_ALLAN_COEFF,
-    SimulationConfig,
-    allan_deviation_model,
-    allan_variance_model,
-    simulate_array,
-)
+from virtual_gyro.core.noise_processes import FLICKER_ALLAN_COEFF, allan_deviation_model, allan_variance_model
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.core.units import split_unit_key, to_si
 from virtual_gyro.errors import UserError
 

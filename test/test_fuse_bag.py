@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from exact import first_array_difference
 
 from virtual_gyro.core.calibration import calibration_to_dict, save_calibration
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
@@ -112,7 +113,7 @@ def test_bad_input_one_line_nothing_written(exe, array_bag, tmp_path, case):
         expect = 'topic /nope/data (calibration key sensors[1].topic) is not an Imu topic of the bag'
     elif case == 'count':
         args = ['--topics', '/imu0/data', '/imu1/data']
-        expect = '--topics: 2 topics given, but the calibration (key sensors) has 3 sensors'
+        expect = '--topics: no input for calibration sensor(s) /imu2/data; list every sensor'
     elif case == 'missing':
         del doc['sensors'][2]['rate_hz']
         expect = 'key sensors[2].rate_hz: missing'
@@ -204,9 +205,9 @@ def test_bad_messages_counted_and_handled(exe, tmp_path):
     text = rep.read_text()
     for expect in ('sensor imu0: ', '10 NaN/Inf samples', '3 zero/negative stamps', 'sensor imu1: ',
                    '5 duplicate stamps', 'out-of-order messages', '1 time restarts',
-                   "frame_id 'wrong_frame' does not match", 'sensor imu2: rate 50',
-                   'filter reset'):
+                   'sensor imu2: rate 50', 'filter reset'):
         assert expect in text, (expect, text)
+    assert 'wrong_frame' not in text    # matched by topic: a frame_id of another name is fine
     fused = read_imu_bag(out, ['/virtual_gyro/imu'])['/virtual_gyro/imu']
     assert np.isfinite(fused.gyro).all() and np.isfinite(fused.gyro_cov).all()
     # one estimate per reference sample but the 3 zero stamps (NaN samples still get one,
@@ -258,3 +259,30 @@ def test_bad_files_one_line_nothing_written(exe, array_bag, tmp_path, case):
     assert expect in lines[0], lines[0]
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith('.')] == []
+
+
+def test_topics_in_any_order_and_remapped_give_the_same_output(exe, array_bag, tmp_path):
+    """--topics matches calibration sensors by name: any order, or a CAL:=ACTUAL remap, is the same run."""
+    d, bag, cal_path, sim, cal = array_bag
+    doc = calibration_to_dict(cal)
+    doc['sensors'][1]['topic'] = '/left/gyro'      # the calibration was made under another topic name
+    renamed = tmp_path / 'renamed.yaml'
+    renamed.write_text(yaml.safe_dump(doc))
+    runs = {'calibration order': (cal_path, []),
+            'reversed': (cal_path, ['--topics', '/imu2/data', '/imu1/data', '/imu0/data']),
+            'remapped': (renamed, ['--topics', 'imu2/data', '/left/gyro:=/imu1/data', 'imu0'])}
+    fused = {}
+    for name, (c, args) in runs.items():
+        out = tmp_path / name.replace(' ', '_')
+        r = fuse(exe, bag, out, '--calibration', c, '--quiet', *args)
+        assert r.returncode == 0, (name, r.stderr[-500:])
+        fused[name] = read_imu_bag(out, ['/virtual_gyro/imu'])['/virtual_gyro/imu']
+    for name in ('reversed', 'remapped'):
+        for f in ('stamp_ns', 'gyro', 'gyro_cov'):
+            diff = first_array_difference(getattr(fused['calibration order'], f), getattr(fused[name], f), f)
+            assert diff is None, f'{name}: {diff}'
+    for args, expect in ((['/imu0/data', '/imu0/data', '/imu2/data'], 'sensor /imu0/data is given twice'),
+                         (['/imu0/data', '/imu1/data', '/imu7/data'], 'imu7/data is not a sensor of the')):
+        r = fuse(exe, bag, tmp_path / 'bad', '--calibration', cal_path, '--topics', *args)
+        assert r.returncode == 2 and expect in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert not (tmp_path / 'bad').exists()

@@ -55,6 +55,7 @@ from virtual_gyro.cli import run
 from virtual_gyro.core.calibration import Calibration, load_calibration
 from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.core.topic_match import SensorInput, match_inputs
 from virtual_gyro.errors import UserError
 from virtual_gyro.forked import start_child, stop_child
 
@@ -75,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help='calibration document (calibration_node output)')
     ap.add_argument('--params', metavar='FUSION.yaml', help='fusion parameters (see config/fusion.yaml)')
     ap.add_argument('--topics', nargs='+', metavar='T',
-                    help='input Imu topics, one per calibration sensor in its order '
+                    help='input Imu topics, matched to the calibration sensors by topic or name, in any '
+                         'order; CAL:=ACTUAL feeds sensor CAL from topic ACTUAL '
                          '(default: the calibration\'s topics)')
     ap.add_argument('--output-topic', default='/virtual_gyro/imu', help='fused Imu topic')
     ap.add_argument('--frame-id', default='base_link', help='frame_id of the fused Imu')
@@ -163,24 +165,22 @@ class Progress:
 
 
 def resolve_topics(cal: Calibration, bag_topics: dict[str, int], topics: Sequence[str] | None,
-                   inp: str) -> list[str]:
-    """The input topic of each calibration sensor; errors name the topic / key."""
-    if topics is not None:
-        if len(topics) != cal.n:
-            raise UserError(f'--topics: {len(topics)} topics given, but the calibration (key sensors) '
-                            f'has {cal.n} sensors')
-        names = list(topics)
-    else:
-        names = cal.topics()
-    for i, t in enumerate(names):
+                   inp: str) -> list[SensorInput]:
+    """The input of each calibration sensor, matched by name (core.topic_match); errors name topic / key."""
+    inputs = match_inputs(cal.topics(), [s.name for s in cal.sensors], topics or [], '--topics')
+    out = []
+    for i, (t, remapped) in enumerate(inputs):
+        if t not in bag_topics and '/' + t.lstrip('/') in bag_topics:
+            t = '/' + t.lstrip('/')
         if t not in bag_topics:
             avail = ', '.join(sorted(bag_topics)) or 'none'
-            where = '--topics' if topics is not None else f'calibration key sensors[{i}].topic'
+            where = '--topics' if topics else f'calibration key sensors[{i}].topic'
             raise UserError(f'{inp}: topic {t} ({where}) is not an Imu topic of the bag '
                             f'(Imu topics: {avail})')
         if bag_topics[t] == 0:
             raise UserError(f'{inp}: topic {t} has no messages')
-    return names
+        out.append(SensorInput(t, remapped))
+    return out
 
 
 def fused_series(out: EstimateBatch, topic: str, frame_id: str) -> ImuSeries:
@@ -351,7 +351,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
     from virtual_gyro.io.bag import list_imu_topics, read_imu_bag, write_imu_bag
 
     bag_topics = list_imu_topics(args.inp)
-    topics = resolve_topics(cal, bag_topics, args.topics, args.inp)
+    inputs = resolve_topics(cal, bag_topics, args.topics, args.inp)
+    topics = [s.topic for s in inputs]
     want = topics + ([TRUTH_TOPIC] if TRUTH_TOPIC in bag_topics and TRUTH_TOPIC not in topics else [])
     total = sum(bag_topics[t] for t in want)
     show = not args.no_progress and total > 200_000
@@ -361,10 +362,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
     series = [data[t] for t in topics]
     truth = data.get(TRUTH_TOPIC)
     engine = FusionEngine(cal, params)
-    for i, s in enumerate(series):
-        if s.frame_id and s.frame_id != cal.sensors[i].name:
+    for i, s in enumerate(series):   # a remapped input: its frame_id is the hint that it is right
+        if inputs[i].remapped and s.frame_id and s.frame_id != cal.sensors[i].name:
             engine.warn(f'{s.topic}: frame_id {s.frame_id!r} does not match the calibration '
-                        f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused by topic')
+                        f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused as remapped')
     pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
     out = fuse_all(engine, series, progress=Progress('fuse', show), screen_ahead=_may_fork())

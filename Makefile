@@ -38,7 +38,8 @@ lint: setup
 bags: setup
 	$(ENV) && bash bags/make_bags.sh
 
-# Regenerates every table and plot of the README's Results section (about 15 min on 2 cores).
+# Regenerates every table and plot of docs/RESULTS.md (about 15 min on 2 cores); the README quotes its
+# headline figures, checked by test/test_readme.py.
 bench: setup
 	$(ENV) && bash bench/run_all.sh && python bench/splice_results.py
 

@@ -3,7 +3,8 @@
 Each test re-runs a short version of one benchmark of the Results section (docs/RESULTS.md, made by
 ``make bench``) with fixed seeds and checks that its conclusion still holds, with a tolerance from the
 statistics of that short run; the last test checks the committed figures (docs/results/facts.json)
-against the same directions, so the README cannot go stale unnoticed.
+against the same directions, so docs/RESULTS.md cannot go stale unnoticed (test/test_readme.py checks
+the README's summary of it).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The calibration document (``format: virtual_gyro/calibration``, version 1).
 
 The schema lives here and only here: the calibration node writes it, fusion reads it.
-SI units, lists per axis [x, y, z]. See the README's "Calibration file" section.
+SI units, lists per axis [x, y, z]. See docs/calibration_file.md.
 """
 
 from __future__ import annotations

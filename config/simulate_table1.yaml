@@ -46,6 +46,9 @@ defaults:                     # every sensor starts from these; `sensors:` overr
     rate_ramp_deg_per_h2: 34          # R: a ramp of slope +-R (sign drawn per axis): sigma = R tau / sqrt(2)
     turn_on_bias_deg_per_h: 0         # 1-sigma of the constant bias drawn at turn-on
     lsb_deg_per_s: 0                  # output resolution: rate rounded to this step (0 = off)
+    scale_factor_ppm: 0               # 1-sigma of each axis's scale-factor error, drawn per sensor
+    misalignment_deg: 0               # 1-sigma of each axis's two misalignment angles, drawn per sensor
+    g_sensitivity_deg_per_s_per_g: 0  # 1-sigma of each axis's response to specific force along x, y, z
   accel:
     noise_density_ug_per_sqrt_hz: 100 # white noise
     random_walk_m_per_s3_per_sqrt_hz: 0.0001  # bias random walk

@@ -26,7 +26,10 @@ AXES = ('x', 'y', 'z')
 _GYRO_KEYS = {
     'quantization': 'rad', 'noise_density': 'rad/s/sqrt(Hz)', 'bias_instability': 'rad/s',
     'random_walk': 'rad/s^2/sqrt(Hz)', 'rate_ramp': 'rad/s^2', 'turn_on_bias': 'rad/s', 'lsb': 'rad/s',
+    'scale_factor': '1', 'misalignment': 'rad', 'g_sensitivity': 'rad/s/(m/s^2)',
 }
+#: the gyro's gain errors: 1-sigma per sensor axis of values drawn per sensor (see GyroErrors)
+GAIN_TERMS = ('scale_factor', 'misalignment', 'g_sensitivity')
 _ACCEL_KEYS = {
     'noise_density': 'm/s^2/sqrt(Hz)', 'random_walk': 'm/s^3/sqrt(Hz)', 'turn_on_bias': 'm/s^2',
     'lsb': 'm/s^2',
@@ -46,7 +49,7 @@ _COMPONENT_KEYS = {'axis': None, 'amplitude': 'rad/s', 'frequency': 'Hz', 'phase
 GYRO_DATASHEET_UNITS = {
     'quantization': 'arcsec', 'noise_density': 'deg_per_sqrt_h', 'bias_instability': 'deg_per_h',
     'random_walk': 'deg_per_h_per_sqrt_h', 'rate_ramp': 'deg_per_h2', 'turn_on_bias': 'deg_per_h',
-    'lsb': 'deg_per_s',
+    'lsb': 'deg_per_s', 'scale_factor': 'ppm', 'misalignment': 'deg', 'g_sensitivity': 'deg_per_s_per_g',
 }
 ACCEL_DATASHEET_UNITS = {'noise_density': 'ug_per_sqrt_hz', 'random_walk': 'm_per_s3_per_sqrt_hz',
                          'turn_on_bias': 'mg', 'lsb': 'mg'}
@@ -121,7 +124,15 @@ def _axes(value: Any, key: str, path: str | Path | None, nonneg: bool = True) ->
 
 @dataclass
 class GyroErrors:
-    """Per-axis gyro error terms in SI (rad, rad/s/√Hz, rad/s, rad/s²/√Hz, rad/s², rad/s, rad/s)."""
+    """Per-axis gyro error terms in SI (rad, rad/s/√Hz, rad/s, rad/s²/√Hz, rad/s², rad/s, rad/s).
+
+    The gain errors (IEEE Std 952 scale factor and input-axis misalignment, and the
+    g-sensitivity) are, like ``turn_on_bias``, the 1-sigma of values drawn once per sensor, for
+    sensor axis a (row a of the matrices): ``scale_factor`` (relative, e.g. 0.01 = 1 %) of the
+    diagonal error s_a; ``misalignment`` (rad) of the two off-diagonal elements M_ab, b ≠ a (a
+    small angle: axis a senses ω_b by M_ab); ``g_sensitivity`` (rad/s per m/s²) of the three
+    elements S_ab (the rate axis a reads per unit specific force along b).
+    """
 
     quantization: np.ndarray = field(default_factory=lambda: np.zeros(3))
     noise_density: np.ndarray = field(default_factory=lambda: np.full(3, to_si(0.36, 'deg_per_sqrt_h')))
@@ -131,6 +142,9 @@ class GyroErrors:
     rate_ramp: np.ndarray = field(default_factory=lambda: np.full(3, to_si(34.0, 'deg_per_h2')))
     turn_on_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     lsb: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale_factor: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    misalignment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    g_sensitivity: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -424,12 +438,14 @@ class SimulationConfig:
 
 
 def sensor_config_to_dict(s: SensorConfig) -> dict[str, Any]:
+    """A sensor's config in SI; a gain error term only when set (so older sidecars stay as they were)."""
     return {
         'rate_hz': float(s.rate_hz), 'rotation': np.asarray(s.rotation, dtype=float).tolist(),
         'time_offset_s': float(s.time_offset_s), 'phase_s': float(s.phase_s),
         'jitter_s': float(s.jitter_s), 'latency_s': float(s.latency_s),
         'drop_probability': float(s.drop_probability),
-        'gyro': {f.name: getattr(s.gyro, f.name).tolist() for f in fields(GyroErrors)},
+        'gyro': {f.name: getattr(s.gyro, f.name).tolist() for f in fields(GyroErrors)
+                 if f.name not in GAIN_TERMS or np.any(getattr(s.gyro, f.name))},
         'accel': {f.name: getattr(s.accel, f.name).tolist() for f in fields(AccelErrors)},
     }
 

@@ -2,7 +2,9 @@
 
 Everything inside is SI and per axis [x, y, z]. The model of one gyro axis, in its sensor frame:
 
-    y(t_k) = R(q)ᵀ ω_body(t_k)                       (mounting, TF body -> sensor: ω_body = R(q)·y)
+    y(t_k) = (I + diag(s) + M) R(q)ᵀ ω_body(t_k)     (mounting, TF body -> sensor: ω_body = R(q)·y;
+                                                      scale factor s, misalignment M, zero diagonal)
+           + S f(t_k)                                 g-sensitivity S, f the specific force (sensor frame)
            + (e_{k} - e_{k-1}) / T,  e ~ N(0, Q²)     quantization Q      (σ = √3·Q/τ)
            + w_k,  w ~ N(0, N²/T)                     angle random walk N (σ = N/√τ)
            + f(t_k), 1/f PSD B²/(π f) (one-sided)     bias instability B  (σ = 0.664·B floor)
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -44,6 +46,7 @@ from virtual_gyro.core.noise_processes import (
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.simulation_config import (
     ACCEL_DATASHEET_UNITS,
+    GAIN_TERMS,
     GYRO_DATASHEET_UNITS,
     ProfileConfig,
     SensorConfig,
@@ -73,6 +76,15 @@ class SensorTruth:
     accel_turn_on_bias: np.ndarray  # (m/s²)
     samples: int                  # true sampling instants in the run
     dropped: int                  # messages removed
+    #: the drawn gain errors: y = (I + diag(scale_factor) + misalignment) R(q)ᵀ ω + g_sensitivity f + ...
+    scale_factor: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    misalignment: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))   # rad, zero diagonal
+    g_sensitivity: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # rad/s per m/s²
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The gyro's 3×3 gain matrix in the sensor frame, I + diag(s) + M."""
+        return np.eye(3) + np.diag(self.scale_factor) + self.misalignment
 
 
 @dataclass
@@ -226,6 +238,39 @@ def _constant_rows(row: np.ndarray, m: int) -> np.ndarray:
     return np.broadcast_to(row, (m, row.size))
 
 
+class _GainErrors(NamedTuple):
+    """One sensor's drawn gain errors (see :class:`SensorTruth`)."""
+
+    scale_factor: np.ndarray
+    misalignment: np.ndarray
+    g_sensitivity: np.ndarray
+
+
+def _draw_gain_errors(gy, rng: np.random.Generator) -> _GainErrors:
+    """s_a ~ N(0, σ_s,a²), M_ab ~ N(0, σ_M,a²) (b ≠ a), S_ab ~ N(0, σ_S,a²), in this order from ``rng``."""
+    s = rng.standard_normal(3) * gy.scale_factor
+    m = rng.standard_normal((3, 3)) * gy.misalignment[:, None] * (1.0 - np.eye(3))
+    g = rng.standard_normal((3, 3)) * gy.g_sensitivity[:, None]
+    return _GainErrors(s, m, g)
+
+
+def _apply_gain_errors(rate: np.ndarray, err: _GainErrors, force: np.ndarray | None) -> np.ndarray:
+    """(I + diag(s) + M)·y + S·f for rows y of ``rate`` (sensor frame), only the terms that are set."""
+    e = np.diag(err.scale_factor) + err.misalignment
+    if np.any(e):
+        rate = rate + portable_math.times_transpose(rate, e)
+    if np.any(err.g_sensitivity):
+        rate = rate + portable_math.times_transpose(force, err.g_sensitivity)
+    return rate
+
+
+def _specific_force(rot_t: np.ndarray, gravity_b: np.ndarray | None, g: float, m: int) -> np.ndarray:
+    """The true specific force of gravity in the sensor frame, (m, 3)."""
+    if gravity_b is None:
+        return np.broadcast_to(portable_math.times_transpose(np.array([[0.0, 0.0, g]]), rot_t)[0], (m, 3))
+    return portable_math.times_transpose(gravity_b, rot_t)
+
+
 class _Simulated(NamedTuple):
     """One simulated sensor: its delivered series, the true instants of those samples, its truth."""
 
@@ -244,13 +289,17 @@ def _simulate_sensor(cfg: SimulationConfig, i: int, sc: SensorConfig, tk: np.nda
     rot_t = portable_math.quaternion_matrix(sc.rotation).T
     gy = sc.gyro
     gyro = portable_math.times_transpose(cfg.profile.omega(t_s), rot_t)
+    gravity_b = gravity_at(tk)
+    gains = _draw_gain_errors(gy, g_rng[10])
+    force = _specific_force(rot_t, gravity_b, cfg.gravity, m) if np.any(gains.g_sensitivity) else None
+    gyro = _apply_gain_errors(gyro, gains, force)
     parts, slope = _gyro_error_terms(gy, m, dt, t_s, rrw, g_rng)
     b0 = g_rng[4].standard_normal(3) * gy.turn_on_bias
     gyro += b0
     for v in parts.values():
         gyro += v
     gyro = _round_lsb(gyro, gy.lsb)
-    accel, a0 = _accelerometer(sc, rot_t, gravity_at(tk), cfg.gravity, m, g_rng)
+    accel, a0 = _accelerometer(sc, rot_t, gravity_b, cfg.gravity, m, g_rng)
 
     stamp = start_ns + tk - int(round(sc.time_offset_s * 1e9))
     if sc.jitter_s > 0:
@@ -268,7 +317,8 @@ def _simulate_sensor(cfg: SimulationConfig, i: int, sc: SensorConfig, tk: np.nda
         gyro_cov=_constant_rows(_constant_covariance(gy.noise_density, gy.lsb, dt), m_out),
         accel_cov=_constant_rows(_constant_covariance(sc.accel.noise_density, sc.accel.lsb, dt), m_out))
     truth = SensorTruth(name=name, topic=series.topic, config=sc, rate_ramp_slope=slope,
-                        gyro_turn_on_bias=b0, accel_turn_on_bias=a0, samples=m, dropped=int(m - m_out))
+                        gyro_turn_on_bias=b0, accel_turn_on_bias=a0, samples=m, dropped=int(m - m_out),
+                        **gains._asdict())
     comps = {k: parts[k][sel] if k in parts else np.zeros((m_out, 3)) for k in
              ('quantization', 'white', 'flicker', 'random_walk', 'ramp')} if keep_components else None
     return _Simulated(series, start_ns + tk[sel], truth, comps)
@@ -310,7 +360,7 @@ def simulate_array(cfg: SimulationConfig, seed: int | None = None, *,
         return np.stack([np.interp(ts, truth_t_ns * 1e-9, grav_grid[:, a]) for a in range(3)], axis=1)
 
     streams = [np.random.default_rng(ss) for ss in sensor_ss]
-    sub = [ss.spawn(10) for ss in sensor_ss]
+    sub = [ss.spawn(11) for ss in sensor_ss]   # stream 10: the gain errors (0-9 as before it)
     configs = _spread_sensors(cfg, streams)
     rrw = _correlated_random_walk(cfg, configs, t_ns, np.random.default_rng(shared_ss))
     has_rrw = any(np.any(sc.gyro.random_walk > 0) for sc in configs)
@@ -338,7 +388,11 @@ def sensor_truth_to_dict(p: SensorTruth) -> dict[str, Any]:
     d['gyro']['rate_ramp_slope'] = p.rate_ramp_slope.tolist()
     d['gyro']['turn_on_bias_value'] = p.gyro_turn_on_bias.tolist()
     d['accel']['turn_on_bias_value'] = p.accel_turn_on_bias.tolist()
-    units = dict(GYRO_DATASHEET_UNITS, rate_ramp_slope='deg_per_h2', turn_on_bias_value='deg_per_h')
+    for term in GAIN_TERMS:   # the drawn values, only when drawn (older sidecars stay as they were)
+        if term in d['gyro']:
+            d['gyro'][f'{term}_value'] = getattr(p, term).tolist()
+    units = dict(GYRO_DATASHEET_UNITS, rate_ramp_slope='deg_per_h2', turn_on_bias_value='deg_per_h',
+                 **{f'{t}_value': GYRO_DATASHEET_UNITS[t] for t in GAIN_TERMS})
     d['gyro_datasheet'] = {f'{k}_{units[k]}': np.asarray(from_si(v, units[k])).tolist()
                            for k, v in d['gyro'].items()}
     aunits = dict(ACCEL_DATASHEET_UNITS, turn_on_bias_value='mg')

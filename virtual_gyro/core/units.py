@@ -43,6 +43,11 @@ UNITS: dict[str, tuple[str, float]] = {
     'ug_per_sqrt_hz': ('m/s^2/sqrt(Hz)', 9.80665e-6),
     'm_per_s_per_sqrt_h': ('m/s^2/sqrt(Hz)', 1.0 / math.sqrt(HOUR)),
     'm_per_s3_per_sqrt_hz': ('m/s^3/sqrt(Hz)', 1.0),
+    # scale-factor error (dimensionless), gyro g-sensitivity
+    'ppm': ('1', 1e-6),
+    'percent': ('1', 1e-2),
+    'deg_per_s_per_g': ('rad/s/(m/s^2)', DEG / 9.80665),
+    'rad_per_s_per_m_per_s2': ('rad/s/(m/s^2)', 1.0),
     # time
     's': ('s', 1.0),
     'ms': ('s', 1e-3),

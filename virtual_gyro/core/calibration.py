@@ -1,7 +1,20 @@
-"""The calibration document (``format: virtual_gyro/calibration``, version 1).
+"""The calibration document (``format: virtual_gyro/calibration``, version 2; version 1 is read too).
 
 The schema lives here and only here: the calibration node writes it, fusion reads it.
 SI units, lists per axis [x, y, z]. See the README's "Calibration file" section.
+
+Version 2 adds, per sensor (``sensors[i]``), the gyro's gain relative to the array
+(:mod:`core.array_gains`):
+
+- ``gain``: 3×3, row-major (a list of 3 rows), dimensionless, in the sensor's frame:
+  y = gain·R(q)ᵀ·ω_body + bias + noise, so ω_body = R(q)·gain⁻¹·(y − bias). The diagonal minus 1 is
+  the relative scale-factor error of each sensor axis, the off-diagonal elements its misalignment
+  (small angles, rad). Relative: the array's mean body-frame gain (1/n) Σ R_i·gain_i·R_iᵀ is the
+  identity, and the gain holds with the ``rotation`` written next to it. Absent: the identity.
+- ``gain_interval_95``: 3×3 [lo, hi] pairs (shape 3, 3, 2), the 95 % interval of each element.
+
+A version-1 document reads as version 2 with identity gains and no intervals. A document whose
+gains are all the identity and have no interval is written as version 1, as before version 2.
 """
 
 from __future__ import annotations
@@ -19,7 +32,9 @@ from virtual_gyro.errors import UserError
 from virtual_gyro.yaml_io import read_yaml
 
 FORMAT = 'virtual_gyro/calibration'
-VERSION = 1
+VERSION = 2
+#: the versions :func:`calibration_from_dict` reads
+READABLE_VERSIONS = (1, 2)
 AXES = ('x', 'y', 'z')
 #: the IEEE Std 952 terms, in the order of the Allan model (plus the mean bias)
 TERMS = ('quantization', 'noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
@@ -53,6 +68,8 @@ class SensorCalibration:
     """One IMU of the array. ``rotation`` [w, x, y, z]: body -> sensor, ω_body = R(q)·y_sensor.
 
     ``time_offset_s``: add it to the header stamp to get the stamp on the body clock.
+    ``gain`` (3, 3): the gyro's relative gain, y = gain·R(q)ᵀ·ω_body + bias (see the module
+    docstring); ``gain_interval_95`` (3, 3, 2) [lo, hi] per element, or None.
     """
 
     name: str
@@ -62,6 +79,13 @@ class SensorCalibration:
     time_offset_s: float = 0.0
     gyro: NoiseTerms = field(default_factory=NoiseTerms)
     accel: NoiseTerms = field(default_factory=NoiseTerms)
+    gain: np.ndarray = field(default_factory=lambda: np.eye(3))
+    gain_interval_95: np.ndarray | None = None
+
+    @property
+    def has_gain(self) -> bool:
+        """True when the gain is not exactly the identity or has an interval (a version-2 sensor)."""
+        return self.gain_interval_95 is not None or not np.array_equal(self.gain, np.eye(3))
 
 
 @dataclass
@@ -130,6 +154,33 @@ def check_correlation(mat: np.ndarray, key: str, path: str | Path | None = None,
     return mat
 
 
+def _gain(s: dict, key: str, path: str | Path | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """A sensor's ``gain`` (3×3, invertible, default identity) and ``gain_interval_95`` (3, 3, 2)."""
+    gain = _matrix(s.get('gain', np.eye(3).tolist()), f'{key}.gain', path, (3, 3))
+    if not np.linalg.det(gain) > 0:
+        raise UserError(f'{_where(path, f"{key}.gain")}: must have a positive determinant (a gain '
+                        f'near the identity), got {gain.tolist()}')
+    iv = s.get('gain_interval_95')
+    if iv is None:
+        return gain, None
+    iv = _matrix(iv, f'{key}.gain_interval_95', path, (3, 3, 2))
+    if np.any(iv[..., 0] > iv[..., 1]):
+        raise UserError(f'{_where(path, f"{key}.gain_interval_95")}: every [lo, hi] needs lo <= hi')
+    return gain, iv
+
+
+def _matrix(value: Any, key: str, path: str | Path | None, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise UserError(f'{_where(path, key)}: expected an array of shape {shape}, got {value!r}') from None
+    if arr.shape != shape:
+        raise UserError(f'{_where(path, key)}: expected shape {shape}, got {arr.shape}')
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f'{_where(path, key)}: values must be finite')
+    return arr
+
+
 def _noise_terms(d: Any, key: str, path: str | Path | None) -> NoiseTerms:
     if d is None:
         return NoiseTerms()
@@ -177,8 +228,10 @@ def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibrati
         raise UserError(f'{path}: not a calibration document (expected a YAML mapping)')
     if doc.get('format') != FORMAT:
         raise UserError(f'{_where(path, "format")}: expected {FORMAT!r}, got {doc.get("format")!r}')
-    if doc.get('version') != VERSION:
-        raise UserError(f'{_where(path, "version")}: expected {VERSION}, got {doc.get("version")!r}')
+    version = doc.get('version')
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
+        raise UserError(f'{_where(path, "version")}: expected one of '
+                        f'{", ".join(map(str, READABLE_VERSIONS))}, got {version!r}')
     sensors_doc = doc.get('sensors')
     if not isinstance(sensors_doc, list) or not sensors_doc:
         raise UserError(f'{_where(path, "sensors")}: missing or empty list')
@@ -199,12 +252,14 @@ def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibrati
             raise UserError(f'{_where(path, f"{key}.rotation")}: quaternion [w, x, y, z] '
                             f'must have unit norm, got {norm:.6g}')
         gyro = _noise_terms(s['gyro'], f'{key}.gyro', path)
+        gain, gain_iv = _gain(s, key, path) if version >= 2 else (np.eye(3), None)
         if np.any(gyro.noise_density <= 0):
             raise UserError(f'{_where(path, f"{key}.gyro.noise_density")}: must be > 0 on every axis')
         sensors.append(SensorCalibration(
             name=str(s['name']), topic=str(s['topic']), rate_hz=rate, rotation=q / norm,
             time_offset_s=float(s.get('time_offset_s', 0.0)),
-            gyro=gyro, accel=_noise_terms(s.get('accel'), f'{key}.accel', path)))
+            gyro=gyro, accel=_noise_terms(s.get('accel'), f'{key}.accel', path),
+            gain=gain, gain_interval_95=gain_iv))
     topics = [s.topic for s in sensors]
     if len(set(topics)) != len(topics):
         raise UserError(f'{_where(path, "sensors")}: duplicate topic in {topics}')
@@ -243,13 +298,24 @@ def _terms_to_dict(t: NoiseTerms) -> dict[str, Any]:
     return d
 
 
+def _sensor_to_dict(s: SensorCalibration, with_gain: bool) -> dict[str, Any]:
+    d: dict[str, Any] = {'name': s.name, 'topic': s.topic, 'rate_hz': float(s.rate_hz),
+                         'rotation': _list(s.rotation), 'time_offset_s': float(s.time_offset_s)}
+    if with_gain:
+        d['gain'] = _list(s.gain)
+        if s.gain_interval_95 is not None:
+            d['gain_interval_95'] = _list(s.gain_interval_95)
+    d['gyro'] = _terms_to_dict(s.gyro)
+    d['accel'] = _terms_to_dict(s.accel)
+    return d
+
+
 def calibration_to_dict(cal: Calibration) -> dict[str, Any]:
-    doc: dict[str, Any] = {'format': FORMAT, 'version': VERSION, 'source': dict(cal.source)}
-    doc['sensors'] = [{
-        'name': s.name, 'topic': s.topic, 'rate_hz': float(s.rate_hz),
-        'rotation': _list(s.rotation), 'time_offset_s': float(s.time_offset_s),
-        'gyro': _terms_to_dict(s.gyro), 'accel': _terms_to_dict(s.accel),
-    } for s in cal.sensors]
+    """The document: version 2 when some sensor has a gain (see the module docstring), else 1."""
+    with_gain = any(s.has_gain for s in cal.sensors)
+    doc: dict[str, Any] = {'format': FORMAT, 'version': VERSION if with_gain else 1,
+                           'source': dict(cal.source)}
+    doc['sensors'] = [_sensor_to_dict(s, with_gain) for s in cal.sensors]
     doc['correlation'] = {
         'gyro_random_walk': {ax: _list(cal.gyro_random_walk_correlation[a]) for a, ax in enumerate(AXES)},
         'gyro_white': {ax: _list(cal.gyro_white_correlation[a]) for a, ax in enumerate(AXES)},

@@ -24,10 +24,15 @@ squares) iterates to, without iterations or a starting point. ω(t) is then the 
 consensus (Hᵀ W H)⁻¹ Hᵀ W (y(t) − b).
 
 95 % intervals: a block bootstrap over time, estimate ± 1.96 × the standard deviation of the
-replicates. The LS covariance from the residual variance would assume white residuals; in motion
-they are not (on real arrays: unequal lags and bandwidths, nonlinearity, g-sensitivity, all
-following the motion), and resampling blocks longer than their correlation keeps it. A replicate
-re-weights the blocks' moment sums, so it costs one 3n × 3n eigendecomposition.
+replicates. The LS covariance from the residual variance would assume white, homoscedastic
+residuals; in motion a real array's misfit follows the motion (unequal lags and bandwidths,
+nonlinearity, g-sensitivity), and resampling blocks longer than its correlation keeps both its
+correlation and its dependence on the rate. A replicate re-weights the blocks' moment sums, so it
+costs one 3n × 3n eigendecomposition. On the MIMU4444 recordings (bench/real_gains.py) the misfit
+in motion is ~9 °/s rms, 45× the white noise, yet nearly white: the bootstrap's standard errors
+change by < 10 % from 0.5-s to 10-s blocks and match the white-residual LS ones within ~10 %, and
+the gains of two recordings of the same board agree within their combined 95 % intervals in 93 %
+of the elements.
 
 g-sensitivity (rate per specific force) is not estimated. On the MIMU4444 recordings the relative
 g-sensitivity fitted in the 20 still orientations is at most ~0.05 °/s/g, differs between two

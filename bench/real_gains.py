@@ -1,0 +1,209 @@
+#!/usr/bin/env python3
+"""Relative gyro gains (core.array_gains) on the MIMU4444 recordings: the split-array gain, before and after.
+
+    python bench/real_gains.py [--realdata DIR]
+
+For each recording in ``DIR`` (default ../shared/realdata: mimu4444_exp1, mimu4444_exp2): the
+mountings (core.mounting, against IMU 1) and the gains are fitted on the first half of the motion,
+and the split-array variance gain of the plain mean is evaluated on the second half, before (the
+mountings only) and after the gain correction ω_i = R_i G_i⁻¹ y_i. Transfer: the mountings and gains
+fitted on all the motion of one recording, used on all the motion of the other. The estimated gains
+are printed against the board layout, so the two recordings compare (each fit holds with its own
+mountings, which differ by tenths of a degree).
+
+Split-array variance gain, per body axis: the mean over the 16 cross pairs (i ≤ 4 < j) of
+Var(ω_i − ω_j) over Var(mean₁₋₄ − mean₅₋₈), the same correction on both sides (ideal 4 for equal,
+independent sensors). Motion: |ω| of the plain mean (board layout) over 20 °/s, without the samples
+where any IMU axis is within 0.5 % of its ±2000 °/s range; still: the still windows of
+bench/results.py, variances about each window's mean. Bars (issue 16): in motion, after the
+correction, a gain ≥ 3 and ≥ 2 on every axis, also in transfer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import results as R  # noqa: E402
+
+from virtual_gyro.core import array_gains as ag  # noqa: E402
+from virtual_gyro.core.mounting import estimate_mounting  # noqa: E402
+from virtual_gyro.core.quaternion import rotation_matrix  # noqa: E402
+from virtual_gyro.io.bag import read_imu_bag  # noqa: E402
+
+FULL_SCALE = math.radians(2000.0)
+MOTION_DEG_S = 20.0
+MOTION_BAR, AXIS_BAR = 3.0, 2.0
+
+
+@dataclass
+class Recording:
+    """One recording's gyros (8, T, 3) on the shared clock, and its parts (T,) masks."""
+
+    name: str
+    t: np.ndarray
+    gyro: np.ndarray
+    rate_hz: float
+    motion: np.ndarray
+    still: np.ndarray
+
+
+@dataclass
+class Calibrated:
+    """What a fit gives the fusion: the mountings (8, 4) and the gains (the fit's record)."""
+
+    source: str
+    rotations: np.ndarray
+    fit: ag.GainFit
+
+
+def load(path: Path) -> Recording:
+    data = read_imu_bag(path, R.REAL_TOPICS)
+    series = [data[t] for t in R.REAL_TOPICS]
+    m = min(len(s) for s in series)
+    series = [s.slice(slice(0, m)) for s in series]
+    gyro = np.stack([s.gyro for s in series])
+    rate = 1e9 / float(np.median(np.diff(series[0].stamp_ns)))
+    layout = np.array([rotation_matrix(q) for q in R.REAL_LAYOUT])
+    mean = np.einsum('iab,itb->ta', layout, gyro) / len(gyro)
+    motion = (np.linalg.norm(mean, axis=1) > math.radians(MOTION_DEG_S)) & ag.unsaturated(gyro, FULL_SCALE)
+    return Recording(path.name, series[0].t, gyro, rate, motion, R.still_mask(series, rate))
+
+
+def calibrate(rec: Recording, upto: int, use: np.ndarray, label: str) -> Calibrated:
+    """Mountings from the samples before ``upto``, then the gains on the samples ``use``."""
+    t, g = rec.t[:upto], rec.gyro[:, :upto]
+    mounts = [estimate_mounting(t, g[0], t, gi) for gi in g[1:]]
+    late = [abs(m.time_offset_s) for m in mounts if abs(m.time_offset_s) > 1e-4]
+    if late:
+        print(f'note: {rec.name}: time offsets up to {max(late) * 1e3:.2f} ms ignored (one clock)')
+    rotations = np.array([[1.0, 0.0, 0.0, 0.0]] + [m.rotation for m in mounts])
+    return Calibrated(label, rotations, ag.fit_gains(rec.gyro, rotations, rec.rate_hz, use=use))
+
+
+def body_rates(gyro: np.ndarray, cal: Calibrated, with_gain: bool) -> np.ndarray:
+    """ω_i = R_i G_i⁻¹ y_i (8, T, 3); G_i = I without the gains (biases drop out of the variances)."""
+    rot = np.array([rotation_matrix(q) for q in cal.rotations])
+    y = np.stack([ag.undo_gain(g, G) for g, G in zip(gyro, cal.fit.gain, strict=True)]) if with_gain else gyro
+    return np.einsum('iab,itb->ita', rot, y)
+
+
+def split_variance_gain(body: np.ndarray, sel: np.ndarray, windows: bool) -> tuple[np.ndarray, float]:
+    """Per body axis the split-array variance gain (see the module docstring), and the rms over axes
+    of the split difference (rad/s). ``windows``: about each still window's mean, else about the mean."""
+    if windows:
+        wins = R._windows(sel)
+
+        def var(d: np.ndarray) -> np.ndarray:
+            return R.window_std(d, wins) ** 2
+    else:
+        def var(d: np.ndarray) -> np.ndarray:
+            return np.var(d[sel], axis=0)
+    pairs = np.mean([var(body[i] - body[j]) for i in range(4) for j in range(4, 8)], axis=0)
+    split = var(body[:4].mean(axis=0) - body[4:].mean(axis=0))
+    return pairs / split, float(np.sqrt(split.mean()))
+
+
+def gain_rows(rec: Recording, cal: Calibrated, part: str, sel: np.ndarray, windows: bool) -> list[list]:
+    rows = []
+    for label, with_gain in (('mountings only', False), ('mountings + gains', True)):
+        vg, sd = split_variance_gain(body_rates(rec.gyro, cal, with_gain), sel, windows)
+        rows.append([rec.name, cal.source, part, f'{sel.sum() / rec.rate_hz:.0f} s', label,
+                     *[f'{v:.2f}' for v in vg], f'{vg.mean():.2f}', f'{math.degrees(sd):.3f}'])
+    return rows
+
+
+def pm(value: float, half: float, scale: float, digits: int) -> str:
+    return f'{value * scale:+.{digits}f} ± {half * scale:.{digits}f}'
+
+
+def estimate_tables(cal: Calibrated) -> str:
+    """Relative scale factors (%) and misalignments (°) against the board layout, 95 % half-widths."""
+    sf_rows, mis_rows = [], []
+    gains, sd = in_layout(cal)
+    for i, (g, h) in enumerate(zip(gains, ag.Z95 * sd, strict=True)):
+        sf_rows.append([f'imu{i + 1}', *[pm(g[a, a] - 1.0, h[a, a], 100.0, 3) for a in range(3)]])
+        mis_rows.append([f'imu{i + 1}', *[pm(g[a, b], h[a, b], 180 / math.pi, 3)
+                                          for a in range(3) for b in range(3) if a != b]])
+    return (R.md_table(['IMU', 'scale factor x (%)', 'y (%)', 'z (%)'], sf_rows) + '\n\n'
+            + R.md_table(['IMU', *[f'G_{a}{b} (°)' for a in 'xyz' for b in 'xyz' if a != b]], mis_rows))
+
+
+def in_layout(cal: Calibrated) -> tuple[np.ndarray, np.ndarray]:
+    """The gains and their sd re-expressed against the board's layout rotations (the maps
+    H_i = G_i R_iᵀ are what a fit determines; each fit's own rotations differ by tenths of a degree)."""
+    rot = np.array([rotation_matrix(q) for q in cal.rotations])
+    layout = np.array([rotation_matrix(q) for q in R.REAL_LAYOUT])
+    return ag.relative_gains(cal.fit.gain @ rot.transpose(0, 2, 1), layout), cal.fit.gain_sd
+
+
+def repeatability(a: Calibrated, b: Calibrated) -> str:
+    """How the two recordings' gains agree (against the layout), compared with their combined interval."""
+    (ga, sa), (gb, sb) = in_layout(a), in_layout(b)
+    d = ga - gb
+    within = np.mean(np.abs(d) <= ag.Z95 * np.sqrt(sa ** 2 + sb ** 2))
+    return (f'{a.source} against {b.source}, both against the board layout: |Δ| of the scale factors '
+            f'max {np.abs(np.diagonal(d, axis1=1, axis2=2)).max() * 100:.3f} %, of the misalignments '
+            f'max {math.degrees(np.abs(ag.misalignments(d)).max()):.3f}°; {within * 100:.0f} % of the '
+            f'elements within 1.96 combined sd')
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--realdata', type=Path, default=R.REALDATA)
+    args = ap.parse_args(argv)
+    exps = sorted(p for p in args.realdata.glob('mimu4444_exp*') if p.is_dir()) \
+        if args.realdata.is_dir() else []
+    if not exps:
+        print(f'skipped: no mimu4444_exp* in {args.realdata}')
+        return 0
+    recs = [load(p) for p in exps]
+    rows, full, ok = [], [], True
+    for rec in recs:
+        idx = np.flatnonzero(rec.motion)
+        cut = int(idx[len(idx) // 2])
+        first, second = rec.motion.copy(), rec.motion.copy()
+        first[cut:], second[:cut] = False, False
+        half = calibrate(rec, cut, first, f'{rec.name}, motion 1st half')
+        motion_rows = gain_rows(rec, half, 'motion, 2nd half', second, False)
+        rows += motion_rows + gain_rows(rec, half, 'still', rec.still, True)
+        ok &= _bars(motion_rows[-1])
+        t0 = time.perf_counter()
+        full.append(calibrate(rec, len(rec.t), rec.motion, f'{rec.name}, all motion'))
+        print(f'{rec.name}: mountings + gains of {len(rec.t)} epochs x 8 IMUs in '
+              f'{time.perf_counter() - t0:.1f} s ({full[-1].fit.n_samples} motion samples fitted)')
+    transfers = zip(full, recs[::-1], strict=True) if len(recs) == 2 else []
+    for src, rec in transfers:
+        transfer_rows = gain_rows(rec, src, 'motion, all', rec.motion, False)
+        rows += transfer_rows
+        ok &= _bars(transfer_rows[-1])
+    print('\n### Split-array variance gain of the plain mean (IMUs 1-4 against 5-8)\n')
+    print(R.md_table(['recording', 'calibration from', 'evaluated on', 'length', 'correction', 'gain x',
+                      'gain y', 'gain z', 'mean', 'split σ (°/s)'], rows))
+    for cal in full:
+        print(f'\n### Relative gains, {cal.source}: sensor frame, against the board layout '
+              f'(95 % half-widths)\n')
+        print(estimate_tables(cal))
+    if len(full) == 2:
+        print('\n' + repeatability(*full))
+    print(f'\nbars (motion, after the gains: mean ≥ {MOTION_BAR:g}, every axis ≥ {AXIS_BAR:g}): '
+          f'{"met" if ok else "NOT met"}')
+    return 0 if ok else 1
+
+
+def _bars(row: list) -> bool:
+    axes, mean = [float(v) for v in row[5:8]], float(row[8])
+    return mean >= MOTION_BAR and min(axes) >= AXIS_BAR
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT / 'bench'))
 import methods as M  # noqa: E402
 
 from virtual_gyro.atomic import write_text_atomic  # noqa: E402
-from virtual_gyro.core import allan  # noqa: E402
+from virtual_gyro.core import allan, allan_fit, ieee952  # noqa: E402
 from virtual_gyro.core.calibration import Calibration  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
 from virtual_gyro.core.noise import SimulatedArray, SimulationConfig, simulate_array  # noqa: E402
@@ -125,8 +125,8 @@ def fit_terms(err: np.ndarray, dt: float, terms: str, tau_min: float = 0.2) -> d
     ac = allan.allan_covariance([np.asarray(err, float)], dt)
     keep = ac.tau >= tau_min
     sub = allan.AllanCovariance(ac.tau[keep], ac.m[keep], ac.dt, ac.avar[keep], ac.count[keep], ac.seg_n)
-    vals = np.array([allan.fit_allan(sub, a, terms).value for a in range(3)])   # (3, 5) Q N B K R
-    return {k: float(np.sqrt(np.mean(vals[:, i] ** 2))) for i, k in enumerate(allan.TERM_KEYS)}
+    vals = np.array([allan_fit.fit_allan(sub, a, terms).value for a in range(3)])   # (3, 5) Q N B K R
+    return {k: float(np.sqrt(np.mean(vals[:, i] ** 2))) for i, k in enumerate(ieee952.TERM_KEYS)}
 
 
 def lag_ms(out: M.MethodOutput, truth: ImuSeries) -> float:

@@ -9,7 +9,7 @@ import allantools
 import numpy as np
 import pytest
 
-from virtual_gyro.core import allan, noise
+from virtual_gyro.core import allan, allan_fit, chi2, ieee952, noise
 from virtual_gyro.core.calibration import check_correlation
 
 DT = 0.01
@@ -70,8 +70,8 @@ def test_white_noise_allan_variance_is_n2_over_tau_and_chi2_intervals_cover():
     for _ in range(n_rep):
         y = _white(n, dens / math.sqrt(DT), rng)
         ac = allan.allan_covariance([y], DT, m=m, )
-        edf = allan.term_edf(ac)[:, 1]
-        ci = allan.chi2_interval(ac.avar[:, 0], edf)
+        edf = allan_fit.term_edf(ac)[:, 1]
+        ci = chi2.chi2_interval(ac.avar[:, 0], edf)
         truth = dens**2 / tau
         hits += (ci[:, 0] <= truth) & (truth <= ci[:, 1])
         means += ac.avar[:, 0] / truth / n_rep
@@ -103,7 +103,7 @@ def table1_fits():
     fits = []
     for s in sim.sensors:
         ac = allan.allan_covariance([s.gyro], DT, )
-        fits += [allan.fit_allan(ac, a) for a in range(3)]
+        fits += [allan_fit.fit_allan(ac, a) for a in range(3)]
     return fits
 
 
@@ -146,7 +146,7 @@ def test_table1_fitted_curve_is_unbiased(table1_fits):
         for s in noise.simulate_array(cfg, seed=seed).sensors:
             ac = allan.allan_covariance([s.gyro], 0.1)
             for a in range(3):
-                more.append((allan.fit_allan(ac, a).model(long_tau)
+                more.append((allan_fit.fit_allan(ac, a).model(long_tau)
                              / noise.allan_variance_model(long_tau, *truth) - 1)[None, :])
     pooled = np.concatenate(more, axis=0)
     assert pooled.shape[0] == 240
@@ -160,7 +160,7 @@ def test_table1_intervals_cover_truth(table1_fits):
     cover = ((iv[:, :, 0] <= truth) & (truth <= iv[:, :, 1])).mean(axis=0)
     # the issue's bar: ≥ 80% per parameter (nominal 95%); Q's truth is 0 (an upper bound
     # covers it unless Q is falsely detected)
-    assert np.all(cover >= 0.80), dict(zip(allan.TERM_KEYS, cover, strict=True))
+    assert np.all(cover >= 0.80), dict(zip(ieee952.TERM_KEYS, cover, strict=True))
 
 
 def test_six_hour_random_walk_median():
@@ -172,7 +172,7 @@ def test_six_hour_random_walk_median():
     ks = []
     for s in sim.sensors:
         ac = allan.allan_covariance([s.gyro], 0.1, )
-        ks += [allan.fit_allan(ac, a).value[3] for a in range(3)]
+        ks += [allan_fit.fit_allan(ac, a).value[3] for a in range(3)]
     med = np.median(np.array(ks) / truth[3])
     assert abs(med - 1) < 0.10, med
 
@@ -181,7 +181,7 @@ def test_unsupported_terms_are_upper_bounds():
     # pure white noise: N is measured, every other term is an upper bound [0, ub] above truth 0
     rng = np.random.default_rng(4)
     y = _white(100_000, 1e-3 / math.sqrt(DT), rng)
-    f = allan.fit_allan(allan.allan_covariance([y], DT, ), 0)
+    f = allan_fit.fit_allan(allan.allan_covariance([y], DT, ), 0)
     assert f.supported.tolist() == [False, True, False, False, False]
     assert abs(f.value[1] / 1e-3 - 1) < 0.02  # EDF ~ 1e5 at τ = dt: sd 0.3%
     for k in (0, 2, 3, 4):
@@ -193,7 +193,7 @@ def test_terms_restriction_n_k():
     n = 200_000
     dens, k_true = 1e-3, 2e-4
     y = _white(n, dens / math.sqrt(DT), rng) + np.cumsum(_white(n, k_true * math.sqrt(DT), rng), axis=0)
-    f = allan.fit_allan(allan.allan_covariance([y], DT, ), 0, terms='N,K')
+    f = allan_fit.fit_allan(allan.allan_covariance([y], DT, ), 0, terms='N,K')
     assert f.terms == ('N', 'K')
     assert f.value[0] == f.value[2] == f.value[4] == 0.0
     assert f.supported[1] and f.supported[3]
@@ -202,7 +202,7 @@ def test_terms_restriction_n_k():
     assert abs(f.value[3] / k_true - 1) < 0.3
     assert f.interval[3, 0] <= k_true <= f.interval[3, 1]
     with pytest.raises(ValueError):
-        allan.parse_terms('N,X')
+        ieee952.parse_terms('N,X')
 
 
 # ---------------------------------------------------------------------------- correlation
@@ -210,10 +210,10 @@ def test_terms_restriction_n_k():
 def test_nearest_correlation_is_valid():
     bad = np.array([[1.0, 0.9, -0.9], [0.9, 1.0, 0.9], [-0.9, 0.9, 1.0]])  # not PSD
     assert np.linalg.eigvalsh(bad).min() < 0
-    fixed = allan.nearest_correlation(bad)
+    fixed = allan_fit.nearest_correlation(bad)
     check_correlation(fixed, 'test')
     good = np.array([[1.0, 0.6, -0.2], [0.6, 1.0, 0.1], [-0.2, 0.1, 1.0]])
-    np.testing.assert_allclose(allan.nearest_correlation(good), good, atol=1e-9)
+    np.testing.assert_allclose(allan_fit.nearest_correlation(good), good, atol=1e-9)
 
 
 RHO = np.array([[1.0, 0.6, -0.2], [0.6, 1.0, 0.1], [-0.2, 0.1, 1.0]])
@@ -224,7 +224,7 @@ def _cross(series, dt):
     n = len(series)
     y = np.hstack([s.gyro for s in series])
     ac = allan.allan_covariance([y], dt, cross=True)
-    fits = [allan.fit_allan(ac, c) for c in range(3 * n)]
+    fits = [allan_fit.fit_allan(ac, c) for c in range(3 * n)]
     rk = np.full((3, n, n), np.nan)
     sk = np.full((3, n, n), np.nan)
     rn = np.full((3, n, n), np.nan)
@@ -232,7 +232,7 @@ def _cross(series, dt):
     for a in range(3):
         for i in range(n):
             for j in range(i + 1, n):
-                cf = allan.fit_cross(ac, 3 * i + a, 3 * j + a, fits[3 * i + a], fits[3 * j + a])
+                cf = allan_fit.fit_cross(ac, 3 * i + a, 3 * j + a, fits[3 * i + a], fits[3 * j + a])
                 rk[a, i, j], sk[a, i, j] = cf.rho[3], cf.rho_sd[3]
                 rn[a, i, j], sn[a, i, j] = cf.rho[1], cf.rho_sd[1]
     return rk, sk, rn, sn
@@ -255,7 +255,7 @@ def test_random_walk_correlation_six_hours():
     mats = []
     for r in rk:
         upper = np.triu(np.nan_to_num(r), 1)
-        mats.append(allan.nearest_correlation(upper + upper.T + np.eye(3)))
+        mats.append(allan_fit.nearest_correlation(upper + upper.T + np.eye(3)))
     mats = np.stack(mats)
     for a in range(3):
         check_correlation(mats[a], 'rho')
@@ -303,10 +303,10 @@ def test_chi2_quantile_matches_scipy():
 
     nu = np.concatenate([np.logspace(0, 7, 120), [1.0, 2.0, 3.1, 999.0, 1001.0, 1e12]])
     for q in (1e-4, 0.025, 0.16, 0.5, 0.84, 0.975, 1 - 1e-4):
-        ours = allan.chi2_upper_quantile(nu, q)
+        ours = chi2.chi2_upper_quantile(nu, q)
         ref = special.chdtri(nu, q)
         exact = nu <= 1000
         np.testing.assert_allclose(ours[exact], ref[exact], rtol=1e-10, err_msg=f'q={q}')
         tol = 3e-6 if 0.02 < q < 0.98 else 5e-5
         np.testing.assert_allclose(ours[~exact], ref[~exact], rtol=tol, err_msg=f'q={q}')
-    assert isinstance(allan.chi2_upper_quantile(4.0, 0.5), float)
+    assert isinstance(chi2.chi2_upper_quantile(4.0, 0.5), float)

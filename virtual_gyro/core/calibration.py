@@ -15,6 +15,7 @@ import numpy as np
 import yaml
 
 from virtual_gyro.atomic import write_text_atomic
+from virtual_gyro.core.ieee952 import TERM_NAMES
 from virtual_gyro.errors import UserError
 from virtual_gyro.yaml_io import read_yaml
 
@@ -22,7 +23,7 @@ FORMAT = 'virtual_gyro/calibration'
 VERSION = 1
 AXES = ('x', 'y', 'z')
 #: the IEEE Std 952 terms, in the order of the Allan model (plus the mean bias)
-TERMS = ('quantization', 'noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
+TERMS = TERM_NAMES
 
 
 @dataclass

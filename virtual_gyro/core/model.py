@@ -36,15 +36,14 @@ K_eff² = K² + 3·(2 ln2/π)·B²/τ_c + (3/2)·R²·τ_c (the extra part is un
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from virtual_gyro.core.calibration import Calibration
+from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.quaternion import rotation_matrix
 
-FLICKER = 2.0 * math.log(2.0) / math.pi
 MODES = ('reduced', 'paper')
 
 

@@ -26,7 +26,7 @@ import yaml
 
 from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
-from virtual_gyro.core import allan, mounting, stillness, timing
+from virtual_gyro.core import allan, allan_fit, ieee952, mounting, stillness, timing
 from virtual_gyro.core.calibration import (
     TERMS,
     Calibration,
@@ -60,8 +60,8 @@ class SensorResult:
 
     series: ImuSeries
     timing: timing.TimingReport
-    gyro_fits: list[allan.AllanFit]
-    accel_fits: list[allan.AllanFit]
+    gyro_fits: list[allan_fit.AllanFit]
+    accel_fits: list[allan_fit.AllanFit]
     gyro_ac: allan.AllanCovariance
     bias_stability: dict[float, np.ndarray]
     mount: mounting.MountingEstimate
@@ -102,7 +102,7 @@ def _clean(s: ImuSeries, warnings: list[str], echo: bool) -> ImuSeries | None:
     return s.slice(ok)
 
 
-def _noise_terms(fits: list[allan.AllanFit], bias: np.ndarray) -> NoiseTerms:
+def _noise_terms(fits: list[allan_fit.AllanFit], bias: np.ndarray) -> NoiseTerms:
     t = NoiseTerms(bias=np.asarray(bias, dtype=float))
     for k, name in enumerate(TERMS):
         setattr(t, name, np.array([f.value[k] for f in fits]))
@@ -122,7 +122,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     would look like correlated noise). Topics that cannot be used (too short, stamps out of
     order, mostly NaN) are skipped with a warning; :class:`UserError` when none is usable.
     """
-    keys = allan.parse_terms(terms)
+    keys = ieee952.parse_terms(terms)
     warnings: list[str] = []
     usable = []
     for s in series:
@@ -211,7 +211,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         if progress:
             progress('Allan variance (all sensors)')
         jac = allan.allan_covariance(joint, r0.dt_s, cross=range(3 * n))
-        jfits = [allan.fit_allan(jac, c, keys) for c in range(6 * n)]
+        jfits = [allan_fit.fit_allan(jac, c, keys) for c in range(6 * n)]
 
     results = []
     for i, (s, rep) in enumerate(usable):
@@ -224,7 +224,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             if progress:
                 progress(f'Allan variance {s.topic}')
             ac = allan.allan_covariance(segs, rep.dt_s)
-            fits = [allan.fit_allan(ac, c, keys) for c in range(6)]
+            fits = [allan_fit.fit_allan(ac, c, keys) for c in range(6)]
         bs = {w: allan.bias_stability(gyro_segs_all[i], rep.dt_s, w) for w in BS_WINDOWS_S}
         g_bias = np.mean(s.gyro, axis=0)
         a_bias = np.mean(s.accel, axis=0)
@@ -265,18 +265,18 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
             _warn('the sensors share no common stretch of time: no cross-sensor correlation', warnings, echo)
         else:
             cac = allan.allan_covariance(grid, results[0].timing.dt_s, cross=True)
-            cfits = [allan.fit_allan(cac, c, keys) for c in range(3 * n)]
+            cfits = [allan_fit.fit_allan(cac, c, keys) for c in range(3 * n)]
     if cac is not None:
         for a in range(3):
             for i in range(n):
                 for j in range(i + 1, n):
                     ci, cj = 3 * i + a, 3 * j + a  # both layouts put the gyros first
-                    cf = allan.fit_cross(cac, ci, cj, cfits[ci], cfits[cj])
+                    cf = allan_fit.fit_cross(cac, ci, cj, cfits[ci], cfits[cj])
                     for mat, sd, k in ((rho_rw, rho_rw_sd, 3), (rho_wh, rho_wh_sd, 1)):
                         mat[a, i, j] = mat[a, j, i] = cf.rho[k]
                         sd[a, i, j] = sd[a, j, i] = cf.rho_sd[k]
-    corr_rw = np.stack([allan.nearest_correlation(np.clip(rho_rw[a], -1, 1)) for a in range(3)])
-    corr_wh = np.stack([allan.nearest_correlation(np.clip(rho_wh[a], -1, 1)) for a in range(3)])
+    corr_rw = np.stack([allan_fit.nearest_correlation(np.clip(rho_rw[a], -1, 1)) for a in range(3)])
+    corr_wh = np.stack([allan_fit.nearest_correlation(np.clip(rho_wh[a], -1, 1)) for a in range(3)])
     for a in range(3):
         check_correlation(corr_rw[a], f'correlation.gyro_random_walk.{"xyz"[a]}')
         check_correlation(corr_wh[a], f'correlation.gyro_white.{"xyz"[a]}')
@@ -546,7 +546,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        terms = allan.parse_terms(args.terms) if args.terms else None
+        terms = ieee952.parse_terms(args.terms) if args.terms else None
     except ValueError as exc:
         raise UserError(f'--terms: {exc}') from None
     if args.start is not None and args.end is not None and args.end <= args.start:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_gyro.atomic import atomic_path
-from virtual_gyro.core.allan import chi2_interval
+from virtual_gyro.core.chi2 import chi2_interval
 from virtual_gyro.core.units import from_si
 
 #: matplotlib's tab10 / tab20 colour cycles

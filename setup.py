@@ -27,7 +27,7 @@ setup(
     entry_points={
         'console_scripts': [
             'simulate = virtual_gyro.tools.simulate:main',
-            'calibration_node = virtual_gyro.nodes.calibration_node:main',
+            'calibration_node = virtual_gyro.tools.calibration_cli:main',
             'fuse_bag = virtual_gyro.tools.fuse_bag:main',
             'fusion_node = virtual_gyro.nodes.fusion_node:main',
         ],

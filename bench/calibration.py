@@ -40,7 +40,7 @@ def make_bag(path: Path, minutes: float, sensors: int) -> int:
 
 def ours(bag: Path, out: Path) -> tuple[float, float]:
     exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'calibration_node'
-    cmd = [str(exe)] if exe.exists() else [sys.executable, '-m', 'virtual_gyro.nodes.calibration_node']
+    cmd = [str(exe)] if exe.exists() else [sys.executable, '-m', 'virtual_gyro.tools.calibration_cli']
     env = dict(os.environ)
     # the source tree first; the install's site-packages hold the entry point's metadata (what
     # `source install/setup.bash` adds)

@@ -210,7 +210,7 @@ def predict_bs(cal: Calibration, duration: float) -> list[float]:
 
 
 def section_static(ctx: Ctx) -> None:
-    from virtual_gyro.nodes.calibration_node import calibrate
+    from virtual_gyro.tools.calibrate import calibrate
 
     dur = 600.0 if ctx.quick else 3600.0
     t0 = time.perf_counter()
@@ -659,7 +659,7 @@ def section_real(ctx: Ctx) -> None:
     from virtual_gyro.core.fusion import FusionParams
     from virtual_gyro.core.mounting import rotation_angle_deg
     from virtual_gyro.io.bag import read_imu_bag
-    from virtual_gyro.nodes.calibration_node import calibrate
+    from virtual_gyro.tools.calibrate import calibrate
 
     exps = sorted(p for p in REALDATA.glob('mimu4444_exp*') if p.is_dir()) if REALDATA.is_dir() else []
     if not exps:

@@ -17,7 +17,7 @@ from virtual_gyro.core.calibration import POOLED_TERMS, pool_noise_estimates
 from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
-from virtual_gyro.nodes.calibration_node import calibrate
+from virtual_gyro.tools.calibrate import calibrate
 
 DEG_H = np.pi / 180 / 3600
 Z95 = 1.959964

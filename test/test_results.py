@@ -107,7 +107,7 @@ def test_real_data_fused_noise_and_mounting():
     plain mean's (measured 0.33 vs 0.39 of a single IMU; the IMUs are unequal, so the weighting
     helps), and the mounting fit is within 2° of the board's layout (measured < 0.5°)."""
     from virtual_gyro.io.bag import read_imu_bag
-    from virtual_gyro.nodes.calibration_node import calibrate
+    from virtual_gyro.tools.calibrate import calibrate
 
     data = read_imu_bag(R.REALDATA / 'mimu4444_exp1', R.REAL_TOPICS)
     series = [data[t] for t in R.REAL_TOPICS]

@@ -318,3 +318,39 @@ def nearest_correlation(mat: np.ndarray, iterations: int = 100, tol: float = 1e-
     return np.clip(x, -1.0, 1.0)
 
 
+
+@dataclass
+class AxisCorrelations:
+    """Per-axis correlations between the gyros of an array, (3, n, n) each: ρ of the rate random
+    walk K and of the white noise N (IEEE Std 952 terms) and their sd; NaN where not estimable,
+    the diagonal 1 (sd 0)."""
+
+    random_walk: np.ndarray
+    random_walk_sd: np.ndarray
+    white: np.ndarray
+    white_sd: np.ndarray
+
+
+def axis_correlations(ac: AllanCovariance | None, fits: Sequence[AllanFit], n: int) -> AxisCorrelations:
+    """Every pair's :func:`fit_cross` on each axis, from the Allan covariance of n 3-axis gyros
+    whose channel ``3·i + a`` is sensor i's axis a (``fits`` the channels' :func:`fit_allan`);
+    ``ac`` None: no pair estimable."""
+    rho_rw = np.full((3, n, n), np.nan)
+    rho_rw_sd = np.full((3, n, n), np.nan)
+    rho_wh = np.full((3, n, n), np.nan)
+    rho_wh_sd = np.full((3, n, n), np.nan)
+    for a in range(3):
+        for m_ in (rho_rw, rho_wh):
+            np.fill_diagonal(m_[a], 1.0)
+        for m_ in (rho_rw_sd, rho_wh_sd):
+            np.fill_diagonal(m_[a], 0.0)
+    if ac is not None:
+        for a in range(3):
+            for i in range(n):
+                for j in range(i + 1, n):
+                    ci, cj = 3 * i + a, 3 * j + a
+                    cf = fit_cross(ac, ci, cj, fits[ci], fits[cj])
+                    for mat, sd, k in ((rho_rw, rho_rw_sd, 3), (rho_wh, rho_wh_sd, 1)):
+                        mat[a, i, j] = mat[a, j, i] = cf.rho[k]
+                        sd[a, i, j] = sd[a, j, i] = cf.rho_sd[k]
+    return AxisCorrelations(rho_rw, rho_rw_sd, rho_wh, rho_wh_sd)

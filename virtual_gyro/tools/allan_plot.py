@@ -78,7 +78,7 @@ def _decades(lo: float, hi: float) -> list[int]:
 
 
 def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
-    """Write the plot (PNG) of a :class:`~virtual_gyro.nodes.calibration_node.CalibrationRun`."""
+    """Write the plot (PNG) of a :class:`~virtual_gyro.tools.calibrate.CalibrationRun`."""
     from PIL import Image, ImageDraw
 
     rows = 2 if accel else 1

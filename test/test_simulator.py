@@ -17,7 +17,8 @@ import allantools
 import numpy as np
 import pytest
 
-from virtual_gyro.core.noise_processes import FLICKER_ALLAN_COEFF, allan_deviation_model, allan_variance_model
+from virtual_gyro.core.ieee952 import FLICKER
+from virtual_gyro.core.noise_processes import allan_deviation_model, allan_variance_model
 from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.core.units import split_unit_key, to_si
 from virtual_gyro.errors import UserError
@@ -98,7 +99,7 @@ def test_bias_instability_is_flicker_with_flat_floor() -> None:
     # flat over two decades; 2% systematic allowance for the FFT generator's band edges
     # (measured: within 1% from 10 to 1000 samples over 300 realizations)
     taus = np.array([1.0, 3.0, 10.0, 30.0, 100.0])
-    ratio = check_term(ch, 10.0, taus, np.full(taus.size, FLICKER_ALLAN_COEFF * b_si**2), alpha=-1,
+    ratio = check_term(ch, 10.0, taus, np.full(taus.size, FLICKER * b_si**2), alpha=-1,
                        systematic=0.02)
     # a first-order Gauss-Markov process would rise as √τ then fall as 1/√τ: not flat
     assert np.ptp(np.sqrt(ratio[:3])) < 0.05

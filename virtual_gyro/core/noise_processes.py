@@ -11,17 +11,15 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.portable_math import psd_cholesky, times_transpose
-
-#: the Allan-variance coefficient of flicker (bias-instability) noise: (2 ln 2 / π)
-FLICKER_ALLAN_COEFF = 2.0 * math.log(2.0) / math.pi
 
 
 def allan_variance_model(tau: ArrayLike, Q: ArrayLike = 0.0, N: ArrayLike = 0.0, B: ArrayLike = 0.0,
                          K: ArrayLike = 0.0, R: ArrayLike = 0.0) -> np.ndarray:
     """IEEE Std 952 Allan variance: σ²(τ) = 3Q²/τ² + N²/τ + (2 ln2/π)B² + K²τ/3 + R²τ²/2 (SI)."""
     tau = np.asarray(tau, dtype=float)
-    return (3.0 * np.square(Q) / tau**2 + np.square(N) / tau + FLICKER_ALLAN_COEFF * np.square(B)
+    return (3.0 * np.square(Q) / tau**2 + np.square(N) / tau + FLICKER * np.square(B)
             + np.square(K) * tau / 3.0 + np.square(R) * tau**2 / 2.0)
 
 

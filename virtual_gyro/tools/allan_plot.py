@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_gyro.atomic import atomic_path
-from virtual_gyro.core.allan import chi2_interval
+from virtual_gyro.core.chi2 import chi2_interval
 from virtual_gyro.core.units import from_si
 
 #: matplotlib's tab10 / tab20 colour cycles
@@ -78,7 +78,7 @@ def _decades(lo: float, hi: float) -> list[int]:
 
 
 def plot_allan(cr, path: str | Path, accel: bool = True) -> None:
-    """Write the plot (PNG) of a :class:`~virtual_gyro.nodes.calibration_node.CalibrationRun`."""
+    """Write the plot (PNG) of a :class:`~virtual_gyro.tools.calibrate.CalibrationRun`."""
     from PIL import Image, ImageDraw
 
     rows = 2 if accel else 1

@@ -20,6 +20,11 @@ Parameters: see ``config/virtual_gyro.yaml``. The filter's own parameters are th
 ``FusionParams`` under the same names as in fuse_bag's ``--params`` file.
 """
 
+# Here: the parameters, the wiring (publishers, subscriptions, services, timers) and the callbacks.
+# Elsewhere: parameter records and validation (nodes/settings.py), the /diagnostics statuses
+# (nodes/diagnostics.py, pure), the executor and its overrun watch (nodes/executor.py), the three
+# ways of publishing (nodes/publish.py), the zero-rate update (core/zero_rate.py).
+
 # ruff: noqa: E402  (the BLAS thread count must be set before numpy is imported)
 from __future__ import annotations
 

@@ -84,7 +84,7 @@ def test_bad_parameters_refused_at_start(exe, tmp_path, ros_domain):
         'missing': ({'calibration_file': str(tmp_path / 'nope.yaml')},
                     'nope.yaml: calibration file not found'),
         'topics': ({'calibration_file': cal, 'input_topics': ['/imu0/data', '/imuX/data']},
-                   'input_topics: topic /imuX/data is not in calibration file'),
+                   '/imuX/data is not a sensor of the calibration'),
         'filter': ({'calibration_file': cal, 'omega_noise_density': -1.0},
                    'omega_noise_density: must be > 0'),
         'reference': ({'calibration_file': cal, 'reference_sensor': 5},

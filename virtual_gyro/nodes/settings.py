@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.fusion import FusionParams
+from virtual_gyro.core.topic_match import match_inputs
 from virtual_gyro.errors import UserError
 
 #: values of the ``executor`` parameter (see nodes/executor.py)
@@ -130,22 +131,7 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
 
 
 def match_topics(cal: Calibration, input_topics: Sequence[str], cal_path: str) -> list[str]:
-    """Order ``input_topics`` as the calibration's sensors (matched by name, leading '/' ignored)."""
-    topics = [t for t in input_topics if t]
-    if not topics:
-        return cal.topics()
-    want = {t.lstrip('/'): i for i, t in enumerate(cal.topics())}
-    out: list[str | None] = [None] * cal.n
-    for t in topics:
-        i = want.get(t.lstrip('/'))
-        if i is None:
-            raise UserError(f'parameter input_topics: topic {t} is not in calibration file {cal_path} '
-                            f'(its topics: {", ".join(cal.topics())})')
-        if out[i] is not None:
-            raise UserError(f'parameter input_topics: topic {t} is listed twice')
-        out[i] = t
-    missing = [cal.topics()[i] for i, t in enumerate(out) if t is None]
-    if missing:
-        raise UserError(f'parameter input_topics: calibration file {cal_path} also has '
-                        f'{", ".join(missing)}; list every sensor of the calibration')
-    return [t for t in out if t is not None]
+    """The topic of each calibration sensor, in its order: matched by topic or name, or CAL:=ACTUAL."""
+    inputs = match_inputs(cal.topics(), [s.name for s in cal.sensors], input_topics,
+                          f'parameter input_topics (calibration file {cal_path})')
+    return [s.topic for s in inputs]

@@ -17,8 +17,8 @@ from virtual_gyro.core.fusion import FusionEngine, FusionParams, _merge, merge_s
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.core.series import ImuSeries, Vector3Series
-from virtual_gyro.io import bag as bagmod
 from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag
+from virtual_gyro.io.rosbag2.typeinfo import TYPE_INFO
 from virtual_gyro.tools.fuse_bag import interp_truth
 
 
@@ -102,7 +102,7 @@ def test_screening_counts(sim) -> None:
 
 def test_written_type_info_matches_rosbags() -> None:
     ts = get_typestore(Stores.ROS2_JAZZY)
-    for t, (msgdef, h) in bagmod._TYPE_INFO.items():
+    for t, (msgdef, h) in TYPE_INFO.items():
         assert msgdef == ts.generate_msgdef(t, ros_version=2)[0]
         assert h == ts.hash_rihs01(t)
 

@@ -38,6 +38,7 @@ from virtual_gyro.core.ieee952 import TERM_KEYS, parse_terms
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.units import from_si
 from virtual_gyro.errors import UserError
+from virtual_gyro.tools.calibration_gains import GainStep, fit_array_gains
 
 #: the executable's name, the prefix of the warnings echoed to stderr
 PROG = 'calibration_node'
@@ -78,6 +79,7 @@ class CalibrationRun:
     rho_white: np.ndarray
     rho_white_sd: np.ndarray
     warnings: list[str] = field(default_factory=list)
+    gains: GainStep | None = None      # the relative gains (a recording with motion), else None
 
 
 class _Topic(NamedTuple):
@@ -135,8 +137,10 @@ def _noise_terms(fits: list[AllanFit], bias: np.ndarray) -> NoiseTerms:
 def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None = None,
               source: dict | None = None, echo: bool = False,
               progress: Callable[[str], None] | None = None,
-              _mounts: list[mounting.MountingEstimate] | None = None) -> CalibrationRun:
-    """Identify every sensor's noise terms, the array's correlations and the mounting.
+              _mounts: list[mounting.MountingEstimate] | None = None,
+              _gains: GainStep | None = None) -> CalibrationRun:
+    """Identify every sensor's noise terms, the array's correlations, the mounting and, with
+    motion, each gyro's gain relative to the array (:mod:`virtual_gyro.tools.calibration_gains`).
 
     A recording with motion gives the mounting; its noise terms, biases and correlations then
     come from its still stretches (:mod:`virtual_gyro.core.stillness`) when they hold at least
@@ -154,8 +158,10 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     moving = any(m.estimable for m in mounts[1:])
     if n > 1 and not moving:
         _warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
+    gains = _gains
     if moving and _mounts is None:
-        sub = _from_still_stretches(usable, mounts, terms, source, warnings, echo, progress)
+        gains = _gain_step(usable, mounts, epoch, warnings, echo, progress)
+        sub = _from_still_stretches(usable, mounts, terms, source, warnings, echo, progress, gains)
         if sub is not None:
             return sub
 
@@ -164,6 +170,8 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     else:
         per_sensor, cross = _allan_each(usable, keys, progress), None
     results = [_sensor_result(u, per_sensor[i], mounts[i]) for i, u in enumerate(usable)]
+    if gains is not None:
+        _set_gains(results, gains)
     if cross is None and n > 1:
         cross = _body_frame_covariance(results, per_sensor, epoch, keys, warnings, echo, progress)
     rho = axis_correlations(cross.ac if cross else None, cross.fits if cross else [], n)
@@ -172,9 +180,11 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     cal = Calibration(sensors=[r.calibration for r in results], gyro_random_walk_correlation=corr_rw,
                       gyro_white_correlation=corr_wh, source=_source(results, source),
                       notes=notes + warnings, extra=_extra(results, rho, keys))
+    if gains is not None:
+        cal.extra['gain_fit'] = gains.extra()
     return CalibrationRun(calibration=cal, sensors=results, rho_rw=rho.random_walk,
                           rho_rw_sd=rho.random_walk_sd, rho_white=rho.white, rho_white_sd=rho.white_sd,
-                          warnings=warnings)
+                          warnings=warnings, gains=gains)
 
 
 # ---------------------------------------------------------------------------- the steps
@@ -236,9 +246,31 @@ def _mountings(usable: list[_Topic], epoch: int,
     return mounts
 
 
+def _gain_step(usable: list[_Topic], mounts: list[mounting.MountingEstimate], epoch: int,
+               warnings: list[str], echo: bool, progress: Callable[[str], None] | None) -> GainStep:
+    """The gains relative to the array from the whole recording; a warning when not estimable."""
+    if progress:
+        progress('relative gains')
+    step = fit_array_gains([u.series for u in usable], [u.timing for u in usable], mounts, epoch)
+    if not step.estimable:
+        _warn(f'gains not estimated ({step.reason}): set to identity', warnings, echo)
+    return step
+
+
+def _set_gains(results: list[SensorResult], gains: GainStep) -> None:
+    """Each sensor's gain and its 95 % interval, when estimable (else the identity stays)."""
+    fitted = gains.per_sensor()
+    for r in results:
+        if r.series.topic in fitted:
+            g, iv = fitted[r.series.topic]
+            r.calibration.gain = np.array(g, dtype=float)
+            r.calibration.gain_interval_95 = np.array(iv, dtype=float)
+
+
 def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEstimate],
                           terms: str | Sequence[str] | None, source: dict | None, warnings: list[str],
-                          echo: bool, progress: Callable[[str], None] | None) -> CalibrationRun | None:
+                          echo: bool, progress: Callable[[str], None] | None,
+                          gains: GainStep) -> CalibrationRun | None:
     """A recording with motion: the analysis of the times most sensors call still, when they
     hold at least ``STILL_MIN_S`` (None, with a warning, when they do not)."""
     still = stillness.majority([stillness.still_intervals(s.stamp_ns, s.gyro) for s, _ in usable])
@@ -251,7 +283,8 @@ def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEs
     if progress:
         progress('still stretches')
     sub = calibrate([s.slice(stillness.in_intervals(s.stamp_ns, still)) for s, _ in usable],
-                    terms=terms, source=source, echo=False, progress=progress, _mounts=mounts)
+                    terms=terms, source=source, echo=False, progress=progress, _mounts=mounts,
+                    _gains=gains)
     return _with_full_record(sub, usable, warnings, still, still_s, echo)
 
 

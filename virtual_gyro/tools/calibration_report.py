@@ -33,6 +33,7 @@ def format_report(cr: CalibrationRun) -> str:
     """The per-sensor table in the paper's units, the array summary and the timing report."""
     lines = _sensor_tables(cr)
     lines += _array_summary(cr)
+    lines += _gain_lines(cr)
     lines.append('')
     lines.append('timing (from header stamps)')
     for r in cr.sensors:
@@ -96,6 +97,27 @@ def _array_summary(cr: CalibrationRun) -> list[str]:
                              f'(+-{m.angle_sd_deg:.2f} deg), time offset {m.time_offset_s * 1e3:+.3f} ms')
             else:
                 lines.append(f'  mounting {r.calibration.name}: not estimable ({m.reason})')
+    return lines
+
+
+def _gain_lines(cr: CalibrationRun) -> list[str]:
+    """With motion, one line per sensor: the relative scale factors G_aa − 1 (%) and the
+    misalignments G_ab (small angles, deg), each ± its 95% half-width; else nothing."""
+    if cr.gains is None:
+        return []
+    if not cr.gains.estimable:
+        return [f'  gains: not estimated ({cr.gains.reason}): identity']
+    lines = ['  gains relative to the array (mean body-frame gain = identity), +- 95% half-widths:']
+    for r in cr.sensors:
+        sc = r.calibration
+        if sc.gain_interval_95 is None:
+            continue
+        g, half = sc.gain, (sc.gain_interval_95[..., 1] - sc.gain_interval_95[..., 0]) / 2
+        sf = ' '.join(f'{ax} {(g[a, a] - 1) * 100:+.3f}+-{half[a, a] * 100:.3f}'
+                      for a, ax in enumerate('xyz'))
+        mis = ' '.join(f'{"xyz"[a]}{"xyz"[b]} {np.degrees(g[a, b]):+.3f}+-{np.degrees(half[a, b]):.3f}'
+                       for a in range(3) for b in range(3) if a != b)
+        lines.append(f'  gain {sc.name}: scale factor [%] {sf}; misalignment [deg] {mis}')
     return lines
 
 

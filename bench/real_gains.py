@@ -22,6 +22,8 @@ correction, a gain ≥ 3 and ≥ 2 on every axis, also in transfer.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import math
 import sys
 import time
@@ -160,7 +162,21 @@ def repeatability(a: Calibrated, b: Calibrated) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--realdata', type=Path, default=R.REALDATA)
+    ap.add_argument('--out', type=Path, help='also write the tables to this markdown file (the Results)')
     args = ap.parse_args(argv)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        status = run(args)
+    sys.stdout.write(buf.getvalue())
+    if args.out is not None:
+        tables = buf.getvalue().split('\n### ', 1)[-1]
+        footer = f'<sub>`python bench/real_gains.py`, on {R.machine()}</sub>'
+        args.out.write_text(f'### {tables.rstrip()}\n\n{footer}\n')
+    return status
+
+
+def run(args: argparse.Namespace) -> int:
+    """The measurement; prints the tables."""
     exps = sorted(p for p in args.realdata.glob('mimu4444_exp*') if p.is_dir()) \
         if args.realdata.is_dir() else []
     if not exps:

@@ -815,8 +815,9 @@ DOC = [
      'independent IMUs 0.354; the filter weights the unequal IMUs by their per-sample noise). '
      'Splitting the board into two 4-IMU virtual gyros gives a variance gain of '
      '{split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
-     '(no ground truth needed).',
-     ['real_noise', 'real_split', 'real_mounting']),
+     '(no ground truth needed). The relative gyro gains (scale factors, misalignments; issue 16) lift '
+     'the plain mean\'s split-array gain in motion from about 2.6 to about 4 (`bench/real_gains.py`).',
+     ['real_noise', 'real_split', 'real_mounting', 'real_gains']),
 ]
 
 

@@ -36,6 +36,7 @@ if [[ -n "$QUICK" ]]; then
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 15
   run soak_stress  $PY bench/soak.py --stress --duration 15
+  $PY bench/real_gains.py --out "$OUT/real_gains.md"
   $PY bench/results.py --quick --out "$OUT"
 else
   run bag_io       $PY bench/bag_io.py --repeat 3
@@ -45,5 +46,6 @@ else
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 30
   run soak_stress  $PY bench/soak.py --stress --duration 30
+  $PY bench/real_gains.py --out "$OUT/real_gains.md"
   $PY bench/results.py
 fi

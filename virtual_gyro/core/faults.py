@@ -819,6 +819,17 @@ class FaultDetector:
                     self.base[i] = _ewma(r[wu], self.base[i], 1.0 / self.nb[i], self.base_cnt[i])[-1].copy()
                 self.base_cnt[i] += wu.size
 
+    # ------------------------------------------------------------------ state transfer
+
+    def export_state(self) -> dict:
+        """Everything :meth:`screen` learned (status, counters, events, windows, baselines; not the
+        per-call scratch), picklable: for :meth:`import_state` in another process (screen_ahead)."""
+        return {k: v for k, v in vars(self).items() if k != '_bad'}
+
+    def import_state(self, state: dict) -> None:
+        """Take over the state of :meth:`export_state` of a detector of the same configuration."""
+        vars(self).update(state)
+
 
 def _run_lengths(flag: np.ndarray, carry: int) -> np.ndarray:
     """Length of the run of True ending at each element (carry: the run before element 0)."""

@@ -24,10 +24,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from virtual_gyro.core.engine import FusionEngine  # noqa: E402
 from virtual_gyro.core.faults import FAULT_KINDS, inject_fault  # noqa: E402
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all  # noqa: E402
+from virtual_gyro.core.fusion_params import FusionParams  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
 from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.core.offline import fuse_all  # noqa: E402
 
 T0, T1 = 20.0, 40.0
 FAULTY = 2

@@ -35,9 +35,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from virtual_gyro.core.calibration import save_calibration  # noqa: E402
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all, merge_samples  # noqa: E402
+from virtual_gyro.core.engine import FusionEngine  # noqa: E402
+from virtual_gyro.core.fusion_params import FusionParams  # noqa: E402
 from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
 from virtual_gyro.core.noise import SimulationConfig, simulate_array  # noqa: E402
+from virtual_gyro.core.offline import fuse_all, merge_samples  # noqa: E402
 from virtual_gyro.filterpy_reference import filterpy_reference  # noqa: E402
 from virtual_gyro.io.bag import read_imu_bag, write_imu_bag  # noqa: E402
 

@@ -33,10 +33,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from virtual_gyro.core.calibration import Calibration, NoiseTerms
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all, smooth_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import build_model
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.quaternion import rotation_matrix
 from virtual_gyro.core.series import ImuSeries
+from virtual_gyro.core.smoother import smooth_all
 
 #: rad/s²/√Hz: the paper-style filter's ω process noise (smooths hard; tens of ms of lag)
 PAPER_OMEGA_NOISE = 1e-3

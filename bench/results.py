@@ -203,7 +203,7 @@ def fault_sim(duration: float, seed: int = 5) -> tuple[SimulatedArray, int]:
 
 def predict_bs(cal: Calibration, duration: float) -> list[float]:
     """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes)."""
-    from virtual_gyro.core.fusion import FusionParams
+    from virtual_gyro.core.fusion_params import FusionParams
     from virtual_gyro.core.predict import predict
     pr = predict(cal, FusionParams().omega_noise_density, duration_s=duration)
     return [float(from_si(np.mean(pr.bias_stability[w]), 'deg_per_h')) for w in (0.01, 1.0)]
@@ -656,7 +656,7 @@ def window_std(y: np.ndarray, wins: list[tuple[int, int]]) -> np.ndarray:
 
 
 def section_real(ctx: Ctx) -> None:
-    from virtual_gyro.core.fusion import FusionParams
+    from virtual_gyro.core.fusion_params import FusionParams
     from virtual_gyro.core.mounting import rotation_angle_deg
     from virtual_gyro.io.bag import read_imu_bag
     from virtual_gyro.nodes.calibration_node import calibrate

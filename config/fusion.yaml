@@ -1,4 +1,4 @@
-# fuse_bag --params example: the fusion parameters (FusionParams in virtual_gyro/core/fusion.py).
+# fuse_bag --params example: the fusion parameters (FusionParams in virtual_gyro/core/fusion_params.py).
 # The same names as the filter block of fusion_node's config/virtual_gyro.yaml. SI units unless the key
 # carries a unit suffix from virtual_gyro/core/units.py (e.g. common_mode_bias_stddev_deg_per_h: 0.5).
 # A ROS-style file (node: {ros__parameters: {...}}) is accepted too; only these keys are read from it.

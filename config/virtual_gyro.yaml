@@ -1,7 +1,7 @@
 # fusion_node parameters (ros2 run virtual_gyro fusion_node --ros-args --params-file THIS_FILE).
 # '/**' applies them to the node whatever its name or namespace. SI units unless a key says otherwise.
 # The filter parameters (second block) have the same names as in fuse_bag's --params file
-# (FusionParams in virtual_gyro/core/fusion.py); they may also be given with a unit suffix from
+# (FusionParams in virtual_gyro/core/fusion_params.py); they may also be given with a unit suffix from
 # virtual_gyro/core/units.py, e.g. common_mode_bias_stddev_deg_per_h: 0.5.
 /**:
   ros__parameters:

@@ -13,9 +13,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from virtual_gyro.core.align import ACCEPTED, DUPLICATE, INVALID, JUMP, LATE, Aligner
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, merge_samples
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import merge_samples
 from virtual_gyro.tools.simulate import load_config_file
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, _merge, merge_samples, screen_inputs
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import _merge, merge_samples, screen_inputs
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.io import bag as bagmod
 from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag

@@ -12,10 +12,13 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import FAULT_KINDS, inject_fault
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import fuse_all
 
 T0, T1, FAULTY, RATE = 10.0, 25.0, 2, 400.0
 
@@ -190,7 +193,7 @@ def test_epoch_by_epoch_equals_one_call(array4, epochs_per_call):
     """The live node's calls (one or a few epochs each: the detector's vectorized one-sample-per-
     sensor path, epoch by epoch) take the same decisions and give the same numbers as one offline
     call (the general path)."""
-    from virtual_gyro.core.fusion import merge_samples
+    from virtual_gyro.core.offline import merge_samples
     sim, cal, _, _ = array4
     ser, _, _ = faulty(sim, cal, 'spike_burst')
     ser = head(ser, 11.0)
@@ -272,7 +275,7 @@ def test_quiet_epochs_take_the_full_paths_decisions(monkeypatch):
     bookkeeping; in motion, with imperfect sensors, a spike burst and a bias step, it gives the
     same events and bit-identical estimates as the full one-epoch path, and it is the common case."""
     from virtual_gyro.core.faults import FaultDetector
-    from virtual_gyro.core.fusion import merge_samples
+    from virtual_gyro.core.offline import merge_samples
     sim, cal = _moving_array(seconds=12.0)
     ser = _imperfect(sim)
     s2 = ser[2]

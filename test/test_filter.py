@@ -12,8 +12,9 @@ import pytest
 import scipy.linalg
 from filterpy.kalman import KalmanFilter
 
+from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.filter import affine_scan, update
-from virtual_gyro.core.fusion import FusionEngine, FusionParams
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
 from virtual_gyro.filterpy_reference import filterpy_reference

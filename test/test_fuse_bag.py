@@ -11,9 +11,11 @@ import pytest
 import yaml
 
 from virtual_gyro.core.calibration import calibration_to_dict, save_calibration
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag
 
 

@@ -10,10 +10,14 @@ import numpy as np
 import pytest
 
 from virtual_gyro.core.allan import bias_stability
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all, smooth_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.predict import predict
+from virtual_gyro.core.smoother import smooth_all
 from virtual_gyro.errors import UserError
 
 DEG_H = np.pi / 180 / 3600

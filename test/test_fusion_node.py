@@ -30,9 +30,11 @@ from virtual_gyro.core.calibration import (
     load_calibration,
     save_calibration,
 )
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, merge_samples
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import merge_samples
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.io.bag import read_imu_bag, write_imu_bag
 from virtual_gyro.tools.simulate import SIDECAR_NAME, load_config_file

@@ -14,9 +14,11 @@ import pytest
 
 from virtual_gyro.core.allan import bias_stability
 from virtual_gyro.core.calibration import POOLED_TERMS, pool_noise_estimates
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.nodes.calibration_node import calibrate
 
 DEG_H = np.pi / 180 / 3600

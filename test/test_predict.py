@@ -9,9 +9,11 @@ import pytest
 
 from virtual_gyro.core.allan import bias_stability, oadev
 from virtual_gyro.core.calibration import save_calibration
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.predict import predict, steady_state
 
 DEG_H = np.pi / 180 / 3600

@@ -12,9 +12,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from virtual_gyro.core.align import JUMP, Aligner
-from virtual_gyro.core.fusion import FusionEngine, FusionParams, _Part, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import _Part, fuse_all
 
 N = 3
 PERIOD = 10_000_000          # 100 Hz

@@ -14,18 +14,18 @@ import numpy as np
 import pytest
 
 from virtual_gyro.core import screen_ahead as sa
+from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.faults import inject_fault
-from virtual_gyro.core.fusion import (
+from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise import SimulationConfig, simulate_array
+from virtual_gyro.core.offline import (
     SCREEN_AHEAD_CHUNK_EPOCHS,
     SCREEN_AHEAD_MIN_SAMPLES,
-    FusionEngine,
-    FusionParams,
     _merge,
     fuse_all,
     screen_inputs,
 )
-from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.noise import SimulationConfig, simulate_array
 
 RATE = 200.0
 

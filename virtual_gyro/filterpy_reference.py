@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from virtual_gyro.core.fusion import FusionEngine
+from virtual_gyro.core.engine import FusionEngine
 
 
 def filterpy_reference(engine: FusionEngine, s: np.ndarray, st: np.ndarray, g: np.ndarray,

@@ -12,7 +12,7 @@
   but stays on the exact path about 1.5x longer: 28 k instead of 18 k epochs at 16 x 400 Hz).
 - Transitions: Φ = I for the paper's random-walk rate; with the angular-acceleration state each
   phase carries its Φ_j and F_j = (I - K_j H_j) Φ_j. The RTS smoother is
-  :func:`virtual_gyro.core.fusion.smooth_all` (it needs the engine's records).
+  :func:`virtual_gyro.core.smoother.smooth_all` (it needs the engine's records).
 """
 
 from __future__ import annotations

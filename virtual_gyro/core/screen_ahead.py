@@ -1,24 +1,30 @@
 """Offline fault screening run ahead of the filter, in a forked child (a second core).
 
 Offline, the fault detector's decisions depend on the samples alone (the calibrated biases,
-mountings and noise), never on the filter's state. So :func:`~virtual_gyro.core.fusion.fuse_all`
-can let a child process screen chunk k+1 while this process filters chunk k. The child runs the
-engine's own :meth:`~virtual_gyro.core.fusion.FusionEngine._detect` on the same chunks; each
-decision travels with a fingerprint of the samples it was made on, and this side checks it
-against the samples its own filter step presents. At the end the child's detector state (events,
-counters, status) replaces this side's, so the engine ends exactly as a one-process run would.
+mountings and noise), never on the filter's state. So :func:`~virtual_gyro.core.offline.fuse_all`
+lets a child process screen chunk k+1 while this process filters chunk k. The child shows the
+engine's detector what :meth:`~virtual_gyro.core.engine.FusionEngine.process` would
+(:meth:`~virtual_gyro.core.engine.FusionEngine.screen_input`), chunk by chunk; each decision
+travels with a fingerprint of the samples it was made on, and :class:`Remote`, the
+:class:`~virtual_gyro.core.detector_protocol.Screener` this side's filter calls, checks it against
+the samples the filter presents. At the end the child's detector state (events, counters, status;
+:meth:`~virtual_gyro.core.detector_protocol.Detector.export_state`) replaces this side's, so the
+engine ends exactly as a one-process run would.
 
 Anything unexpected (no fork, a child error, a fingerprint mismatch) raises
-:class:`ScreenAheadFailed`; the caller then runs in one process.
+:class:`ScreenAheadFailed`; the caller then goes on in one process.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from virtual_gyro.forked import start_child, stop_child
+
+if TYPE_CHECKING:
+    from virtual_gyro.core.engine import FusionEngine
 
 
 class ScreenAheadFailed(RuntimeError):
@@ -35,24 +41,11 @@ def _fingerprint(sensor: np.ndarray, body: np.ndarray, bad: np.ndarray | None) -
         int(np.count_nonzero(bad)) if bad is not None else -1
 
 
-class _Tap:
-    """The child's detector: decides, and sends each decision with its fingerprint."""
-
-    def __init__(self, detector: Any, conn: Any) -> None:
-        self.det, self.conn, self.cfg = detector, conn, detector.cfg
-
-    def screen(self, sensor, body, raw, z, bad=None):
-        ok, inf = self.det.screen(sensor, body, raw, z, bad=bad)
-        rows = np.flatnonzero(inf.any(axis=1))
-        self.conn.send(('chunk', _fingerprint(sensor, body, bad), np.packbits(ok), rows, inf[rows]))
-        return ok, inf
-
-
 class Remote:
-    """This side's detector during a screened-ahead run: takes the child's decisions in order."""
+    """This side's screener during a screened-ahead run: takes the child's decisions in order."""
 
-    def __init__(self, detector: Any, conn: Any, child: Any) -> None:
-        self.det, self.conn, self.child, self.cfg = detector, conn, child, detector.cfg
+    def __init__(self, conn: Any, child: Any) -> None:
+        self.conn, self.child = conn, child
 
     def _recv(self) -> tuple:
         try:
@@ -63,7 +56,9 @@ class Remote:
             raise ScreenAheadFailed(f'screening child: {msg[1]}')
         return msg
 
-    def screen(self, sensor, body, raw, z, bad=None):
+    def screen(self, sensor: np.ndarray, body: np.ndarray, raw: np.ndarray, z: np.ndarray,
+               bad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The child's decisions on these samples: (accept mask, inflation (M, 3))."""
         msg = self._recv()
         if msg[0] != 'chunk' or msg[1] != _fingerprint(sensor, body, bad):
             raise ScreenAheadFailed('screening child decided on other samples')
@@ -73,39 +68,39 @@ class Remote:
         inf[msg[3]] = msg[4]
         return ok, inf
 
-    def finish(self) -> Any:
-        """The child's final detector state, moved into the real detector; returns the detector."""
+    def final_state(self) -> dict:
+        """The child's detector state after the last chunk (for ``Detector.import_state``)."""
         msg = self._recv()
         if msg[0] != 'done':
             raise ScreenAheadFailed('screening child sent more chunks than were filtered')
-        vars(self.det).update(msg[1])
-        self.close()
-        return self.det
+        return msg[1]
 
     def close(self) -> None:
         stop_child(self.conn, self.child)
 
 
-def start(engine: Any, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
+def start(engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
           bounds: np.ndarray) -> Remote:
-    """Fork the child that screens the chunks ``[bounds[k], bounds[k+1])`` of the merged samples."""
+    """Fork the child that screens the chunks ``[bounds[k], bounds[k+1])`` of the merged samples
+    (sensor ``s``, gyro ``g``, accel ``a``, body stamps) with ``engine``'s detector."""
     try:
         recv, child = start_child(_child, engine, s, g, a, body, bounds)
     except (ValueError, OSError) as e:
         raise ScreenAheadFailed(f'no fork: {e}') from None
-    return Remote(engine.faults, recv, child)
+    return Remote(recv, child)
 
 
-def _child(conn: Any, engine: Any, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
+def _child(conn: Any, engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
            bounds: np.ndarray) -> None:
-    det = engine.faults
-    engine.faults = _Tap(det, conn)
+    det, since = engine.faults, engine.order_state()   # the filter stays where the run started
     try:
         for i, j in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
-            sensor, b, gg, aa = s[i:j], body[i:j], g[i:j], a[i:j]
-            keep, fin = engine._order_filter(sensor, b, gg, aa)
-            engine._detect(sensor, b, gg, aa, keep, fin)
-        conn.send(('done', {k: v for k, v in vars(det).items() if k != '_bad'}))
+            inp = engine.screen_input(s[i:j], body[i:j], g[i:j], a[i:j], since)
+            ok, inf = det.screen(*inp)
+            rows = np.flatnonzero(inf.any(axis=1))
+            fp = _fingerprint(inp.sensor, inp.body, inp.bad)
+            conn.send(('chunk', fp, np.packbits(ok), rows, inf[rows]))
+        conn.send(('done', det.export_state()))
     except BaseException as e:     # reported; the parent fuses in one process
         conn.send(('error', f'{type(e).__name__}: {e}'))
     finally:

@@ -58,7 +58,9 @@ from std_srvs.srv import Trigger
 from virtual_gyro.cli import run
 from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner
 from virtual_gyro.core.calibration import Calibration, load_calibration, save_calibration
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.units import split_unit_key
 from virtual_gyro.errors import UserError
 from virtual_gyro.io.diagnostics_cdr import Status, encode_diagnostic_array

@@ -1,4 +1,4 @@
-"""``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.fusion).
+"""``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.offline).
 
     fuse_bag IN OUT --calibration cal.yaml [--params fusion.yaml] [--topics T ...]
              [--output-topic /virtual_gyro/imu] [--smooth] [--report report.md] [--plot fused.png]
@@ -53,7 +53,10 @@ import yaml  # noqa: E402
 from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
 from virtual_gyro.core.calibration import Calibration, load_calibration
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.errors import UserError
 from virtual_gyro.forked import start_child, stop_child
@@ -375,7 +378,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     fused = {'fused': out}
     final = out
     if args.smooth:
-        from virtual_gyro.core.fusion import smooth_all
+        from virtual_gyro.core.smoother import smooth_all
         final = smooth_all(cal, params, series)
         fused['fused+smooth'] = final
     elapsed = time.monotonic() - t0

@@ -1,0 +1,570 @@
+"""The fusion engine shared by ``fuse_bag`` (offline) and ``fusion_node`` (live). Pure numpy.
+
+Samples are processed in (body stamp, sensor) order, each at its own stamp: predict P += Qc·Δt
+(Φ = I; with the optional angular-acceleration state x = Φx, P = ΦPΦᵀ + Q_d), then update with
+that sample (paper eqs. 9-11; see :mod:`virtual_gyro.core.model`).
+Samples sharing one body stamp form one stacked ("batch") update, which is the same estimate as
+updating them one after the other. Once the measurement pattern repeats and P has converged, the
+engine switches to the frozen periodic gains (:mod:`virtual_gyro.core.filter`), an
+exact-to-rounding replacement; it switches back to the exact filter wherever the pattern changes
+(a dropout, a new rate phase, jitter). The switch depends only on the sequence of (Δt, sensors),
+so feeding the same samples in one call or message by message gives the same numbers.
+
+One :meth:`FusionEngine.process` call: the order check (late, duplicate, NaN samples dropped),
+the fault screening (:mod:`virtual_gyro.core.faults`), the epochs, the filter through them, and
+the estimates at the pending output times (:class:`~virtual_gyro.core.estimates.EstimateBatch`,
+whose docstring says what is published). Health: :meth:`FusionEngine.health_record`.
+
+Calibrated turn-on biases (``gyro.bias``) are subtracted before the filter as they are. A static
+calibration recording's mean also contains the Earth rate (up to 15 °/h); it is subtracted with
+the rest, so keep the array's orientation or take that into account.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from typing import NamedTuple
+
+import numpy as np
+
+from virtual_gyro.core.accel_mean import AccelMean
+from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
+from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
+from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.faults import EXCLUDED, FLICKER, SUSPECT, FaultDetector
+from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
+from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
+from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
+from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
+
+
+class EpochRecord(NamedTuple):
+    """One call's posteriors for the offline smoother (:attr:`FusionEngine.recorder`)."""
+
+    stamp_ns: np.ndarray      # (E,) epoch body stamps
+    x: np.ndarray             # (E, dim) state after each epoch
+    P: list[np.ndarray]       # covariance after each epoch (shared references on the fast path)
+
+
+class _Epochs(NamedTuple):
+    """A call's epochs: runs of equal body stamp (single samples unless ``batch_synchronous``)."""
+
+    starts: np.ndarray        # (E,) index of the first sample
+    stamp: np.ndarray         # (E,) body stamp
+    mask: np.ndarray          # (E,) bit i set: sensor i updates
+    size: np.ndarray          # (E,) samples
+    dt: np.ndarray            # (E,) ns since the previous epoch (0 for the very first)
+
+
+class _Inflation(NamedTuple):
+    """A call's covariance inflation of an unisolated fault (see core/faults.py)."""
+
+    body: np.ndarray          # (M,) stamps of the screened samples
+    inf: np.ndarray           # (M, 3) the detector's inflation from each sample on
+    before: np.ndarray        # (3,) the inflation in force before the call
+
+
+def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) -> FaultDetector:
+    """The fault detector of these parameters, calibration and model: the filter's per-sample white
+    noise N_w (N and Q, build_model) and the calibrated drift over the baseline T_b,
+    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms)."""
+    tb = params.fault_baseline_s
+    B = np.array([s.gyro.bias_instability for s in cal.sensors])
+    Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
+    drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
+    rate = np.array([s.rate_hz for s in cal.sensors], float)
+    white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
+    return FaultDetector(model.rot, white, rate, drift,
+                         np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config())
+
+
+class FusionEngine:
+    """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
+
+    #: entries of each matrix cache (transition per Δt, H/R per sensor pattern): each holds
+    #: (3N)² floats (18 kB at N = 16), so a lossy or jittered input must not grow them unbounded
+    CACHE_ENTRIES = 64
+
+    def __init__(self, calibration: Calibration, params: FusionParams) -> None:
+        params.validate()
+        params.check_calibration(calibration)
+        calibration = params.apply(calibration)
+        if params.pool_noise_estimates:
+            calibration = pool_noise_estimates(calibration)
+        self.cal = calibration
+        self.params = params
+        self.model: Model = build_model(
+            calibration, params.omega_noise_density, mode=params.model_mode,
+            initial_bias_stddev=params.initial_bias_stddev,
+            initial_rate_stddev=params.initial_rate_stddev,
+            fold_bias_instability=params.fold_bias_instability, rate_model=params.rate_model,
+            jerk_noise_density=params.jerk_noise_density, initial_accel_stddev=params.initial_accel_stddev)
+        m = self.model
+        self._trans: dict[int, tuple] = {}
+        n = calibration.n
+        self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
+                                   dtype=np.int64)
+        self.gyro_bias = np.array([s.gyro.bias for s in calibration.sensors])
+        self.accel_bias = np.array([s.accel.bias for s in calibration.sensors])
+        self.accel = AccelMean(calibration, m.rot, params.accel_noise_density or DEFAULT_ACCEL_NOISE_DENSITY)
+        self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
+                        else default_common_mode_bias_stddev(calibration, m))
+        self.bias_full = m.bias_map.reshape(n, 3, m.dim)
+        self._H: dict[int, tuple] = {}
+        self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
+        #: offline smoothing: when a list, process() appends an EpochRecord per call
+        self.recorder: list[EpochRecord] | None = None
+        self.faults: Detector = make_fault_detector(calibration, params, m)
+        self.resets = 0
+        self.warnings: list[str] = []
+        #: offline input screening counts per sensor (fuse_all; never reset)
+        self.input_counts = [dict.fromkeys(('bad_stamps', 'out_of_order', 'duplicates', 'restarts'), 0)
+                             for _ in range(n)]
+        self.reset()
+
+    # ------------------------------------------------------------------ contract
+
+    @property
+    def n(self) -> int:
+        return self.cal.n
+
+    def body_stamp(self, sensor: np.ndarray, stamp_ns: np.ndarray) -> np.ndarray:
+        """Header stamp + the sensor's calibrated time offset, int64 ns."""
+        return np.asarray(stamp_ns, dtype=np.int64) + self.offsets_ns[np.asarray(sensor, dtype=np.int64)]
+
+    def reset(self, counters: bool = True) -> None:
+        """Back to the prior. ``counters=False`` (a time restart) keeps the health counters."""
+        if not counters:
+            kept = (self.samples_used.copy(), self.dropped.copy(), self.nonfinite.copy(),
+                    self.exact_epochs, self.fast_epochs)
+            det = self.faults
+            kept_faults = (det.exclusions.copy(), det.rejected.copy(), det.saturated.copy())
+            self.reset()
+            self.samples_used, self.dropped, self.nonfinite, self.exact_epochs, self.fast_epochs = kept
+            det.exclusions, det.rejected, det.saturated = kept_faults
+            return
+        n = self.n
+        self.x = np.zeros(self.model.dim)
+        self.P = self.model.P0.copy()
+        self.t_last: int | None = None        # body stamp of the last epoch
+        self.last_emitted: int | None = None
+        self.accel.reset()
+        self.monitor = ConvergenceMonitor(tol=self.params.fast_path_tol)
+        self.periodic: Periodic | None = None
+        self.phase = 0
+        self.samples_used = np.zeros(n, dtype=np.int64)
+        self.dropped = np.zeros(n, dtype=np.int64)
+        self.last_stamp = np.full(n, -1, dtype=np.int64)
+        self.nis_sum = np.zeros(n)
+        self.nis_cnt = np.zeros(n, dtype=np.int64)
+        self.nonfinite = np.zeros(n, dtype=np.int64)
+        self.inflation = np.zeros(3)
+        self.faults.reset()
+        self.exact_epochs = 0
+        self.fast_epochs = 0
+        self.next_grid: int | None = None
+
+    def warn(self, text: str) -> None:
+        """Record a warning (health()['filter']['warnings'], the last 10; duplicates once)."""
+        if text not in self.warnings:
+            self.warnings.append(text)
+            del self.warnings[:-10]
+
+    def health_record(self) -> EngineHealth:
+        """Per-sensor counters and mean NIS (≈ 1 when consistent); filter P trace, σ_ω, fast path."""
+        return EngineHealth(sensors=[self._sensor_health(i) for i in range(self.n)],
+                            filter=self._filter_health())
+
+    def health(self) -> dict:
+        """:meth:`health_record` as a mapping (fuse_bag's report, the node's /diagnostics values)."""
+        return self.health_record().as_dict()
+
+    def order_state(self) -> OrderState:
+        """A copy of what the order check of the next call compares with."""
+        return OrderState(self.t_last, self.last_emitted, self.last_stamp.copy())
+
+    def screen_input(self, sensor: np.ndarray, body: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                     since: OrderState) -> ScreenInput:
+        """What :meth:`process` shows the fault detector for these samples (body stamps, sorted)
+        when the filter is at ``since``: for screening them elsewhere (core/screen_ahead.py)."""
+        x = Samples(sensor, body, gyro, accel)
+        keep, fin = order_check(x, since)
+        x, fin = screened_rows(x, keep, fin, since.t_last)
+        return self._screen_input(x, fin)
+
+    def process(self, sensor: np.ndarray, stamp_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                watermark_ns: int | None = None, screener: Screener | None = None) -> EstimateBatch:
+        """Feed samples sorted by (body stamp, sensor); emit every output time ≤ the watermark.
+
+        ``screener`` decides the samples in place of the engine's fault detector (fuse_all's
+        screening ahead); one that raises leaves the filter and its counters as they were."""
+        x = self._samples(sensor, stamp_ns, gyro, accel)
+        self._reset_on_time_jump(x.body)
+        t_prev = self.t_last
+        x, ref_t, infl = self._select(x, screener)
+        self.samples_used += np.bincount(x.sensor, minlength=self.n)
+        y = x.gyro - self.gyro_bias[x.sensor]
+        acc_body = _rotate(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
+        ep = self._epochs(x)
+        Xr, Pr = self._filter_epochs(ep, y)
+        return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl)
+
+    def transition_ns(self, dt_ns: int) -> tuple:
+        """(Φ, Q_d) over ``dt_ns`` (Φ None: the identity), cached per Δt."""
+        tr = self._trans.get(dt_ns)
+        if tr is None:
+            if len(self._trans) > self.CACHE_ENTRIES:   # jittered stamps: every Δt is new
+                self._trans.clear()
+            tr = self._trans[dt_ns] = self.model.transition(dt_ns * 1e-9)
+        return tr
+
+    # ------------------------------------------------------------------ health
+
+    def _sensor_health(self, i: int) -> SensorHealth:
+        s = self.cal.sensors[i]
+        nis = float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i] else float('nan')
+        return SensorHealth(name=s.name, topic=s.topic, samples_used=int(self.samples_used[i]),
+                            dropped=int(self.dropped[i]), last_stamp_ns=int(self.last_stamp[i]), nis=nis,
+                            nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i))
+
+    def _filter_health(self) -> FilterHealth:
+        m = self.model
+        det = self.faults
+        names = [s.name for s in self.cal.sensors]
+        Pw = self.P[m.omega, m.omega]
+        return FilterHealth(
+            p_trace=float(np.trace(self.P)), omega_stddev=np.sqrt(np.diag(Pw)).tolist(),
+            common_mode_bias_stddev=float(self.sigma_c), steady_state=self.periodic is not None,
+            period_epochs=self.periodic.p if self.periodic else 0,
+            exact_epochs=int(self.exact_epochs), fast_epochs=int(self.fast_epochs),
+            model_mode=m.mode, weights_from=m.weights_from,
+            fault_detection=bool(det.cfg.enabled), fault_isolation=bool(det.isolating()),
+            unisolated_fault=det.unisolated, unisolated_alarms=int(det.unisolated_alarms),
+            excluded_sensors=[names[i] for i in range(self.n) if det.status[i] == EXCLUDED],
+            suspect_sensors=[names[i] for i in range(self.n) if det.status[i] == SUSPECT],
+            resets=int(self.resets), warnings=list(self.warnings[-10:]),
+            fault_events=[f'{t} {names[i]}: {w}' for t, i, w in det.events[-10:]])
+
+    # ------------------------------------------------------------------ samples
+
+    def _samples(self, sensor, stamp_ns, gyro, accel) -> Samples:
+        """The call's samples as arrays, with body stamps; the sensor indices checked."""
+        sensor = np.asarray(sensor, dtype=np.int64).reshape(-1)
+        body = self.body_stamp(sensor, stamp_ns).reshape(-1)
+        x = Samples(sensor, body, np.asarray(gyro, dtype=float).reshape(-1, 3),
+                    np.asarray(accel, dtype=float).reshape(-1, 3))
+        if sensor.size and (sensor.min() < 0 or sensor.max() >= self.n):
+            raise ValueError(f'sensor index out of range 0..{self.n - 1}')
+        return x
+
+    def _reset_on_time_jump(self, body: np.ndarray) -> None:
+        """A first stamp ``reset_on_backwards_s`` before the last epoch (a restarted bag or sim time)
+        resets the filter, keeping the counters."""
+        if (self.t_last is not None and body.size
+                and int(body[0]) < self.t_last - int(round(self.params.reset_on_backwards_s * 1e9))):
+            self.warn(f'time jumped back {(self.t_last - int(body[0])) * 1e-9:.3f} s '
+                      f'(restarted bag or sim time): filter reset')
+            self.resets += 1
+            self.reset(counters=False)
+
+    def _select(self, x: Samples, screener: Screener | None
+                ) -> tuple[Samples, np.ndarray, _Inflation | None]:
+        """The samples that update the filter: order-checked, then accepted by the fault detection
+        (when enabled). Also the reference sensor's sample times (an estimate at each, also at a
+        NaN or rejected sample: extrapolated) and the call's covariance inflation."""
+        keep, fin = order_check(x, OrderState(self.t_last, self.last_emitted, self.last_stamp))
+        screened = bool(self.faults.cfg.enabled and x.sensor.size)
+        if screened:
+            xs, fin_s = screened_rows(x, keep, fin, self.t_last)
+            screen = (self.faults if screener is None else screener).screen
+            ok, inf = screen(*self._screen_input(xs, fin_s))
+        self._count_drops(x.sensor, keep, fin)       # after the screening: a failing screener leaves no trace
+        infl = None
+        if screened:
+            infl = self._inflation(xs.body, inf)
+            x, keep, ok = xs, fin_s, ok & fin_s
+            ref_t = x.body[x.sensor == self.params.reference_sensor]
+        else:
+            ok = keep
+        if not keep.all():
+            x, ok = x.take(keep), ok[keep]
+        if x.sensor.size:
+            self.last_stamp[x.sensor] = np.maximum(self.last_stamp[x.sensor], x.body)
+        if not screened:
+            ref_t = x.body[x.sensor == self.params.reference_sensor]
+        if not ok.all():
+            x = x.take(ok)
+        return x, ref_t, infl
+
+    def _screen_input(self, x: Samples, fin: np.ndarray) -> ScreenInput:
+        """The detector's arguments: z = R_i (y − b_i) in the body frame; NaN/Inf rows flagged bad."""
+        z = _rotate(self.model.rot, x.sensor, x.gyro - self.gyro_bias[x.sensor])
+        return ScreenInput(x.sensor, x.body, x.gyro, z, ~fin)
+
+    def _count_drops(self, sensor: np.ndarray, keep: np.ndarray, fin: np.ndarray) -> None:
+        if not fin.all():
+            np.add.at(self.nonfinite, sensor[~fin], 1)
+        if not keep.all():
+            np.add.at(self.dropped, sensor[~keep], 1)
+
+    def _inflation(self, body: np.ndarray, inf: np.ndarray) -> _Inflation | None:
+        """This call's inflation (None if there is none, nor any before); the last one carries over."""
+        rec = _Inflation(body, inf, self.inflation.copy()) if inf.any() or self.inflation.any() else None
+        if inf.size:
+            self.inflation = inf[-1].copy()
+        return rec
+
+    # ------------------------------------------------------------------ filter
+
+    def _epochs(self, x: Samples) -> _Epochs:
+        M = x.sensor.size
+        if M:
+            if self.params.batch_synchronous:
+                brk = np.flatnonzero(np.diff(x.body) != 0) + 1
+            else:
+                brk = np.arange(1, M)
+            starts = np.concatenate([[0], brk]).astype(np.int64)
+        else:
+            starts = np.zeros(0, np.int64)
+        E = starts.size
+        stamp = x.body[starts]
+        mask = np.bitwise_or.reduceat(np.left_shift(1, x.sensor), starts) if E else np.zeros(0, np.int64)
+        size = np.diff(np.append(starts, M))
+        prev = np.empty(E, dtype=np.int64)
+        if E:
+            prev[0] = self.t_last if self.t_last is not None else stamp[0]
+            prev[1:] = stamp[:-1]
+        return _Epochs(starts, stamp, mask, size, stamp - prev)
+
+    def _filter_epochs(self, ep: _Epochs, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predict and update through the epochs, on the frozen periodic gains where the pattern
+        repeats. Returns the records: the state and the out-block of P before the call (row 0)
+        and after each epoch."""
+        E = ep.starts.size
+        om = self.model.out
+        no = om.stop - om.start
+        Xr = np.empty((E + 1, self.model.dim))
+        Pr = np.empty((E + 1, no, no))
+        Xr[0] = self.x
+        Pr[0] = self.P[om, om]
+        Plist: list[np.ndarray] = []
+        starts_l, size_l, mask_l = ep.starts.tolist(), ep.size.tolist(), ep.mask.tolist()
+        dt_l, stamp_l = ep.dt.tolist(), ep.stamp.tolist()
+        fast = self.params.fast_path and self.n < 63
+        e = 0
+        while e < E:
+            if self.periodic is not None:
+                run = self._run_length(e, ep.dt, ep.mask)
+                if run:
+                    self._periodic_run(e, run, ep.starts, y, Xr, Pr, Plist)
+                    e += run
+                    self.t_last = int(ep.stamp[e - 1])
+                    continue
+                self.periodic = None
+                self.monitor.reset()
+            s0, sz = starts_l[e], size_l[e]
+            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast)
+            Xr[e + 1] = self.x
+            Pr[e + 1] = self.P[om, om]
+            if self.recorder is not None:
+                Plist.append(self.P)
+            self.t_last = stamp_l[e]
+            e += 1
+        if self.recorder is not None and E:
+            self.recorder.append(EpochRecord(ep.stamp.copy(), Xr[1:].copy(), Plist))
+        return Xr, Pr
+
+    def _periodic_run(self, e: int, run: int, starts: np.ndarray, y: np.ndarray, Xr: np.ndarray,
+                      Pr: np.ndarray, Plist: list[np.ndarray]) -> None:
+        """Epochs [e, e + run) on the frozen periodic gains (:func:`~.filter.run_periodic`)."""
+        per = self.periodic
+        om = self.model.out
+        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n)
+        Xr[e + 1:e + 1 + run] = X
+        p = per.p
+        Pww = np.stack([P[om, om] for P in per.P_post])   # out block
+        if p == 1:
+            Pr[e + 1:e + 1 + run] = Pww[0]
+        else:
+            Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
+        self.nis_sum += ns
+        self.nis_cnt += nc
+        if self.recorder is not None:
+            Plist.extend(per.P_post[(self.phase + r) % p] for r in range(run))
+        self.phase = (self.phase + run) % p
+        self.x = X[-1].copy()
+        self.P = per.P_post[(self.phase - 1) % p].copy()
+        self.fast_epochs += run
+
+    def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool) -> None:
+        """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
+        samples ``y``, the NIS, and the convergence check that enters the fast path."""
+        H, R, sens = self._hr(mask)
+        Phi = None
+        if dt_ns:
+            Phi, Qd = self.transition_ns(dt_ns)
+            if Phi is None:
+                self.P = self.P + Qd
+            else:
+                self.x = Phi @ self.x
+                self.P = Phi @ self.P @ Phi.T + Qd
+        self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
+        blocks = self._count_nis(sens, sz, nu, S, Sinv)
+        self.exact_epochs += 1
+        if fast:
+            per = self.monitor.push((dt_ns, mask), (sens, K, H, blocks, self.P, Phi), self.P)
+            if per is not None:
+                self.periodic = per
+                self.phase = 0
+
+    def _count_nis(self, sens: tuple[int, ...], sz: int, nu: np.ndarray, S: np.ndarray,
+                   Sinv: np.ndarray | None) -> np.ndarray:
+        """Add each sensor's NIS νᵢᵀ Sᵢᵢ⁻¹ νᵢ; returns the inverse S blocks (sz, 3, 3)."""
+        if sz == 1:
+            blocks = Sinv[None]
+            i0 = sens[0]
+            self.nis_sum[i0] += float(nu @ Sinv @ nu)
+            self.nis_cnt[i0] += 1
+            return blocks
+        ar = np.arange(sz)
+        blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+        v = nu.reshape(-1, 3)
+        idx = list(sens)
+        self.nis_sum[idx] += np.einsum('ka,kab,kb->k', v, blocks, v)
+        self.nis_cnt[idx] += 1
+        return blocks
+
+    def _hr(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""
+        hr = self._H.get(mask)
+        if hr is None:
+            if self._HR_all is None:     # every sensor; an epoch's matrices are its rows
+                m = self.model
+                R_all = epoch_noise(m, self.cal, tuple(range(self.n)), self.params.use_white_correlation)
+                self._HR_all = (m.H.reshape(3 * self.n, -1), R_all)
+            H_all, R_all = self._HR_all
+            sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
+            rows = (3 * np.array(sensors)[:, None] + np.arange(3)).reshape(-1)
+            if len(self._H) > self.CACHE_ENTRIES:      # lossy links: many patterns
+                self._H.clear()
+            hr = self._H[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
+        return hr
+
+    def _run_length(self, e: int, ep_dt: np.ndarray, ep_mask: np.ndarray) -> int:
+        """Epochs from ``e`` on that follow the periodic pattern (its (Δt, mask) per phase)."""
+        per = self.periodic
+        p = per.p
+        ph = (self.phase + np.arange(ep_dt.size - e)) % p
+        kdt = np.array([k[0] for k in per.keys], dtype=np.int64)
+        kmask = np.array([k[1] for k in per.keys], dtype=np.int64)
+        ok = (ep_dt[e:] == kdt[ph]) & (ep_mask[e:] == kmask[ph])
+        bad = np.flatnonzero(~ok)
+        return int(bad[0]) if bad.size else int(ok.size)
+
+    # ------------------------------------------------------------------ outputs
+
+    def _emit(self, watermark_ns: int | None, t_prev: int | None, sensor: np.ndarray, ep: _Epochs,
+              Xr: np.ndarray, Pr: np.ndarray, acc_body: np.ndarray, ref_t: np.ndarray,
+              infl: _Inflation | None) -> EstimateBatch:
+        """Outputs at every pending time ≤ watermark, from the records (state after each epoch)."""
+        n = self.n
+        if self.t_last is None:
+            return EstimateBatch.empty(n)
+        out_t = self._output_times(watermark_ns, t_prev, ep, ref_t)
+        rec = np.searchsorted(ep.stamp, out_t, side='right')   # record index: 0 = before this call
+        lat, have = self.accel.latest(sensor, ep.mask, ep.size, acc_body, rec)
+        if out_t.size == 0:
+            return EstimateBatch.empty(n)
+        omega, cov, biases = self._rate_estimates(out_t, rec, t_prev, ep.stamp, Xr, Pr, infl)
+        acc, acov = self.accel.mean(lat, have)
+        self.last_emitted = int(out_t[-1])
+        return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
+                             accel=acc, accel_cov=acov, biases=biases)
+
+    def _output_times(self, watermark_ns: int | None, t_prev: int | None, ep: _Epochs,
+                      ref_t: np.ndarray) -> np.ndarray:
+        """The pending output times ≤ the watermark (default: the last epoch or reference sample).
+
+        Reference mode: every (order-checked) sample time of the reference sensor, also when the
+        fault detector rejected that sample. Rate mode: the grid k/``output_rate_hz``."""
+        wm = self.t_last if watermark_ns is None else max(int(watermark_ns), self.t_last)
+        if watermark_ns is None and ref_t.size:
+            wm = max(wm, int(ref_t[-1]))
+        if self.params.output_mode == 'reference':
+            out_t = ref_t
+            if self.last_emitted is not None:
+                out_t = out_t[out_t > self.last_emitted]
+            if t_prev is None:
+                out_t = out_t[out_t >= (ep.stamp[0] if ep.stamp.size else self.t_last)]
+        else:
+            # grid k·period in exact integer arithmetic: period = num/den ns (den ≤ 1000)
+            per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
+            per = per.limit_denominator(1000)
+            num, den = per.numerator, per.denominator
+            if self.next_grid is None:
+                self.next_grid = -((-int(ep.stamp[0]) * den) // num)       # ceil(t0 / period)
+            k1 = (wm * den) // num
+            ks = np.arange(self.next_grid, k1 + 1, dtype=np.int64)
+            out_t = (ks // den) * num + ((ks % den) * num) // den
+            if ks.size:
+                self.next_grid = int(ks[-1]) + 1
+        return out_t[out_t <= wm]
+
+    def _rate_estimates(self, out_t: np.ndarray, rec: np.ndarray, t_prev: int | None, ep_stamp: np.ndarray,
+                        Xr: np.ndarray, Pr: np.ndarray, infl: _Inflation | None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ν, its covariance (+ σ_c²·I and an unisolated fault's inflation) and the per-sensor
+        biases at the output times, predicted from each output's record."""
+        n = self.n
+        K = out_t.size
+        rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
+        dtp = (out_t - rec_stamp[rec]) * 1e-9
+        Xo = Xr[rec]
+        omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
+        if self.sigma_c:
+            cov += (self.sigma_c ** 2) * _EYE3
+        if infl is not None:     # an unisolated fault (2 active sensors): see core/faults.py
+            li = np.searchsorted(infl.body, out_t, side='right') - 1
+            add = np.where((li >= 0)[:, None], infl.inf[np.maximum(li, 0)], infl.before[None])
+            cov += add[:, :, None] * _EYE3
+        biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
+        return omega, cov, biases
+
+    def _extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ν and its covariance predicted dt seconds past the records (X full state, Pout the
+        out-block of P): Φ = I, or with the acceleration state ν + dt·α."""
+        m = self.model
+        om = m.omega
+        q = m.Qc[om, om]
+        if not m.accel_state:
+            cov = Pout.copy()
+            if np.any(dt):
+                cov += q[None] * dt[:, None, None]
+            return X[:, om], cov
+        d = dt[:, None, None]
+        w = X[:, om] + dt[:, None] * X[:, m.alpha]
+        Pnn, Pna, Pan, Paa = Pout[:, :3, :3], Pout[:, :3, 3:], Pout[:, 3:, :3], Pout[:, 3:, 3:]
+        qj = m.jerk_density ** 2
+        cov = Pnn + d * (Pna + Pan) + d ** 2 * Paa + q[None] * d + qj * d ** 3 / 3 * np.eye(3)[None]
+        return w, cov
+
+
+
+_EYE3 = np.eye(3)
+
+
+def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rot[sensor[k]] @ v[k] for every sample: one einsum for a few samples (a live epoch), one
+    matrix product per sensor for many (an offline block)."""
+    n = rot.shape[0]
+    if sensor.size <= 4 * n:
+        return np.einsum('kab,kb->ka', rot[sensor], v)
+    ident = [bool((rot[i] == _EYE3).all()) for i in range(n)]
+    if all(ident):          # an array mounted alike (the usual board): nothing to turn
+        return v.copy()
+    out = np.empty_like(v)
+    for i in range(n):
+        sel = sensor == i
+        out[sel] = v[sel] if ident[i] else v[sel] @ rot[i].T
+    return out

@@ -547,26 +547,25 @@ class FusionNode(Node):
         dt = (now - self._prev_diag_ns) * 1e-9 if self._prev_diag_ns is not None else 0.0
         dt = max(dt, 0.0)
         self._prev_diag_ns = now
-        health = self.engine.health() or {}
-        per_sensor = _per_sensor_health(health, self.cal.n)
+        health = self.engine.health_record()
         statuses: list[Status] = []
         name = self.get_fully_qualified_name()
         for i, st in enumerate(self.aligner.stats):
             s = Status(name=f'{name}: {self.names[i]}', hardware_id=self.topics[i])
             rate = (st.accepted - self._prev_counts[i]) / dt if dt > 0 else 0.0
             self._prev_counts[i] = st.accepted
-            h = per_sensor[i]
+            h = health.sensors[i]
             if not st.active:
                 silent = (now - st.last_arrival_ns) * 1e-9
                 s.level, s.message = DiagnosticStatus.STALE, f'stale: excluded, no message for {silent:.2f} s'
             elif not st.seen:
                 s.level, s.message = DiagnosticStatus.WARN, 'no message yet'
-            elif _engine_excluded(h):
-                why = h.get('fault_reason') or 'inconsistent with the others'
+            elif h.excluded:
+                why = h.fault_reason or 'inconsistent with the others'
                 s.level, s.message = DiagnosticStatus.ERROR, f'excluded by the filter: {why}'
-            elif str(h.get('fault', 'ok')).lower() == 'suspect':
+            elif h.suspect:
                 s.level = DiagnosticStatus.WARN
-                s.message = f'suspect: {h.get("fault_reason") or "inconsistent with the others"}'
+                s.message = f'suspect: {h.fault_reason or "inconsistent with the others"}'
             elif st.rejected > self._prev_rejected[i]:
                 s.level = DiagnosticStatus.WARN
                 s.message = (f'rejected samples in the last {dt:.1f} s: '
@@ -585,7 +584,7 @@ class FusionNode(Node):
                   'accepted': st.accepted, 'late': st.late, 'duplicate': st.duplicate,
                   'invalid': st.invalid, 'lost': st.lost, 'time_jumps': st.jumps, 'exclusions': st.exclusions,
                   'active': st.active}
-            kv.update({f'filter_{k}': v for k, v in h.items()})
+            kv.update({f'filter_{k}': v for k, v in h.as_dict().items() if k not in ('name', 'topic')})
             s.values = _kv(kv)
             statuses.append(s)
         f = Status(name=f'{name}: filter', hardware_id=self.settings.frame_id)
@@ -599,17 +598,15 @@ class FusionNode(Node):
                'unpublishable_dropped': self.n_nonfinite,
                'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}', 'executor': self.executor_kind,
                'common_mode_bias': _vec(self.zero.offset)}
-        fkv.update({k: v for k, v in health.items() if not isinstance(v, list | dict)})
-        if isinstance(health.get('filter'), dict):
-            fkv.update(health['filter'])
+        fkv.update(health.filter.as_dict())
         if active == 0:
             f.level, f.message = DiagnosticStatus.STALE, 'no active sensor'
         elif active < 2:
             f.level, f.message = DiagnosticStatus.WARN, f'only {active} active sensor'
-        elif (hf := health.get('filter', {})).get('excluded_sensors'):
+        elif health.filter.excluded_sensors:
             f.level = DiagnosticStatus.WARN
-            f.message = f'fault: {", ".join(map(str, hf["excluded_sensors"]))} excluded by the filter'
-        elif hf.get('unisolated_fault'):
+            f.message = f'fault: {", ".join(health.filter.excluded_sensors)} excluded by the filter'
+        elif health.filter.unisolated_fault:
             f.level, f.message = DiagnosticStatus.WARN, 'a fault is detected but cannot be isolated'
         elif self.n_nonfinite:
             f.level, f.message = DiagnosticStatus.WARN, f'{self.n_nonfinite} unpublishable estimates dropped'
@@ -677,26 +674,6 @@ def calibration_with_bias(cal: Calibration, biases: np.ndarray, rot: np.ndarray,
     out.notes = [*out.notes, 'gyro.bias: written by fusion_node ~/save_bias'
                  + (' (with the zero-rate common mode)' if common_mode is not None else '')]
     return out
-
-def _per_sensor_health(health: dict, n: int) -> list[dict]:
-    """The engine's per-sensor health entries as flat dicts of scalars (whatever keys it has)."""
-    out: list[dict] = [{} for _ in range(n)]
-    sensors = health.get('sensors')
-    if isinstance(sensors, list) and len(sensors) == n:
-        for i, d in enumerate(sensors):
-            if isinstance(d, dict):
-                out[i] = {k: v for k, v in d.items() if k not in ('name', 'topic')
-                          and (not isinstance(v, list | dict | np.ndarray) or np.size(v) <= 3)}
-    return out
-
-
-def _engine_excluded(h: dict) -> bool:
-    """True when the engine's fault detection has excluded the sensor (health 'fault')."""
-    v = h.get('fault', h.get('excluded'))
-    if isinstance(v, str):
-        return v.lower() == 'excluded'
-    return bool(v) if isinstance(v, bool | np.bool_ | int) else False
-
 
 def _vec(v: np.ndarray | None) -> str:
     return 'none' if v is None else '[' + ', '.join(f'{x:.6g}' for x in np.ravel(v)) + ']'

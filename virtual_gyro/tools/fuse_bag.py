@@ -392,15 +392,15 @@ def _main(argv: Sequence[str] | None = None) -> int:
     rows, frows = pending_rows(), fused_rows(engine, fused, truth, curve=bool(args.plot))
     timer('table')
     from virtual_gyro.tools.fusion_report import fault_lines
-    health = engine.health()
-    for r, hs in zip(rows, health['sensors'], strict=True):
-        if hs['exclusions'] or hs['fault'] != 'ok':
-            r.name = f'{r.name} (excl. {hs["exclusions"]}×)' if hs['exclusions'] else f'{r.name} (suspect)'
+    health = engine.health_record()
+    for r, hs in zip(rows, health.sensors, strict=True):
+        if hs.exclusions or hs.fault != 'ok':
+            r.name = f'{r.name} (excl. {hs.exclusions}×)' if hs.exclusions else f'{r.name} (suspect)'
     text = table_text(rows + frows)
     extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
-    h = engine.health()['filter']
+    h = health.filter
     extra.append(f'{len(final)} estimates on {args.output_topic} -> {args.out}; filter {elapsed:.2f} s '
-                 f'({h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the '
+                 f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
                  f'steady-state fast path); common-mode allowance σ_c = '
                  f'{engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
     if truth is not None:
@@ -413,7 +413,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         from virtual_gyro.tools.fusion_report import table_text as tt
         md = [f'# fuse_bag report: {args.inp}', '', tt(rows + frows, markdown=True), '']
         md += [f'- {e}' for e in extra if e]
-        md += ['', '## Health', '', '```', yaml.safe_dump(engine.health(), sort_keys=False), '```', '']
+        md += ['', '## Health', '', '```', yaml.safe_dump(health.as_dict(), sort_keys=False), '```', '']
         write_text_atomic(args.report, '\n'.join(md))
     if args.plot:
         ref = params.reference_sensor

@@ -11,12 +11,16 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from virtual_gyro.atomic import atomic_path
 from virtual_gyro.core.allan import bias_stability, oadev
 from virtual_gyro.core.units import from_si
+
+if TYPE_CHECKING:
+    from virtual_gyro.core.engine_health import EngineHealth
 
 #: the paper's table columns
 ADEV_TAUS = (0.01, 0.1, 1.0, 10.0, 100.0)
@@ -164,33 +168,33 @@ def plot_fusion(path: str | Path, rows: Sequence[SeriesStats], fused: Sequence[S
     plt.close(fig)
 
 
-def fault_lines(health: dict) -> list[str]:
-    """Report lines of the fault detector and the input screening (from ``FusionEngine.health()``).
+def fault_lines(health: EngineHealth) -> list[str]:
+    """Report lines of the fault detector and the input screening (``FusionEngine.health_record()``).
 
     One line per sensor that had an exclusion, a 'suspect' state or rejected/dropped samples; one
     line if faults can be detected but not isolated (2 active sensors); the engine's warnings.
     """
     out = []
-    f = health['filter']
-    for s in health['sensors']:
+    f = health.filter
+    for s in health.sensors:
         bits = []
-        if s.get('exclusions'):
-            bits.append(f'excluded {s["exclusions"]}× (last: {s["fault_reason"] or "-"}), now {s["fault"]}')
-        elif s.get('fault') == 'suspect':
-            bits.append(f'suspect ({s["fault_reason"]}): a fault detected but not isolated')
-        for key, what in (('rejected_samples', 'spike samples rejected'),
-                          ('saturated_samples', 'saturated samples'), ('nonfinite', 'NaN/Inf samples'),
-                          ('bad_stamps', 'zero/negative stamps'), ('duplicates', 'duplicate stamps'),
-                          ('out_of_order', 'out-of-order messages'), ('restarts', 'time restarts'),
-                          ('dropped', 'samples dropped (late, duplicate, NaN, bad stamp)')):
-            if s.get(key):
-                bits.append(f'{s[key]} {what}')
+        if s.exclusions:
+            bits.append(f'excluded {s.exclusions}× (last: {s.fault_reason or "-"}), now {s.fault}')
+        elif s.suspect:
+            bits.append(f'suspect ({s.fault_reason}): a fault detected but not isolated')
+        for n, what in ((s.rejected_samples, 'spike samples rejected'),
+                        (s.saturated_samples, 'saturated samples'), (s.nonfinite, 'NaN/Inf samples'),
+                        (s.bad_stamps, 'zero/negative stamps'), (s.duplicates, 'duplicate stamps'),
+                        (s.out_of_order, 'out-of-order messages'), (s.restarts, 'time restarts'),
+                        (s.dropped, 'samples dropped (late, duplicate, NaN, bad stamp)')):
+            if n:
+                bits.append(f'{n} {what}')
         if bits:
-            out.append(f'sensor {s["name"]}: ' + '; '.join(bits))
-    if f.get('fault_detection') and not f.get('fault_isolation', True):
+            out.append(f'sensor {s.name}: ' + '; '.join(bits))
+    if f.fault_detection and not f.fault_isolation:
         out.append('fault isolation: only 2 active sensors, so a fault is detected but not isolated; both '
                    'are kept and the published covariance is inflated while they disagree'
-                   + (f' (now: {f["unisolated_fault"]})' if f.get('unisolated_fault') else ''))
-    for w in f.get('warnings', []):
+                   + (f' (now: {f.unisolated_fault})' if f.unisolated_fault else ''))
+    for w in f.warnings:
         out.append(f'warning: {w}')
     return out

@@ -78,3 +78,38 @@ def test_a_dead_screening_child_is_noticed(faulty_array) -> None:
         for i, j in zip(bounds[:-1], bounds[1:], strict=True):   # what was sent before the kill, then EOF
             remote.screen(s[i:j], body[i:j], g[i:j], None, np.zeros(j - i, dtype=bool))
     remote.close()
+
+
+@pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')
+@pytest.mark.parametrize('fail_at', ['second chunk', 'end state'])
+def test_a_failure_midway_changes_nothing(faulty_array, monkeypatch, fail_at) -> None:
+    """The child's decisions fail after the filter used some: the engine's own detector catches up
+    on those chunks and the rest is fused in one process, with the one-process numbers."""
+    cal, ser = faulty_array
+    one = FusionEngine(cal, FusionParams())
+    want = fuse_all(one, ser, chunk_epochs=SCREEN_AHEAD_CHUNK_EPOCHS)
+    calls = []
+    screen = sa.Remote.screen
+
+    def failing_screen(self, *args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise sa.ScreenAheadFailed('test: decided on other samples')
+        return screen(self, *args)
+
+    def failing_end(self):
+        raise sa.ScreenAheadFailed('test: no end state')
+
+    if fail_at == 'second chunk':
+        monkeypatch.setattr(sa.Remote, 'screen', failing_screen)
+    else:
+        monkeypatch.setattr(sa.Remote, 'final_state', failing_end)
+    two = FusionEngine(cal, FusionParams())
+    got = fuse_all(two, ser, screen_ahead=True)
+    assert any(w.startswith('test: ') and w.endswith('; fusing in one process') for w in two.warnings)
+    assert two.faults.events == one.faults.events
+    h1, h2 = one.health(), two.health()
+    h2['filter']['warnings'] = [w for w in h2['filter']['warnings'] if not w.startswith('test: ')]
+    assert h2 == h1
+    for f in ('stamp_ns', 'omega', 'omega_cov', 'accel', 'accel_cov', 'biases'):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f))

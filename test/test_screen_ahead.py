@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from virtual_gyro.core import screen_ahead as sa
+from virtual_gyro.core.detector_protocol import Detector, Screener
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.faults import inject_fault
 from virtual_gyro.core.fusion_params import FusionParams
@@ -113,3 +114,9 @@ def test_a_failure_midway_changes_nothing(faulty_array, monkeypatch, fail_at) ->
     assert h2 == h1
     for f in ('stamp_ns', 'omega', 'omega_cov', 'accel', 'accel_cov', 'biases'):
         np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+
+
+def test_the_detector_and_the_remote_follow_the_protocols(faulty_array) -> None:
+    cal, _ = faulty_array
+    assert isinstance(FusionEngine(cal, FusionParams()).faults, Detector)
+    assert isinstance(sa.Remote(None, None), Screener)

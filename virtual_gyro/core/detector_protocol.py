@@ -9,7 +9,7 @@ child made with the engine's own detector, then moves that detector's end state 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -27,6 +27,7 @@ class ScreenInput(NamedTuple):
     bad: np.ndarray        # (M,) NaN/Inf samples (never accepted)
 
 
+@runtime_checkable
 class Screener(Protocol):
     """Decides samples: the accept mask and the covariance inflation (M, 3) of an unisolated fault."""
 
@@ -34,6 +35,7 @@ class Screener(Protocol):
                bad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]: ...
 
 
+@runtime_checkable
 class Detector(Screener, Protocol):
     """A fault detector with state: what :class:`~virtual_gyro.core.engine.FusionEngine` reads."""
 

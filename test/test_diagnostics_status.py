@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from virtual_gyro.core.align import SensorStats
+from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.nodes.diagnostics import (
     ERROR,
     OK,
@@ -31,13 +32,31 @@ def seen(accepted: int = 100, **kw) -> SensorStats:
     return SensorStats(received=accepted, accepted=accepted, seen=True, **kw)
 
 
+def sensor_health(i: int, **kw) -> SensorHealth:
+    base = dict(name=f'imu{i}', topic=f'/imu{i}/data', samples_used=0, dropped=0, last_stamp_ns=-1, nis=1.0,
+                nonfinite=0, bad_stamps=0, out_of_order=0, duplicates=0, restarts=0, fault='ok',
+                fault_reason='', excluded_since_ns=-1, exclusions=0, rejected_samples=0, saturated_samples=0)
+    return SensorHealth(**{**base, **kw})
+
+
+def health(n: int, sensors: dict[int, dict] | None = None, **filter_kw) -> EngineHealth:
+    """A healthy engine of n sensors; ``sensors`` {i: fields} and ``filter_kw`` change some fields."""
+    base = dict(p_trace=0.0, omega_stddev=[0.0] * 3, common_mode_bias_stddev=0.0, steady_state=False,
+                period_epochs=0, exact_epochs=0, fast_epochs=0, model_mode='reduced', weights_from='white',
+                fault_detection=True, fault_isolation=True, unisolated_fault='', unisolated_alarms=0,
+                excluded_sensors=[], suspect_sensors=[], resets=0, warnings=[], fault_events=[])
+    per = sensors or {}
+    return EngineHealth([sensor_health(i, **per.get(i, {})) for i in range(n)],
+                        FilterHealth(**{**base, **filter_kw}))
+
+
 def values(status) -> dict[str, str]:
     return dict(status.values)
 
 
 def test_first_report_has_no_rates_and_names_every_status():
     stats = [seen(), seen(), seen()]
-    rep = build_statuses(node_state(outputs=50), stats, {}, 5_000_000_000, Counters.start(3))
+    rep = build_statuses(node_state(outputs=50), stats, health(3), 5_000_000_000, Counters.start(3))
     assert [s.name for s in rep.statuses] == [f'{NAME}: {k}' for k in ('imu0', 'imu1', 'imu2', 'filter')]
     assert [s.hardware_id for s in rep.statuses] == ['/imu0/data', '/imu1/data', '/imu2/data', 'base_link']
     assert all(s.level == OK for s in rep.statuses)
@@ -50,7 +69,7 @@ def test_first_report_has_no_rates_and_names_every_status():
 def test_rates_and_window_counts_are_differences_over_dt():
     stats = [seen(300), seen(200, late=2, duplicate=1), seen(250, lost=7)]
     prev = Counters(1_000_000_000, (100, 100, 100), (0, 0, 0), (0, 0, 2), 40)
-    rep = build_statuses(node_state(outputs=240), stats, {}, 3_000_000_000, prev)     # dt = 2 s
+    rep = build_statuses(node_state(outputs=240), stats, health(3), 3_000_000_000, prev)     # dt = 2 s
     s0, s1, s2, f = rep.statuses
     assert values(s0)['rate_hz'] == '100.00' and s0.level == OK
     assert s1.level == WARN
@@ -59,13 +78,13 @@ def test_rates_and_window_counts_are_differences_over_dt():
     assert s2.message == 'lost before the node in the last 2.0 s: 5 messages (gaps in the stamps; 7 in all)'
     assert values(f)['output_rate_hz'] == '100.00' and values(f)['lost_messages'] == '7'
     # the next report compares with these counters: nothing new, all OK
-    again = build_statuses(node_state(outputs=240), stats, {}, 4_000_000_000, rep.counters)
+    again = build_statuses(node_state(outputs=240), stats, health(3), 4_000_000_000, rep.counters)
     assert [s.level for s in again.statuses] == [OK] * 4
 
 
 def test_clock_going_back_gives_no_rate():
     prev = Counters(9_000_000_000, (0,), (0,), (0,), 0)
-    rep = build_statuses(node_state(1, outputs=10), [seen(10)], {}, 1_000_000_000, prev)
+    rep = build_statuses(node_state(1, outputs=10), [seen(10)], health(1), 1_000_000_000, prev)
     assert values(rep.statuses[0])['rate_hz'] == '0.00'
 
 
@@ -73,12 +92,9 @@ def test_stale_unseen_and_the_filter_verdicts():
     stats = [SensorStats(active=False, seen=True, last_arrival_ns=1_250_000_000),
              SensorStats(),                       # nothing yet
              seen(), seen()]
-    health = {'sensors': [{'name': 'imu0', 'topic': '/imu0/data', 'fault': 'ok'},
-                          {'fault': 'ok'},
-                          {'fault': 'excluded', 'fault_reason': 'drift', 'nis': 12.5},
-                          {'fault': 'suspect', 'fault_reason': ''}],
-              'filter': {'excluded_sensors': ['imu2'], 'p_trace': 0.25}}
-    rep = build_statuses(node_state(4), stats, health, 2_000_000_000, Counters.start(4))
+    engine = health(4, {2: {'fault': 'excluded', 'fault_reason': 'drift', 'nis': 12.5},
+                        3: {'fault': 'suspect'}}, excluded_sensors=['imu2'], p_trace=0.25)
+    rep = build_statuses(node_state(4), stats, engine, 2_000_000_000, Counters.start(4))
     s0, s1, s2, s3, f = rep.statuses
     assert (s0.level, s0.message) == (STALE, 'stale: excluded, no message for 0.75 s')
     assert values(s0)['active'] == 'False' and 'filter_name' not in values(s0)
@@ -91,13 +107,14 @@ def test_stale_unseen_and_the_filter_verdicts():
 
 
 def test_filter_levels_in_order():
-    def filt(stats, health=None, **kw):
-        rep = build_statuses(node_state(len(stats), **kw), stats, health or {}, 1, Counters.start(len(stats)))
+    def filt(stats, engine=None, **kw):
+        rep = build_statuses(node_state(len(stats), **kw), stats, engine or health(len(stats)), 1,
+                             Counters.start(len(stats)))
         return rep.statuses[-1]
     off = SensorStats(active=False)
     assert (filt([off, off]).level, filt([off, off]).message) == (STALE, 'no active sensor')
     assert filt([seen(), off]).message == 'only 1 active sensor'
-    f = filt([seen(), seen()], {'filter': {'unisolated_fault': True}})
+    f = filt([seen(), seen()], health(2, unisolated_fault='chi2'))
     assert (f.level, f.message) == (WARN, 'a fault is detected but cannot be isolated')
     f = filt([seen(), seen()], unpublishable=4)
     assert (f.level, f.message) == (WARN, '4 unpublishable estimates dropped')
@@ -108,14 +125,14 @@ def test_node_values_of_the_filter_status():
     state = node_state(2, outputs=7, pending=3, resets=1, processing_ns=[1_000_000] * 99 + [5_000_000],
                        executor='single_threaded (input overrun)',
                        common_mode_bias=np.array([1e-3, -2e-4, 0.0]))
-    f = build_statuses(state, [seen(), seen()], {}, 1, Counters.start(2)).statuses[-1]
+    f = build_statuses(state, [seen(), seen()], health(2, resets=1), 1, Counters.start(2)).statuses[-1]
     kv = values(f)
     assert kv['outputs'] == '7' and kv['pending_samples'] == '3' and kv['resets'] == '1'
     assert kv['executor'] == 'single_threaded (input overrun)'
     assert kv['common_mode_bias'] == '[0.001, -0.0002, 0]'
     assert kv['processing_p99_ms'] == f'{np.percentile([1e6] * 99 + [5e6], 99) * 1e-6:.3f}'
-    assert values(build_statuses(node_state(2), [seen(), seen()], {}, 1, Counters.start(2)).statuses[-1]) \
-        ['common_mode_bias'] == 'none'
+    plain = build_statuses(node_state(2), [seen(), seen()], health(2), 1, Counters.start(2)).statuses[-1]
+    assert values(plain)['common_mode_bias'] == 'none'
 
 
 def test_key_values_formats():

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from virtual_gyro.core.align import SensorStats
+from virtual_gyro.core.engine_health import EngineHealth, SensorHealth
 from virtual_gyro.core.zero_rate import vector_text
 from virtual_gyro.io.diagnostics_cdr import Status
 
@@ -64,14 +65,13 @@ class Report(NamedTuple):
     counters: Counters
 
 
-def build_statuses(node: NodeState, stats: Sequence[SensorStats], health: dict, now_ns: int,
+def build_statuses(node: NodeState, stats: Sequence[SensorStats], health: EngineHealth, now_ns: int,
                    prev: Counters) -> Report:
     """The statuses of one report at ``now_ns`` (node clock): one per sensor, then the filter's."""
     # (0 after a sim-time reset: no rate for that period)
     dt = (now_ns - prev.stamp_ns) * 1e-9 if prev.stamp_ns is not None else 0.0
     dt = max(dt, 0.0)
-    per_sensor = _per_sensor_health(health, len(node.names))
-    statuses = [_sensor_status(node, i, st, per_sensor[i], now_ns, dt, prev)
+    statuses = [_sensor_status(node, i, st, health.sensors[i], now_ns, dt, prev)
                 for i, st in enumerate(stats)]
     statuses.append(_filter_status(node, stats, health, dt, prev))
     counters = Counters(now_ns, tuple(st.accepted for st in stats), tuple(st.rejected for st in stats),
@@ -79,7 +79,7 @@ def build_statuses(node: NodeState, stats: Sequence[SensorStats], health: dict, 
     return Report(statuses, counters)
 
 
-def _sensor_status(node: NodeState, i: int, st: SensorStats, h: dict, now: int, dt: float,
+def _sensor_status(node: NodeState, i: int, st: SensorStats, h: SensorHealth, now: int, dt: float,
                    prev: Counters) -> Status:
     """Sensor i: stale, not seen yet, excluded or suspect (the filter's verdict), rejected or lost
     samples since the last report, else OK; its counters and the filter's health of it."""
@@ -90,12 +90,12 @@ def _sensor_status(node: NodeState, i: int, st: SensorStats, h: dict, now: int, 
         s.level, s.message = STALE, f'stale: excluded, no message for {silent:.2f} s'
     elif not st.seen:
         s.level, s.message = WARN, 'no message yet'
-    elif _engine_excluded(h):
-        why = h.get('fault_reason') or 'inconsistent with the others'
+    elif h.excluded:
+        why = h.fault_reason or 'inconsistent with the others'
         s.level, s.message = ERROR, f'excluded by the filter: {why}'
-    elif str(h.get('fault', 'ok')).lower() == 'suspect':
+    elif h.suspect:
         s.level = WARN
-        s.message = f'suspect: {h.get("fault_reason") or "inconsistent with the others"}'
+        s.message = f'suspect: {h.fault_reason or "inconsistent with the others"}'
     elif st.rejected > prev.rejected[i]:
         s.level = WARN
         s.message = (f'rejected samples in the last {dt:.1f} s: '
@@ -112,12 +112,12 @@ def _sensor_status(node: NodeState, i: int, st: SensorStats, h: dict, now: int, 
           'accepted': st.accepted, 'late': st.late, 'duplicate': st.duplicate,
           'invalid': st.invalid, 'lost': st.lost, 'time_jumps': st.jumps, 'exclusions': st.exclusions,
           'active': st.active}
-    kv.update({f'filter_{k}': v for k, v in h.items()})
+    kv.update({f'filter_{k}': v for k, v in h.as_dict().items() if k not in ('name', 'topic')})
     s.values = key_values(kv)
     return s
 
 
-def _filter_status(node: NodeState, stats: Sequence[SensorStats], health: dict, dt: float,
+def _filter_status(node: NodeState, stats: Sequence[SensorStats], health: EngineHealth, dt: float,
                    prev: Counters) -> Status:
     """The filter: no or one active sensor, sensors excluded by the filter, an unisolated fault,
     unpublishable estimates, else OK; the node's counters and the filter's health."""
@@ -131,17 +131,15 @@ def _filter_status(node: NodeState, stats: Sequence[SensorStats], health: dict, 
            'unpublishable_dropped': node.unpublishable,
            'processing_p99_ms': f'{np.percentile(proc, 99) * 1e-6:.3f}', 'executor': node.executor,
            'common_mode_bias': vector_text(node.common_mode_bias)}
-    fkv.update({k: v for k, v in health.items() if not isinstance(v, list | dict)})
-    if isinstance(health.get('filter'), dict):
-        fkv.update(health['filter'])
+    fkv.update(health.filter.as_dict())
     if active == 0:
         f.level, f.message = STALE, 'no active sensor'
     elif active < 2:
         f.level, f.message = WARN, f'only {active} active sensor'
-    elif (hf := health.get('filter', {})).get('excluded_sensors'):
+    elif health.filter.excluded_sensors:
         f.level = WARN
-        f.message = f'fault: {", ".join(map(str, hf["excluded_sensors"]))} excluded by the filter'
-    elif hf.get('unisolated_fault'):
+        f.message = f'fault: {", ".join(health.filter.excluded_sensors)} excluded by the filter'
+    elif health.filter.unisolated_fault:
         f.level, f.message = WARN, 'a fault is detected but cannot be isolated'
     elif node.unpublishable:
         f.level, f.message = WARN, f'{node.unpublishable} unpublishable estimates dropped'
@@ -149,26 +147,6 @@ def _filter_status(node: NodeState, stats: Sequence[SensorStats], health: dict, 
         f.level, f.message = OK, f'OK: {active}/{len(node.names)} sensors'
     f.values = key_values(fkv)
     return f
-
-
-def _per_sensor_health(health: dict, n: int) -> list[dict]:
-    """The engine's per-sensor health entries as flat dicts of scalars (whatever keys it has)."""
-    out: list[dict] = [{} for _ in range(n)]
-    sensors = health.get('sensors')
-    if isinstance(sensors, list) and len(sensors) == n:
-        for i, d in enumerate(sensors):
-            if isinstance(d, dict):
-                out[i] = {k: v for k, v in d.items() if k not in ('name', 'topic')
-                          and (not isinstance(v, list | dict | np.ndarray) or np.size(v) <= 3)}
-    return out
-
-
-def _engine_excluded(h: dict) -> bool:
-    """True when the engine's fault detection has excluded the sensor (health 'fault')."""
-    v = h.get('fault', h.get('excluded'))
-    if isinstance(v, str):
-        return v.lower() == 'excluded'
-    return bool(v) if isinstance(v, bool | np.bool_ | int) else False
 
 
 def key_values(d: dict) -> list[tuple[str, str]]:

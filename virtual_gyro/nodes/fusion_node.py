@@ -1,4 +1,4 @@
-"""fusion_node: the live virtual gyro. A thin rclpy shell over core.align + core.fusion.
+"""fusion_node: the live virtual gyro. A thin rclpy shell over core.align + core.engine.
 
 Topics (relative names resolve in the node's namespace):
 
@@ -59,7 +59,9 @@ from std_srvs.srv import Trigger
 from virtual_gyro.cli import run
 from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner
 from virtual_gyro.core.calibration import load_calibration, save_calibration
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.units import split_unit_key
 from virtual_gyro.core.zero_rate import ZeroRate, ZeroRateResult, calibration_with_bias
 from virtual_gyro.errors import UserError
@@ -350,7 +352,7 @@ class FusionNode(Node):
     def _publish_diagnostics(self) -> None:
         now = self.get_clock().now().nanoseconds
         self._log_events()
-        health = self.engine.health() or {}
+        health = self.engine.health_record()
         state = NodeState(
             node_name=self.get_fully_qualified_name(), names=self.names, topics=self.topics,
             frame_id=self.settings.frame_id, outputs=self.n_out, pending=self.aligner.pending(),

@@ -17,7 +17,7 @@ import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.publisher import Publisher
 
-from virtual_gyro.core.fusion import EstimateBatch
+from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.io.diagnostics_cdr import Status, encode_diagnostic_array
 from virtual_gyro.io.imu_cdr import encode_imu_one
 

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 from virtual_gyro.core.calibration import Calibration
-from virtual_gyro.core.fusion import FusionParams
+from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.topic_match import match_inputs
 from virtual_gyro.errors import UserError
 

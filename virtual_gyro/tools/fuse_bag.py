@@ -1,4 +1,4 @@
-"""``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.fusion).
+"""``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.offline).
 
     fuse_bag IN OUT --calibration cal.yaml [--params fusion.yaml] [--topics T ...]
              [--output-topic /virtual_gyro/imu] [--smooth] [--report report.md] [--plot fused.png]
@@ -53,7 +53,10 @@ import yaml  # noqa: E402
 from virtual_gyro.atomic import check_writable, write_text_atomic
 from virtual_gyro.cli import run
 from virtual_gyro.core.calibration import Calibration, load_calibration
-from virtual_gyro.core.fusion import EstimateBatch, FusionEngine, FusionParams, fuse_all
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.core.topic_match import SensorInput, match_inputs
 from virtual_gyro.errors import UserError
@@ -376,7 +379,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     fused = {'fused': out}
     final = out
     if args.smooth:
-        from virtual_gyro.core.fusion import smooth_all
+        from virtual_gyro.core.smoother import smooth_all
         final = smooth_all(cal, params, series)
         fused['fused+smooth'] = final
     elapsed = time.monotonic() - t0
@@ -390,15 +393,15 @@ def _main(argv: Sequence[str] | None = None) -> int:
     rows, frows = pending_rows(), fused_rows(engine, fused, truth, curve=bool(args.plot))
     timer('table')
     from virtual_gyro.tools.fusion_report import fault_lines
-    health = engine.health()
-    for r, hs in zip(rows, health['sensors'], strict=True):
-        if hs['exclusions'] or hs['fault'] != 'ok':
-            r.name = f'{r.name} (excl. {hs["exclusions"]}×)' if hs['exclusions'] else f'{r.name} (suspect)'
+    health = engine.health_record()
+    for r, hs in zip(rows, health.sensors, strict=True):
+        if hs.exclusions or hs.fault != 'ok':
+            r.name = f'{r.name} (excl. {hs.exclusions}×)' if hs.exclusions else f'{r.name} (suspect)'
     text = table_text(rows + frows)
     extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
-    h = engine.health()['filter']
+    h = health.filter
     extra.append(f'{len(final)} estimates on {args.output_topic} -> {args.out}; filter {elapsed:.2f} s '
-                 f'({h["fast_epochs"]} of {h["fast_epochs"] + h["exact_epochs"]} epochs on the '
+                 f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
                  f'steady-state fast path); common-mode allowance σ_c = '
                  f'{engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
     if truth is not None:
@@ -411,7 +414,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         from virtual_gyro.tools.fusion_report import table_text as tt
         md = [f'# fuse_bag report: {args.inp}', '', tt(rows + frows, markdown=True), '']
         md += [f'- {e}' for e in extra if e]
-        md += ['', '## Health', '', '```', yaml.safe_dump(engine.health(), sort_keys=False), '```', '']
+        md += ['', '## Health', '', '```', yaml.safe_dump(health.as_dict(), sort_keys=False), '```', '']
         write_text_atomic(args.report, '\n'.join(md))
     if args.plot:
         ref = params.reference_sensor

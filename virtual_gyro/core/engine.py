@@ -273,29 +273,26 @@ class FusionEngine:
         """The samples that update the filter: order-checked, then accepted by the fault detection
         (when enabled). Also the reference sensor's sample times (an estimate at each, also at a
         NaN or rejected sample: extrapolated) and the call's covariance inflation."""
+        ref = self.params.reference_sensor
         keep, fin = order_check(x, OrderState(self.t_last, self.last_emitted, self.last_stamp))
-        screened = bool(self.faults.cfg.enabled and x.sensor.size)
-        if screened:
-            xs, fin_s = screened_rows(x, keep, fin, self.t_last)
-            screen = (self.faults if screener is None else screener).screen
-            ok, inf = screen(*self._screen_input(xs, fin_s))
+        if not (self.faults.cfg.enabled and x.sensor.size):
+            self._count_drops(x.sensor, keep, fin)
+            if not keep.all():
+                x = x.take(keep)
+            self._note_stamps(x)
+            return x, x.body[x.sensor == ref], None
+        xs, fin_s = screened_rows(x, keep, fin, self.t_last)
+        ok, inf = (self.faults if screener is None else screener).screen(*self._screen_input(xs, fin_s))
         self._count_drops(x.sensor, keep, fin)       # after the screening: a failing screener leaves no trace
-        infl = None
-        if screened:
-            infl = self._inflation(xs.body, inf)
-            x, keep, ok = xs, fin_s, ok & fin_s
-            ref_t = x.body[x.sensor == self.params.reference_sensor]
-        else:
-            ok = keep
-        if not keep.all():
-            x, ok = x.take(keep), ok[keep]
-        if x.sensor.size:
-            self.last_stamp[x.sensor] = np.maximum(self.last_stamp[x.sensor], x.body)
-        if not screened:
-            ref_t = x.body[x.sensor == self.params.reference_sensor]
+        infl = self._inflation(xs.body, inf)
+        ref_t = xs.body[xs.sensor == ref]
+        ok &= fin_s
+        if not fin_s.all():
+            xs, ok = xs.take(fin_s), ok[fin_s]
+        self._note_stamps(xs)
         if not ok.all():
-            x = x.take(ok)
-        return x, ref_t, infl
+            xs = xs.take(ok)
+        return xs, ref_t, infl
 
     def _screen_input(self, x: Samples, fin: np.ndarray) -> ScreenInput:
         """The detector's arguments: z = R_i (y − b_i) in the body frame; NaN/Inf rows flagged bad."""
@@ -307,6 +304,11 @@ class FusionEngine:
             np.add.at(self.nonfinite, sensor[~fin], 1)
         if not keep.all():
             np.add.at(self.dropped, sensor[~keep], 1)
+
+    def _note_stamps(self, x: Samples) -> None:
+        """Each sensor's last order-checked stamp (also of a sample the detector rejected)."""
+        if x.sensor.size:
+            self.last_stamp[x.sensor] = np.maximum(self.last_stamp[x.sensor], x.body)
 
     def _inflation(self, body: np.ndarray, inf: np.ndarray) -> _Inflation | None:
         """This call's inflation (None if there is none, nor any before); the last one carries over."""

@@ -106,6 +106,9 @@ class FusionEngine:
         self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
                                    dtype=np.int64)
         self.gyro_bias = np.array([s.gyro.bias for s in calibration.sensors])
+        #: G_i⁻¹ of each gyro's relative gain (calibration v2), None when all are the identity
+        self.gain_inverse = (np.array([np.linalg.inv(s.gain) for s in calibration.sensors])
+                             if any(s.has_gain for s in calibration.sensors) else None)
         self.accel_bias = np.array([s.accel.bias for s in calibration.sensors])
         self.accel = AccelMean(calibration, m.rot, params.accel_noise_density or DEFAULT_ACCEL_NOISE_DENSITY)
         self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
@@ -188,7 +191,7 @@ class FusionEngine:
                      since: OrderState) -> ScreenInput:
         """What :meth:`process` shows the fault detector for these samples (body stamps, sorted)
         when the filter is at ``since``: for screening them elsewhere (core/screen_ahead.py)."""
-        x = Samples(sensor, body, gyro, accel)
+        x = Samples(sensor, body, self.gain_corrected(sensor, gyro), accel)
         keep, fin = order_check(x, since)
         x, fin = screened_rows(x, keep, fin, since.t_last)
         return self._screen_input(x, fin)
@@ -252,11 +255,18 @@ class FusionEngine:
         """The call's samples as arrays, with body stamps; the sensor indices checked."""
         sensor = np.asarray(sensor, dtype=np.int64).reshape(-1)
         body = self.body_stamp(sensor, stamp_ns).reshape(-1)
-        x = Samples(sensor, body, np.asarray(gyro, dtype=float).reshape(-1, 3),
-                    np.asarray(accel, dtype=float).reshape(-1, 3))
         if sensor.size and (sensor.min() < 0 or sensor.max() >= self.n):
             raise ValueError(f'sensor index out of range 0..{self.n - 1}')
-        return x
+        gyro = self.gain_corrected(sensor, np.asarray(gyro, dtype=float).reshape(-1, 3))
+        return Samples(sensor, body, gyro, np.asarray(accel, dtype=float).reshape(-1, 3))
+
+    def gain_corrected(self, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+        """y' = G⁻¹·(y − b) + b, the relative gain undone about the calibrated bias (core.array_gains):
+        y' = R(q)ᵀ·ω + b + noise, as the filter's H assumes. Without gains: the samples as given."""
+        if self.gain_inverse is None:
+            return gyro
+        b = self.gyro_bias[sensor]
+        return np.einsum('kab,kb->ka', self.gain_inverse[sensor], gyro - b) + b
 
     def _reset_on_time_jump(self, body: np.ndarray) -> None:
         """A first stamp ``reset_on_backwards_s`` before the last epoch (a restarted bag or sim time)

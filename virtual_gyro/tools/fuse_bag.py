@@ -19,7 +19,7 @@ With ``--smooth`` the fused topic carries the Rauch-Tung-Striebel smoothed estim
 only, non-causal) and the table shows both. The table: paper style, per input (body frame) and
 fused. ``predict`` prints the expected Allan deviation of the virtual gyro from the calibration.
 
-Faults and bad input (issue 6): the engine's fault detection (core/faults.py) excludes and takes
+Faults and bad input (issue 6): the engine's fault detection (core/faults/) excludes and takes
 back sensors; the table marks them ("imu2 (excl. 1×)") and the printed/report lines give, per
 sensor, exclusions, rejected spikes, saturated/NaN samples, zero stamps, duplicates, out-of-order
 messages and restarts (a restarted recording is fused segment by segment, the filter reset with a

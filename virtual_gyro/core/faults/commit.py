@@ -19,30 +19,31 @@ if TYPE_CHECKING:
 def commit_epoch(det: FaultDetector, c: Commit) -> None:
     """Each sensor at most once (vectorized over the sensors): the ring takes one residual per
     window row, the baseline one exponential-mean step b += max(1/n_b, 1/(n+1))·(r − b)."""
+    s, t, g, z, r, ref, has_ref, m, still, use, saturated, rep_run, sat_run, good_run, cnt, win_rows, e0 = c
     W = det.cfg.window_samples
-    sel = np.arange(c.e0)
-    si = c.s[sel]
-    det.g_prev[si] = c.g[sel]
-    det.rep[si] = c.rep_run[sel]
-    det.sat_run[si] = c.sat_run[sel]
-    det.count[si] = c.cnt[sel]
-    det.saturated[si] += c.saturated[sel]
+    sel = np.arange(e0)
+    si = s[sel]
+    det.g_prev[si] = g[sel]
+    det.rep[si] = rep_run[sel]
+    det.sat_run[si] = sat_run[sel]
+    det.count[si] = cnt[sel]
+    det.saturated[si] += saturated[sel]
     nok = det.status[si] != OK
-    det.good_run[si[nok]] = c.good_run[sel][nok]
-    u = sel[c.usable[sel]]
-    det.z_last[c.s[u]] = c.z[u]
-    det.t_last[c.s[u]] = c.t[u]
-    det.seen[c.s[u]] = True
-    q = sel[c.has_ref[sel]]
-    det.ref_last[c.s[q]] = c.ref[q]
-    det.tref_last[c.s[q]] = c.t[q]
-    w = c.win_rows[c.win_rows < c.e0]
-    sw = c.s[w]
+    det.good_run[si[nok]] = good_run[sel][nok]
+    u = sel[use[sel]]
+    det.z_last[s[u]] = z[u]
+    det.t_last[s[u]] = t[u]
+    det.seen[s[u]] = True
+    q = sel[has_ref[sel]]
+    det.ref_last[s[q]] = ref[q]
+    det.tref_last[s[q]] = t[q]
+    w = win_rows[win_rows < e0]
+    sw = s[w]
     hd = det.rhead[sw]
-    det.rsum[sw] += c.r[w] - det.ring[sw, hd]
-    det.rsum_m[sw] += c.m[w] - det.ring_m[sw, hd]
-    det.ring[sw, hd] = c.r[w]
-    det.ring_m[sw, hd] = c.m[w]
+    det.rsum[sw] += r[w] - det.ring[sw, hd]
+    det.rsum_m[sw] += m[w] - det.ring_m[sw, hd]
+    det.ring[sw, hd] = r[w]
+    det.ring_m[sw, hd] = m[w]
     hd = (hd + 1) % W
     det.rhead[sw] = hd
     det.rlen[sw] = np.minimum(det.rlen[sw] + 1, W)
@@ -50,10 +51,10 @@ def commit_epoch(det: FaultDetector, c: Commit) -> None:
     if wrap.size:      # re-sum once per W samples: the running sums do not drift
         det.rsum[wrap] = det.ring[wrap].sum(axis=1)
         det.rsum_m[wrap] = det.ring_m[wrap].sum(axis=1)
-    ok = (det.status[sw] == OK) & c.still[w]
+    ok = (det.status[sw] == OK) & still[w]
     wo, so = w[ok], sw[ok]
     al = np.maximum(1.0 / det.nb[so], 1.0 / (det.base_cnt[so] + 1))
-    det.base[so] = det.base[so] + al[:, None] * (c.r[wo] - det.base[so])
+    det.base[so] = det.base[so] + al[:, None] * (r[wo] - det.base[so])
     det.base_cnt[so] += 1
 
 
@@ -61,53 +62,54 @@ def commit_block(det: FaultDetector, c: Commit, idx: BlockIndex) -> None:
     """Any block, one pass per sensor: the ring is refilled with its last W window residuals,
     the baseline runs its exponential mean over the still ones (the baseline stage's result
     when the whole block is committed)."""
-    e0 = c.e0
+    s, t, g, z, r, ref, has_ref, m, still, use, saturated, rep_run, sat_run, good_run, cnt, win_rows, e0 = c
     for i in range(det.n):
         sel = idx.rows[i]
         sel = sel[sel < e0]
         if not sel.size:
             continue
         last = sel[-1]
-        det.g_prev[i] = c.g[last]
-        det.rep[i] = c.rep_run[last]
-        det.sat_run[i] = c.sat_run[last]
-        det.count[i] = c.cnt[last]
-        det.saturated[i] += int(c.saturated[sel].sum())
+        det.g_prev[i] = g[last]
+        det.rep[i] = rep_run[last]
+        det.sat_run[i] = sat_run[last]
+        det.count[i] = cnt[last]
+        det.saturated[i] += int(saturated[sel].sum())
         if det.status[i] != OK:
-            det.good_run[i] = c.good_run[last]
-        u = sel[c.usable[sel]]
+            det.good_run[i] = good_run[last]
+        u = sel[use[sel]]
         if u.size:
-            det.z_last[i] = c.z[u[-1]]
-            det.t_last[i] = c.t[u[-1]]
+            det.z_last[i] = z[u[-1]]
+            det.t_last[i] = t[u[-1]]
             det.seen[i] = True
-        q = sel[c.has_ref[sel]]
+        q = sel[has_ref[sel]]
         if q.size:
-            det.ref_last[i] = c.ref[q[-1]]
-            det.tref_last[i] = c.t[q[-1]]
-        w = c.win_rows[i]
+            det.ref_last[i] = ref[q[-1]]
+            det.tref_last[i] = t[q[-1]]
+        w = win_rows[i]
         w = w[w < e0]
         if not w.size:
             continue
-        _refill_ring(det, i, c.r[w], c.m[w])
-        wu = w[c.still[w]]
+        _refill_ring(det, i, w, r, m)
+        wu = w[still[w]]
         if det.status[i] == OK and wu.size:
-            hit = idx.base_after.get(i) if e0 == c.s.size else None
+            hit = idx.base_after.get(i) if e0 == s.size else None
             if hit is not None and hit[0] == wu.size:
                 det.base[i] = hit[1]
             else:
-                det.base[i] = ewma(c.r[wu], det.base[i], 1.0 / det.nb[i], det.base_cnt[i])[-1].copy()
+                det.base[i] = ewma(r[wu], det.base[i], 1.0 / det.nb[i], det.base_cnt[i])[-1].copy()
             det.base_cnt[i] += wu.size
 
 
-def _refill_ring(det: FaultDetector, i: int, r: np.ndarray, m: np.ndarray) -> None:
-    """Sensor i's ring after residuals ``r`` and motion allowances ``m``: its last W, oldest at 0."""
+def _refill_ring(det: FaultDetector, i: int, w: np.ndarray, r: np.ndarray, m: np.ndarray) -> None:
+    """Sensor i's ring after its window rows ``w`` (residuals ``r``, motion allowances ``m``):
+    its last W, oldest at slot 0."""
     W = det.cfg.window_samples
-    if r.shape[0] >= W:          # the ring holds this block's last W residuals only
-        new, newm = r[-W:], m[-W:]
+    if w.size >= W:          # the ring holds this block's last W residuals only
+        new, newm = r[w[-W:]], m[w[-W:]]
     else:
         buf, mbuf = ring(det, i)
-        new = np.concatenate([buf, r])[-W:]
-        newm = np.concatenate([mbuf, m])[-W:]
+        new = np.concatenate([buf, r[w]])[-W:]
+        newm = np.concatenate([mbuf, m[w]])[-W:]
     det.ring[i] = 0.0
     det.ring_m[i] = 0.0
     det.ring[i, :new.shape[0]] = new

@@ -237,10 +237,9 @@ class FaultDetector:
             return False
         still = m2 <= ent.tr_C / (3.0 * cfg.window_samples)
         yes, zero = np.ones(n, dtype=bool), np.zeros(n, dtype=np.int64)
-        commit.commit_epoch(self, Commit(
-            s=s, t=t, g=g, z=zz, r=r, ref=ref, has_ref=yes, m=mot, still=still, usable=yes,
-            saturated=np.zeros(n, dtype=bool), rep_run=rep_run, sat_run=zero, good_run=zero,
-            cnt=self.count + 1, win_rows=ar, e0=n))
+        # positional (the live steady state: keywords cost more than the record's use)
+        commit.commit_epoch(self, Commit(s, t, g, zz, r, ref, yes, mot, still, yes, np.zeros(n, dtype=bool),
+                                         rep_run, zero, zero, self.count + 1, ar, n))
         self.inflation = np.zeros(3)
         self.quiet_epochs += 1
         return True

@@ -470,6 +470,5 @@ def decide(det: FaultDetector, st: np.ndarray, blk: Samples, runs: Runs, use: np
 def commit_record(blk: Samples, runs: Runs, use: np.ndarray, res: Residuals, mo: Motion,
                   cov: Covariances, win: WindowTest, dec: Decision) -> Commit:
     """What the commit of rows [0, e0) takes, from the stages' records."""
-    return Commit(s=blk.s, t=blk.t, g=blk.g, z=blk.z, r=res.r, ref=res.ref, has_ref=res.has_ref,
-                  m=mo.m, still=cov.still, usable=use, saturated=blk.saturated, rep_run=runs.rep,
-                  sat_run=runs.sat, good_run=dec.good_run, cnt=runs.cnt, win_rows=win.rows, e0=dec.e0)
+    return Commit(blk.s, blk.t, blk.g, blk.z, res.r, res.ref, res.has_ref, mo.m, cov.still, use,
+                  blk.saturated, runs.rep, runs.sat, dec.good_run, runs.cnt, win.rows, dec.e0)

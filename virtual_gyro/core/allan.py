@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 # re-exported for core/faults.py until it imports from core.chi2
-from virtual_gyro.core.chi2 import chi2_upper_quantile as chi2_upper_quantile
 
 #: cluster sizes at or above this use a phase decimated by a power of two (partial overlap)
 _FULL_OVERLAP_MAX = 32

@@ -32,9 +32,10 @@ from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.estimates import EstimateBatch
-from virtual_gyro.core.faults import EXCLUDED, FLICKER, SUSPECT, FaultDetector
+from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
+from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
 

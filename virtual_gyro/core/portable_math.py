@@ -14,7 +14,7 @@ arguments the simulator uses (|x| < 1e7 rad for sin/cos).
 from __future__ import annotations
 
 import math
-from decimal import Decimal, getcontext
+from decimal import Decimal, localcontext
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,13 +34,14 @@ def _three_parts(value: Decimal) -> tuple[float, float, float]:
     return c1, c2, float(rest)
 
 
-getcontext().prec = 80
-_PI = Decimal('3.14159265358979323846264338327950288419716939937510582097494459230781640628620899863')
-_LN2 = Decimal('0.693147180559945309417232121458176568075500134360255254120680009493393621969694715605')
-_PIO2 = _three_parts(_PI / 2)
-_LN2_PARTS = _three_parts(_LN2)
-_TWO_OVER_PI = float(2 / _PI)
-_INV_LN2 = float(1 / _LN2)
+_PI = '3.14159265358979323846264338327950288419716939937510582097494459230781640628620899863'
+_LN2 = '0.693147180559945309417232121458176568075500134360255254120680009493393621969694715605'
+with localcontext() as _ctx:     # 80 digits for the constants, without touching the global context
+    _ctx.prec = 80
+    _PIO2 = _three_parts(Decimal(_PI) / 2)
+    _LN2_PARTS = _three_parts(Decimal(_LN2))
+    _TWO_OVER_PI = float(2 / Decimal(_PI))
+    _INV_LN2 = float(1 / Decimal(_LN2))
 #: Taylor coefficients, exact to double rounding: sin to x²¹, cos to x²⁰ on |r| ≤ π/4 (next term < 1e-21)
 _SIN = [(-1.0) ** k / math.factorial(2 * k + 1) for k in range(11)]
 _COS = [(-1.0) ** k / math.factorial(2 * k) for k in range(11)]

@@ -36,6 +36,7 @@ if [[ -n "$QUICK" ]]; then
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 15
   run soak_stress  $PY bench/soak.py --stress --duration 15
+  run motion       $PY bench/motion.py --out "$OUT/motion.md" --plot "$OUT/motion_s4.png"
   $PY bench/real_gains.py --out "$OUT/real_gains.md"
   $PY bench/results.py --quick --out "$OUT"
 else
@@ -46,6 +47,7 @@ else
   run faults       $PY bench/faults.py --quick
   run soak         $PY bench/soak.py --duration 30
   run soak_stress  $PY bench/soak.py --stress --duration 30
+  run motion       $PY bench/motion.py --out "$OUT/motion.md" --plot "$OUT/motion_s4.png"
   $PY bench/real_gains.py --out "$OUT/real_gains.md"
   $PY bench/results.py
 fi

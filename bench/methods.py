@@ -45,6 +45,8 @@ from virtual_gyro.core.smoother import smooth_all
 PAPER_OMEGA_NOISE = 1e-3
 #: rad/s²/√Hz: the ω process noise beside the angular-acceleration state (``ours, α state``)
 ALPHA_OMEGA_NOISE = 1e-3
+#: rad/s³/√Hz: its fixed jerk noise (the former default; the default model now adapts its own)
+ALPHA_JERK_NOISE = 1.0
 #: rad/s: the robot_localization-style filter's bias prior (pins the bias states to 0)
 RL_BIAS_PRIOR = 1e-9
 
@@ -164,13 +166,15 @@ def without_drift(cal: Calibration) -> Calibration:
 def rl_style(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
              ) -> MethodOutput:
     """State ω only; each IMU an independent measurement (no bias states, no white correlation)."""
-    p = replace(params or FusionParams(), initial_bias_stddev=RL_BIAS_PRIOR, fold_bias_instability=False,
+    p = replace(params or FusionParams(), rate_model='random_walk', initial_bias_stddev=RL_BIAS_PRIOR,
+                fold_bias_instability=False,
                 use_white_correlation=False, fault_detection=False)
     return _engine_output('robot_localization-style', without_drift(cal), p, series)
 
 
 def paper_params(params: FusionParams | None = None) -> FusionParams:
-    return replace(params or FusionParams(), model_mode='paper', omega_noise_density=PAPER_OMEGA_NOISE,
+    return replace(params or FusionParams(), model_mode='paper', rate_model='random_walk',
+                   omega_noise_density=PAPER_OMEGA_NOISE,
                    fold_bias_instability=False, use_white_correlation=False, fault_detection=False)
 
 
@@ -191,7 +195,8 @@ def ours_no_fdi(cal: Calibration, series: Sequence[ImuSeries], params: FusionPar
 
 def ours_alpha(cal: Calibration, series: Sequence[ImuSeries], params: FusionParams | None = None
                ) -> MethodOutput:
-    p = replace(params or FusionParams(), rate_model='acceleration', omega_noise_density=ALPHA_OMEGA_NOISE)
+    p = replace(params or FusionParams(), rate_model='acceleration', omega_noise_density=ALPHA_OMEGA_NOISE,
+                jerk_noise_density=ALPHA_JERK_NOISE)
     return _engine_output('ours, α state', cal, p, series)
 
 
@@ -208,7 +213,7 @@ def limits(cal: Calibration) -> dict[str, np.ndarray]:
     white = np.sqrt(np.diag(np.linalg.inv(info)) / rate)
     kk = np.array([s.gyro.random_walk for s in cal.sensors])
     if np.all(kk > 0):
-        m = build_model(cal, FusionParams().omega_noise_density, fold_bias_instability=False)
+        m = build_model(cal, FusionParams().omega_density(), fold_bias_instability=False)
         rrw = np.sqrt(np.diag(m.common_mode_rrw))
     else:
         rrw = np.full(3, np.nan)

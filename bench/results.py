@@ -205,7 +205,7 @@ def predict_bs(cal: Calibration, duration: float) -> list[float]:
     """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes)."""
     from virtual_gyro.core.fusion_params import FusionParams
     from virtual_gyro.core.predict import predict
-    pr = predict(cal, FusionParams().omega_noise_density, duration_s=duration)
+    pr = predict(cal, FusionParams(rate_model='random_walk').omega_density(), duration_s=duration)
     return [float(from_si(np.mean(pr.bias_stability[w]), 'deg_per_h')) for w in (0.01, 1.0)]
 
 

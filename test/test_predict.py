@@ -110,11 +110,11 @@ def test_white_correlation_in_prediction(four):
 def test_prediction_acceleration_state(four):
     """rate_model 'acceleration': the same agreement with simulation (10 %, same statistics)."""
     sim, cal, _, _ = four
-    p = FusionParams(rate_model='acceleration', omega_noise_density=1e-3)
+    p = FusionParams(rate_model='acceleration', omega_noise_density=1e-3, jerk_noise_density=1.0)
     out = fuse_all(FusionEngine(cal, p), sim.sensors)
     err = out.omega - sim.truth.gyro[:len(out)]
     pr = predict(cal, 1e-3, tau=[0.01, 0.1, 1.0], duration_s=300.0, rate_model='acceleration',
-                 jerk_noise_density=p.jerk_noise_density)
+                 drive_density=p.jerk_noise_density)
     simulated = np.mean([oadev(err[:, a], 0.01, np.array([1, 10, 100]))[1] for a in range(3)], axis=0)
     assert np.allclose(pr.adev.mean(axis=1), simulated, rtol=0.10)
     assert np.all(np.abs(pr.lag_s) < 1e-6)      # an α state tracks a ramp without lag

@@ -28,22 +28,27 @@ from typing import NamedTuple
 import numpy as np
 
 from virtual_gyro.core.accel_mean import AccelMean
+from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
+from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
+from virtual_gyro.core.motion import drive_cov_many, taylor_phi_many
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
+from virtual_gyro.core.stamp_jitter import StampJitter
 
 
 class EpochRecord(NamedTuple):
     """One call's posteriors for the offline smoother (:attr:`FusionEngine.recorder`)."""
 
     stamp_ns: np.ndarray      # (E,) epoch body stamps
+    level: np.ndarray         # (E,) the bandwidth level in force at each epoch (core/bandwidth.py)
     x: np.ndarray             # (E, dim) state after each epoch
     P: list[np.ndarray]       # covariance after each epoch (shared references on the fast path)
 
@@ -96,12 +101,27 @@ class FusionEngine:
         self.cal = calibration
         self.params = params
         self.model: Model = build_model(
-            calibration, params.omega_noise_density, mode=params.model_mode,
+            calibration, params.omega_density(), mode=params.model_mode,
             initial_bias_stddev=params.initial_bias_stddev,
             initial_rate_stddev=params.initial_rate_stddev,
             fold_bias_instability=params.fold_bias_instability, rate_model=params.rate_model,
-            jerk_noise_density=params.jerk_noise_density, initial_accel_stddev=params.initial_accel_stddev)
+            drive_density=(params.drive_density() if params.drive_density() is not None
+                           else params.drive_range()[1]),
+            initial_accel_stddev=params.initial_accel_stddev)
         m = self.model
+        #: the adaptive bandwidth (core/bandwidth.py): with motion states and no fixed drive density
+        self.adapter = (BandwidthSelector(
+            np.einsum('naa->na', m.R), m.rot, np.array([s.rate_hz for s in calibration.sensors], float),
+            m.order, *params.drive_range(), m.drive_density, params.omega_density(),
+            params.bandwidth_step_s, params.bandwidth_time_constant_s)
+            if m.accel_state and params.drive_density() is None else None)
+        #: each sensor's header-stamp jitter (core/stamp_jitter.py): with motion states only
+        jit = StampJitter(np.array([s.rate_hz for s in calibration.sensors], float), params.stamp_jitter_s)
+        self.jitter = jit if m.accel_state and jit.active else None
+        #: output_delay_s: the fixed-lag smoother's window (core/fixed_lag.py), None without delay
+        self.lag = (FixedLag(int(round(params.output_delay_s * 1e9)), calibration.n)
+                    if params.output_delay_s > 0 else None)
+        self._plist: list[np.ndarray] = []
         self._trans: dict[int, tuple] = {}
         n = calibration.n
         self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
@@ -152,6 +172,7 @@ class FusionEngine:
         self.x = np.zeros(self.model.dim)
         self.P = self.model.P0.copy()
         self.t_last: int | None = None        # body stamp of the last epoch
+        self.first_stamp: int | None = None   # body stamp of the first epoch
         self.last_emitted: int | None = None
         self.accel.reset()
         self.monitor = ConvergenceMonitor(tol=self.params.fast_path_tol)
@@ -165,6 +186,13 @@ class FusionEngine:
         self.nonfinite = np.zeros(n, dtype=np.int64)
         self.inflation = np.zeros(3)
         self.faults.reset()
+        if self.adapter is not None:
+            self.adapter.reset()
+        if self.lag is not None:
+            self.lag.reset()
+        if self.jitter is not None:
+            self.jitter.reset()
+        self.level = self._level()
         self.exact_epochs = 0
         self.fast_epochs = 0
         self.next_grid: int | None = None
@@ -211,16 +239,33 @@ class FusionEngine:
         y = x.gyro - self.gyro_bias[x.sensor]
         acc_body = _rotate(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
         ep = self._epochs(x)
-        Xr, Pr = self._filter_epochs(ep, y)
+        levels = self._levels(x, y, ep)
+        jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
+        Xr, Pr = self._filter_epochs(ep, y, levels, jv)
+        if self.lag is not None:
+            self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
+                          Xr[1:], self._plist, x.sensor, x.body, acc_body)
         return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl)
 
-    def transition_ns(self, dt_ns: int) -> tuple:
-        """(Φ, Q_d) over ``dt_ns`` (Φ None: the identity), cached per Δt."""
-        tr = self._trans.get(dt_ns)
+    @property
+    def drive_density(self) -> float:
+        """The motion drive density in force: the adaptive level's, else the model's fixed value."""
+        return self.adapter.density(self.level) if self.adapter is not None else self.model.drive_density
+
+    def _level(self) -> int:
+        return self.adapter.start if self.adapter is not None else 0
+
+    def transition_ns(self, dt_ns: int, level: int | None = None) -> tuple:
+        """(Φ, Q_d) over ``dt_ns`` (Φ None: the identity) at a bandwidth level (default the one in
+        force), cached per (Δt, level)."""
+        level = self.level if level is None else level
+        key = (dt_ns, level)
+        tr = self._trans.get(key)
         if tr is None:
             if len(self._trans) > self.CACHE_ENTRIES:   # jittered stamps: every Δt is new
                 self._trans.clear()
-            tr = self._trans[dt_ns] = self.model.transition(dt_ns * 1e-9)
+            q = self.adapter.density(level) if self.adapter is not None else None
+            tr = self._trans[key] = self.model.transition(dt_ns * 1e-9, q)
         return tr
 
     # ------------------------------------------------------------------ health
@@ -350,7 +395,14 @@ class FusionEngine:
             prev[1:] = stamp[:-1]
         return _Epochs(starts, stamp, mask, size, stamp - prev)
 
-    def _filter_epochs(self, ep: _Epochs, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _levels(self, x: Samples, y: np.ndarray, ep: _Epochs) -> np.ndarray | None:
+        """The bandwidth level in force at each epoch (core/bandwidth.py), None when fixed."""
+        if self.adapter is None:
+            return None
+        return self.adapter.levels_at(x.sensor, x.body, _rotate(self.model.rot, x.sensor, y), ep.stamp)
+
+    def _filter_epochs(self, ep: _Epochs, y: np.ndarray, levels: np.ndarray | None = None,
+                       jitter_var: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Predict and update through the epochs, on the frozen periodic gains where the pattern
         repeats. Returns the records: the state and the out-block of P before the call (row 0)
         and after each epoch."""
@@ -365,10 +417,18 @@ class FusionEngine:
         starts_l, size_l, mask_l = ep.starts.tolist(), ep.size.tolist(), ep.mask.tolist()
         dt_l, stamp_l = ep.dt.tolist(), ep.stamp.tolist()
         fast = self.params.fast_path and self.n < 63
+        jit = (np.maximum.reduceat(jitter_var, ep.starts) > 0 if jitter_var is not None and E
+               else None)                      # epochs with a stamp-jitter term: exact filter
+        keep_p = self.recorder is not None or self.lag is not None
+        lv = levels.tolist() if levels is not None else None
         e = 0
         while e < E:
+            if lv is not None and lv[e] != self.level:     # a new bandwidth: new gains
+                self.level = lv[e]
+                self.periodic = None
+                self.monitor.reset()
             if self.periodic is not None:
-                run = self._run_length(e, ep.dt, ep.mask)
+                run = self._run_length(e, ep.dt, ep.mask, levels, jit)
                 if run:
                     self._periodic_run(e, run, ep.starts, y, Xr, Pr, Plist)
                     e += run
@@ -377,15 +437,20 @@ class FusionEngine:
                 self.periodic = None
                 self.monitor.reset()
             s0, sz = starts_l[e], size_l[e]
-            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast)
+            jv = jitter_var[s0:s0 + sz] if jit is not None and jit[e] else None
+            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv)
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
-            if self.recorder is not None:
+            if keep_p:
                 Plist.append(self.P)
             self.t_last = stamp_l[e]
             e += 1
         if self.recorder is not None and E:
-            self.recorder.append(EpochRecord(ep.stamp.copy(), Xr[1:].copy(), Plist))
+            lvl = levels.copy() if levels is not None else np.zeros(E, np.int64)
+            self.recorder.append(EpochRecord(ep.stamp.copy(), lvl, Xr[1:].copy(), Plist))
+        self._plist = Plist
+        if E and self.first_stamp is None:
+            self.first_stamp = int(ep.stamp[0])
         return Xr, Pr
 
     def _periodic_run(self, e: int, run: int, starts: np.ndarray, y: np.ndarray, Xr: np.ndarray,
@@ -403,16 +468,18 @@ class FusionEngine:
             Pr[e + 1:e + 1 + run] = Pww[(self.phase + np.arange(run)) % p]
         self.nis_sum += ns
         self.nis_cnt += nc
-        if self.recorder is not None:
+        if self.recorder is not None or self.lag is not None:
             Plist.extend(per.P_post[(self.phase + r) % p] for r in range(run))
         self.phase = (self.phase + run) % p
         self.x = X[-1].copy()
         self.P = per.P_post[(self.phase - 1) % p].copy()
         self.fast_epochs += run
 
-    def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool) -> None:
+    def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool,
+                     jitter_var: np.ndarray | None = None) -> None:
         """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
-        samples ``y``, the NIS, and the convergence check that enters the fast path."""
+        samples ``y`` (their stamp jitter σ_t² in the noise), the NIS, and the convergence check
+        that enters the fast path (not with a jitter term: R then varies with α̂)."""
         H, R, sens = self._hr(mask)
         Phi = None
         if dt_ns:
@@ -422,6 +489,9 @@ class FusionEngine:
             else:
                 self.x = Phi @ self.x
                 self.P = Phi @ self.P @ Phi.T + Qd
+        if jitter_var is not None:
+            R = self._with_jitter(R, sens, jitter_var)
+            fast = False
         self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
         blocks = self._count_nis(sens, sz, nu, S, Sinv)
         self.exact_epochs += 1
@@ -430,6 +500,19 @@ class FusionEngine:
             if per is not None:
                 self.periodic = per
                 self.phase = 0
+
+    def _with_jitter(self, R: np.ndarray, sens: tuple[int, ...], var: np.ndarray) -> np.ndarray:
+        """R + σ_t²·R_iᵀ(α̂α̂ᵀ + P_αα)R_i per sample (core/stamp_jitter.py): a stamp error δt is a
+        rate error α·δt."""
+        al = self.model.alpha
+        A = np.outer(self.x[al], self.x[al]) + self.P[al, al]
+        R = R.copy()
+        for p, i in enumerate(sens):
+            v = var[p]
+            if v:
+                r = self.model.rot[i]
+                R[3 * p:3 * p + 3, 3 * p:3 * p + 3] += v * (r.T @ A @ r)
+        return R
 
     def _count_nis(self, sens: tuple[int, ...], sz: int, nu: np.ndarray, S: np.ndarray,
                    Sinv: np.ndarray | None) -> np.ndarray:
@@ -464,14 +547,20 @@ class FusionEngine:
             hr = self._H[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
         return hr
 
-    def _run_length(self, e: int, ep_dt: np.ndarray, ep_mask: np.ndarray) -> int:
-        """Epochs from ``e`` on that follow the periodic pattern (its (Δt, mask) per phase)."""
+    def _run_length(self, e: int, ep_dt: np.ndarray, ep_mask: np.ndarray,
+                    levels: np.ndarray | None = None, jit: np.ndarray | None = None) -> int:
+        """Epochs from ``e`` on that follow the periodic pattern (its (Δt, mask) per phase) at the
+        bandwidth level in force."""
         per = self.periodic
         p = per.p
         ph = (self.phase + np.arange(ep_dt.size - e)) % p
         kdt = np.array([k[0] for k in per.keys], dtype=np.int64)
         kmask = np.array([k[1] for k in per.keys], dtype=np.int64)
         ok = (ep_dt[e:] == kdt[ph]) & (ep_mask[e:] == kmask[ph])
+        if levels is not None:
+            ok &= levels[e:] == self.level
+        if jit is not None:
+            ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
 
@@ -490,9 +579,30 @@ class FusionEngine:
         if out_t.size == 0:
             return EstimateBatch.empty(n)
         omega, cov, biases = self._rate_estimates(out_t, rec, t_prev, ep.stamp, Xr, Pr, infl)
-        acc, acov = self.accel.mean(lat, have)
         self.last_emitted = int(out_t[-1])
+        if self.lag is not None:
+            return self._delayed(out_t)
+        acc, acov = self.accel.mean(lat, have)
         return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
+                             accel=acc, accel_cov=acov, biases=biases)
+
+    def _delayed(self, out_t: np.ndarray) -> EstimateBatch:
+        """``output_delay_s``: the fixed-lag smoothed estimates at τ = t − d (core/fixed_lag.py),
+        from the epochs up to each output time t (τ before the first epoch: none); the covariance
+        with σ_c²·I added, as for the undelayed output."""
+        lag = self.lag
+        taus = out_t - lag.delay_ns
+        keep = taus >= self.first_stamp
+        if not keep.any():
+            return EstimateBatch.empty(self.n)
+        taus, ends = taus[keep], out_t[keep]
+        sm = lag.estimate(self, taus, ends)
+        lag.prune(int(taus[-1]))
+        n = self.n
+        biases = (sm.x @ self.bias_full.reshape(3 * n, -1).T).reshape(taus.size, n, 3) + self.gyro_bias[None]
+        acc, acov = self.accel.mean(sm.accel_latest, sm.accel_have)
+        cov = sm.omega_cov + (self.sigma_c ** 2) * _EYE3
+        return EstimateBatch(stamp_ns=taus.astype(np.int64), omega=sm.omega, omega_cov=cov,
                              accel=acc, accel_cov=acov, biases=biases)
 
     def _output_times(self, watermark_ns: int | None, t_prev: int | None, ep: _Epochs,
@@ -534,7 +644,7 @@ class FusionEngine:
         rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
         dtp = (out_t - rec_stamp[rec]) * 1e-9
         Xo = Xr[rec]
-        omega, cov = self._extrapolate(Xo, Pr[rec], dtp)
+        omega, cov = self.extrapolate(Xo, Pr[rec], dtp)
         if self.sigma_c:
             cov += (self.sigma_c ** 2) * _EYE3
         if infl is not None:     # an unisolated fault (2 active sensors): see core/faults.py
@@ -544,9 +654,10 @@ class FusionEngine:
         biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
         return omega, cov, biases
 
-    def _extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ν and its covariance predicted dt seconds past the records (X full state, Pout the
-        out-block of P): Φ = I, or with the acceleration state ν + dt·α."""
+        out-block of P): Φ = I, or with motion states the first row of the Taylor block,
+        ν + dt·α (+ dt²/2·j) (core/motion.py)."""
         m = self.model
         om = m.omega
         q = m.Qc[om, om]
@@ -555,11 +666,14 @@ class FusionEngine:
             if np.any(dt):
                 cov += q[None] * dt[:, None, None]
             return X[:, om], cov
-        d = dt[:, None, None]
-        w = X[:, om] + dt[:, None] * X[:, m.alpha]
-        Pnn, Pna, Pan, Paa = Pout[:, :3, :3], Pout[:, :3, 3:], Pout[:, 3:, :3], Pout[:, 3:, 3:]
-        qj = m.jerk_density ** 2
-        cov = Pnn + d * (Pna + Pan) + d ** 2 * Paa + q[None] * d + qj * d ** 3 / 3 * np.eye(3)[None]
+        o = m.order
+        c = taylor_phi_many(dt, o)[:, 0, :]                       # (K, o+1): ν's row of Φ
+        Xo = X[:, m.out].reshape(-1, o + 1, 3)
+        w = np.einsum('ki,kia->ka', c, Xo)
+        Pb = Pout.reshape(-1, o + 1, 3, o + 1, 3)
+        cov = np.einsum('ki,kiajb,kj->kab', c, Pb, c)
+        cov += q[None] * dt[:, None, None]
+        cov += drive_cov_many(dt, o, self.drive_density)[:, 0, 0, None, None] * _EYE3[None]
         return w, cov
 
 

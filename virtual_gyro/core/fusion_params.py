@@ -24,6 +24,13 @@ if TYPE_CHECKING:
 DEFAULT_ACCEL_NOISE_DENSITY = 2e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
 
 
+#: rad/s²/√Hz: ``omega_noise_density`` when not given, per rate model
+DEFAULT_OMEGA_NOISE = {'random_walk': 0.1, 'acceleration': 1e-3, 'jerk': 1e-3}
+#: the adaptive bandwidth's ladder of the drive density (core/bandwidth.py) when
+#: ``motion_noise_range`` is empty: jerk (rad/s³/√Hz) for 'acceleration', snap (rad/s⁴/√Hz) for 'jerk'
+DEFAULT_MOTION_NOISE_RANGE = {'acceleration': (1e-3, 1e3), 'jerk': (1e-2, 1e4)}
+
+
 @dataclass(frozen=True)
 class FusionParams:
     """Fusion parameters (SI). The same names in the params YAML, ``fuse_bag --params`` and the node.
@@ -69,7 +76,7 @@ class FusionParams:
       this far before the last one resets the filter, a restarted bag or sim time).
     """
 
-    omega_noise_density: float = 0.1
+    omega_noise_density: float | None = None
     output_mode: str = 'reference'
     reference_sensor: int = 0
     output_rate_hz: float = 100.0
@@ -85,8 +92,14 @@ class FusionParams:
     smooth_omega_noise_density: float = 0.01
     use_white_correlation: bool = True
     pool_noise_estimates: bool = True
-    rate_model: str = 'random_walk'
-    jerk_noise_density: float = 1.0
+    rate_model: str = 'jerk'
+    jerk_noise_density: float | None = None
+    snap_noise_density: float | None = None
+    motion_noise_range: tuple[float, ...] = ()
+    bandwidth_time_constant_s: float = 0.2
+    bandwidth_step_s: float = 0.01
+    stamp_jitter_s: float | None = None
+    output_delay_s: float = 0.0
     initial_accel_stddev: float = 10.0
     time_offsets_s: tuple[float, ...] = ()
     rotations: tuple[float, ...] = ()
@@ -104,6 +117,24 @@ class FusionParams:
     fault_timing_tolerance_s: float = 0.002
     gyro_range_rad_s: float | None = None
     reset_on_backwards_s: float = 1.0
+
+    def omega_density(self) -> float:
+        """``omega_noise_density`` in force: the value given, else the rate model's default
+        (0.1 for the random walk, 1e-3 beside the angular-acceleration state)."""
+        if self.omega_noise_density is not None:
+            return self.omega_noise_density
+        return DEFAULT_OMEGA_NOISE[self.rate_model]
+
+    def drive_density(self) -> float | None:
+        """The fixed density driving the highest motion state (``jerk_noise_density`` for
+        'acceleration', ``snap_noise_density`` for 'jerk'); None when it adapts."""
+        return {'acceleration': self.jerk_noise_density, 'jerk': self.snap_noise_density}.get(self.rate_model)
+
+    def drive_range(self) -> tuple[float, float]:
+        """(min, max) of the adaptive ladder of the drive density."""
+        if self.motion_noise_range:
+            return float(self.motion_noise_range[0]), float(self.motion_noise_range[1])
+        return DEFAULT_MOTION_NOISE_RANGE.get(self.rate_model, (1.0, 1.0))
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = 'params') -> FusionParams:
@@ -133,7 +164,8 @@ class FusionParams:
     #: fields that must be finite and > 0 (None allowed where the field is optional)
     _POSITIVE = ('omega_noise_density', 'output_rate_hz', 'initial_bias_stddev', 'initial_rate_stddev',
                  'accel_noise_density', 'smooth_omega_noise_density', 'jerk_noise_density',
-                 'initial_accel_stddev', 'fault_baseline_s', 'fault_max_angular_accel',
+                 'initial_accel_stddev', 'snap_noise_density', 'bandwidth_time_constant_s',
+                 'bandwidth_step_s', 'fault_baseline_s', 'fault_max_angular_accel',
                  'reset_on_backwards_s', 'gyro_range_rad_s')
 
     def validate(self, source: str = 'params') -> None:
@@ -152,8 +184,12 @@ class FusionParams:
             raise bad('common_mode_bias_stddev', f'must be >= 0, got {self.common_mode_bias_stddev!r}')
         if self.model_mode not in ('reduced', 'paper'):
             raise bad('model_mode', f"expected 'reduced' or 'paper', got {self.model_mode!r}")
-        if self.rate_model not in ('random_walk', 'acceleration'):
-            raise bad('rate_model', f"expected 'random_walk' or 'acceleration', got {self.rate_model!r}")
+        if self.rate_model not in ('random_walk', 'acceleration', 'jerk'):
+            raise bad('rate_model', f"expected 'random_walk', 'acceleration' or 'jerk', "
+                                    f"got {self.rate_model!r}")
+        r = self.motion_noise_range
+        if r and not (len(r) == 2 and 0 < r[0] <= r[1] and math.isfinite(r[1])):
+            raise bad('motion_noise_range', f'expected [min, max] with 0 < min <= max, got {list(r)!r}')
         if not (self.fast_path_tol > 0):
             raise bad('fast_path_tol', f'must be > 0, got {self.fast_path_tol!r}')
         for k in ('fault_false_alarm_probability', 'fault_readmit_probability'):
@@ -164,9 +200,10 @@ class FusionParams:
                   'fault_readmit_samples'):
             if getattr(self, k) < 1:
                 raise bad(k, f'must be >= 1, got {getattr(self, k)!r}')
-        for k in ('fault_scale_factor_tolerance', 'fault_timing_tolerance_s'):
+        for k in ('fault_scale_factor_tolerance', 'fault_timing_tolerance_s', 'stamp_jitter_s',
+                  'output_delay_s'):
             v = getattr(self, k)
-            if not (math.isfinite(v) and v >= 0):
+            if v is not None and not (math.isfinite(v) and v >= 0):
                 raise bad(k, f'must be >= 0, got {v!r}')
         if self.fault_stuck_samples < 0 or self.fault_stuck_samples == 1:
             raise bad('fault_stuck_samples', f'must be 0 (auto) or >= 2, got {self.fault_stuck_samples!r}')
@@ -247,7 +284,7 @@ def _coerce(key: str, value, typ, source: str):
             if not all(math.isfinite(v) for v in vals):
                 raise ValueError
             return vals
-        if 'None' in t and value is None:
+        if 'None' in t and (value is None or value == 'auto'):
             return None
         if isinstance(value, bool):
             raise TypeError

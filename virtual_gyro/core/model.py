@@ -42,9 +42,11 @@ import numpy as np
 
 from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.ieee952 import FLICKER
+from virtual_gyro.core.motion import ORDERS, drive_cov, taylor_phi
 from virtual_gyro.core.quaternion import rotation_matrix
 
 MODES = ('reduced', 'paper')
+RATE_MODELS = tuple(ORDERS)
 
 
 @dataclass(frozen=True)
@@ -65,46 +67,54 @@ class Model:
     weights_from: str        # 'random_walk' or 'white' (the fallback)
     P0: np.ndarray           # (dim, dim) initial covariance
     K_eff: np.ndarray        # (N, 3) the bias random walk used in Q (rad/s/√s)
-    rate_model: str = 'random_walk'   # or 'acceleration': an angular-acceleration state α after ν
-    jerk_density: float = 0.0         # rad/s³/√Hz: the α random walk ('acceleration')
+    rate_model: str = 'random_walk'   # 'acceleration' (α after ν) or 'jerk' (α, j after ν): core/motion.py
+    drive_density: float = 0.0        # the white noise driving the highest motion state (core/motion.py)
+
+    @property
+    def order(self) -> int:
+        """Derivative states after ν: 0 (random walk), 1 (α), 2 (α, j)."""
+        return ORDERS[self.rate_model]
 
     @property
     def accel_state(self) -> bool:
-        return self.rate_model == 'acceleration'
+        """The model has an angular-acceleration state α (rate models 'acceleration' and 'jerk')."""
+        return self.order > 0
 
     @property
     def omega(self) -> slice:
         """ν (or the paper's ω): the 3 rows after the biases."""
-        k = self.dim - (6 if self.accel_state else 3)
+        k = self.dim - 3 * (1 + self.order)
         return slice(k, k + 3)
 
     @property
     def alpha(self) -> slice:
-        return slice(self.dim - 3, self.dim)
+        """α, the 3 rows after ν (with a motion state)."""
+        k = self.omega.stop
+        return slice(k, k + 3)
 
     @property
     def out(self) -> slice:
-        """The rows the outputs need: ν, and α with the acceleration state."""
+        """The rows the outputs need: ν and its derivative states."""
         return slice(self.omega.start, self.dim)
 
-    def transition(self, dt: float) -> tuple[np.ndarray | None, np.ndarray]:
+    def transition(self, dt: float, drive_density: float | None = None
+                   ) -> tuple[np.ndarray | None, np.ndarray]:
         """(Φ, Q_d) over dt seconds. Φ = I (returned as None) for the random-walk rate model.
 
-        With the acceleration state: ν̇ = α, α̇ = jerk white noise (density q_j): Φ = I + dt·E,
-        Q_d = Qc·dt + q_j²·[[dt³/3, dt²/2], [dt²/2, dt]] on (ν, α) per axis.
+        With motion states (core/motion.py): Φ = I + the Taylor block on (ν, α[, j]),
+        Q_d = Qc·dt + the drive noise's Q on them (density q, default the model's; the adaptive
+        bandwidth passes its own).
         """
         Qd = self.Qc * dt
         if not self.accel_state:
             return None, Qd
-        om, al = self.omega, self.alpha
+        o = self.out
+        eye3 = np.eye(3)
         Phi = np.eye(self.dim)
-        Phi[om, al] = dt * np.eye(3)
-        q = self.jerk_density ** 2
+        Phi[o, o] = np.kron(taylor_phi(dt, self.order), eye3)
+        q = self.drive_density if drive_density is None else drive_density
         Qd = Qd.copy()
-        Qd[om, om] += q * dt ** 3 / 3 * np.eye(3)
-        Qd[om, al] += q * dt ** 2 / 2 * np.eye(3)
-        Qd[al, om] += q * dt ** 2 / 2 * np.eye(3)
-        Qd[al, al] += q * dt * np.eye(3)
+        Qd[o, o] += np.kron(drive_cov(dt, self.order, q), eye3)
         return Phi, Qd
 
 
@@ -164,16 +174,17 @@ def _min_variance_weights(info: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
 def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 'reduced',
                 initial_bias_stddev: float = 0.01, initial_rate_stddev: float = 1.0,
                 fold_bias_instability: bool = True, rate_model: str = 'random_walk',
-                jerk_noise_density: float = 1.0, initial_accel_stddev: float = 10.0) -> Model:
+                drive_density: float = 1.0, initial_accel_stddev: float = 10.0) -> Model:
     """Build the paper's (``mode='paper'``) or the observable reduced (default) filter model.
 
-    ``rate_model='acceleration'`` appends an angular-acceleration state α (3) after ν, driven by
-    ``jerk_noise_density`` (rad/s³/√Hz); ν then also keeps its ``omega_noise_density`` random walk.
+    ``rate_model='acceleration'`` appends an angular-acceleration state α (3) after ν, ``'jerk'``
+    α and the jerk j (6), the highest driven by white noise of ``drive_density`` (core/motion.py);
+    ν then also keeps its ``omega_noise_density`` random walk.
     """
     if mode not in MODES:
         raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
-    if rate_model not in ('random_walk', 'acceleration'):
-        raise ValueError(f"rate_model must be 'random_walk' or 'acceleration', got {rate_model!r}")
+    if rate_model not in RATE_MODELS:
+        raise ValueError(f'rate_model must be one of {RATE_MODELS}, got {rate_model!r}')
     n = cal.n
     rot = np.array([rotation_matrix(s.rotation) for s in cal.sensors])
     Nd = white_noise_density(np.array([s.gyro.noise_density for s in cal.sensors]),
@@ -235,19 +246,20 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
         bias_map[:, :nb - 3] = Rblk.T @ U
     Qc = T @ Qx @ T.T
     P0 = T @ P0x @ T.T
-    if rate_model == 'acceleration':
-        # α: appended to both the paper state and the filter state, mapped by the identity
-        d = T.shape[0]
-        T = block_diag(T, np.eye(3))
-        Qc = block_diag(Qc, np.zeros((3, 3)))
-        P0 = block_diag(P0, initial_accel_stddev ** 2 * np.eye(3))
-        H = np.concatenate([H, np.zeros((n, 3, 3))], axis=2)
-        bias_map = np.hstack([bias_map, np.zeros((nb, 3))])
-        assert T.shape[0] == d + 3
+    k = 3 * ORDERS[rate_model]
+    if k:
+        # α (and j): appended to both the paper state and the filter state, mapped by the identity
+        T = block_diag(T, np.eye(k))
+        Qc = block_diag(Qc, np.zeros((k, k)))
+        prior = np.full(k, initial_accel_stddev ** 2)
+        prior[3:] *= (2 * np.pi * 10.0) ** 2        # j: α's prior at up to 10 Hz
+        P0 = block_diag(P0, np.diag(prior))
+        H = np.concatenate([H, np.zeros((n, 3, k))], axis=2)
+        bias_map = np.hstack([bias_map, np.zeros((nb, k))])
     return Model(n=n, mode=mode, dim=T.shape[0], rot=rot, Qc=0.5 * (Qc + Qc.T), H=H, R=Rm, T=T,
                  bias_map=bias_map, W=W, common_mode_rrw=0.5 * (cm + cm.T), weights_from=weights_from,
                  P0=0.5 * (P0 + P0.T), K_eff=Keff, rate_model=rate_model,
-                 jerk_density=float(jerk_noise_density) if rate_model == 'acceleration' else 0.0)
+                 drive_density=float(drive_density) if k else 0.0)
 
 
 def common_mode_drift(cal: Calibration, model: Model) -> dict[str, np.ndarray]:

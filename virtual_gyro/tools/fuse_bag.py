@@ -459,7 +459,9 @@ def _predict_main(argv: Sequence[str]) -> int:
     args = build_predict_parser().parse_args(argv)
     cal = load_calibration(args.calibration)
     params = load_params(args.params)
-    q = params.omega_noise_density if args.omega_noise_density is None else args.omega_noise_density
+    q = params.omega_density() if args.omega_noise_density is None else args.omega_noise_density
+    # a still array: the adaptive bandwidth sits at the bottom of its ladder (core/bandwidth.py)
+    drive = params.drive_density() if params.drive_density() is not None else params.drive_range()[0]
     if not (math.isfinite(q) and q > 0):
         raise UserError(f'--omega-noise-density must be > 0, got {q:g}')
     if args.sensors is not None and args.sensors < 2:
@@ -469,7 +471,7 @@ def _predict_main(argv: Sequence[str]) -> int:
     pr = predict(cal, q, args.sensors, duration_s=args.duration, mode=params.model_mode,
                  fold_bias_instability=params.fold_bias_instability,
                  use_white_correlation=params.use_white_correlation, rate_model=params.rate_model,
-                 jerk_noise_density=params.jerk_noise_density)
+                 drive_density=drive)
     dh = lambda v: np.asarray(from_si(v, 'deg_per_h'))  # noqa: E731
     print(f'virtual gyro of {pr.n_sensors} sensors at {pr.rate_hz:g} Hz, omega_noise_density = {q:g} '
           f'rad/s^2/sqrt(Hz) (steady-state Riccati; values per body axis x/y/z, °/h)')
@@ -496,7 +498,7 @@ def _predict_main(argv: Sequence[str]) -> int:
         kw = dict(duration_s=args.duration, mode=params.model_mode,
                   fold_bias_instability=params.fold_bias_instability,
                   use_white_correlation=params.use_white_correlation, rate_model=params.rate_model,
-                  jerk_noise_density=params.jerk_noise_density, tau=[1.0])
+                  drive_density=drive, tau=[1.0])
 
         def bs1(n: int) -> float:
             return float(dh(predict(cal, q, n, **kw).bias_stability[1.0]).max())

@@ -2,8 +2,8 @@
 # The same names as the filter block of fusion_node's config/virtual_gyro.yaml. SI units unless the key
 # carries a unit suffix from virtual_gyro/core/units.py (e.g. common_mode_bias_stddev_deg_per_h: 0.5).
 # A ROS-style file (node: {ros__parameters: {...}}) is accepted too; only these keys are read from it.
-omega_noise_density: 0.1          # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state; larger = wider bandwidth,
-                                  #   less lag, less smoothing (fuse_bag predict prints bandwidth and lag; 1e-3 lags tens of ms)
+# omega_noise_density: 0.0001     # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-4 (rate_model jerk),
+                                  #   1e-3 (acceleration), 0.1 (random_walk; fuse_bag predict prints bandwidth and lag)
 output_mode: reference            # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
 reference_sensor: 0               # index into the calibration's sensors (output_mode: reference)
 output_rate_hz: 100.0             # Hz, body clock (output_mode: rate)
@@ -19,12 +19,19 @@ fast_path: true                   # frozen periodic gains once P has converged (
 fast_path_tol: 1.0e-5             # relative distance of P to its periodic fixed point before the fast path is entered
                                   #   (measured effect: ~1e-17 rad/s on ω, ~1e-14 rad/s on the biases)
 batch_synchronous: true           # samples with the same body stamp form one stacked update (the same estimate, fewer operations)
-smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth)
+smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): the rate state's noise in the offline RTS smoother (fuse_bag --smooth,
+                                  #   rate_model: random_walk only; the motion models smooth with the filter's own model)
 use_white_correlation: true       # stacked updates use the calibration's white-noise cross-correlation (correlation.gyro_white)
 pool_noise_estimates: true        # shrink the identified noise terms toward the array's common value as far as the fits' 95% intervals explain their spread (core/calibration.py)
-rate_model: random_walk           # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
-                                  #   (extrapolates older samples of slower sensors; try omega_noise_density: 0.001 with it)
-jerk_noise_density: 1.0           # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
+rate_model: jerk                  # jerk = rate, angular acceleration and jerk states (default: uses every sensor's samples in
+                                  #   motion); acceleration = rate and angular acceleration; random_walk = the paper's rate state
+# snap_noise_density: 100.0       # rad/s^4/sqrt(Hz): fixed drive of the jerk state; unset = the adaptive bandwidth (docs/theory.md)
+# jerk_noise_density: 1.0         # rad/s^3/sqrt(Hz): fixed drive of the angular acceleration (rate_model: acceleration); unset = adaptive
+# motion_noise_range: [0.01, 10000.0]  # [min, max] of the adaptive drive density; unset = the rate model's default
+bandwidth_time_constant_s: 0.2    # s: window of the adaptive bandwidth's likelihood scores
+bandwidth_step_s: 0.01            # s: grid of its decisions (body clock)
+# stamp_jitter_s: 0.0005          # s: header-stamp jitter of every sensor; unset = estimated from each sensor's stamps
+output_delay_s: 0.0               # s: the estimate for t - delay with every sample up to t (fixed-lag smoother); 0 = causal
 initial_accel_stddev: 10.0        # rad/s^2: prior standard deviation of the angular-acceleration state
 # time_offsets_s: [0.0, 0.0]      # s per sensor: override the calibration's time offsets (header stamp + offset = body time)
 # rotations: [1, 0, 0, 0, 1, 0, 0, 0]  # [w, x, y, z] per sensor, flattened: override the calibration's mountings (TF body -> sensor)

@@ -25,7 +25,7 @@
     executor: auto                  # events = rclpy.experimental.EventsExecutor (C++ event loop: ~3x less CPU per message); single_threaded = rclpy's SingleThreadedExecutor; auto = events, or single_threaded with use_sim_time (the EventsExecutor's timers misfire on /clock), switching to single_threaded when the input overruns the node (in 5 of 6 s its thread hardly idles, >= 90% running or runnable, and > 25% of the messages are lost: the EventsExecutor's event queue grows without bound then) (read-only)
     # ---- the filter (FusionParams; the same keys and defaults as config/fusion.yaml for fuse_bag --params;
     #      validated by FusionParams.from_dict; a change at runtime restarts the filter)
-    omega_noise_density: 0.1        # rad/s^2/sqrt(Hz): angular-acceleration noise density of the rate state (larger = wider bandwidth, less lag, less smoothing)
+    # omega_noise_density: 0.0001   # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-4 (rate_model jerk), 1e-3 (acceleration), 0.1 (random_walk)
     output_mode: reference          # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
     reference_sensor: 0             # index into the calibration's sensors (output_mode: reference)
     output_rate_hz: 100.0           # Hz, body clock (output_mode: rate)
@@ -40,10 +40,16 @@
     batch_synchronous: true         # samples with the same body stamp form one stacked update
     use_white_correlation: true     # stacked updates use the calibration's white-noise cross-correlation
     pool_noise_estimates: true      # shrink the identified noise terms toward the array's common value as far as the fits' 95% intervals explain their spread (core/calibration.py)
-    rate_model: random_walk         # random_walk = the paper's rate state; acceleration = add an angular-acceleration state
-    jerk_noise_density: 1.0         # rad/s^3/sqrt(Hz): noise of the angular-acceleration state (rate_model: acceleration)
-    initial_accel_stddev: 10.0      # rad/s^2: prior standard deviation of the angular-acceleration state
-    smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): offline RTS smoother only (fuse_bag --smooth); unused live
+    rate_model: jerk                # jerk = rate, angular acceleration and jerk states (default); acceleration = rate and angular acceleration; random_walk = the paper's rate state
+    # snap_noise_density: 100.0     # rad/s^4/sqrt(Hz): fixed drive of the jerk state (rate_model: jerk); unset = adaptive bandwidth
+    # jerk_noise_density: 1.0       # rad/s^3/sqrt(Hz): fixed drive of the angular-acceleration state (rate_model: acceleration); unset = adaptive bandwidth
+    # motion_noise_range: [0.01, 10000.0]  # [min, max] of the adaptive drive density; unset = [0.01, 1e4] (jerk), [0.001, 1000] (acceleration)
+    bandwidth_time_constant_s: 0.2  # s: window of the adaptive bandwidth's likelihood scores (it switches at a likelihood ratio of 100 over it)
+    bandwidth_step_s: 0.01          # s: grid of the adaptive bandwidth's decisions (body clock)
+    # stamp_jitter_s: 0.0005        # s: header-stamp jitter of every sensor (its rate error alpha * dt is in the model); unset = estimated from each sensor's stamps
+    output_delay_s: 0.0             # s: publish the estimate for t - delay with every sample up to t (fixed-lag smoother); 0 = causal
+    initial_accel_stddev: 10.0      # rad/s^2: prior standard deviation of the angular-acceleration state (the jerk state: that at 10 Hz)
+    smooth_omega_noise_density: 0.01  # rad/s^2/sqrt(Hz): offline RTS smoother with rate_model random_walk only (fuse_bag --smooth); unused live
     # time_offsets_s: [0.0, 0.005]  # s per sensor (floats, calibration order): override the calibration's time offsets; unset = the calibration's
     # rotations: [1.0, 0.0, 0.0, 0.0, 0.7071, 0.0, 0.0, 0.7071]  # [w, x, y, z] per sensor, flattened (4N floats): override the mountings; unset = the calibration's
     # -- fault detection and isolation (core/faults.py; the same decisions offline and live; isolation needs >= 3 active sensors)

@@ -43,12 +43,16 @@ def async_sim(duration=8.0, seed=3):
 
 
 @pytest.mark.parametrize('mode,rate_model', [('reduced', 'random_walk'), ('paper', 'random_walk'),
-                                             ('reduced', 'acceleration')])
+                                             ('reduced', 'acceleration'), ('reduced', 'jerk')])
 def test_engine_matches_filterpy_async(mode, rate_model):
-    """Mixed rates, phases, jitter, drops, rotations, time offsets: same ω as filterpy to 1e-9 rad/s."""
+    """Mixed rates, phases, jitter, drops, rotations, time offsets: same ω as filterpy to 1e-9 rad/s.
+    The motion models with a fixed drive density and no stamp-jitter term: the filter's mechanics
+    (the adaptive bandwidth and the jitter estimate have their own tests, test_motion_model.py)."""
     sim = async_sim()
     cal = calibration_from_simulation(sim)
-    eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False, rate_model=rate_model))
+    eng = FusionEngine(cal, FusionParams(model_mode=mode, batch_synchronous=False, rate_model=rate_model,
+                                         jerk_noise_density=1.0, snap_noise_density=30.0,
+                                         stamp_jitter_s=0.0))
     s, st, g, a = merged(sim, eng)
     out = eng.process(s, st, g, a)
     body, xs = filterpy_reference(eng, s, st, g)
@@ -239,7 +243,7 @@ def test_white_correlation_stacked_update():
     sim, cal = sync_cal(n=3)
     rho = np.array([[1.0, 0.4, 0.1], [0.4, 1.0, 0.2], [0.1, 0.2, 1.0]])
     cal.gyro_white_correlation = np.broadcast_to(rho, (3, 3, 3)).copy()
-    eng = FusionEngine(cal, FusionParams())
+    eng = FusionEngine(cal, FusionParams(rate_model='random_walk'))
     s, st, g, a = merged(sim, eng)
     out = eng.process(s, st, g, a)
     m = eng.model

@@ -64,10 +64,12 @@ def test_paper_reproduction_table1(table1):
 
 
 def test_honest_covariance_static(table1):
-    """|error| > 3σ in ≤ 1 % of samples (Gaussian: 0.27 %; 60 000 samples, so ±0.04 % noise)."""
+    """|error| > 3σ in ≤ 1 % of samples (Gaussian: 0.27 %; 60 000 samples, so ±0.04 % noise).
+
+    Not vacuous: the published σ is close to the actual error std (within 15 %; measured 0.93: the
+    motion model's process noise is an allowance for motion that a still array does not use)."""
     sim, cal, eng, out = table1
     assert over_3sigma(out, truth_at(sim, out.stamp_ns)) <= 0.01
-    # and it is not vacuous: the published σ is close to the actual error std (within 15 %)
     err = out.omega - truth_at(sim, out.stamp_ns)
     sig = np.sqrt(np.einsum('kaa->ka', out.omega_cov)).mean()
     assert 0.85 < err.std() / sig < 1.15
@@ -190,8 +192,9 @@ def test_dynamic_causal_beats_latest_sample_mean(dynamic):
     latest, _ = baselines(sim, eng, out.stamp_ns)
     r_f, r_l = rms(out.omega - truth), rms(latest - truth)
     assert r_f <= r_l, (r_f / DEG_H, r_l / DEG_H)
-    pr = predict(cal, params.omega_noise_density, duration_s=30.0)
-    assert np.all(pr.lag_s < 1e-3)        # < 1 ms lag behind a ramp at 0.1 rad/s²/√Hz
+    pr = predict(cal, params.omega_density(), duration_s=30.0, rate_model=params.rate_model,
+                 drive_density=params.drive_range()[0])
+    assert np.all(np.abs(pr.lag_s) < 1e-3)   # the motion states track a ramp without lag
     slow = predict(cal, 1e-3)
     assert np.all(slow.lag_s > 10e-3)     # the paper's kind of low ω noise: tens of ms of lag
 
@@ -235,7 +238,8 @@ def test_paper_mode_covariance_grows_reduced_does_not():
     cal = calibration_from_simulation(sim)
     outs = {}
     for mode in ('paper', 'reduced'):
-        eng = FusionEngine(cal, FusionParams(model_mode=mode, common_mode_bias_stddev=0.0))
+        eng = FusionEngine(cal, FusionParams(model_mode=mode, common_mode_bias_stddev=0.0,
+                                             rate_model='random_walk'))
         outs[mode] = fuse_all(eng, sim.sensors)
     sig_p = np.sqrt(outs['paper'].omega_cov[-1, 0, 0])
     sig_r = np.sqrt(outs['reduced'].omega_cov[-1, 0, 0])
@@ -264,11 +268,12 @@ def test_acceleration_state_dynamic_and_static(dynamic):
     (RMS estimates over 9000 values agree to a few %). Smoothed: 56 vs 94 °/h. Honest on both.
     """
     sim, cal, params, eng, out = dynamic
-    p = FusionParams(rate_model='acceleration', omega_noise_density=1e-3, smooth_omega_noise_density=1e-3)
+    p = FusionParams(rate_model='acceleration', omega_noise_density=1e-3, jerk_noise_density=1.0)
     acc = fuse_all(FusionEngine(cal, p), sim.sensors)
+    rw = fuse_all(FusionEngine(cal, FusionParams(rate_model='random_walk')), sim.sensors)
     truth = truth_at(sim, acc.stamp_ns)
     _, interp = baselines(sim, eng, acc.stamp_ns)
-    r_a, r_rw, r_i = rms(acc.omega - truth), rms(out.omega - truth), rms(interp - truth)
+    r_a, r_rw, r_i = rms(acc.omega - truth), rms(rw.omega - truth), rms(interp - truth)
     assert r_a < 0.75 * r_rw
     assert r_a < 1.45 * r_i, r_a / r_i
     assert over_3sigma(acc, truth) <= 0.01

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.signal import lfilter
 
-from virtual_gyro.core.bandwidth import steady_state, transfer
+from virtual_gyro.core.bandwidth import steady_state
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
@@ -62,22 +61,19 @@ def test_taylor_chain_matches_its_definition():
 
 
 @pytest.mark.parametrize('order', [1, 2])
-def test_bank_transfer_is_the_steady_state_filter(order):
-    """The level filter as lfilter's (b, a) predicts exactly what the steady-state recursion does."""
-    h = 0.01
-    K, S = steady_state(h, order, 5.0, 1e-3, 1e-6)
-    b, a = transfer(h, order, K)
+def test_bank_steady_state_solves_the_riccati_equation(order):
+    """The doubling solution is scipy's DARE solution (to 1e-9 relative) and its fixed point."""
+    from scipy.linalg import solve_discrete_are
+    h, q, q_nu, r = 0.01, 5.0, 1e-3, 1e-6
+    K, S = steady_state(h, order, q, q_nu, r)
     Phi = taylor_phi(h, order)
-    z = np.random.default_rng(0).normal(size=200)
-    x = np.zeros(order + 1)
-    pred = []
-    for zk in z:
-        xp = Phi @ x
-        pred.append(xp[0])
-        x = xp + K * (zk - xp[0])
-    err = np.max(np.abs(lfilter(b, a, z) - np.array(pred)))
-    assert err < 1e-10, f'order {order}: lfilter form differs from the recursion by {err:.2e}'
-    assert S > 1e-6
+    Q = drive_cov(h, order, q)
+    Q[0, 0] += q_nu ** 2 * h
+    H = np.zeros((order + 1, 1))
+    H[0, 0] = 1.0
+    P = solve_discrete_are(Phi.T, H, Q, np.array([[r]]))
+    rel = np.max(np.abs(K - P[:, 0] / (P[0, 0] + r)) / np.abs(K))
+    assert rel < 1e-9 and abs(S / (P[0, 0] + r) - 1) < 1e-9, f'order {order}: gain off by {rel:.2e}'
 
 
 def test_bandwidth_low_when_still_high_in_motion(still, moving):

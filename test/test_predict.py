@@ -24,7 +24,7 @@ def four():
     cfg = SimulationConfig.from_dict({'duration_s': 300.0, 'sensor_count': 4})
     sim = simulate_array(cfg, seed=2)
     cal = calibration_from_simulation(sim)
-    eng = FusionEngine(cal, FusionParams())
+    eng = FusionEngine(cal, FusionParams(rate_model='random_walk'))   # the model predict() defaults to
     return sim, cal, eng, fuse_all(eng, sim.sensors)
 
 
@@ -80,14 +80,17 @@ def test_predict_cli(exe, tmp_path, four):
     assert r.returncode == 0, r.stderr
     assert 'virtual gyro of 16 sensors' in r.stdout
     line = [ln for ln in r.stdout.splitlines() if ln.startswith('bias stability (1 s')][0]
-    expected = predict(cal, 0.1, 16).bias_stability[1.0][0] / DEG_H
+    # the default model: the jerk chain, its adaptive bandwidth at the bottom of its ladder (still)
+    still = dict(rate_model='jerk', drive_density=FusionParams().drive_range()[0])
+    expected = predict(cal, 0.1, 16, **still).bias_stability[1.0][0] / DEG_H
     assert f'{expected:.4g}' in line
     # "how many gyros do I need?": the smallest N whose predicted 1-s bias stability meets X
     r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--duration', '300',
                         '--target-deg-per-h', '8'], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     n = int(r.stdout.strip().splitlines()[-1].split(': ')[1].split()[0])
-    bs = [predict(cal, 0.1, k, duration_s=300.0).bias_stability[1.0].max() / DEG_H for k in (n - 1, n)]
+    q = FusionParams().omega_density()
+    bs = [predict(cal, q, k, duration_s=300.0, **still).bias_stability[1.0].max() / DEG_H for k in (n - 1, n)]
     assert bs[1] <= 8.0 < bs[0]
     r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), '--sensors', '1'],
                        capture_output=True, text=True, timeout=120)

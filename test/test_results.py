@@ -10,7 +10,6 @@ the README's summary of it).
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -125,7 +124,9 @@ def test_real_data_fused_noise_and_mounting():
     r_ours = float(np.mean(R.window_std(M.ours_no_fdi(cal, series).omega, wins) / single))
     r_mean = float(np.mean(R.window_std(M.plain_mean(cal, series).omega, wins) / single))
     assert r_ours < r_mean < 0.5, (r_ours, r_mean)
-    assert r_ours > 0.9 / math.sqrt(8) * 0.8        # not better than the physics allows
+    # per sample, below the 1/√8 of a memoryless average: the adaptive bandwidth smooths a still
+    # array (docs/theory.md#the-motion-model); but not frozen
+    assert r_ours > 0.02, r_ours
     from virtual_gyro.core.mounting import rotation_angle_deg
     est = calibrate(series).calibration
     angles = [rotation_angle_deg(s.rotation, R.REAL_LAYOUT[i]) for i, s in enumerate(est.sensors)]

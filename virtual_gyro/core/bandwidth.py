@@ -18,8 +18,9 @@ hold).
 
 q_j is a property of the motion, not of the sensors, so the level that explains the sensors best is
 the one for the full filter too. The bank is a function of the accepted samples only (not of the
-main filter's state) and runs sample by sample (``lfilter``), and a grid bin is decided once a
-later sample is in: live and offline, and any batching of the same samples, choose alike.
+main filter's state) and runs sample by sample in order, and a grid bin is decided once a later
+sample is in: live and offline, and any batching of the same samples, choose alike (to the bit).
+No scipy: its import would cost the node seconds of start-up.
 """
 
 from __future__ import annotations
@@ -28,8 +29,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
-from scipy.signal import lfilter, lfilter_zi, ss2tf
 
 from virtual_gyro.core.motion import drive_cov, taylor_phi
 
@@ -42,13 +41,13 @@ BANK_SENSORS = 2
 
 
 @dataclass(frozen=True)
-class LevelFilter:
-    """One level's steady-state (ν, α) filter per axis as a transfer function z → prediction of z."""
+class SensorBank:
+    """One bank sensor's level filters: the steady-state gains and innovation variances."""
 
-    density: float            # q_j, rad/s³/√Hz
-    b: np.ndarray             # (3, k+2) numerator per axis (lfilter form)
-    a: np.ndarray             # (3, k+2) denominator per axis
-    S: np.ndarray             # (3,) innovation variance per axis
+    sensor: int
+    phi_t: np.ndarray         # (d, d) Φᵀ over the sensor's nominal period (d = order + 1)
+    gain: np.ndarray          # (L, 3, d) per level and body axis
+    S: np.ndarray             # (L, 3) innovation variances
 
 
 @dataclass
@@ -56,7 +55,7 @@ class SelectorState:
     """What carries over from one call to the next."""
 
     level: int
-    zi: dict[int, np.ndarray]               # bank sensor -> (L, 3, k+1) lfilter states (from its 1st sample)
+    x: dict[int, np.ndarray]                # bank sensor -> (L, 3, d) its level filters' states
     next_bin: int | None = None             # the grid bin being filled
     pending: np.ndarray | None = None       # (L,) its log-likelihood so far
     score: np.ndarray | None = None         # (L,) the windowed mean per bin
@@ -67,30 +66,33 @@ class SelectorState:
 def steady_state(h: float, order: int, q: float, q_nu: float, r: float) -> tuple[np.ndarray, float]:
     """The steady-state gain (k+1,) and innovation variance of one axis of the motion chain of
     ``order`` k (core/motion.py; drive density q, ν's own random walk q_nu), sampled every h with
-    white noise variance r: the discrete algebraic Riccati equation of the prior covariance."""
+    white noise variance r. The prior covariance solves the discrete algebraic Riccati equation
+    P = ΦPΦᵀ − ΦPHᵀ(HPHᵀ + r)⁻¹HPΦᵀ + Q, by the structure-preserving doubling algorithm
+    (Chu, Fan & Lin 2005: quadratic convergence)."""
     Phi = taylor_phi(h, order)
     Q = drive_cov(h, order, q)
     Q[0, 0] += q_nu * q_nu * h
-    Hc = np.zeros((order + 1, 1))
-    Hc[0, 0] = 1.0
-    Pp = solve_discrete_are(Phi.T, Hc, Q, np.array([[r]]))
-    S = float(Pp[0, 0] + r)
-    return Pp[:, 0] / S, S
-
-
-def transfer(h: float, order: int, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """z → the one-step prediction ẑ_k = c·x_{k-1} (c = HΦ), x_k = A x_{k-1} + K z_k, A = (I − KH)Φ,
-    as lfilter's (b, a) (state space s_{k+1} = A s_k + K z_k, ẑ_k = c s_k)."""
-    Phi = taylor_phi(h, order)
-    Hr = np.zeros((1, order + 1))
-    Hr[0, 0] = 1.0
-    A = (np.eye(order + 1) - np.outer(K, Hr[0])) @ Phi
-    b, a = ss2tf(A, K[:, None], Hr @ Phi, np.zeros((1, 1)))
-    return np.asarray(b[0], float), np.asarray(a, float)
+    d = order + 1
+    A, G, X = Phi.T.copy(), np.zeros((d, d)), Q.copy()
+    G[0, 0] = 1.0 / r
+    eye = np.eye(d)
+    for _ in range(200):
+        W = eye + G @ X
+        AW = np.linalg.solve(W.T, A.T).T                 # A W⁻¹
+        X_new = X + A.T @ X @ np.linalg.solve(W, A)
+        G = G + AW @ G @ A.T
+        A = AW @ A
+        X_new = 0.5 * (X_new + X_new.T)
+        done = np.max(np.abs(X_new - X)) <= 1e-15 * np.max(np.abs(X_new))
+        X = X_new
+        if done:
+            break
+    S = float(X[0, 0] + r)
+    return X[:, 0] / S, S
 
 
 class BandwidthSelector:
-    """The jerk-density ladder and its bank of level filters (see the module docstring)."""
+    """The drive-density ladder and its bank of level filters (see the module docstring)."""
 
     def __init__(self, white_var: np.ndarray, rot: np.ndarray, rate_hz: np.ndarray, order: int,
                  q_min: float, q_max: float, q_start: float, q_nu: float, step_s: float,
@@ -99,18 +101,29 @@ class BandwidthSelector:
         ``rot`` (N, 3, 3): sensor → body; ``rate_hz`` (N,) nominal rates; ``order`` of the motion
         chain (core/motion.py) whose drive density q ∈ [q_min, q_max] is chosen."""
         self.step_ns = int(round(step_s * 1e9))
-        self.sensors = list(range(min(BANK_SENSORS, rot.shape[0])))
         body_var = np.einsum('nab,nb,nab->na', rot, white_var, rot)            # diag(R V Rᵀ)
+        # the sensors with the most information per second (1/(var·period)), first ones on ties
+        info = (1.0 / (body_var / rate_hz[:, None])).sum(axis=1)
+        self.sensors = sorted(np.argsort(-info, kind='stable')[:BANK_SENSORS].tolist())
         n_levels = max(1, int(math.floor(math.log(q_max / q_min) / math.log(STEP) + 1e-9)) + 1)
         self.q = [q_min * STEP ** k for k in range(n_levels)]
-        #: per bank sensor, per level, its filter
-        self.bank = {i: [_level(1.0 / float(rate_hz[i]), order, q, q_nu, body_var[i]) for q in self.q]
+        self.order = order
+        self.bank = {i: self._sensor_bank(i, 1.0 / float(rate_hz[i]), q_nu, body_var[i])
                      for i in self.sensors}
         self.decay = math.exp(-step_s / float(time_constant_s))
         #: the window's effective number of bins, (1 + λ)/(1 − λ)
         self.n_eff = (1 + self.decay) / (1 - self.decay)
         self.start = self.level_of(q_start)
         self.reset()
+
+    def _sensor_bank(self, i: int, h: float, q_nu: float, var: np.ndarray) -> SensorBank:
+        d = self.order + 1
+        gain = np.empty((len(self.q), 3, d))
+        S = np.empty((len(self.q), 3))
+        for lv, q in enumerate(self.q):
+            for a in range(3):
+                gain[lv, a], S[lv, a] = steady_state(h, self.order, q, q_nu, float(var[a]))
+        return SensorBank(i, taylor_phi(h, self.order).T.copy(), gain, S)
 
     @property
     def levels(self) -> int:
@@ -124,7 +137,7 @@ class BandwidthSelector:
         return self.q[level]
 
     def reset(self) -> None:
-        self.state = SelectorState(self.start, zi={})
+        self.state = SelectorState(self.start, x={})
 
     def levels_at(self, sensor: np.ndarray, body: np.ndarray, z: np.ndarray,
                   stamps: np.ndarray) -> np.ndarray:
@@ -162,70 +175,57 @@ class BandwidthSelector:
         per_bin[0] += st.pending
         st.pending = ll[~closed].sum(axis=0)
         st.next_bin = last_closed + 1
-        return bins * self.step_ns, self._decide(self._smooth(per_bin))
+        return bins * self.step_ns, self._decide(per_bin)
 
     def _loglik(self, sensor: np.ndarray, body: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each bank sensor's samples through every level: (stamps, (M, L) log-likelihoods)."""
-        st = self.state
         ts, lls = [], []
         for i in self.sensors:
             sel = np.flatnonzero(sensor == i)
-            if not sel.size:
-                continue
-            zi_all = st.zi.get(i)
-            if zi_all is None:
-                zi_all = np.array([[lfilter_zi(f.b[k], f.a[k]) * z[sel[0], k] for k in range(3)]
-                                   for f in self.bank[i]])
-            ll = np.zeros((sel.size, self.levels))
-            for lv, f in enumerate(self.bank[i]):
-                for k in range(3):
-                    x = z[sel, k]
-                    pred, zi_all[lv, k] = lfilter(f.b[k], f.a[k], x, zi=zi_all[lv, k])
-                    e = x - pred
-                    ll[:, lv] -= 0.5 * (e * e / f.S[k] + math.log(f.S[k]))
-            st.zi[i] = zi_all
-            ts.append(body[sel])
-            lls.append(ll)
+            if sel.size:
+                e = self._innovations(self.bank[i], z[sel])               # (M, L, 3)
+                S = self.bank[i].S
+                lls.append(-0.5 * (e * e / S[None] + np.log(S)[None]).sum(axis=2))
+                ts.append(body[sel])
         if not ts:
             return np.zeros(0, np.int64), np.zeros((0, self.levels))
         return np.concatenate(ts), np.concatenate(lls)
 
-    def _smooth(self, per_bin: np.ndarray) -> np.ndarray:
-        """The exponential window over the bins: s_b = λ s_{b-1} + (1 − λ) ℓ_b."""
+    def _innovations(self, bank: SensorBank, z: np.ndarray) -> np.ndarray:
+        """The level filters' one-step innovations on a sensor's samples, in order: x⁻ = Φx,
+        e = z − x⁻_ν, x = x⁻ + K e (each level and axis at once)."""
         st = self.state
-        if st.score is None:
-            st.score = np.zeros(self.levels)
-        sm, zf = lfilter([1.0 - self.decay], [1.0, -self.decay], per_bin, axis=0,
-                         zi=(self.decay * st.score)[None, :])
-        st.score = zf[0] / self.decay
-        return sm
+        x = st.x.get(bank.sensor)
+        if x is None:                       # start every level at the first sample, at rest
+            x = np.zeros(bank.gain.shape)
+            x[..., 0] = z[0]
+        out = np.empty((z.shape[0],) + bank.S.shape)
+        phi_t, gain = bank.phi_t, bank.gain
+        for k in range(z.shape[0]):
+            xp = x @ phi_t
+            e = z[k] - xp[..., 0]
+            out[k] = e
+            x = xp + gain * e[..., None]
+        st.x[bank.sensor] = x
+        return out
 
-    def _decide(self, sm: np.ndarray) -> np.ndarray:
-        """The level after each bin: move to the best when its window likelihood ratio over the
-        level in force exceeds SWITCH_RATIO, once the window has filled (1 − 1/e)."""
+    def _decide(self, per_bin: np.ndarray) -> np.ndarray:
+        """The windowed score s_b = λ s_{b-1} + (1 − λ) ℓ_b per level, and the level after each
+        bin: move to the best when its window likelihood ratio over the level in force exceeds
+        SWITCH_RATIO, once the window has filled (1 − 1/e)."""
         st = self.state
         threshold = math.log(SWITCH_RATIO) / self.n_eff
-        out = np.empty(sm.shape[0], np.int64)
-        best = np.argmax(sm, axis=1).tolist()
-        fill_per = 1.0 - self.decay
+        out = np.empty(per_bin.shape[0], np.int64)
+        lam, w = self.decay, 1.0 - self.decay
+        score = np.zeros(self.levels) if st.score is None else st.score
         level, filled = st.level, st.filled
-        for j, b in enumerate(best):
-            filled += fill_per * (1.0 - filled)
-            if b != level and filled > 0.63 and sm[j, b] - sm[j, level] > threshold:
+        for j in range(per_bin.shape[0]):
+            score = lam * score + w * per_bin[j]
+            filled += w * (1.0 - filled)
+            b = int(np.argmax(score))
+            if b != level and filled > 0.63 and score[b] - score[level] > threshold:
                 level = b
                 st.changes += 1
             out[j] = level
-        st.level, st.filled = level, filled
+        st.score, st.level, st.filled = score, level, filled
         return out
-
-
-def _level(h: float, order: int, q: float, q_nu: float, var: np.ndarray) -> LevelFilter:
-    """A level's filter per axis for a sensor of period h and per-sample variance ``var`` (3,)."""
-    bs, as_, S = [], [], []
-    for r in var:
-        K, s = steady_state(h, order, q, q_nu, float(r))
-        b, a = transfer(h, order, K)
-        bs.append(b)
-        as_.append(a)
-        S.append(s)
-    return LevelFilter(q, np.array(bs), np.array(as_), np.array(S))

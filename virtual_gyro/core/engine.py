@@ -22,7 +22,6 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
-from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -32,6 +31,7 @@ from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
+from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
@@ -39,7 +39,6 @@ from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
-from virtual_gyro.core.motion import drive_cov_many, taylor_phi_many
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
 
@@ -85,7 +84,7 @@ def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) ->
                          np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config())
 
 
-class FusionEngine:
+class FusionEngine(EngineOutputs):
     """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
 
     #: entries of each matrix cache (transition per Δt, H/R per sensor pattern): each holds
@@ -122,6 +121,10 @@ class FusionEngine:
         self.lag = (FixedLag(int(round(params.output_delay_s * 1e9)), calibration.n)
                     if params.output_delay_s > 0 else None)
         self._plist: list[np.ndarray] = []
+        self._level_before = 0
+        #: N_a (rad/s/√Hz): the array's white noise density, (Σ_i N_i⁻²)^(-1/2) averaged over the axes
+        nd2 = np.einsum('naa->na', m.R) / np.array([s.rate_hz for s in calibration.sensors], float)[:, None]
+        self._white_density = float(np.mean((1.0 / nd2).sum(axis=0) ** -0.5))
         self._trans: dict[int, tuple] = {}
         n = calibration.n
         self.offsets_ns = np.array([int(round(s.time_offset_s * 1e9)) for s in calibration.sensors],
@@ -239,13 +242,14 @@ class FusionEngine:
         y = x.gyro - self.gyro_bias[x.sensor]
         acc_body = _rotate(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
         ep = self._epochs(x)
+        self._level_before = self.level
         levels = self._levels(x, y, ep)
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
         Xr, Pr = self._filter_epochs(ep, y, levels, jv)
         if self.lag is not None:
             self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
                           Xr[1:], self._plist, x.sensor, x.body, acc_body)
-        return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl)
+        return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl, levels)
 
     @property
     def drive_density(self) -> float:
@@ -563,120 +567,6 @@ class FusionEngine:
             ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
-
-    # ------------------------------------------------------------------ outputs
-
-    def _emit(self, watermark_ns: int | None, t_prev: int | None, sensor: np.ndarray, ep: _Epochs,
-              Xr: np.ndarray, Pr: np.ndarray, acc_body: np.ndarray, ref_t: np.ndarray,
-              infl: _Inflation | None) -> EstimateBatch:
-        """Outputs at every pending time ≤ watermark, from the records (state after each epoch)."""
-        n = self.n
-        if self.t_last is None:
-            return EstimateBatch.empty(n)
-        out_t = self._output_times(watermark_ns, t_prev, ep, ref_t)
-        rec = np.searchsorted(ep.stamp, out_t, side='right')   # record index: 0 = before this call
-        lat, have = self.accel.latest(sensor, ep.mask, ep.size, acc_body, rec)
-        if out_t.size == 0:
-            return EstimateBatch.empty(n)
-        omega, cov, biases = self._rate_estimates(out_t, rec, t_prev, ep.stamp, Xr, Pr, infl)
-        self.last_emitted = int(out_t[-1])
-        if self.lag is not None:
-            return self._delayed(out_t)
-        acc, acov = self.accel.mean(lat, have)
-        return EstimateBatch(stamp_ns=out_t.astype(np.int64), omega=omega.copy(), omega_cov=cov,
-                             accel=acc, accel_cov=acov, biases=biases)
-
-    def _delayed(self, out_t: np.ndarray) -> EstimateBatch:
-        """``output_delay_s``: the fixed-lag smoothed estimates at τ = t − d (core/fixed_lag.py),
-        from the epochs up to each output time t (τ before the first epoch: none); the covariance
-        with σ_c²·I added, as for the undelayed output."""
-        lag = self.lag
-        taus = out_t - lag.delay_ns
-        keep = taus >= self.first_stamp
-        if not keep.any():
-            return EstimateBatch.empty(self.n)
-        taus, ends = taus[keep], out_t[keep]
-        sm = lag.estimate(self, taus, ends)
-        lag.prune(int(taus[-1]))
-        n = self.n
-        biases = (sm.x @ self.bias_full.reshape(3 * n, -1).T).reshape(taus.size, n, 3) + self.gyro_bias[None]
-        acc, acov = self.accel.mean(sm.accel_latest, sm.accel_have)
-        cov = sm.omega_cov + (self.sigma_c ** 2) * _EYE3
-        return EstimateBatch(stamp_ns=taus.astype(np.int64), omega=sm.omega, omega_cov=cov,
-                             accel=acc, accel_cov=acov, biases=biases)
-
-    def _output_times(self, watermark_ns: int | None, t_prev: int | None, ep: _Epochs,
-                      ref_t: np.ndarray) -> np.ndarray:
-        """The pending output times ≤ the watermark (default: the last epoch or reference sample).
-
-        Reference mode: every (order-checked) sample time of the reference sensor, also when the
-        fault detector rejected that sample. Rate mode: the grid k/``output_rate_hz``."""
-        wm = self.t_last if watermark_ns is None else max(int(watermark_ns), self.t_last)
-        if watermark_ns is None and ref_t.size:
-            wm = max(wm, int(ref_t[-1]))
-        if self.params.output_mode == 'reference':
-            out_t = ref_t
-            if self.last_emitted is not None:
-                out_t = out_t[out_t > self.last_emitted]
-            if t_prev is None:
-                out_t = out_t[out_t >= (ep.stamp[0] if ep.stamp.size else self.t_last)]
-        else:
-            # grid k·period in exact integer arithmetic: period = num/den ns (den ≤ 1000)
-            per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
-            per = per.limit_denominator(1000)
-            num, den = per.numerator, per.denominator
-            if self.next_grid is None:
-                self.next_grid = -((-int(ep.stamp[0]) * den) // num)       # ceil(t0 / period)
-            k1 = (wm * den) // num
-            ks = np.arange(self.next_grid, k1 + 1, dtype=np.int64)
-            out_t = (ks // den) * num + ((ks % den) * num) // den
-            if ks.size:
-                self.next_grid = int(ks[-1]) + 1
-        return out_t[out_t <= wm]
-
-    def _rate_estimates(self, out_t: np.ndarray, rec: np.ndarray, t_prev: int | None, ep_stamp: np.ndarray,
-                        Xr: np.ndarray, Pr: np.ndarray, infl: _Inflation | None
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """ν, its covariance (+ σ_c²·I and an unisolated fault's inflation) and the per-sensor
-        biases at the output times, predicted from each output's record."""
-        n = self.n
-        K = out_t.size
-        rec_stamp = np.concatenate([[t_prev if t_prev is not None else 0], ep_stamp]).astype(np.int64)
-        dtp = (out_t - rec_stamp[rec]) * 1e-9
-        Xo = Xr[rec]
-        omega, cov = self.extrapolate(Xo, Pr[rec], dtp)
-        if self.sigma_c:
-            cov += (self.sigma_c ** 2) * _EYE3
-        if infl is not None:     # an unisolated fault (2 active sensors): see core/faults.py
-            li = np.searchsorted(infl.body, out_t, side='right') - 1
-            add = np.where((li >= 0)[:, None], infl.inf[np.maximum(li, 0)], infl.before[None])
-            cov += add[:, :, None] * _EYE3
-        biases = (Xo @ self.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + self.gyro_bias[None]
-        return omega, cov, biases
-
-    def extrapolate(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ν and its covariance predicted dt seconds past the records (X full state, Pout the
-        out-block of P): Φ = I, or with motion states the first row of the Taylor block,
-        ν + dt·α (+ dt²/2·j) (core/motion.py)."""
-        m = self.model
-        om = m.omega
-        q = m.Qc[om, om]
-        if not m.accel_state:
-            cov = Pout.copy()
-            if np.any(dt):
-                cov += q[None] * dt[:, None, None]
-            return X[:, om], cov
-        o = m.order
-        c = taylor_phi_many(dt, o)[:, 0, :]                       # (K, o+1): ν's row of Φ
-        Xo = X[:, m.out].reshape(-1, o + 1, 3)
-        w = np.einsum('ki,kia->ka', c, Xo)
-        Pb = Pout.reshape(-1, o + 1, 3, o + 1, 3)
-        cov = np.einsum('ki,kiajb,kj->kab', c, Pb, c)
-        cov += q[None] * dt[:, None, None]
-        cov += drive_cov_many(dt, o, self.drive_density)[:, 0, 0, None, None] * _EYE3[None]
-        return w, cov
-
-
 
 _EYE3 = np.eye(3)
 

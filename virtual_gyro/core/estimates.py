@@ -12,6 +12,8 @@ Published quantities (see the README's "What the covariance means"):
   rotated to the body frame, calibrated bias removed; lever-arm effects are ignored.
 - ``biases``: per sensor, in its own frame, its calibrated turn-on bias plus its estimated
   deviation from the common mode: y_i - R_iᵀ·omega ≈ biases[i] + noise.
+- ``bandwidth_hz``: the motion model's bandwidth in force, (q/N_a)^(1/(k+1))/2π for the drive
+  density q, the chain's order k and the array's white noise density N_a (core/bandwidth.py).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class EstimateBatch:
     accel: np.ndarray       # (K, 3) m/s², body frame
     accel_cov: np.ndarray   # (K, 3, 3)
     biases: np.ndarray      # (K, N, 3) rad/s, each sensor's own frame (see the module docstring)
+    bandwidth_hz: np.ndarray  # (K,) the motion model's bandwidth in force
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -40,7 +43,7 @@ class EstimateBatch:
     def empty(n: int) -> EstimateBatch:
         """No estimate, for an array of ``n`` sensors."""
         return EstimateBatch(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
-                             np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, n, 3)))
+                             np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, n, 3)), np.zeros(0))
 
     @staticmethod
     def concat(batches: Sequence[EstimateBatch]) -> EstimateBatch:

@@ -39,6 +39,7 @@ class Smoothed(NamedTuple):
     x: np.ndarray            # (K, dim) full state (for the biases)
     accel_latest: np.ndarray  # (K, N, 3) each sensor's latest accelerometer sample at or before τ
     accel_have: np.ndarray   # (K, N) bool
+    level: np.ndarray        # (K,) the bandwidth level at each τ's epoch
 
 
 class FixedLag:
@@ -84,6 +85,7 @@ class FixedLag:
         omega = np.empty((K, 3))
         cov = np.empty((K, 3, 3))
         xs = np.empty((K, m.dim))
+        lvl = np.empty(K, np.int64)
         for k in range(K):
             j0 = max(int(np.searchsorted(stamps, taus[k], side='right')) - 1, 0)
             j1 = int(np.searchsorted(stamps, ends[k], side='right'))
@@ -93,13 +95,13 @@ class FixedLag:
             Xs, Pss = backward_pass(eng, stamps[j0:j1], levels[j0:j1], X, Ps)
             if len(ep) == 1 or taus[k] <= stamps[j0]:      # no later epoch: the filter's prediction
                 dt = np.array([(taus[k] - stamps[j0]) * 1e-9])
-                w, c = eng.extrapolate(Xs[:1], Pss[:1], dt)
+                w, c = eng.extrapolate(Xs[:1], Pss[:1], dt, eng.drive_at(levels[j0:j0 + 1]))
             else:
                 w, c = between_epochs(eng, taus[k:k + 1], np.zeros(1, np.int64), stamps[j0:j1],
                                       levels[j0:j1], X, Ps, Xs, Pss)
-            omega[k], cov[k], xs[k] = w[0], c[0], Xs[0]
+            omega[k], cov[k], xs[k], lvl[k] = w[0], c[0], Xs[0], levels[j0]
         lat, have = self._accel_at(taus)
-        return Smoothed(omega, cov, xs, lat, have)
+        return Smoothed(omega, cov, xs, lat, have, lvl)
 
     def _accel_at(self, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         K = taus.size

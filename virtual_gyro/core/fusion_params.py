@@ -25,7 +25,7 @@ DEFAULT_ACCEL_NOISE_DENSITY = 2e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
 
 
 #: rad/s²/√Hz: ``omega_noise_density`` when not given, per rate model
-DEFAULT_OMEGA_NOISE = {'random_walk': 0.1, 'acceleration': 1e-3, 'jerk': 1e-3}
+DEFAULT_OMEGA_NOISE = {'random_walk': 0.1, 'acceleration': 1e-3, 'jerk': 1e-4}
 #: the adaptive bandwidth's ladder of the drive density (core/bandwidth.py) when
 #: ``motion_noise_range`` is empty: jerk (rad/s³/√Hz) for 'acceleration', snap (rad/s⁴/√Hz) for 'jerk'
 DEFAULT_MOTION_NOISE_RANGE = {'acceleration': (1e-3, 1e3), 'jerk': (1e-2, 1e4)}
@@ -35,8 +35,9 @@ DEFAULT_MOTION_NOISE_RANGE = {'acceleration': (1e-3, 1e3), 'jerk': (1e-2, 1e4)}
 class FusionParams:
     """Fusion parameters (SI). The same names in the params YAML, ``fuse_bag --params`` and the node.
 
-    - ``omega_noise_density`` (rad/s²/√Hz): ω process noise, an angular-acceleration noise density.
-      Larger: wider bandwidth, less lag, less smoothing (see :mod:`virtual_gyro.core.predict`).
+    - ``omega_noise_density`` (rad/s²/√Hz): ν's own random walk, an angular-acceleration noise
+      density; None = :data:`DEFAULT_OMEGA_NOISE` of the rate model (:meth:`omega_density`). With
+      ``random_walk`` it sets the bandwidth (larger: less lag, less smoothing; core/predict.py).
     - ``output_mode``: 'reference' (one estimate per sample of ``reference_sensor``) or 'rate'
       (estimates on the grid k/``output_rate_hz`` of the body clock).
     - ``common_mode_bias_stddev`` (rad/s): the allowance for the unobservable common-mode bias in
@@ -54,13 +55,23 @@ class FusionParams:
     - ``pool_noise_estimates``: shrink the identified noise terms toward the array's common value
       as far as the fits' 95 % intervals explain their spread
       (:func:`~virtual_gyro.core.calibration.pool_noise_estimates`).
-    - ``rate_model``: 'random_walk' (the paper's ω, default) or 'acceleration' (an angular
-      acceleration state α, driven by ``jerk_noise_density`` in rad/s³/√Hz, prior
-      ``initial_accel_stddev`` rad/s²): it extrapolates older samples of slower sensors.
+    - ``rate_model`` (core/motion.py): 'jerk' (default: α and the jerk j after ν, j driven by
+      ``snap_noise_density`` rad/s⁴/√Hz), 'acceleration' (α, driven by ``jerk_noise_density``
+      rad/s³/√Hz) or 'random_walk' (the paper's ω). The motion states predict older samples of
+      slower sensors forward; prior of α ``initial_accel_stddev`` rad/s².
+    - ``snap_noise_density`` / ``jerk_noise_density``: None (default) = the adaptive bandwidth
+      (core/bandwidth.py) over the ladder ``motion_noise_range`` [min, max] (empty: the rate model's
+      :data:`DEFAULT_MOTION_NOISE_RANGE`), scored over ``bandwidth_time_constant_s`` (s) and decided
+      on a grid of ``bandwidth_step_s`` (s); a number fixes the drive density.
+    - ``stamp_jitter_s`` (s): every sensor's header-stamp jitter, whose rate error α·δt enters the
+      measurement noise; None = estimated from each sensor's stamps (core/stamp_jitter.py).
+    - ``output_delay_s`` (s): publish the estimate for t − delay with every sample up to t, a
+      fixed-lag smoother (core/fixed_lag.py); 0 = the causal filter.
     - ``time_offsets_s`` (s, one per sensor) and ``rotations`` ([w, x, y, z] per sensor, flattened,
       4N numbers): override the calibration's time offsets and mountings; empty = the calibration's.
     - ``smooth_omega_noise_density`` (rad/s²/√Hz): the ω process noise of the offline RTS
-      smoother (``fuse_bag --smooth``). Non-causal, so a smaller value smooths without lag.
+      smoother (``fuse_bag --smooth``) with ``random_walk``; the motion models smooth with the
+      filter's own model and bandwidth levels.
     - Fault detection and isolation (:mod:`virtual_gyro.core.faults`): ``fault_detection``;
       ``fault_false_alarm_probability`` (per sample and test; the χ²(3) threshold);
       ``fault_window_samples`` (the bias-test window W, samples of the sensor);

@@ -37,6 +37,7 @@ K_eff² = K² + 3·(2 ln2/π)·B²/τ_c + (3/2)·R²·τ_c (the extra part is un
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -97,6 +98,13 @@ class Model:
         """The rows the outputs need: ν and its derivative states."""
         return slice(self.omega.start, self.dim)
 
+    @cached_property
+    def _motion_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns (k+1, k+1, 3) of the per-axis motion blocks in the state: 3i+a, 3j+a."""
+        d = self.order + 1
+        r = (self.out.start + 3 * np.arange(d)[:, None, None] + np.arange(3)).repeat(d, axis=1)
+        return r, r.transpose(1, 0, 2)
+
     def transition(self, dt: float, drive_density: float | None = None
                    ) -> tuple[np.ndarray | None, np.ndarray]:
         """(Φ, Q_d) over dt seconds. Φ = I (returned as None) for the random-walk rate model.
@@ -108,13 +116,11 @@ class Model:
         Qd = self.Qc * dt
         if not self.accel_state:
             return None, Qd
-        o = self.out
-        eye3 = np.eye(3)
+        r, c = self._motion_index
         Phi = np.eye(self.dim)
-        Phi[o, o] = np.kron(taylor_phi(dt, self.order), eye3)
+        Phi[r, c] = taylor_phi(dt, self.order)[:, :, None]
         q = self.drive_density if drive_density is None else drive_density
-        Qd = Qd.copy()
-        Qd[o, o] += np.kron(drive_cov(dt, self.order, q), eye3)
+        Qd[r, c] += drive_cov(dt, self.order, q)[:, :, None]
         return Phi, Qd
 
 

@@ -18,43 +18,40 @@ import numpy as np
 ORDERS = {'random_walk': 0, 'acceleration': 1, 'jerk': 2}
 
 
+def _tables(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients and powers of dt in Φ and Q: Φ = Fc·dt^Fp (upper triangle), Q = q²·Qc·dt^Qp."""
+    d = order + 1
+    i, j = np.meshgrid(np.arange(d), np.arange(d), indexing='ij')
+    fp = np.maximum(j - i, 0)
+    fc = np.where(j >= i, 1.0 / np.array([math.factorial(int(k)) for k in fp.ravel()]).reshape(d, d), 0.0)
+    a, b = order - i, order - j
+    qp = a + b + 1
+    qc = 1.0 / (qp * np.vectorize(math.factorial)(a) * np.vectorize(math.factorial)(b))
+    return fc, fp.astype(float), qc, qp.astype(float)
+
+
+_TABLES = {k: _tables(k) for k in ORDERS.values()}
+
+
 def taylor_phi(dt: float, order: int) -> np.ndarray:
     """Φ (k+1, k+1) of one axis over dt."""
-    d = order + 1
-    F = np.eye(d)
-    for i in range(d):
-        for j in range(i + 1, d):
-            F[i, j] = dt ** (j - i) / math.factorial(j - i)
-    return F
+    fc, fp, _, _ = _TABLES[order]
+    return fc * dt ** fp
 
 
 def drive_cov(dt: float, order: int, q: float) -> np.ndarray:
     """Q (k+1, k+1) of one axis over dt for drive density q."""
-    d = order + 1
-    Q = np.empty((d, d))
-    for i in range(d):
-        for j in range(d):
-            a, b = order - i, order - j
-            Q[i, j] = q * q * dt ** (a + b + 1) / ((a + b + 1) * math.factorial(a) * math.factorial(b))
-    return Q
+    _, _, qc, qp = _TABLES[order]
+    return (q * q) * qc * dt ** qp
 
 
 def taylor_phi_many(dt: np.ndarray, order: int) -> np.ndarray:
     """Φ for each of K intervals: (K, k+1, k+1)."""
-    d = order + 1
-    F = np.broadcast_to(np.eye(d), (dt.size, d, d)).copy()
-    for i in range(d):
-        for j in range(i + 1, d):
-            F[:, i, j] = dt ** (j - i) / math.factorial(j - i)
-    return F
+    fc, fp, _, _ = _TABLES[order]
+    return fc[None] * np.asarray(dt, float)[:, None, None] ** fp[None]
 
 
 def drive_cov_many(dt: np.ndarray, order: int, q: float) -> np.ndarray:
     """Q for each of K intervals: (K, k+1, k+1)."""
-    d = order + 1
-    Q = np.empty((dt.size, d, d))
-    for i in range(d):
-        for j in range(d):
-            a, b = order - i, order - j
-            Q[:, i, j] = q * q * dt ** (a + b + 1) / ((a + b + 1) * math.factorial(a) * math.factorial(b))
-    return Q
+    _, _, qc, qp = _TABLES[order]
+    return (q * q) * qc[None] * np.asarray(dt, float)[:, None, None] ** qp[None]

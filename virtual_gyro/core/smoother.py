@@ -48,7 +48,7 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     cov = cov + (eng.sigma_c ** 2) * np.eye(3)[None]
     biases = (Xs[e] @ eng.bias_full.reshape(3 * eng.n, -1).T).reshape(len(e), eng.n, 3) + eng.gyro_bias[None]
     return EstimateBatch(stamp_ns=causal.stamp_ns, omega=omega, omega_cov=cov, accel=causal.accel,
-                         accel_cov=causal.accel_cov, biases=biases)
+                         accel_cov=causal.accel_cov, biases=biases, bandwidth_hz=causal.bandwidth_hz)
 
 
 def backward_pass(eng: FusionEngine, stamps: np.ndarray, levels: np.ndarray, X: np.ndarray,

@@ -33,7 +33,7 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     """
     if params.rate_model == 'random_walk':
         params = replace(params, omega_noise_density=params.smooth_omega_noise_density)
-    eng = FusionEngine(cal, params)
+    eng = FusionEngine(cal, replace(params, output_delay_s=0.0))   # the whole record: no fixed lag
     eng.recorder = []
     causal = fuse_all(eng, series)
     if not eng.recorder or len(causal) == 0:

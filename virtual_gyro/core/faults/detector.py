@@ -219,7 +219,8 @@ class FaultDetector:
         rep_run = np.where(all3(g == self.g_prev), self.rep + 1, 0)
         if bool((rep_run + 1 >= self.stuck_k).any()):
             return False
-        ent = self._entry(np.ones(n, dtype=bool))
+        yes = np.ones(n, dtype=bool)
+        ent = self._entry(yes)
         lz = np.einsum('jab,jb->ja', self.info, zz)
         ref = np.einsum('kab,kb->ka', ent.A, lz.sum(axis=0)[None, :] - lz)
         r = zz - ref
@@ -236,7 +237,7 @@ class FaultDetector:
         if bool((quad(d, Si) > self.thr).any()):
             return False
         still = m2 <= ent.tr_C / (3.0 * cfg.window_samples)
-        yes, zero = np.ones(n, dtype=bool), np.zeros(n, dtype=np.int64)
+        zero = np.zeros(n, dtype=np.int64)
         # positional (the live steady state: keywords cost more than the record's use)
         commit.commit_epoch(self, Commit(s, t, g, zz, r, ref, yes, mot, still, yes, np.zeros(n, dtype=bool),
                                          rep_run, zero, zero, self.count + 1, ar, n))

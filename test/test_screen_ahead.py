@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -16,7 +16,7 @@ import pytest
 from virtual_gyro.core import screen_ahead as sa
 from virtual_gyro.core.detector_protocol import Detector, Screener
 from virtual_gyro.core.engine import FusionEngine
-from virtual_gyro.core.faults import inject_fault
+from virtual_gyro.core.faults import DetectorState, inject_fault
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.offline import (
@@ -60,10 +60,49 @@ def test_screen_ahead_equals_one_process(faulty_array) -> None:
     assert {'spike rejected', 'excluded', 'readmitted'} <= kinds, kinds
     assert two.faults.events == one.faults.events
     assert two.health() == one.health()
+    _assert_same_state(two.faults.export_state(), one.faults.export_state())
     np.testing.assert_array_equal(got.stamp_ns, want.stamp_ns)
     np.testing.assert_array_equal(got.omega, want.omega)
     np.testing.assert_array_equal(got.omega_cov, want.omega_cov)
     np.testing.assert_array_equal(got.biases, want.biases)
+
+
+def _assert_same_state(got: DetectorState, want: DetectorState) -> None:
+    for f in fields(DetectorState):
+        a, b = getattr(got, f.name), getattr(want, f.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        elif f.name == 'spike_hist':
+            assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), f.name
+        else:
+            assert a == b, f.name
+
+
+def test_the_state_record_holds_everything_screen_changes(faulty_array) -> None:
+    """Every attribute of the detector is either its configuration (set once by ``__init__``) or
+    a field of DetectorState; an imported state is a copy, and screening on from it repeats the
+    original's decisions."""
+    cal, ser = faulty_array
+    eng = FusionEngine(cal, FusionParams())
+    det = eng.faults
+    config = {'cfg', 'n', 'rot', 'cov', 'info', 'rate', 'drift_var', 'thr', 'thr_readmit', 'nb', 'stuck_k',
+              '_cache'}
+    assert set(vars(det)) - config == {f.name for f in fields(DetectorState)}
+    s, _st, g, a, body, starts = _merge(eng, [p[0] for p in screen_inputs(eng, ser)])
+    since = eng.order_state()
+    half, end = int(starts[len(starts) // 2]), int(starts[3 * len(starts) // 4])   # 140 s, 210 s: the NaN
+    det.screen(*eng.screen_input(s[:half], body[:half], g[:half], a[:half], since))
+    saved = det.export_state()
+    ok1, inf1 = det.screen(*eng.screen_input(s[half:end], body[half:end], g[half:end], a[half:end], since))
+    after = det.export_state()
+    assert len(after.events) > len(saved.events)     # the NaN exclusion and its readmission
+    det.reset()
+    det.import_state(saved)
+    assert det.status is not saved.status and det.ring is not saved.ring
+    ok2, inf2 = det.screen(*eng.screen_input(s[half:end], body[half:end], g[half:end], a[half:end], since))
+    np.testing.assert_array_equal(ok2, ok1)
+    np.testing.assert_array_equal(inf2, inf1)
+    _assert_same_state(det.export_state(), after)
 
 
 @pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 if TYPE_CHECKING:
-    from virtual_gyro.core.faults import FaultConfig
+    from virtual_gyro.core.faults import DetectorState, FaultConfig
 
 
 class ScreenInput(NamedTuple):
@@ -63,9 +63,9 @@ class Detector(Screener, Protocol):
         """Enough sensors (≥ 3) not excluded to tell which one is faulty."""
         ...
 
-    def export_state(self) -> dict:
-        """Everything the detector learned, picklable, for :meth:`import_state`."""
+    def export_state(self) -> DetectorState:
+        """Everything the detector learned, a picklable copy, for :meth:`import_state`."""
         ...
 
-    def import_state(self, state: dict) -> None:
+    def import_state(self, state: DetectorState) -> None:
         """Take over a state from :meth:`export_state` of a detector of the same configuration."""

@@ -25,6 +25,7 @@ from virtual_gyro.forked import start_child, stop_child
 
 if TYPE_CHECKING:
     from virtual_gyro.core.engine import FusionEngine
+    from virtual_gyro.core.faults import DetectorState
 
 
 class ScreenAheadFailed(RuntimeError):
@@ -68,7 +69,7 @@ class Remote:
         inf[msg[3]] = msg[4]
         return ok, inf
 
-    def final_state(self) -> dict:
+    def final_state(self) -> DetectorState:
         """The child's detector state after the last chunk (for ``Detector.import_state``)."""
         msg = self._recv()
         if msg[0] != 'done':

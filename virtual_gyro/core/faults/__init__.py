@@ -76,7 +76,7 @@ allowance → covariances → baseline → tests → decision), :mod:`.commit` (
 from virtual_gyro.core.faults.detector import FaultDetector
 from virtual_gyro.core.faults.inject import FAULT_KINDS, inject_fault
 from virtual_gyro.core.faults.numerics import ewma_fixed as _ewma_fixed
-from virtual_gyro.core.faults.records import EXCLUDED, OK, STATUS_NAMES, SUSPECT, FaultConfig
+from virtual_gyro.core.faults.records import EXCLUDED, OK, STATUS_NAMES, SUSPECT, DetectorState, FaultConfig
 
-__all__ = ['EXCLUDED', 'FAULT_KINDS', 'OK', 'STATUS_NAMES', 'SUSPECT', 'FaultConfig',
+__all__ = ['EXCLUDED', 'FAULT_KINDS', 'OK', 'STATUS_NAMES', 'SUSPECT', 'DetectorState', 'FaultConfig',
            'FaultDetector', '_ewma_fixed', 'inject_fault']

@@ -17,6 +17,7 @@ from virtual_gyro.core.faults.records import (
     SUSPECT,
     Commit,
     Decision,
+    DetectorState,
     Entry,
     FaultConfig,
     Runs,
@@ -220,7 +221,7 @@ class FaultDetector:
         if bool((rep_run + 1 >= self.stuck_k).any()):
             return False
         yes = np.ones(n, dtype=bool)
-        ent = self._entry(yes)
+        ent = self.entry(yes)
         lz = np.einsum('jab,jb->ja', self.info, zz)
         ref = np.einsum('kab,kb->ka', ent.A, lz.sum(axis=0)[None, :] - lz)
         r = zz - ref
@@ -319,7 +320,7 @@ class FaultDetector:
 
     # ------------------------------------------------------------------ cached matrices
 
-    def _entry(self, act: np.ndarray) -> Entry:
+    def entry(self, act: np.ndarray) -> Entry:
         """Per sensor, for this set of active (and seen) sensors: A_i = (Σ_{j≠i} Λ_j)⁻¹, the
         synchronous residual covariance C_i and C_i⁻¹, whether i has a reference, and the inverse
         of the full-window covariance. Computed as the per-sample path does, then cached."""
@@ -364,11 +365,50 @@ class FaultDetector:
 
     # ------------------------------------------------------------------ state transfer
 
-    def export_state(self) -> dict:
-        """Everything :meth:`screen` learned (status, counters, events, windows, baselines; not the
-        per-call scratch), picklable: for :meth:`import_state` in another process (screen_ahead)."""
-        return {k: v for k, v in vars(self).items() if k != '_bad'}
+    def export_state(self) -> DetectorState:
+        """Everything :meth:`screen` learned (status, counters, events, windows, baselines), copied:
+        for :meth:`import_state` in another process (screen_ahead)."""
+        return DetectorState(
+            status=self.status.copy(), reason=tuple(self.reason), since=self.since.copy(),
+            exclusions=self.exclusions.copy(), rejected=self.rejected.copy(), saturated=self.saturated.copy(),
+            z_last=self.z_last.copy(), t_last=self.t_last.copy(), seen=self.seen.copy(),
+            ref_last=self.ref_last.copy(), tref_last=self.tref_last.copy(),
+            ring=self.ring.copy(), ring_m=self.ring_m.copy(), rlen=self.rlen.copy(), rhead=self.rhead.copy(),
+            rsum=self.rsum.copy(), rsum_m=self.rsum_m.copy(),
+            base=self.base.copy(), base_cnt=self.base_cnt.copy(),
+            g_prev=self.g_prev.copy(), rep=self.rep.copy(), sat_run=self.sat_run.copy(),
+            good_run=self.good_run.copy(), spike_hist=tuple(h.copy() for h in self.spike_hist),
+            count=self.count.copy(), unisolated_alarms=int(self.unisolated_alarms),
+            quiet_epochs=int(self.quiet_epochs), inflation=self.inflation.copy(), events=tuple(self.events))
 
-    def import_state(self, state: dict) -> None:
-        """Take over the state of :meth:`export_state` of a detector of the same configuration."""
-        vars(self).update(state)
+    def import_state(self, state: DetectorState) -> None:
+        """Take over (a copy of) the state of :meth:`export_state` of a detector of the same configuration."""
+        self.status = state.status.copy()
+        self.reason = list(state.reason)
+        self.since = state.since.copy()
+        self.exclusions = state.exclusions.copy()
+        self.rejected = state.rejected.copy()
+        self.saturated = state.saturated.copy()
+        self.z_last = state.z_last.copy()
+        self.t_last = state.t_last.copy()
+        self.seen = state.seen.copy()
+        self.ref_last = state.ref_last.copy()
+        self.tref_last = state.tref_last.copy()
+        self.ring = state.ring.copy()
+        self.ring_m = state.ring_m.copy()
+        self.rlen = state.rlen.copy()
+        self.rhead = state.rhead.copy()
+        self.rsum = state.rsum.copy()
+        self.rsum_m = state.rsum_m.copy()
+        self.base = state.base.copy()
+        self.base_cnt = state.base_cnt.copy()
+        self.g_prev = state.g_prev.copy()
+        self.rep = state.rep.copy()
+        self.sat_run = state.sat_run.copy()
+        self.good_run = state.good_run.copy()
+        self.spike_hist = [h.copy() for h in state.spike_hist]
+        self.count = state.count.copy()
+        self.unisolated_alarms = state.unisolated_alarms
+        self.quiet_epochs = state.quiet_epochs
+        self.inflation = state.inflation.copy()
+        self.events = list(state.events)

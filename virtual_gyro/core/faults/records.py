@@ -164,3 +164,41 @@ class Commit(NamedTuple):
     cnt: np.ndarray
     win_rows: np.ndarray | list[np.ndarray]
     e0: int
+
+
+@dataclass(frozen=True)
+class DetectorState:
+    """Everything :meth:`FaultDetector.screen` learned (per sensor: N rows), not its configuration,
+    matrices or cache: what :meth:`FaultDetector.export_state` hands to another process
+    (screen_ahead) and :meth:`FaultDetector.import_state` takes over. Picklable; its arrays are
+    copies, never the detector's own."""
+
+    status: np.ndarray       # (N,) OK / EXCLUDED / SUSPECT
+    reason: tuple[str, ...]  # the test that excluded (or made suspect) each sensor; '' when ok
+    since: np.ndarray        # (N,) body stamp of the exclusion (ns); -1 when ok
+    exclusions: np.ndarray   # (N,) counters: exclusions, spike-rejected and saturated samples
+    rejected: np.ndarray
+    saturated: np.ndarray
+    z_last: np.ndarray       # (N, 3) each sensor's latest usable body-frame reading, its stamp, heard of
+    t_last: np.ndarray
+    seen: np.ndarray
+    ref_last: np.ndarray     # (N, 3) the previous reference ẑ_¬i, its stamp
+    tref_last: np.ndarray
+    ring: np.ndarray         # (N, W, 3) the window ring of residuals, (N, W) their motion allowances
+    ring_m: np.ndarray
+    rlen: np.ndarray         # (N,) ring fill and head
+    rhead: np.ndarray
+    rsum: np.ndarray         # (N, 3), (N,) the ring's running sums
+    rsum_m: np.ndarray
+    base: np.ndarray         # (N, 3) the residual baseline and its sample count
+    base_cnt: np.ndarray
+    g_prev: np.ndarray       # (N, 3) the previous raw reading (stuck test)
+    rep: np.ndarray          # (N,) run lengths: repeats, saturated, consistent (readmission)
+    sat_run: np.ndarray
+    good_run: np.ndarray
+    spike_hist: tuple[np.ndarray, ...]   # per sensor: sample counters of its spikes in the window
+    count: np.ndarray        # (N,) samples seen
+    unisolated_alarms: int
+    quiet_epochs: int
+    inflation: np.ndarray    # (3,) the last published covariance inflation
+    events: tuple[tuple[int, int, str], ...]   # (stamp, sensor, what), last 1000

@@ -101,7 +101,7 @@ def gather_one_epoch(det: FaultDetector, blk: Samples, use: np.ndarray) -> Gathe
     Sc[su] = True
     act_c = (det.status != EXCLUDED) & Sc
     others = act_c[None, :] & (np.arange(n)[None, :] != s[:, None])
-    ent = det._entry(act_c)
+    ent = det.entry(act_c)
     lz = np.einsum('jab,jb->ja', det.info, np.where(act_c[:, None], Zc, 0.0))
     info_z = lz.sum(axis=0)[None, :] - lz[s]
     age = np.where(others, t[0] - Tc[None, :], 0).max(axis=1) * 1e-9
@@ -116,7 +116,7 @@ def gather_sync(det: FaultDetector, blk: Samples, width: int) -> Gathered:
     B = s.size
     act_c = np.zeros(det.n, dtype=bool)
     act_c[s[:width]] = True
-    ent = det._entry(act_c)
+    ent = det.entry(act_c)
     zg = zz.reshape(-1, width, 3)
     lz = np.empty_like(zg)
     cols = s[:width].tolist()
@@ -177,7 +177,7 @@ def _reference_matrices(det: FaultDetector, s: np.ndarray, seen: np.ndarray
     act = (det.status != EXCLUDED)[None, :] & seen
     others = act.copy()
     others[np.arange(B), s] = False
-    ent = det._entry(act[0]) if bool((act == act[0]).all()) else None
+    ent = det.entry(act[0]) if bool((act == act[0]).all()) else None
     if ent is not None:
         return ent, ent.A[s], ent.has_ref[s], others
     L = np.einsum('kj,jab->kab', others.astype(float), det.info)

@@ -46,6 +46,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING, NamedTuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
@@ -61,6 +62,9 @@ from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.core.topic_match import SensorInput, match_inputs
 from virtual_gyro.errors import UserError
 from virtual_gyro.forked import start_child, stop_child
+
+if TYPE_CHECKING:
+    from virtual_gyro.core.engine_health import EngineHealth
 
 PROG = 'fuse_bag'
 TRUTH_TOPIC = '/truth/imu'
@@ -328,16 +332,61 @@ def covariance_coverage(out: EstimateBatch, truth: ImuSeries) -> float:
     return float(np.mean(np.abs(err) > 3 * sig))
 
 
+class _Loaded(NamedTuple):
+    """What :func:`_load` read: the configuration and the bag's series."""
+
+    cal: Calibration
+    params: FusionParams
+    inputs: list[SensorInput]      # per calibration sensor: its topic, whether remapped
+    series: list[ImuSeries]        # per calibration sensor
+    truth: ImuSeries | None        # the bag's /truth/imu, if any
+    show: bool                     # progress bars
+
+
+class _Fused(NamedTuple):
+    """What :func:`_fuse` produced."""
+
+    engine: FusionEngine
+    fused: dict[str, EstimateBatch]    # 'fused' (and 'fused+smooth'): the table's rows
+    final: EstimateBatch               # what is written: the smoothed estimates with --smooth
+    elapsed: float                     # s, filter (and smoother)
+    pending_rows: Callable[[], list]   # the inputs' table rows (a forked child's)
+
+
 def _main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == 'predict':
         return _predict_main(argv[1:])
+    args = _parse(argv)
+    cal, params = _load_config(args)
+    _check_paths(args)
+    timer = _Timer()
+    ld = _load(args, cal, params, timer)
+    fu = _fuse(args, ld, timer)
+    _write(args, ld, fu)
+    timer('write')
+    _report(args, ld, fu, timer)
+    timer('report/plot')
+    timer.done()
+    return 0
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if not (math.isfinite(args.bias_rate) and args.bias_rate >= 0):
         raise UserError(f'--bias-rate must be >= 0, got {args.bias_rate:g}')
+    return args
+
+
+def _load_config(args: argparse.Namespace) -> tuple[Calibration, FusionParams]:
     cal = load_calibration(args.calibration)
     params = load_params(args.params)
     params.check_calibration(cal, args.params or 'params')
+    return cal, params
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """The input exists; the output bag, report and plot can be written (probed before any work)."""
     if not Path(args.inp).exists():
         raise UserError(f'{args.inp}: input bag not found')
     if Path(args.out).absolute() == Path(args.inp).absolute():
@@ -351,7 +400,11 @@ def _main(argv: Sequence[str] | None = None) -> int:
     for opt, what in ((args.report, 'report'), (args.plot, 'plot')):
         if opt:
             check_writable(opt, what)
-    from virtual_gyro.io.bag import list_imu_topics, read_imu_bag, write_imu_bag
+
+
+def _load(args: argparse.Namespace, cal: Calibration, params: FusionParams, timer: _Timer) -> _Loaded:
+    """Read the calibration sensors' topics (and the truth topic, if the bag has one)."""
+    from virtual_gyro.io.bag import list_imu_topics, read_imu_bag
 
     bag_topics = list_imu_topics(args.inp)
     inputs = resolve_topics(cal, bag_topics, args.topics, args.inp)
@@ -359,19 +412,22 @@ def _main(argv: Sequence[str] | None = None) -> int:
     want = topics + ([TRUTH_TOPIC] if TRUTH_TOPIC in bag_topics and TRUTH_TOPIC not in topics else [])
     total = sum(bag_topics[t] for t in want)
     show = not args.no_progress and total > 200_000
-    timer = _Timer()
     data = read_imu_bag(args.inp, want, progress=show, fields=('stamp', 'gyro', 'accel'))
     timer('read')
-    series = [data[t] for t in topics]
-    truth = data.get(TRUTH_TOPIC)
+    return _Loaded(cal, params, inputs, [data[t] for t in topics], data.get(TRUTH_TOPIC), show)
+
+
+def _fuse(args: argparse.Namespace, ld: _Loaded, timer: _Timer) -> _Fused:
+    """Filter (and smooth) the series; the inputs' table rows start meanwhile in a forked child."""
+    cal, params, series = ld.cal, ld.params, ld.series
     engine = FusionEngine(cal, params)
     for i, s in enumerate(series):   # a remapped input: its frame_id is the hint that it is right
-        if inputs[i].remapped and s.frame_id and s.frame_id != cal.sensors[i].name:
+        if ld.inputs[i].remapped and s.frame_id and s.frame_id != cal.sensors[i].name:
             engine.warn(f'{s.topic}: frame_id {s.frame_id!r} does not match the calibration '
                         f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused as remapped')
-    pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
+    pending_rows = start_input_rows(engine, series, ld.truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
-    out = fuse_all(engine, series, progress=Progress('fuse', show), screen_ahead=_may_fork())
+    out = fuse_all(engine, series, progress=Progress('fuse', ld.show), screen_ahead=_may_fork())
     timer('filter')
     if len(out) == 0:
         raise UserError(f'{args.inp}: no fused estimate (no sample of the reference sensor '
@@ -385,53 +441,76 @@ def _main(argv: Sequence[str] | None = None) -> int:
     elapsed = time.monotonic() - t0
     if not (np.isfinite(final.omega).all() and np.isfinite(final.omega_cov).all()):
         raise UserError(f'{args.inp}: the filter produced non-finite values; check the calibration')
-    frames = [s.frame_id for s in series]
-    write_imu_bag(args.out, [fused_series(final, args.output_topic, args.frame_id)],
-                  vectors=bias_series(final, cal, frames, args.bias_rate), storage=args.storage)
-    from virtual_gyro.tools.fusion_report import improvement_line, plot_fusion, table_text
-    timer('write')
-    rows, frows = pending_rows(), fused_rows(engine, fused, truth, curve=bool(args.plot))
+    return _Fused(engine, fused, final, elapsed, pending_rows)
+
+
+def _write(args: argparse.Namespace, ld: _Loaded, fu: _Fused) -> None:
+    """The output bag: the fused Imu topic and the per-sensor bias topics."""
+    from virtual_gyro.io.bag import write_imu_bag
+
+    frames = [s.frame_id for s in ld.series]
+    write_imu_bag(args.out, [fused_series(fu.final, args.output_topic, args.frame_id)],
+                  vectors=bias_series(fu.final, ld.cal, frames, args.bias_rate), storage=args.storage)
+
+
+def _report(args: argparse.Namespace, ld: _Loaded, fu: _Fused, timer: _Timer) -> None:
+    """The table and summary lines (printed unless --quiet), the --report file and the --plot."""
+    from virtual_gyro.tools.fusion_report import table_text
+
+    rows, frows = fu.pending_rows(), fused_rows(fu.engine, fu.fused, ld.truth, curve=bool(args.plot))
     timer('table')
-    from virtual_gyro.tools.fusion_report import fault_lines
-    health = engine.health_record()
+    health = fu.engine.health_record()
     for r, hs in zip(rows, health.sensors, strict=True):
         if hs.exclusions or hs.fault != 'ok':
             r.name = f'{r.name} (excl. {hs.exclusions}×)' if hs.exclusions else f'{r.name} (suspect)'
     text = table_text(rows + frows)
-    extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
-    h = health.filter
-    extra.append(f'{len(final)} estimates on {args.output_topic} -> {args.out}; filter {elapsed:.2f} s '
-                 f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
-                 f'steady-state fast path); common-mode allowance σ_c = '
-                 f'{engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
-    if truth is not None:
-        for name, o in fused.items():
-            extra.append(f'{name}: |error| > 3σ in {100 * covariance_coverage(o, truth):.2f}% of samples')
+    extra = _summary_lines(args, ld, fu, health, rows, frows)
     if not args.quiet:
         print(text)
         print('\n'.join(e for e in extra if e))
     if args.report:
-        from virtual_gyro.tools.fusion_report import table_text as tt
-        md = [f'# fuse_bag report: {args.inp}', '', tt(rows + frows, markdown=True), '']
+        md = [f'# fuse_bag report: {args.inp}', '', table_text(rows + frows, markdown=True), '']
         md += [f'- {e}' for e in extra if e]
         md += ['', '## Health', '', '```', yaml.safe_dump(health.as_dict(), sort_keys=False), '```', '']
         write_text_atomic(args.report, '\n'.join(md))
     if args.plot:
-        ref = params.reference_sensor
-        s0 = series[ref]
-        yb = (s0.gyro - engine.gyro_bias[ref]) @ engine.model.rot[ref].T
-        tb = (engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns) - final.stamp_ns[0]) * 1e-9
-        to = (final.stamp_ns - final.stamp_ns[0]) * 1e-9
-        tt_, yt, err, err_in = None, None, None, None
-        if truth is not None:
-            tt_ = (truth.stamp_ns - final.stamp_ns[0]) * 1e-9
-            yt = truth.gyro
-            err = final.omega - interp_truth(truth, final.stamp_ns)
-            err_in = yb - interp_truth(truth, engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns))
-        plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err, err_in)
-    timer('report/plot')
-    timer.done()
-    return 0
+        _plot(args, ld, fu, rows, frows)
+
+
+def _summary_lines(args: argparse.Namespace, ld: _Loaded, fu: _Fused, health: EngineHealth,
+                   rows: list, frows: list) -> list[str]:
+    """Below the table: the improvement, the faults, the output and the filter's cost, the 3σ coverage."""
+    from virtual_gyro.tools.fusion_report import fault_lines, improvement_line
+
+    extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
+    h = health.filter
+    extra.append(f'{len(fu.final)} estimates on {args.output_topic} -> {args.out}; filter {fu.elapsed:.2f} s '
+                 f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
+                 f'steady-state fast path); common-mode allowance σ_c = '
+                 f'{fu.engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
+    if ld.truth is not None:
+        for name, o in fu.fused.items():
+            extra.append(f'{name}: |error| > 3σ in {100 * covariance_coverage(o, ld.truth):.2f}% of samples')
+    return extra
+
+
+def _plot(args: argparse.Namespace, ld: _Loaded, fu: _Fused, rows: list, frows: list) -> None:
+    """--plot: the reference sensor (body frame, bias removed) and the fused rate (errors, with a truth)."""
+    from virtual_gyro.tools.fusion_report import plot_fusion
+
+    engine, final, truth = fu.engine, fu.final, ld.truth
+    ref = ld.params.reference_sensor
+    s0 = ld.series[ref]
+    yb = (s0.gyro - engine.gyro_bias[ref]) @ engine.model.rot[ref].T
+    tb = (engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns) - final.stamp_ns[0]) * 1e-9
+    to = (final.stamp_ns - final.stamp_ns[0]) * 1e-9
+    tt_, yt, err, err_in = None, None, None, None
+    if truth is not None:
+        tt_ = (truth.stamp_ns - final.stamp_ns[0]) * 1e-9
+        yt = truth.gyro
+        err = final.omega - interp_truth(truth, final.stamp_ns)
+        err_in = yb - interp_truth(truth, engine.body_stamp(np.full(len(s0), ref), s0.stamp_ns))
+    plot_fusion(args.plot, rows, frows, tb, yb, to, final.omega, tt_, yt, err, err_in)
 
 
 def build_predict_parser() -> argparse.ArgumentParser:

@@ -787,9 +787,9 @@ DOC = [
      'an RMS error of {dynamic_rms_paper} °/h; ours lags {dynamic_lag_ours} ms (RMS {dynamic_rms_ours} °/h, '
      'the live plain mean of the latest samples {dynamic_rms_plain mean} °/h, the offline RTS smoother '
      '{dynamic_rms_ours + RTS} °/h). With these asynchronous sensors (2 rates, different phases) the '
-     'default random-walk rate model follows the freshest sample and is barely better than the best '
-     'single gyro ({dynamic_rms_best single} °/h); the angular-acceleration state '
-     '(`rate_model: acceleration`) uses the older samples and reaches {dynamic_rms_ours, α state} °/h. '
+     'default jerk state with its adaptive bandwidth uses the older samples of every sensor (the best '
+     'single gyro: {dynamic_rms_best single} °/h; the angular-acceleration state with the former fixed '
+     'jerk noise, `rate_model: acceleration`: {dynamic_rms_ours, α state} °/h). '
      'With unequal, correlated drift the fused rate random walk is '
      '{drift_K_ours, no fault detection} °/h/√h against the limit (1ᵀQ⁻¹1)^-½ = {drift_K_limit} and '
      '{drift_K_plain mean} for the plain mean; with the default fault screening on, it is {drift_K_ours} '
@@ -799,6 +799,11 @@ DOC = [
      '{fault_after_ours, no fault detection} °/h); ours, with the fault detection of issue 6, excludes the '
      'gyro {fault_delay_ms} ms after the step (RMS error {fault_after_ours} °/h).',
      ['static_methods', 'dynamic_methods', 'drift_methods', 'fault_methods']),
+    ('In motion: the motion model and its adaptive bandwidth',
+     'bench/motion.py (issue 15): simulated arrays with the calibration\'s true noise terms and the '
+     'default parameters, against the non-causal mean of the linearly interpolated sensors and the best '
+     'single gyro at its own samples. The model and the adaptation: docs/theory.md, "The motion model".',
+     ['motion']),
     ('Allan deviation against allantools, and speed',
      'Each speed row is a ratio to a baseline timed in the same run, on the same data, collected from the '
      'output of the bench scripts (kept beside the tables as `docs/results/bench_*.txt`).',

@@ -2,8 +2,8 @@
 # The same names as the filter block of fusion_node's config/virtual_gyro.yaml. SI units unless the key
 # carries a unit suffix from virtual_gyro/core/units.py (e.g. common_mode_bias_stddev_deg_per_h: 0.5).
 # A ROS-style file (node: {ros__parameters: {...}}) is accepted too; only these keys are read from it.
-# omega_noise_density: 0.0001     # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-4 (rate_model jerk),
-                                  #   1e-3 (acceleration), 0.1 (random_walk; fuse_bag predict prints bandwidth and lag)
+# omega_noise_density: 0.001      # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-3 beside the motion states,
+                                  #   0.1 with rate_model: random_walk (fuse_bag predict prints bandwidth and lag)
 output_mode: reference            # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
 reference_sensor: 0               # index into the calibration's sensors (output_mode: reference)
 output_rate_hz: 100.0             # Hz, body clock (output_mode: rate)

@@ -25,7 +25,7 @@
     executor: auto                  # events = rclpy.experimental.EventsExecutor (C++ event loop: ~3x less CPU per message); single_threaded = rclpy's SingleThreadedExecutor; auto = events, or single_threaded with use_sim_time (the EventsExecutor's timers misfire on /clock), switching to single_threaded when the input overruns the node (in 5 of 6 s its thread hardly idles, >= 90% running or runnable, and > 25% of the messages are lost: the EventsExecutor's event queue grows without bound then) (read-only)
     # ---- the filter (FusionParams; the same keys and defaults as config/fusion.yaml for fuse_bag --params;
     #      validated by FusionParams.from_dict; a change at runtime restarts the filter)
-    # omega_noise_density: 0.0001   # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-4 (rate_model jerk), 1e-3 (acceleration), 0.1 (random_walk)
+    # omega_noise_density: 0.001    # rad/s^2/sqrt(Hz): the rate's own random walk; unset = 1e-3 beside the motion states (rate_model jerk or acceleration), 0.1 for random_walk
     output_mode: reference          # reference = one estimate per sample of reference_sensor; rate = estimates on the grid k/output_rate_hz
     reference_sensor: 0             # index into the calibration's sensors (output_mode: reference)
     output_rate_hz: 100.0           # Hz, body clock (output_mode: rate)

@@ -99,7 +99,8 @@ def test_left_alone_without_intervals_upper_bounds_or_few_sensors(base_cal) -> N
 def test_paper_reproduction_with_the_identified_calibration() -> None:
     """1 h Table-1 array (bench/results.py's static section): calibrate, then fuse. The fused 1-s
     bias stability (1 h: 3600 windows × 3 axes, 0.7 % relative std) meets ≤ 1.1 × mean/4 with
-    pooling (7.87 °/h against 8.03 measured) and misses it without (8.25), on this seed."""
+    pooling (7.94 °/h against 8.02 measured, the jerk model; 7.89 with the random-walk rate model) and
+    is better than without pooling, on this seed."""
     sim = simulate_array(SimulationConfig.from_dict({'duration_s': 3600.0, 'sensor_count': 16}), seed=0)
     cal = calibrate(sim.sensors).calibration
     fused = {}

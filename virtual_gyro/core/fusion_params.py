@@ -25,7 +25,7 @@ DEFAULT_ACCEL_NOISE_DENSITY = 2e-3  # m/s²/√Hz (≈ 200 µg/√Hz)
 
 
 #: rad/s²/√Hz: ``omega_noise_density`` when not given, per rate model
-DEFAULT_OMEGA_NOISE = {'random_walk': 0.1, 'acceleration': 1e-3, 'jerk': 1e-4}
+DEFAULT_OMEGA_NOISE = {'random_walk': 0.1, 'acceleration': 1e-3, 'jerk': 1e-3}
 #: the adaptive bandwidth's ladder of the drive density (core/bandwidth.py) when
 #: ``motion_noise_range`` is empty: jerk (rad/s³/√Hz) for 'acceleration', snap (rad/s⁴/√Hz) for 'jerk'
 DEFAULT_MOTION_NOISE_RANGE = {'acceleration': (1e-3, 1e3), 'jerk': (1e-2, 1e4)}

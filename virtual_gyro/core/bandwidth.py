@@ -18,9 +18,11 @@ hold).
 
 q_j is a property of the motion, not of the sensors, so the level that explains the sensors best is
 the one for the full filter too. The bank is a function of the accepted samples only (not of the
-main filter's state) and runs sample by sample in order, and a grid bin is decided once a later
-sample is in: live and offline, and any batching of the same samples, choose alike (to the bit).
-No scipy: its import would cost the node seconds of start-up.
+main filter's state) and runs over the samples in order (BLOCK samples at a time, the same to
+rounding, ~1e-16, as one by one), and a grid bin is decided once a later sample is in: live and
+offline, and any batching of the same samples, choose alike (a decision could differ only if a
+score difference fell within rounding of the threshold). No scipy: its import would cost the node
+seconds of start-up.
 """
 
 from __future__ import annotations
@@ -36,18 +38,29 @@ from virtual_gyro.core.motion import drive_cov, taylor_phi
 STEP = 2.0
 #: the window's likelihood ratio of the best level over the one in force that moves the level
 SWITCH_RATIO = 100.0
-#: the bank runs on at most this many sensors (the first ones; their evidence adds up)
+#: the bank runs on at most this many sensors (the most informative; their evidence adds up)
 BANK_SENSORS = 2
+#: samples per block of the bank's vectorized recursion, bins per block of the score window
+BLOCK = 32
+WINDOW_BLOCK = 64
 
 
 @dataclass(frozen=True)
 class SensorBank:
-    """One bank sensor's level filters: the steady-state gains and innovation variances."""
+    """One bank sensor's level filters (steady-state, per level L and body axis) as block maps.
+
+    With A = (I − KH)Φ and c = HΦ, over a block of m ≤ B samples from the state x before it:
+    the predictions ẑ_k = c A^k x + Σ_{j<k} c A^{k−1−j} K z_j and the state after it
+    A^m x + Σ_j A^{m−1−j} K z_j: the recursion x = A x + K z evaluated B samples at a time.
+    """
 
     sensor: int
-    phi_t: np.ndarray         # (d, d) Φᵀ over the sensor's nominal period (d = order + 1)
-    gain: np.ndarray          # (L, 3, d) per level and body axis
+    gain: np.ndarray          # (L, 3, d) K per level and body axis (d = order + 1)
     S: np.ndarray             # (L, 3) innovation variances
+    pred_x: np.ndarray        # (B, L, 3, d) c A^k
+    pred_z: np.ndarray        # (B, B, L, 3) c A^(k−1−j) K for j < k, else 0
+    power: np.ndarray         # (B + 1, L, 3, d, d) A^m
+    carry: np.ndarray         # (B + 1, B, L, 3, d) A^(m−1−j) K for j < m, else 0
 
 
 @dataclass
@@ -114,6 +127,11 @@ class BandwidthSelector:
         #: the window's effective number of bins, (1 + λ)/(1 − λ)
         self.n_eff = (1 + self.decay) / (1 - self.decay)
         self.start = self.level_of(q_start)
+        k = np.arange(WINDOW_BLOCK)
+        lam, w = self.decay, 1.0 - self.decay
+        tri = np.where(k[:, None] >= k[None, :], w * lam ** np.maximum(k[:, None] - k[None, :], 0), 0.0)
+        #: the window over a block: s_{b0+i} = λ^(i+1) s_{b0-1} + Σ_{j≤i} (1 − λ) λ^(i−j) ℓ_{b0+j}
+        self._window_maps = (tri, lam ** (k + 1.0))
         self.reset()
 
     def _sensor_bank(self, i: int, h: float, q_nu: float, var: np.ndarray) -> SensorBank:
@@ -123,7 +141,7 @@ class BandwidthSelector:
         for lv, q in enumerate(self.q):
             for a in range(3):
                 gain[lv, a], S[lv, a] = steady_state(h, self.order, q, q_nu, float(var[a]))
-        return SensorBank(i, taylor_phi(h, self.order).T.copy(), gain, S)
+        return _block_maps(i, taylor_phi(h, self.order), gain, S)
 
     @property
     def levels(self) -> int:
@@ -192,40 +210,117 @@ class BandwidthSelector:
         return np.concatenate(ts), np.concatenate(lls)
 
     def _innovations(self, bank: SensorBank, z: np.ndarray) -> np.ndarray:
-        """The level filters' one-step innovations on a sensor's samples, in order: x⁻ = Φx,
-        e = z − x⁻_ν, x = x⁻ + K e (each level and axis at once)."""
+        """The level filters' one-step innovations e = z − ẑ on a sensor's samples, in order,
+        BLOCK samples at a time (SensorBank); the state carries over to the next call."""
         st = self.state
         x = st.x.get(bank.sensor)
         if x is None:                       # start every level at the first sample, at rest
             x = np.zeros(bank.gain.shape)
             x[..., 0] = z[0]
-        out = np.empty((z.shape[0],) + bank.S.shape)
-        phi_t, gain = bank.phi_t, bank.gain
-        for k in range(z.shape[0]):
-            xp = x @ phi_t
-            e = z[k] - xp[..., 0]
-            out[k] = e
-            x = xp + gain * e[..., None]
+        M = z.shape[0]
+        out = np.empty((M,) + bank.S.shape)
+        full = M // BLOCK
+        if full:
+            Zb = z[:full * BLOCK].reshape(full, BLOCK, 3)
+            U = _per_axis(Zb, bank.carry[BLOCK])                   # (full, L, 3, d)
+            X0 = np.empty((full,) + x.shape)
+            AB = bank.power[BLOCK]
+            for b in range(full):           # the block-start states, one block after the other
+                X0[b] = x
+                x = np.einsum('Lade,Lae->Lad', AB, x) + U[b]
+            pred = np.einsum('kLad,bLad->bkLa', bank.pred_x, X0) + _per_axis(Zb, bank.pred_z)
+            out[:full * BLOCK] = (Zb[:, :, None, :] - pred).reshape(full * BLOCK, *bank.S.shape)
+        m = M - full * BLOCK
+        if m:
+            zr = z[full * BLOCK:]
+            pred = (np.einsum('kLad,Lad->kLa', bank.pred_x[:m], x)
+                    + np.einsum('kjLa,ja->kLa', bank.pred_z[:m, :m], zr))
+            out[full * BLOCK:] = zr[:, None, :] - pred
+            x = (np.einsum('Lade,Lae->Lad', bank.power[m], x)
+                 + np.einsum('jLad,ja->Lad', bank.carry[m, :m], zr))
         st.x[bank.sensor] = x
         return out
 
     def _decide(self, per_bin: np.ndarray) -> np.ndarray:
         """The windowed score s_b = λ s_{b-1} + (1 − λ) ℓ_b per level, and the level after each
         bin: move to the best when its window likelihood ratio over the level in force exceeds
-        SWITCH_RATIO, once the window has filled (1 − 1/e)."""
+        SWITCH_RATIO, once the window has filled (1 − 1/e). Vectorized between switches."""
         st = self.state
+        n = per_bin.shape[0]
+        score0 = np.zeros(self.levels) if st.score is None else st.score
+        S = self._window(score0, per_bin)
+        filled = 1.0 - (1.0 - st.filled) * self.decay ** np.arange(1, n + 1)
+        best = np.argmax(S, axis=1)
         threshold = math.log(SWITCH_RATIO) / self.n_eff
-        out = np.empty(per_bin.shape[0], np.int64)
-        lam, w = self.decay, 1.0 - self.decay
-        score = np.zeros(self.levels) if st.score is None else st.score
-        level, filled = st.level, st.filled
-        for j in range(per_bin.shape[0]):
-            score = lam * score + w * per_bin[j]
-            filled += w * (1.0 - filled)
-            b = int(np.argmax(score))
-            if b != level and filled > 0.63 and score[b] - score[level] > threshold:
-                level = b
-                st.changes += 1
-            out[j] = level
-        st.score, st.level, st.filled = score, level, filled
+        rows = np.arange(n)
+        out = np.empty(n, np.int64)
+        level, p = st.level, 0
+        while p < n:
+            margin = S[p:][rows[:n - p], best[p:]] - S[p:, level]
+            cond = (best[p:] != level) & (filled[p:] > 0.63) & (margin > threshold)
+            hit = np.flatnonzero(cond)
+            if not hit.size:
+                out[p:] = level
+                break
+            k = p + int(hit[0])
+            out[p:k] = level
+            level = int(best[k])
+            out[k] = level
+            st.changes += 1
+            p = k + 1
+        st.score, st.level, st.filled = S[-1].copy(), level, float(filled[-1])
         return out
+
+    def _window(self, s0: np.ndarray, per_bin: np.ndarray) -> np.ndarray:
+        """s_b = λ s_{b-1} + (1 − λ) ℓ_b for every bin, WINDOW_BLOCK bins at a time."""
+        n = per_bin.shape[0]
+        out = np.empty_like(per_bin)
+        tri, lam_pow = self._window_maps
+        s = s0
+        for b0 in range(0, n, WINDOW_BLOCK):
+            blk = per_bin[b0:b0 + WINDOW_BLOCK]
+            m = blk.shape[0]
+            out[b0:b0 + m] = lam_pow[:m, None] * s[None, :] + tri[:m, :m] @ blk
+            s = out[b0 + m - 1]
+        return out
+
+
+def _block_maps(i: int, Phi: np.ndarray, gain: np.ndarray, S: np.ndarray) -> SensorBank:
+    """The block maps of SensorBank from Φ and the gains K (L, 3, d)."""
+    L, _, d = gain.shape
+    c = Phi[0]                                                   # HΦ
+    A = np.eye(d) - gain[..., :, None] * np.eye(d)[0]           # I − K H
+    A = A @ Phi                                                  # (L, 3, d, d)
+    power = np.empty((BLOCK + 1, L, 3, d, d))
+    power[0] = np.eye(d)
+    for m in range(1, BLOCK + 1):
+        power[m] = A @ power[m - 1]
+    pred_x = np.einsum('e,kLaed->kLad', c, power[:BLOCK])       # c A^k
+    AK = np.einsum('mLade,Lae->mLad', power, gain)               # A^m K
+    pred_z = np.zeros((BLOCK, BLOCK, L, 3))
+    carry = np.zeros((BLOCK + 1, BLOCK, L, 3, d))
+    for k in range(BLOCK + 1):
+        for j in range(k):
+            if k < BLOCK:
+                pred_z[k, j] = np.einsum('d,Lad->La', c, AK[k - 1 - j])
+            carry[k, j] = AK[k - 1 - j]
+    return SensorBank(i, gain, S, pred_x, pred_z, power, carry)
+
+
+def _per_axis(Zb: np.ndarray, maps: np.ndarray) -> np.ndarray:
+    """Σ_j maps[..., j, L, a, ...] z[b, j, a] for blocks Zb (nb, B, 3) and maps (K, B, L, 3[, d]) or
+    (B, L, 3, d): one matrix product per axis (BLAS), shaped (nb, K, L, 3) or (nb, L, 3, d)."""
+    nb, B, _ = Zb.shape
+    if maps.ndim == 4 and maps.shape[0] == B and maps.shape[1] == B:      # pred_z: (k, j, L, a)
+        K, _, L, _ = maps.shape
+        out = np.empty((nb, K, L, 3))
+        for a in range(3):
+            M = maps[:, :, :, a].transpose(1, 0, 2).reshape(B, K * L)        # (j, k·L)
+            out[..., a] = (Zb[:, :, a] @ M).reshape(nb, K, L)
+        return out
+    _, L, _, d = maps.shape                                                 # carry: (j, L, a, d)
+    out = np.empty((nb, L, 3, d))
+    for a in range(3):
+        M = maps[:, :, a, :].reshape(B, L * d)
+        out[:, :, a, :] = (Zb[:, :, a] @ M).reshape(nb, L, d)
+    return out

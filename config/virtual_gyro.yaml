@@ -15,6 +15,7 @@
     # ---- time alignment
     max_latency_s: 0.05             # s of stamp time the reorder buffer waits for a slow sensor; a message later than that is dropped and counted
     sensor_timeout_s: 0.5           # s on the node clock without a message before a sensor is excluded (stale); it is taken back when it returns
+    publish_ahead: true             # publish each output when the sample that defines it arrives (not waiting for slower sensors); false = once every sensor has passed it (the numbers of fuse_bag in stamp order)
     # (a backwards jump of the stamps is reset_on_backwards_s, in the filter block below)
     # ---- outputs
     bias_publish_rate_hz: 10.0      # Hz (stamp time) of virtual_gyro/bias/<sensor name> (Vector3Stamped, rad/s, sensor frame); 0 = with every estimate

@@ -210,6 +210,21 @@ class Player:
         order = np.lexsort((sensor, stamps))
         return stamps[order], sensor[order], [payloads[j] for j in order.tolist()]
 
+    def play_in_order(self, order: Sequence[tuple[int, int]], spacing_s: float,
+                      on_publish: Callable[[int, int, int], None] | None = None) -> int:
+        """Publish message k of series i for each (i, k) of ``order``, ``spacing_s`` apart (wall
+        time), so that they arrive in that order; returns the count."""
+        payloads = [encode_imu_batch(s) for s in self.series]
+        t0 = time.monotonic()
+        for n, (i, k) in enumerate(order):
+            delay = t0 + n * spacing_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            self.pubs[i].publish(payloads[i][k])
+            if on_publish is not None:
+                on_publish(i, int(self.series[i].stamp_ns[k]), time.monotonic_ns())
+        return len(order)
+
     def play(self, speed: float = 1.0, skip: Callable[[int, int], bool] | None = None,
              on_publish: Callable[[int, int, int], None] | None = None) -> int:
         """Publish everything; ``speed`` × real time (0: as fast as possible). Returns the count.

@@ -107,9 +107,9 @@ def test_bad_parameters_refused_at_start(exe, tmp_path, ros_domain):
 
 
 def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path):
-    """Play the bag into the node without loss: the same fused values as the engine offline
-    (and fuse_bag) to 1e-9 rad/s; accurate against the truth; runtime bad params refused; SIGINT
-    exits cleanly."""
+    """Play the bag into the node without loss, outputs once every sensor passed them
+    (publish_ahead: false): the same fused values as the engine offline (and fuse_bag) to 1e-9
+    rad/s; accurate against the truth; runtime bad params refused; SIGINT exits cleanly."""
     filt = {'omega_noise_density': 0.03, 'reset_on_backwards_s': 8.0}   # (must exceed max_latency_s)
     # offline first: the same engine calls on the sorted samples, in one call
     engine = FusionEngine(dynamic['cal'], FusionParams.from_dict(filt))
@@ -119,7 +119,7 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     # stall of this (loaded) machine
     params = write_params(tmp_path / 'p.yaml', {
         'calibration_file': str(dynamic['cal_path']), 'qos': 'reliable', 'qos_depth': 5000,
-        'max_latency_s': 4.0, 'sensor_timeout_s': 2.0, 'frame_id': 'body', **filt})
+        'max_latency_s': 4.0, 'sensor_timeout_s': 2.0, 'frame_id': 'body', 'publish_ahead': False, **filt})
     node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
     with node, Graph(ros_domain) as g:
         rec = Recorder(g, {'/virtual_gyro/imu': Imu, '/virtual_gyro/bias/imu1': Vector3Stamped},
@@ -205,6 +205,73 @@ def test_live_equals_offline_and_is_accurate(exe, dynamic, ros_domain, tmp_path)
     # the RMS error lies within [0.5, 1.5] x the predicted standard deviation
     sd = np.sqrt(np.mean(cov[:, [0, 1, 2], [0, 1, 2]], axis=0))
     assert np.all((rms > 0.5 * sd) & (rms < 1.5 * sd)), (rms, sd)
+
+
+def test_live_equals_fuse_bag_in_receive_order(exe, dynamic, ros_domain, tmp_path):
+    """Publish ahead (the default) with a slow sensor: the inputs published in a known order (imu3
+    30 ms after its stamps, imu1 8 ms, the others 1 ms, ±1 ms), one message every 2 ms so that they
+    arrive in it; the node publishes what ``fuse_bag --order receive`` computes from a bag of the
+    same messages with that order as log time, to 1e-9 rad/s; every output once, in order, none
+    non-finite; it does not wait for imu3 (its values differ from the stamp order's)."""
+    filt = {'omega_noise_density': 0.03}
+    t0 = min(int(s.stamp_ns[0]) for s in dynamic['series'])
+    series = [s.slice(s.stamp_ns < t0 + int(3e9)) for s in dynamic['series']]
+    cal = dynamic['cal']
+    eng = FusionEngine(cal, FusionParams.from_dict(filt))
+    rng = np.random.default_rng(11)
+    delay_ms = [1, 8, 1, 30]
+    arrivals = []
+    for i, s in enumerate(series):
+        a = eng.body_stamp(np.full(len(s), i), s.stamp_ns) + delay_ms[i] * 1_000_000
+        a = np.maximum.accumulate(a + rng.integers(-1_000_000, 1_000_000, len(s)))   # FIFO per topic
+        arrivals.append(a)
+    allarr = np.concatenate(arrivals)
+    who = np.concatenate([np.full(len(s), i) for i, s in enumerate(series)])
+    idx = np.concatenate([np.arange(len(s)) for s in series])
+    order = np.lexsort((who, allarr))
+    log_ns = np.empty(order.size, np.int64)
+    log_ns[order] = t0 + np.arange(order.size) * 2_000_000       # the publication times below
+    at = np.cumsum([0] + [len(s) for s in series])
+    for i, s in enumerate(series):
+        s.recv_ns = log_ns[at[i]:at[i + 1]]
+    write_imu_bag(tmp_path / 'arrivals', series)
+    params = write_params(tmp_path / 'p.yaml', {
+        'calibration_file': str(dynamic['cal_path']), 'qos': 'reliable', 'qos_depth': 5000,
+        'max_latency_s': 0.1, 'sensor_timeout_s': 5.0, 'frame_id': 'body', **filt})
+    fuse_bag = shutil.which('fuse_bag') or exe('fuse_bag')
+    p = subprocess.run([fuse_bag, str(tmp_path / 'arrivals'), str(tmp_path / 'fused'), '--calibration',
+                        str(dynamic['cal_path']), '--params', str(params), '--order', 'receive', '--quiet'],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    want = read_imu_bag(tmp_path / 'fused', ['/virtual_gyro/imu'])['/virtual_gyro/imu']
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    with node, Graph(ros_domain) as g:
+        rec = Recorder(g, {'/virtual_gyro/imu': Imu}, reliable(20000))
+        player = Player(g, series)
+        player.wait_matched(timeout=30)
+        end = time.monotonic() + 10
+        while rec.subs[0].get_publisher_count() < 1 and time.monotonic() < end:
+            time.sleep(0.02)
+        player.play_in_order(list(zip(who[order].tolist(), idx[order].tolist(), strict=True)), 0.002)
+        rec.wait_for('/virtual_gyro/imu', len(want), timeout=30)
+        rec.wait_quiet('/virtual_gyro/imu', quiet_s=0.5)
+        live = [m for _, m in rec.msgs['/virtual_gyro/imu']]
+        rc = node.interrupt()
+    assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+    t_live = stamps_of(live)
+    assert len(live) == len(want), (len(live), len(want))
+    assert np.array_equal(t_live, want.stamp_ns) and np.all(np.diff(t_live) > 0)
+    w_live = omega_of(live)
+    assert np.isfinite(w_live).all()
+    assert all(np.isfinite(m.angular_velocity_covariance).all() for m in live)
+    np.testing.assert_allclose(w_live, want.gyro, rtol=0, atol=1e-9)
+    cov = np.array([m.angular_velocity_covariance for m in live])
+    np.testing.assert_allclose(cov, want.gyro_cov, rtol=1e-9, atol=1e-12 * float(want.gyro_cov.max()))
+    # not the stamp order: the outputs did not wait for imu3 (its 2-4 latest samples are missing)
+    s_, st, gy, ac, _ = merge_samples(eng, series)
+    stamp_order = eng.process(s_, st, gy, ac)
+    assert np.array_equal(stamp_order.stamp_ns, t_live)
+    assert np.abs(stamp_order.omega - w_live).max() > 1e-6
 
 
 def simple_calibration(n: int, rate: float, nd: float, rw: float = 0.0) -> Calibration:

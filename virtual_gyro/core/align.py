@@ -254,6 +254,20 @@ class Aligner:
         h = self._pending_of[sensor]
         return h[0] if h else None
 
+    def newest(self, sensor: int | None = None) -> int | None:
+        """Body stamp of the newest accepted sample of ``sensor`` (None: of any sensor), None if none."""
+        b = self._max_body if sensor is None else self._last_body[sensor]
+        return None if b == _NEG else b
+
+    def pending_stamps(self, sensor: int) -> list[int]:
+        """Body stamps of the buffered samples of ``sensor``, ascending."""
+        return sorted(self._pending_of[sensor])
+
+    def peek(self, until_ns: int) -> Batch:
+        """The buffered samples with body stamp ≤ ``until_ns``, in (body stamp, sensor) order,
+        left in the buffer (the publish-ahead step of core/live_pipeline.py reads them)."""
+        return _batch(sorted(e for e in self._heap if e[0] <= until_ns), self._released)
+
     def release(self, until_ns: int | None = None, max_pending: int | None = None) -> Batch | None:
         """Pop every buffered sample at or below the watermark; None when the watermark did not move.
 
@@ -290,11 +304,16 @@ class Aligner:
             keys.discard((e[0], e[1]))
             heapq.heappop(pend[e[1]])
             out.append(e)
-        m = len(out)
-        if m == 0:
-            return Batch(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
-                         np.zeros((0, 3)), w)
-        sensor = np.fromiter((e[1] for e in out), np.int64, m)
-        stamp = np.fromiter((e[2] for e in out), np.int64, m)
-        vals = np.array([e[3:] for e in out], dtype=np.float64)
-        return Batch(sensor, stamp, vals[:, :3], vals[:, 3:], w)
+        return _batch(out, w)
+
+
+def _batch(out: list[tuple], w: int) -> Batch:
+    """Heap entries (body, sensor, stamp, gx, gy, gz, ax, ay, az), in order, as a :class:`Batch`."""
+    m = len(out)
+    if m == 0:
+        return Batch(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
+                     np.zeros((0, 3)), w)
+    sensor = np.fromiter((e[1] for e in out), np.int64, m)
+    stamp = np.fromiter((e[2] for e in out), np.int64, m)
+    vals = np.array([e[3:] for e in out], dtype=np.float64)
+    return Batch(sensor, stamp, vals[:, :3], vals[:, 3:], w)

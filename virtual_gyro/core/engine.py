@@ -562,6 +562,29 @@ class FusionEngine:
         cov = Pnn + d * (Pna + Pan) + d ** 2 * Paa + q[None] * d + qj * d ** 3 / 3 * np.eye(3)[None]
         return w, cov
 
+    # ------------------------------------------------------------------ publish ahead (core/ahead.py)
+
+    def measurement(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        """The filter's stacked H, block-diagonal R and sensors (ascending) of a sensor mask."""
+        return self._hr(mask)
+
+    def predict_output(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """ν and its covariance dt seconds past the states X (K, dim) with the out-blocks Pout of
+        their P: the prediction the filter publishes between epochs."""
+        return self._extrapolate(X, Pout, dt)
+
+    def grid_between(self, after_ns: int | None, until_ns: int) -> np.ndarray:
+        """The output grid k/``output_rate_hz`` in (after_ns, until_ns], from the next time the
+        filter will emit on (empty before its first call); the filter is not changed."""
+        if self.next_grid is None:
+            return np.zeros(0, np.int64)
+        per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
+        per = per.limit_denominator(1000)
+        num, den = per.numerator, per.denominator
+        ks = np.arange(self.next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64)
+        out_t = (ks // den) * num + ((ks % den) * num) // den
+        return out_t if after_ns is None else out_t[out_t > after_ns]
 
 
 _EYE3 = np.eye(3)

@@ -42,6 +42,10 @@ class EstimateBatch:
         return EstimateBatch(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
                              np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, n, 3)))
 
+    def take(self, rows: np.ndarray) -> EstimateBatch:
+        """The estimates at ``rows`` (a mask or indices)."""
+        return EstimateBatch(*[getattr(self, f.name)[rows] for f in fields(EstimateBatch)])
+
     @staticmethod
     def concat(batches: Sequence[EstimateBatch]) -> EstimateBatch:
         """The batches one after the other (at least one)."""

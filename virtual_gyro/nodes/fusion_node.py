@@ -1,4 +1,5 @@
-"""fusion_node: the live virtual gyro. A thin rclpy shell over core.align + core.engine.
+"""fusion_node: the live virtual gyro. A thin rclpy shell over core.live_pipeline (the reorder buffer,
+the engine and the publish-ahead step, shared with ``fuse_bag --order receive``).
 
 Topics (relative names resolve in the node's namespace):
 
@@ -37,13 +38,11 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 import re
 import sys
 import time
-from collections import deque
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
@@ -57,11 +56,11 @@ from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from virtual_gyro.cli import run
-from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner
 from virtual_gyro.core.calibration import load_calibration, save_calibration
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.live_pipeline import LivePipeline
 from virtual_gyro.core.units import split_unit_key
 from virtual_gyro.core.zero_rate import ZeroRate, ZeroRateResult, calibration_with_bias
 from virtual_gyro.errors import UserError
@@ -90,7 +89,7 @@ def _topic_token(name: str) -> str:
 
 
 class FusionNode(Node):
-    """Subscriptions → Aligner → FusionEngine → fused Imu, biases and /diagnostics."""
+    """Subscriptions → LivePipeline (aligner, engine, publish ahead) → fused Imu, biases and /diagnostics."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('fusion_node', **kwargs)
@@ -115,11 +114,8 @@ class FusionNode(Node):
         self.names = [s.name for s in self.cal.sensors]
         #: each input's frame_id (from its first message): the frame of its bias topic
         self.frames: list[str | None] = [None] * self.cal.n
-        self.engine = FusionEngine(self.cal, self.params)
         n = self.cal.n
-        self.offsets_ns = [int(v) for v in self.engine.body_stamp(np.arange(n), np.zeros(n, np.int64))]
-        self.aligner = self._make_aligner(self.settings)
-        self._max_pending = max(256, 64 * n)    # samples held at most while waiting for an output time
+        self.pipe = LivePipeline(FusionEngine(self.cal, self.params), self.settings.live(), self._on_reset)
         self._now_ns = self.get_clock().now().nanoseconds
         self.zero = ZeroRate(self.settings.zero_rate_window_s)
         self._init_counters(n)
@@ -131,9 +127,7 @@ class FusionNode(Node):
     def _init_counters(self, n: int) -> None:
         """The output counters, the last estimate, the previous report's counters, the executor watch."""
         self.n_out = 0
-        self.n_resets = 0
         self.n_nonfinite = 0
-        self.proc_ns: deque[int] = deque(maxlen=4000)
         self._next_bias_ns = 0
         self._last_est: EstimateBatch | None = None
         self._diag_counters = Counters.start(n)
@@ -202,11 +196,6 @@ class FusionNode(Node):
         params.check_calibration(self.cal, source='parameters')
         return params
 
-    def _make_aligner(self, s: Settings) -> Aligner:
-        return Aligner(self.cal.n, self.offsets_ns, round(s.max_latency_s * 1e9),
-                       round(s.sensor_timeout_s * 1e9), round(s.reset_on_backwards_s * 1e9),
-                       periods_ns=[round(1e9 / c.rate_hz) for c in self.cal.sensors])
-
     def _on_set_parameters(self, changes: list[Parameter]) -> SetParametersResult:
         values = self._values()
         for p in changes:
@@ -217,22 +206,19 @@ class FusionNode(Node):
         except UserError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if params != self.params:
-            self._drain(flush=True)
             self.params = params
-            self.engine = FusionEngine(self.cal, params)
+            self._publish(self.pipe.replace_engine(FusionEngine(self.cal, params)))
             self.get_logger().info('filter parameters changed: filter restarted')
         if settings != self.settings:
             self._apply_settings(settings)
         return SetParametersResult(successful=True)
 
     def _apply_settings(self, settings: Settings) -> None:
-        """Take changed node settings at run time: the aligner's limits (its timeline and buffer
+        """Take changed node settings at run time: the pipeline's limits (its timeline and buffer
         stay), the zero-rate window, the timeout tick."""
         self.settings = settings
-        al = self.aligner
-        al.max_latency_ns = round(settings.max_latency_s * 1e9)
-        al.sensor_timeout_ns = round(settings.sensor_timeout_s * 1e9)
-        al.time_jump_ns = round(settings.reset_on_backwards_s * 1e9)
+        self.pipe.apply(settings.live())
+        self.pipe.aligner.time_jump_ns = round(settings.reset_on_backwards_s * 1e9)
         self.zero.window_s = settings.zero_rate_window_s
         self._timeout_timer.cancel()
         self.destroy_timer(self._timeout_timer)
@@ -245,6 +231,10 @@ class FusionNode(Node):
 
     # ------------------------------------------------------------------ data path
 
+    @property
+    def engine(self) -> FusionEngine:
+        return self.pipe.engine
+
     def _on_raw(self, i: int, raw: bytes) -> None:
         self._n_msgs += 1
         if not self._n_msgs & 63:
@@ -252,17 +242,16 @@ class FusionNode(Node):
         try:
             stamp, frame, gyro, accel = decode_imu_one(raw)
         except ValueError:
-            self.aligner.stats[i].received += 1
-            self.aligner.stats[i].invalid += 1
+            st = self.pipe.aligner.stats[i]
+            st.received += 1
+            st.invalid += 1
             return
-        # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
         if self.frames[i] is None:
             self.frames[i] = frame or self.names[i]
-        r = self.aligner.push(i, stamp, gyro, accel, self._now_ns)
-        if r is ACCEPTED:
-            self._drain()
-        elif r is JUMP:
-            self._on_jump(i, stamp, gyro, accel, self._now_ns)
+        # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
+        est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
+        if est is not None:
+            self._publish(est)
 
     def _check_overrun(self) -> None:
         """One tick of the input-overrun watch (nodes/executor.py), at most once per second of wall
@@ -270,54 +259,29 @@ class FusionNode(Node):
         now = time.monotonic()
         watch = self.executor_watch
         if watch.due(now):
-            stats = self.aligner.stats
+            stats = self.pipe.aligner.stats
             watch.tick(now, thread_busy_s(), sum(st.lost for st in stats), sum(st.accepted for st in stats))
 
-    def _on_jump(self, i: int, stamp: int, gyro: np.ndarray, accel: np.ndarray, now: int) -> None:
-        self._drain(flush=True)
-        self.engine.reset()
-        self.aligner.reset()
+    def _on_reset(self, sensor: int | None, text: str) -> None:
+        """The pipeline reset the filter (core/live_pipeline.py): a backwards time jump of the
+        stamps of ``sensor``, or a batch the engine refused."""
         self.zero.reset_window()
         self._next_bias_ns = 0
-        self.n_resets += 1
-        self.get_logger().warning(
-            f'{self.topics[i]}: time jumped backwards ({self.aligner.events[-1][2]}): filter reset')
-        self.aligner.events.clear()
-        if self.aligner.push(i, stamp, gyro, accel, now) is ACCEPTED:
-            self._drain()
+        log = self.get_logger()
+        if sensor is None:
+            log.error(f'{text}: filter reset')
+        else:
+            log.warning(f'{self.topics[sensor]}: time jumped backwards ({text}): filter reset')
 
     def _on_timeout_check(self) -> None:
         self._now_ns = self.get_clock().now().nanoseconds
-        self.aligner.check_timeouts(self._now_ns)
+        est = self.pipe.tick(self._now_ns)
         self._log_events()
-        self._drain()
+        self._publish(est)
 
-    def _drain(self, flush: bool = False) -> None:
-        if flush:
-            b = self.aligner.flush()
-        elif self.params.output_mode == 'reference':
-            # hold until the next reference sample can be emitted: earlier releases only cost
-            # engine calls (asynchronous sensors would otherwise need one call per sample)
-            t = self.aligner.first_pending(self.params.reference_sensor)
-            b = self.aligner.release(-1 if t is None else t, self._max_pending)
-        else:
-            b = self.aligner.release()
-        if b is None:
+    def _publish(self, est: EstimateBatch | None) -> None:
+        if est is None or not len(est):
             return
-        t0 = time.perf_counter_ns()
-        try:
-            est = self.engine.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
-        except ValueError as exc:        # never expected (the aligner sorts); do not die for it
-            self.get_logger().error(f'filter refused a batch ({exc}): filter reset')
-            self.engine.reset()
-            self.aligner.reset()
-            self.n_resets += 1
-            return
-        if len(est):
-            self._publish(est)
-        self.proc_ns.append(time.perf_counter_ns() - t0)
-
-    def _publish(self, est: EstimateBatch) -> None:
         ok = publish_imu(self.pub.publish, est, self.settings.frame_id, self.zero.offset)
         n_ok = int(ok.sum())
         self.n_nonfinite += len(est) - n_ok
@@ -332,12 +296,13 @@ class FusionNode(Node):
 
     def _log_events(self) -> None:
         log = self.get_logger()
-        for kind, i, text in self.aligner.events:
+        events = self.pipe.aligner.events
+        for kind, i, text in events:
             if kind == 'excluded':
                 log.warning(f'{self.topics[i]}: stale, excluded ({text})')
             elif kind == 'returned':
                 log.info(f'{self.topics[i]}: {text}, taken back')
-        self.aligner.events.clear()
+        events.clear()
 
     # ------------------------------------------------------------------ diagnostics
 
@@ -355,10 +320,10 @@ class FusionNode(Node):
         health = self.engine.health_record()
         state = NodeState(
             node_name=self.get_fully_qualified_name(), names=self.names, topics=self.topics,
-            frame_id=self.settings.frame_id, outputs=self.n_out, pending=self.aligner.pending(),
-            resets=self.n_resets, unpublishable=self.n_nonfinite, processing_ns=self.proc_ns,
+            frame_id=self.settings.frame_id, outputs=self.n_out, pending=self.pipe.aligner.pending(),
+            resets=self.pipe.resets, unpublishable=self.n_nonfinite, processing_ns=self.pipe.work_ns,
             executor=self.executor_watch.kind, common_mode_bias=self.zero.offset)
-        report = build_statuses(state, self.aligner.stats, health, now, self._diag_counters)
+        report = build_statuses(state, self.pipe.aligner.stats, health, now, self._diag_counters)
         self._diag_counters = report.counters
         publish_diagnostics(self.diag_pub, self.get_clock().now().nanoseconds, report.statuses)
 

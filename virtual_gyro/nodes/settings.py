@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.live_pipeline import LiveSettings
 from virtual_gyro.core.topic_match import match_inputs
 from virtual_gyro.errors import UserError
 
@@ -41,6 +42,9 @@ NODE_PARAMS: dict[str, NodeParam] = {
     'max_latency_s': NodeParam(
         0.05, 's: longest the reorder buffer waits for a slow sensor; later ones are dropped'),
     'sensor_timeout_s': NodeParam(0.5, 's on the node clock: a silent sensor is excluded after this'),
+    'publish_ahead': NodeParam(
+        True, 'publish each output when the sample defining it arrives (false: once every sensor '
+              'has passed it, the numbers of fuse_bag in stamp order)'),
     'bias_publish_rate_hz': NodeParam(
         10.0, 'Hz of stamp time for virtual_gyro/bias/*; 0 = with every estimate'),
     'zero_rate_window_s': NodeParam(2.0, 's: the still window averaged by ~/zero_rate_update'),
@@ -83,6 +87,11 @@ class Settings:
     zero_rate_auto: bool
     zero_rate_still_threshold_rad_s: float
     executor: str = 'auto'
+    publish_ahead: bool = True
+
+    def live(self) -> LiveSettings:
+        """The live pipeline's part (core/live_pipeline.py)."""
+        return LiveSettings(self.max_latency_s, self.sensor_timeout_s, self.publish_ahead)
 
     def timeout_period_s(self) -> float:
         """Period of the node-clock tick that stamps arrivals and checks timeouts (s)."""
@@ -110,7 +119,8 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
     depth = values['qos_depth']
     if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
         raise UserError(f'{source}: key qos_depth: must be an integer >= 1, got {depth!r}')
-    lat = _positive(values, 'max_latency_s', source)
+    live = LiveSettings.from_dict(values, source)
+    lat = live.max_latency_s
     # a backwards jump of the stamps: the filter's own parameter (one name for fuse_bag and the node)
     jump = _positive(values, 'reset_on_backwards_s', source)
     if jump <= lat:
@@ -123,7 +133,7 @@ def node_settings(values: dict, source: str = 'parameters') -> Settings:
         raise UserError(f'{source}: key zero_rate_auto: expected true or false, got {auto!r}')
     return Settings(
         frame_id=frame, qos=qos, qos_depth=depth, max_latency_s=lat,
-        sensor_timeout_s=_positive(values, 'sensor_timeout_s', source), reset_on_backwards_s=jump,
+        sensor_timeout_s=live.sensor_timeout_s, reset_on_backwards_s=jump, publish_ahead=live.publish_ahead,
         bias_publish_rate_hz=_positive(values, 'bias_publish_rate_hz', source, allow_zero=True),
         zero_rate_window_s=_positive(values, 'zero_rate_window_s', source),
         zero_rate_auto=auto, executor=executor,

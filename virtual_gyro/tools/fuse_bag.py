@@ -1,6 +1,6 @@
 """``fuse_bag``: fuse a recorded gyro array into one virtual gyro, offline (a shell over core.offline).
 
-    fuse_bag IN OUT --calibration cal.yaml [--params fusion.yaml] [--topics T ...]
+    fuse_bag IN OUT --calibration cal.yaml [--params fusion.yaml] [--topics T ...] [--order stamp|receive]
              [--output-topic /virtual_gyro/imu] [--smooth] [--report report.md] [--plot fused.png]
     fuse_bag predict --calibration cal.yaml [--sensors N] [--omega-noise-density Q]
 
@@ -14,6 +14,12 @@ OUT is a rosbag2 with:
   own frame (frame_id = the input's), rad/s: its calibrated turn-on bias plus its estimated
   deviation from the common mode (y_i - R_iᵀ·ω_fused ≈ bias + noise), at ``--bias-rate``
   (default 10 Hz, the first estimate of each interval; 0 = one per estimate).
+
+``--order stamp`` (the default) fuses the samples in stamp order, each output with every sample up
+to its time. ``--order receive`` feeds the messages in the bag's log-time (receive) order through the
+node's live pipeline (core/live_pipeline.py: reorder buffer, publish ahead; ``max_latency_s``,
+``sensor_timeout_s`` and ``publish_ahead`` from the ``--params`` file, the log time as the clock of
+the timeouts): the numbers the node published on those arrivals.
 
 With ``--smooth`` the fused topic carries the Rauch-Tung-Striebel smoothed estimates (offline
 only, non-causal) and the table shows both. The table: paper style, per input (body frame) and
@@ -56,6 +62,7 @@ from virtual_gyro.core.calibration import Calibration, load_calibration
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.live_pipeline import LIVE_KEYS, LiveSettings, fuse_receive_order
 from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.core.topic_match import SensorInput, match_inputs
@@ -82,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='input Imu topics, matched to the calibration sensors by topic or name, in any '
                          'order; CAL:=ACTUAL feeds sensor CAL from topic ACTUAL '
                          '(default: the calibration\'s topics)')
+    ap.add_argument('--order', choices=('stamp', 'receive'), default='stamp',
+                    help='stamp: every sample in stamp order (default); receive: the messages in log-time '
+                         "order through the node's live pipeline (what fusion_node published)")
     ap.add_argument('--output-topic', default='/virtual_gyro/imu', help='fused Imu topic')
     ap.add_argument('--frame-id', default='base_link', help='frame_id of the fused Imu')
     ap.add_argument('--smooth', action='store_true', help='RTS smoother (offline, non-causal)')
@@ -98,10 +108,34 @@ def build_parser() -> argparse.ArgumentParser:
 def load_params(path: str | Path | None) -> FusionParams:
     """Read a fusion params YAML: a plain mapping, or ROS style ``node: {ros__parameters: {...}}``.
 
-    In the ROS style only the fusion parameters are taken (the node's own keys are ignored).
+    In the ROS style only the fusion parameters are taken (the node's own keys are ignored); in a
+    plain mapping the live pipeline's keys (:func:`load_live_settings`) are skipped too.
     """
-    if path is None:
+    doc, ros = _params_doc(path)
+    if not doc:
         return FusionParams()
+    if ros:
+        from dataclasses import fields
+
+        from virtual_gyro.core.units import split_unit_key
+        names = {f.name for f in fields(FusionParams)}
+        doc = {k: v for k, v in doc.items() if split_unit_key(k)[0] in names or k in names}
+    else:
+        doc = {k: v for k, v in doc.items() if k not in LIVE_KEYS}
+    return FusionParams.from_dict(doc, str(path))
+
+
+def load_live_settings(path: str | Path | None) -> LiveSettings:
+    """The live pipeline's keys (``max_latency_s``, ``sensor_timeout_s``, ``publish_ahead``) of the same
+    params file, for ``--order receive``: the node's params file gives what the node used."""
+    doc, _ros = _params_doc(path)
+    return LiveSettings.from_dict(doc or {}, str(path))
+
+
+def _params_doc(path: str | Path | None) -> tuple[dict | None, bool]:
+    """The parameters mapping of a params YAML (None: no file or empty), and whether it is ROS style."""
+    if path is None:
+        return None, False
     p = Path(path)
     try:
         doc = yaml.safe_load(p.read_text())
@@ -112,18 +146,12 @@ def load_params(path: str | Path | None) -> FusionParams:
     except yaml.YAMLError:
         raise UserError(f'{p}: not valid YAML') from None
     if doc is None:
-        return FusionParams()
+        return None, False
     if not isinstance(doc, dict):
         raise UserError(f'{p}: expected a mapping of fusion parameters')
     ros = [v['ros__parameters'] for v in doc.values()
            if isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)]
-    if ros:
-        from dataclasses import fields
-
-        from virtual_gyro.core.units import split_unit_key
-        names = {f.name for f in fields(FusionParams)}
-        doc = {k: v for k, v in ros[0].items() if split_unit_key(k)[0] in names or k in names}
-    return FusionParams.from_dict(doc, str(p))
+    return (ros[0], True) if ros else (doc, False)
 
 
 class _Timer:
@@ -338,6 +366,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
     cal = load_calibration(args.calibration)
     params = load_params(args.params)
     params.check_calibration(cal, args.params or 'params')
+    live = load_live_settings(args.params)
+    if args.order == 'receive' and params.reset_on_backwards_s <= live.max_latency_s:
+        raise UserError(f'{args.params}: key reset_on_backwards_s: must be > max_latency_s '
+                        f'({live.max_latency_s}), got {params.reset_on_backwards_s}')
     if not Path(args.inp).exists():
         raise UserError(f'{args.inp}: input bag not found')
     if Path(args.out).absolute() == Path(args.inp).absolute():
@@ -371,7 +403,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
                         f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused as remapped')
     pending_rows = start_input_rows(engine, series, truth, curve=bool(args.plot))   # meanwhile
     t0 = time.monotonic()
-    out = fuse_all(engine, series, progress=Progress('fuse', show), screen_ahead=_may_fork())
+    if args.order == 'receive':
+        out = fuse_receive_order(engine, series, live, progress=Progress('fuse', show))
+    else:
+        out = fuse_all(engine, series, progress=Progress('fuse', show), screen_ahead=_may_fork())
     timer('filter')
     if len(out) == 0:
         raise UserError(f'{args.inp}: no fused estimate (no sample of the reference sensor '
@@ -404,6 +439,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
                  f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
                  f'steady-state fast path); common-mode allowance σ_c = '
                  f'{engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
+    if args.order == 'receive':
+        extra.append(f'receive (log-time) order through the live pipeline: publish_ahead '
+                     f'{str(live.publish_ahead).lower()}, max_latency_s {live.max_latency_s:g}, '
+                     f'sensor_timeout_s {live.sensor_timeout_s:g} (of log time)')
     if truth is not None:
         for name, o in fused.items():
             extra.append(f'{name}: |error| > 3σ in {100 * covariance_coverage(o, truth):.2f}% of samples')

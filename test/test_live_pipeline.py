@@ -1,0 +1,249 @@
+"""The live pipeline (virtual_gyro.core.live_pipeline): the reorder buffer, the committed pass and the
+publish-ahead step, fed in arrival order; pure, no DDS.
+
+Tolerances: the publish-ahead step runs the filter's own arithmetic (the same H, R, transition and
+update functions), so where it sees the same samples as the committed pass its estimates agree to
+rounding (1e-12 rad/s is ~1e4 ulp of the rates here); where the samples differ, one sample more or
+less moves the estimate by ~1e-6 rad/s, and a 1 rad/s spike let through by ~2e-3 rad/s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.faults import inject_fault
+from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.live_pipeline import LivePipeline, LiveSettings, fuse_receive_order
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.offline import merge_samples
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
+from virtual_gyro.tools.simulate import load_config_file
+
+ROOT = Path(__file__).resolve().parents[1]
+MS = 1_000_000
+#: no stale-sensor exclusion on these arrival clocks
+NO_TIMEOUT = LiveSettings(max_latency_s=0.05, sensor_timeout_s=1e6)
+
+
+@pytest.fixture(scope='module')
+def dyn():
+    """3 s of the dynamic 4-gyro array (100 and 125 Hz, asynchronous, jittered) and its calibration."""
+    cfg = SimulationConfig.from_dict(load_config_file(ROOT / 'config' / 'simulate_dynamic4.yaml'),
+                                     duration_s=3.0)
+    sim = simulate_array(cfg)
+    return sim, calibration_from_simulation(sim)
+
+
+def offline(cal, params, series) -> tuple[FusionEngine, EstimateBatch]:
+    eng = FusionEngine(cal, params)
+    s, st, g, a, _ = merge_samples(eng, series)
+    return eng, eng.process(s, st, g, a)
+
+
+def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None):
+    """The pipeline fed in the order of ``arrival_of(sensor, body)`` (arrival ns; ties by sensor);
+    returns the pipeline, the published estimates and, per estimate, how many messages had arrived."""
+    pipe = LivePipeline(FusionEngine(cal, params), settings)
+    if max_pending is not None:
+        pipe.max_pending = max_pending
+    s, st, g, a, body = merge_samples(pipe.engine, series)
+    arr = arrival_of(s, body)
+    order = np.lexsort((s, arr))
+    outs, arrived = [], []
+    for k, j in enumerate(order.tolist()):
+        o = pipe.push(int(s[j]), int(st[j]), g[j], a[j], int(arr[j]))
+        if o is not None:
+            outs.append(o)
+            arrived += [k + 1] * len(o)
+    if (o := pipe.flush()) is not None:
+        outs.append(o)
+        arrived += [len(order)] * len(o)
+    return pipe, EstimateBatch.concat(outs), (s, st, g, a, body, arr, order, np.array(arrived))
+
+
+def assert_same(got: EstimateBatch, want: EstimateBatch, where: str) -> None:
+    assert np.array_equal(got.stamp_ns, want.stamp_ns), f'{where}: output times differ'
+    np.testing.assert_allclose(got.omega, want.omega, rtol=0, atol=1e-12, err_msg=where)
+    np.testing.assert_allclose(got.omega_cov, want.omega_cov, rtol=1e-10, atol=1e-24, err_msg=where)
+    np.testing.assert_allclose(got.biases, want.biases, rtol=0, atol=1e-12, err_msg=where)
+    np.testing.assert_allclose(got.accel, want.accel, rtol=0, atol=1e-12, err_msg=where)
+
+
+def in_order(ref: int):
+    """Arrival in body-stamp order, the reference sensor last among equal stamps."""
+    def arrival_of(s, body):
+        return (body - body.min()) * 64 + np.where(s == ref, 63, s)
+    return arrival_of
+
+
+@pytest.mark.parametrize('mode', ['reference', 'rate'])
+def test_ahead_over_in_order_input_equals_the_committed_estimate(dyn, mode):
+    """Every output published ahead of the committed pass, from its checkpoint, equals the
+    committed (offline, stamp-order) estimate at the same time: the same filter on the same samples."""
+    sim, cal = dyn
+    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
+    _, off = offline(cal, params, sim.sensors)
+    pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
+    assert pipe.published_ahead >= 0.95 * len(off), (pipe.published_ahead, len(off))
+    assert_same(got, off, mode)
+
+
+STRONG = {'random_walk_deg_per_h_per_sqrt_h': 3000.0, 'bias_instability': 0.0, 'rate_ramp': 0.0}
+FAST_PATH_ARRAYS = {   # strong drift: P converges in seconds and the fast path takes over
+    'synchronous pair': {'duration_s': 20.0, 'sensor_count': 3, 'profile': 'dynamic', 'sensors': [
+        {'rate_hz': 100.0, 'gyro': STRONG},
+        {'rate_hz': 100.0, 'gyro': STRONG, 'rotation': [0.5, 0.5, 0.5, 0.5]},
+        {'rate_hz': 200.0, 'phase_s': 0.0025, 'gyro': STRONG}]},
+    'mixed rates': {'duration_s': 20.0, 'sensor_count': 3, 'profile': 'dynamic', 'sensors': [
+        {'rate_hz': 100.0, 'gyro': STRONG},
+        {'rate_hz': 200.0, 'phase_s': 0.0025, 'gyro': STRONG, 'rotation': [0.5, 0.5, 0.5, 0.5]},
+        {'rate_hz': 50.0, 'phase_s': 0.004, 'gyro': STRONG}]},
+}
+
+
+@pytest.mark.parametrize('array', list(FAST_PATH_ARRAYS))
+def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
+    """Arrays whose committed pass runs on the frozen periodic gains: the publish-ahead step from
+    those checkpoints (the exact update; the pair's samples in one stacked update) gives the committed
+    estimates. The fast path itself is exact to ~1e-16 rad/s on ν, ~1e-10 on the biases
+    (core/filter.py), which bounds the agreement of the biases."""
+    sim = simulate_array(SimulationConfig.from_dict(FAST_PATH_ARRAYS[array]), seed=2)
+    cal = calibration_from_simulation(sim)
+    params = FusionParams()
+    eng, off = offline(cal, params, sim.sensors)
+    assert eng.fast_epochs > 0.25 * (eng.fast_epochs + eng.exact_epochs), 'the fast path is in use'
+    pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
+    assert pipe.engine.fast_epochs == eng.fast_epochs
+    assert pipe.published_ahead >= 0.95 * len(off)
+    assert np.array_equal(got.stamp_ns, off.stamp_ns)
+    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
+
+
+def test_a_late_slow_sensor_sample_is_counted_and_enters_later_outputs(dyn):
+    """imu2 arrives 25 ms after its stamps (< max_latency_s), the others within 1 ms: outputs go out
+    without waiting for it; its samples are not dropped but counted (samples_used) by the committed
+    pass, whose end state is the offline one; each published value is the filter's estimate from the
+    samples that had arrived when it was published (checked against the offline filter on them)."""
+    sim, cal = dyn
+    params = FusionParams()
+    eng_off, _ = offline(cal, params, sim.sensors)
+    rng = np.random.default_rng(5)
+
+    def arrival_of(s, body):
+        return body + np.where(s == 2, 25 * MS, rng.integers(0, MS, s.size))
+    pipe, got, (s, st, g, a, body, arr, order, arrived) = run(cal, params, sim.sensors, arrival_of)
+    eng = pipe.engine
+    assert [x.late for x in pipe.aligner.stats] == [0, 0, 0, 0]
+    np.testing.assert_array_equal(eng.samples_used, [len(x) for x in sim.sensors])
+    np.testing.assert_array_equal(eng.samples_used, eng_off.samples_used)
+    np.testing.assert_allclose(eng.x, eng_off.x, rtol=0, atol=1e-12)
+    assert pipe.published_ahead >= 0.95 * len(got)
+    assert np.all(np.diff(got.stamp_ns) > 0) and np.isfinite(got.omega).all()
+    # the published value at t: the filter over the samples arrived by then with stamps <= t
+    for k in np.linspace(10, len(got) - 1, 8).astype(int):
+        t = got.stamp_ns[k]
+        seen = np.sort(order[:arrived[k]])             # merge order is (body, sensor) order
+        seen = seen[body[seen] <= t]
+        missing = int(np.sum((s == 2) & (body <= t)) - np.sum(s[seen] == 2))
+        assert missing > 0, 'imu2 samples stamped before t were still on their way'
+        e = FusionEngine(cal, params)
+        ref = e.process(s[seen], st[seen], g[seen], a[seen])
+        j = int(np.flatnonzero(ref.stamp_ns == t)[0])
+        np.testing.assert_allclose(got.omega[k], ref.omega[j], rtol=0, atol=1e-12, err_msg=f'output {k}')
+        np.testing.assert_allclose(got.omega_cov[k], ref.omega_cov[j], rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize('mode', ['reference', 'rate'])
+def test_results_do_not_depend_on_how_arrivals_are_batched(dyn, mode):
+    """The same arrivals pushed one by one, fed in uneven chunks, or committed at every move of the
+    watermark (instead of held for the next output time) publish the same estimates."""
+    sim, cal = dyn
+    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
+    rng = np.random.default_rng(2)
+
+    def arrival_of(s, body):
+        return body + np.where(s == 3, 18 * MS, 0) + rng.integers(0, 3 * MS, s.size)
+    pipe, one_by_one, (s, st, g, a, body, arr, order, _) = run(cal, params, sim.sensors, arrival_of)
+    chunked = LivePipeline(FusionEngine(cal, params), NO_TIMEOUT)
+    cuts = np.unique(np.r_[0, np.sort(rng.integers(0, order.size, 40)), order.size])
+    parts = [chunked.feed(s[order[i:j]], st[order[i:j]], g[order[i:j]], a[order[i:j]], arr[order[i:j]])
+             for i, j in zip(cuts[:-1], cuts[1:], strict=True)]
+    if (f := chunked.flush()) is not None:
+        parts.append(f)
+    chunks = EstimateBatch.concat(parts)
+    assert np.array_equal(chunks.stamp_ns, one_by_one.stamp_ns)
+    assert np.array_equal(chunks.omega, one_by_one.omega) and np.array_equal(chunks.biases, one_by_one.biases)
+    _, eager, _ = run(cal, params, sim.sensors, lambda s_, b_: arr, max_pending=0)
+    assert_same(eager, one_by_one, 'committed at every watermark move')
+    # and fuse_receive_order (fuse_bag --order receive) is the same pipeline in log-time order
+    series = [x.slice(slice(None)) for x in sim.sensors]
+    for i, x in enumerate(series):
+        x.recv_ns = arr[np.flatnonzero(s == i)[np.argsort(st[s == i], kind='stable')]]
+    rec = fuse_receive_order(FusionEngine(cal, params), series, NO_TIMEOUT)
+    assert np.array_equal(rec.stamp_ns, one_by_one.stamp_ns) and np.array_equal(rec.omega, one_by_one.omega)
+
+
+def test_a_wild_sample_never_reaches_a_published_output(dyn):
+    """A 1 rad/s spike on imu1, pending when the next outputs go out ahead of the committed pass: the
+    χ² gate keeps it out of them and the fault detector rejects it in the committed pass, so every
+    output is the one of the input without that sample (to rounding; let through, the spike moves
+    the outputs after it by up to ~2e-3 rad/s)."""
+    sim, cal = dyn
+    params = FusionParams()
+    without = [x.slice(slice(None)) for x in sim.sensors]
+    without[1] = without[1].slice(np.r_[0:150, 151:len(without[1])])
+    clean = run(cal, params, without, in_order(0))[1]
+    wild = [x.slice(slice(None)) for x in sim.sensors]
+    wild[1].gyro = wild[1].gyro.copy()
+    wild[1].gyro[150, 0] += 1.0
+    pipe, got, _ = run(cal, params, wild, in_order(0))
+    assert pipe.engine.faults.rejected[1] == 1
+    assert np.array_equal(got.stamp_ns, clean.stamp_ns)
+    np.testing.assert_allclose(got.omega, clean.omega, rtol=0, atol=1e-9)
+
+
+def test_saturated_and_excluded_sensor_stay_out_ahead_as_in_the_committed_pass(dyn):
+    """imu3 saturates (x held at +gyro_range) for 1 s: its readings are skipped ahead as the
+    detector rejects them, then the sensor is excluded; the published estimates are the
+    committed ones throughout, none non-finite."""
+    sim, cal = dyn
+    params = FusionParams.from_dict({'gyro_range_rad_s': 2.0})
+    bad = [x.slice(slice(None)) for x in sim.sensors]
+    bad[3].gyro = inject_fault(bad[3].gyro, bad[3].stamp_ns, 'saturation', 1.0, 2.0, 1e-3, gyro_range=2.0)
+    eng, off = offline(cal, params, bad)
+    assert eng.faults.exclusions[3] >= 1
+    pipe, got, _ = run(cal, params, bad, in_order(0))
+    assert pipe.engine.faults.exclusions[3] == eng.faults.exclusions[3]
+    assert_same(got, off, 'saturated imu3')
+    assert np.isfinite(got.omega).all() and np.isfinite(got.omega_cov).all()
+
+
+def test_invalid_and_jumping_input_publishes_nothing_non_finite(dyn):
+    """NaN readings and zero stamps are dropped by the reorder buffer; a backwards jump of the stamps
+    flushes, resets the filter (reported through on_reset) and starts a new timeline."""
+    sim, cal = dyn
+    resets = []
+    pipe = LivePipeline(FusionEngine(cal, FusionParams()), NO_TIMEOUT,
+                        on_reset=lambda i, t: resets.append((i, t)))
+    s, st, g, a, body = merge_samples(pipe.engine, sim.sensors)
+    g = g.copy()
+    g[100:110] = np.nan
+    st = st.copy()
+    st[200] = 0
+    half = s.size // 2
+    out1 = pipe.feed(s[:half], st[:half], g[:half], a[:half], body[:half])
+    back = int(20e9)
+    out2 = pipe.feed(s[half:], st[half:] - back, g[half:], a[half:], body[half:])
+    assert len(resets) == 1 and resets[0][0] == int(s[half]) and 'jumped back' in resets[0][1]
+    assert sum(x.invalid for x in pipe.aligner.stats) == 11
+    for o in (out1, out2):
+        assert len(o) and np.isfinite(o.omega).all() and np.isfinite(o.omega_cov).all()
+        assert np.all(np.diff(o.stamp_ns) > 0)
+    assert out2.stamp_ns[0] < out1.stamp_ns[-1] - back // 2

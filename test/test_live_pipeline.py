@@ -110,8 +110,11 @@ FAST_PATH_ARRAYS = {   # strong drift: P converges in seconds and the fast path 
 def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     """Arrays whose committed pass runs on the frozen periodic gains: the publish-ahead step from
     those checkpoints (the exact update; the pair's samples in one stacked update) gives the committed
-    estimates. The fast path itself is exact to ~1e-16 rad/s on ν, ~1e-10 on the biases
-    (core/filter.py), which bounds the agreement of the biases."""
+    estimates, to the fast path's own accuracy: its gains are those of a P within fast_path_tol =
+    1e-5 (relative) of the fixed point, so an exact replay over the ≤ 50 ms of epochs since the
+    checkpoint departs from them by ~1e-12 rad/s on ν and ~1e-9 relative on P (measured), ~1e-10
+    on the biases (core/filter.py); the fast path is tested against the exact filter to 1e-9
+    (test_filter.py)."""
     sim = simulate_array(SimulationConfig.from_dict(FAST_PATH_ARRAYS[array]), seed=2)
     cal = calibration_from_simulation(sim)
     params = FusionParams()
@@ -121,8 +124,8 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     assert pipe.engine.fast_epochs == eng.fast_epochs
     assert pipe.published_ahead >= 0.95 * len(off)
     assert np.array_equal(got.stamp_ns, off.stamp_ns)
-    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)    # (< fast_path_tol)
     np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
 
 
@@ -162,8 +165,9 @@ def test_a_late_slow_sensor_sample_is_counted_and_enters_later_outputs(dyn):
 
 @pytest.mark.parametrize('mode', ['reference', 'rate'])
 def test_results_do_not_depend_on_how_arrivals_are_batched(dyn, mode):
-    """The same arrivals pushed one by one, fed in uneven chunks, or committed at every move of the
-    watermark (instead of held for the next output time) publish the same estimates."""
+    """The same arrivals pushed one by one, fed in uneven chunks, committed at every move of the
+    watermark (instead of every 50 ms), or committed in a background thread publish the same
+    estimates."""
     sim, cal = dyn
     params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
     rng = np.random.default_rng(2)
@@ -182,6 +186,15 @@ def test_results_do_not_depend_on_how_arrivals_are_batched(dyn, mode):
     assert np.array_equal(chunks.omega, one_by_one.omega) and np.array_equal(chunks.biases, one_by_one.biases)
     _, eager, _ = run(cal, params, sim.sensors, lambda s_, b_: arr, max_pending=0)
     assert_same(eager, one_by_one, 'committed at every watermark move')
+    # the committed pass in a background thread (the node's): the checkpoints in use follow the
+    # order of events, not the thread's progress, so the numbers are the same bit for bit
+    threaded = LivePipeline(FusionEngine(cal, params), NO_TIMEOUT, threaded=True)
+    got = threaded.feed(s[order], st[order], g[order], a[order], arr[order])
+    if (f := threaded.flush()) is not None:
+        got = EstimateBatch.concat([got, f])
+    threaded.close()
+    for f_ in ('stamp_ns', 'omega', 'omega_cov', 'biases', 'accel'):
+        assert np.array_equal(getattr(got, f_), getattr(one_by_one, f_)), f'threaded: {f_} differs'
     # and fuse_receive_order (fuse_bag --order receive) is the same pipeline in log-time order
     series = [x.slice(slice(None)) for x in sim.sensors]
     for i, x in enumerate(series):
@@ -210,13 +223,14 @@ def test_a_wild_sample_never_reaches_a_published_output(dyn):
 
 
 def test_saturated_and_excluded_sensor_stay_out_ahead_as_in_the_committed_pass(dyn):
-    """imu3 saturates (x held at +gyro_range) for 1 s: its readings are skipped ahead as the
+    """imu3 saturates (x held at +gyro_range) from 1 s on: its readings are skipped ahead as the
     detector rejects them, then the sensor is excluded; the published estimates are the
-    committed ones throughout, none non-finite."""
+    committed ones throughout, none non-finite. (A readmission is decided in the committed pass:
+    ahead of it the sensor counts as excluded until then.)"""
     sim, cal = dyn
     params = FusionParams.from_dict({'gyro_range_rad_s': 2.0})
     bad = [x.slice(slice(None)) for x in sim.sensors]
-    bad[3].gyro = inject_fault(bad[3].gyro, bad[3].stamp_ns, 'saturation', 1.0, 2.0, 1e-3, gyro_range=2.0)
+    bad[3].gyro = inject_fault(bad[3].gyro, bad[3].stamp_ns, 'saturation', 1.0, 9.0, 1e-3, gyro_range=2.0)
     eng, off = offline(cal, params, bad)
     assert eng.faults.exclusions[3] >= 1
     pipe, got, _ = run(cal, params, bad, in_order(0))

@@ -36,13 +36,24 @@ from virtual_gyro.core.faults.numerics import chi2_3
 from virtual_gyro.core.filter import update_with_inverse
 
 
-class _Replay(NamedTuple):
-    """The replay's records: the checkpoint (row 0) and the state after each epoch that updated."""
+class Checkpoint(NamedTuple):
+    """What the publish-ahead step reads of the committed filter, taken after an engine call."""
 
-    stamp: np.ndarray        # (E + 1,) body stamps
-    x: np.ndarray            # (E + 1, dim)
-    Pout: np.ndarray         # (E + 1, no, no) out-blocks of P
-    accepted: np.ndarray     # (M,) the samples that updated
+    t_last: int               # body stamp of the filter's last epoch
+    x: np.ndarray             # (dim,) its state
+    P: np.ndarray             # (dim, dim) its covariance
+    excluded: np.ndarray      # (N,) sensors the fault detector excludes
+    inflation: np.ndarray     # (3,) the detector's covariance inflation in force
+    accel_last: np.ndarray    # (N, 3) each sensor's latest accelerometer sample (body frame)
+    accel_seen: np.ndarray    # (N,) whether it has one
+    next_grid: int | None     # output_mode 'rate': index of the next grid time
+
+    @staticmethod
+    def of(engine: FusionEngine) -> Checkpoint:
+        """The engine's committed state now (copies: the engine goes on)."""
+        return Checkpoint(int(engine.t_last), engine.x.copy(), engine.P.copy(),
+                          engine.faults.status == EXCLUDED, engine.inflation.copy(),
+                          engine.accel.last.copy(), engine.accel.seen.copy(), engine.next_grid)
 
 
 def gate_threshold(engine: FusionEngine) -> float | None:
@@ -52,79 +63,133 @@ def gate_threshold(engine: FusionEngine) -> float | None:
     return chi2_3(cfg.false_alarm_probability) if cfg.enabled else None
 
 
-def estimate_ahead(engine: FusionEngine, pend: Batch, out_t: np.ndarray, gate: float | None) -> EstimateBatch:
-    """The estimates at ``out_t`` (sorted, each ≥ the filter's t_last) from the committed filter and
-    the pending samples ``pend`` (header stamps, (body stamp, sensor) order, all after t_last and
-    ≤ out_t[-1]); ``gate`` from :func:`gate_threshold`. The engine is not changed."""
-    n = engine.n
-    m = engine.model
-    use = _usable(engine, pend.sensor, pend.gyro)
-    sensor = pend.sensor[use]
-    body = engine.body_stamp(sensor, pend.stamp_ns[use])
-    y = engine.gain_corrected(sensor, pend.gyro[use]) - engine.gyro_bias[sensor]
-    rep = _replay(engine, sensor, body, y, gate)
-    r = np.searchsorted(rep.stamp, out_t, side='right') - 1
-    X = rep.x[r]
-    omega, cov = engine.predict_output(X, rep.Pout[r], (out_t - rep.stamp[r]) * 1e-9)
-    if engine.sigma_c:
-        cov += (engine.sigma_c ** 2) * np.eye(3)
-    if engine.inflation.any():      # an unisolated fault: the detector's inflation in force
-        cov += engine.inflation[:, None] * np.eye(3)
-    K = out_t.size
-    biases = (X @ engine.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + engine.gyro_bias[None]
-    acc_body = np.einsum('kab,kb->ka', m.rot[sensor], pend.accel[use] - engine.accel_bias[sensor])
-    lat, have = _latest_accel(engine, sensor, body, acc_body, rep.accepted, out_t)
-    acc, acov = engine.accel.mean(lat, have)
-    return EstimateBatch(stamp_ns=np.asarray(out_t, np.int64), omega=omega.copy(), omega_cov=cov,
-                         accel=acc, accel_cov=acov, biases=biases)
+def estimate_ahead(engine: FusionEngine, pend: Batch, out_t: np.ndarray, gate: float | None,
+                   ckpt: Checkpoint | None = None) -> EstimateBatch:
+    """The estimates at ``out_t`` (sorted, each ≥ the checkpoint's t_last) from the committed filter
+    at ``ckpt`` (default: the engine's state now) and the pending samples ``pend`` (header stamps,
+    (body stamp, sensor) order, all after t_last); ``gate`` from :func:`gate_threshold`. The engine
+    is not changed (it lends its model, matrices and constants)."""
+    rep = AheadReplay(engine, ckpt or Checkpoint.of(engine), gate)
+    rep.extend(pend)
+    return rep.estimate(out_t)
 
 
-def _usable(engine: FusionEngine, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+class _Epoch(NamedTuple):
+    """One replayed epoch: its body stamp and the state after it (``t_state``: the stamp of the last
+    epoch that updated), with each sensor's latest accepted accelerometer sample (body frame)."""
+
+    stamp: int
+    t_state: int
+    x: np.ndarray
+    P: np.ndarray
+    acc: np.ndarray          # (N, 3)
+    seen: np.ndarray         # (N,)
+
+
+class AheadReplay:
+    """The exact filter from a checkpoint over the pending samples, kept epoch by epoch: a sample
+    that arrives later with an earlier stamp (a slower sensor) cuts it there (:meth:`cut`), and
+    :meth:`extend` replays from the last epoch kept. The same arithmetic in the same order as one
+    replay of all the samples from the checkpoint, so the same numbers."""
+
+    def __init__(self, engine: FusionEngine, ckpt: Checkpoint, gate: float | None) -> None:
+        self.engine = engine
+        self.ckpt = ckpt
+        self.gate = gate
+        self.epochs: list[_Epoch] = []
+
+    @property
+    def end_ns(self) -> int:
+        """Body stamp of the last epoch (the checkpoint's with none)."""
+        return self.epochs[-1].stamp if self.epochs else self.ckpt.t_last
+
+    def cut(self, lo_ns: int) -> None:
+        """Forget the epochs at or after ``lo_ns`` (a sample stamped there came in)."""
+        eps = self.epochs
+        while eps and eps[-1].stamp >= lo_ns:
+            eps.pop()
+
+    def extend(self, pend: Batch) -> None:
+        """Replay the samples ``pend`` ((body stamp, sensor) order, all after :attr:`end_ns`), epoch by
+        epoch (runs of equal body stamp when ``batch_synchronous``, else single samples): predict,
+        the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and transition)."""
+        eng, ck = self.engine, self.ckpt
+        use = _usable(eng, ck, pend.sensor, pend.gyro)
+        sensor = pend.sensor[use]
+        M = sensor.size
+        if not M:
+            return
+        body = eng.body_stamp(sensor, pend.stamp_ns[use])
+        y = eng.gain_corrected(sensor, pend.gyro[use]) - eng.gyro_bias[sensor]
+        acc_body = np.einsum('kab,kb->ka', eng.model.rot[sensor], pend.accel[use] - eng.accel_bias[sensor])
+        last = self.epochs[-1] if self.epochs else None
+        if last is None:
+            t, x, P, acc, seen = ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen
+        else:
+            t, x, P, acc, seen = last.t_state, last.x, last.P, last.acc, last.seen
+        batch = eng.params.batch_synchronous
+        body_l = body.tolist()
+        a = 0
+        while a < M:
+            te = body_l[a]
+            b = a + 1
+            if batch:
+                while b < M and body_l[b] == te:
+                    b += 1
+            xp, Pp = x, P
+            if te != t:
+                Phi, Qd = eng.transition_ns(te - t)
+                if Phi is None:
+                    Pp = P + Qd
+                else:
+                    xp, Pp = Phi @ x, Phi @ P @ Phi.T + Qd
+            done = _gated_update(eng, sensor, y, list(range(a, b)), xp, Pp, self.gate)
+            if done is not None:
+                rows, x, P = done
+                t = te
+                acc, seen = acc.copy(), seen.copy()
+                acc[sensor[rows]] = acc_body[rows]        # (one sample per sensor in an epoch)
+                seen[sensor[rows]] = True
+            self.epochs.append(_Epoch(te, t, x, P, acc, seen))
+            a = b
+
+    def estimate(self, out_t: np.ndarray) -> EstimateBatch:
+        """The estimates at ``out_t`` (sorted, ≥ the checkpoint's t_last): the state after the last
+        epoch at or before each, ν and its covariance predicted to it as the filter does between
+        epochs, + σ_c²·I and the detector's inflation in force; the biases and the accelerometer
+        mean of that state."""
+        eng, ck = self.engine, self.ckpt
+        n = eng.n
+        eps = self.epochs
+        r = np.searchsorted(np.array([e.stamp for e in eps], dtype=np.int64), out_t, side='right') - 1
+        st = [eps[k] if k >= 0 else None for k in r.tolist()]
+        om = eng.model.out
+        X = np.array([e.x if e is not None else ck.x for e in st])
+        Pout = np.array([(e.P if e is not None else ck.P)[om, om] for e in st])
+        t0 = np.array([e.t_state if e is not None else ck.t_last for e in st], dtype=np.int64)
+        omega, cov = eng.predict_output(X, Pout, (out_t - t0) * 1e-9)
+        if eng.sigma_c:
+            cov += (eng.sigma_c ** 2) * np.eye(3)
+        if ck.inflation.any():      # an unisolated fault: the detector's inflation in force
+            cov += ck.inflation[:, None] * np.eye(3)
+        K = out_t.size
+        biases = (X @ eng.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + eng.gyro_bias[None]
+        lat = np.array([e.acc if e is not None else ck.accel_last for e in st])
+        have = np.array([e.seen if e is not None else ck.accel_seen for e in st])
+        acc, acov = eng.accel.mean(lat, have)
+        return EstimateBatch(stamp_ns=np.asarray(out_t, np.int64), omega=omega.copy(), omega_cov=cov,
+                             accel=acc, accel_cov=acov, biases=biases)
+
+
+def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
     """Samples that may enter: not of a sensor the detector excluded, not saturated."""
-    det = engine.faults
     keep = np.ones(sensor.size, dtype=bool)
-    if det.cfg.enabled and sensor.size:
-        keep &= det.status[sensor] != EXCLUDED
+    if engine.faults.cfg.enabled and sensor.size:
+        keep &= ~ckpt.excluded[sensor]
         rng = engine.params.gyro_range_rad_s
         if rng:
             keep &= (np.abs(engine.gain_corrected(sensor, gyro)) < rng).all(axis=1)
     return keep
-
-
-def _replay(engine: FusionEngine, sensor: np.ndarray, body: np.ndarray, y: np.ndarray,
-            gate: float | None) -> _Replay:
-    """The exact filter from the committed state over the samples, epoch by epoch (runs of equal
-    body stamp when ``batch_synchronous``, else single samples), each sample gated."""
-    om = engine.model.out
-    x, P, t = engine.x, engine.P, int(engine.t_last)
-    stamps, xs, ps = [t], [x], [P[om, om]]
-    accepted = np.zeros(sensor.size, dtype=bool)
-    M = sensor.size
-    if engine.params.batch_synchronous and M:
-        starts = np.flatnonzero(np.r_[True, body[1:] != body[:-1]]).tolist()
-    else:
-        starts = list(range(M))
-    ends = starts[1:] + [M] if M else []
-    body_l = body.tolist()
-    for a, b in zip(starts, ends, strict=True):
-        te = body_l[a]
-        xp, Pp = x, P
-        if te != t:
-            Phi, Qd = engine.transition_ns(te - t)
-            if Phi is None:
-                Pp = P + Qd
-            else:
-                xp, Pp = Phi @ x, Phi @ P @ Phi.T + Qd
-        rows = _gated_update(engine, sensor, y, list(range(a, b)), xp, Pp, gate)
-        if rows is None:
-            continue
-        rows_used, x, P = rows
-        t = te
-        accepted[rows_used] = True
-        stamps.append(t)
-        xs.append(x)
-        ps.append(P[om, om])
-    return _Replay(np.array(stamps, np.int64), np.array(xs), np.array(ps), accepted)
 
 
 def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows: list[int],
@@ -153,19 +218,3 @@ def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows:
             return rows, x1, P1
         rows = rows[:worst] + rows[worst + 1:]
     return None
-
-
-def _latest_accel(engine: FusionEngine, sensor: np.ndarray, body: np.ndarray, acc_body: np.ndarray,
-                  accepted: np.ndarray, out_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each sensor's latest accelerometer sample (body frame) as of each output time: the committed
-    ones, then the accepted pending samples up to that time; (K, N, 3) and which sensors have one."""
-    K = out_t.size
-    lat = np.repeat(engine.accel.last[None], K, axis=0)
-    have = np.repeat(engine.accel.seen[None], K, axis=0)
-    for k in range(K):
-        idx = np.flatnonzero(accepted & (body <= out_t[k]))
-        if idx.size:
-            u, first_rev = np.unique(sensor[idx][::-1], return_index=True)
-            lat[k, u] = acc_body[idx[idx.size - 1 - first_rev]]
-            have[k, u] = True
-    return lat, have

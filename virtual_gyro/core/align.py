@@ -32,6 +32,7 @@ Body stamp = header stamp + the sensor's calibrated time offset (``offsets_ns``)
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from collections.abc import Sequence
@@ -107,7 +108,8 @@ class Aligner:
 
     def reset(self) -> None:
         """Forget the timeline (buffer, stamps, watermark); counters are kept."""
-        self._heap: list[tuple] = []
+        self._buf: list[tuple] = []      # the buffered samples, sorted by (body stamp, sensor)
+        self._touched: int | None = None   # the earliest body stamp accepted since take_touched()
         self._keys: set[tuple[int, int]] = set()
         self._pending_of: list[list[int]] = [[] for _ in range(self.n)]   # per-sensor heaps of body stamps
         self._last_body = [_NEG] * self.n
@@ -128,7 +130,7 @@ class Aligner:
 
     def pending(self) -> int:
         """Samples waiting in the buffer."""
-        return len(self._heap)
+        return len(self._buf)
 
     def active(self) -> list[bool]:
         return [s.active for s in self.stats]
@@ -188,7 +190,9 @@ class Aligner:
                 self._take_back(sensor, st, body)
             return LATE
         self._keys.add(key)
-        heapq.heappush(self._heap, (body, sensor, stamp_ns, gx, gy, gz, ax, ay, az))
+        bisect.insort(self._buf, (body, sensor, stamp_ns, gx, gy, gz, ax, ay, az))
+        if self._touched is None or body < self._touched:
+            self._touched = body
         heapq.heappush(self._pending_of[sensor], body)
         if body > last:
             self._last_body[sensor] = body
@@ -263,10 +267,17 @@ class Aligner:
         """Body stamps of the buffered samples of ``sensor``, ascending."""
         return sorted(self._pending_of[sensor])
 
-    def peek(self, until_ns: int) -> Batch:
-        """The buffered samples with body stamp ≤ ``until_ns``, in (body stamp, sensor) order,
-        left in the buffer (the publish-ahead step of core/live_pipeline.py reads them)."""
-        return _batch(sorted(e for e in self._heap if e[0] <= until_ns), self._released)
+    def peek(self, after_ns: int | None = None) -> Batch:
+        """The buffered samples with body stamp > ``after_ns`` (None: all), in (body stamp, sensor)
+        order, left in the buffer (the publish-ahead step of core/live_pipeline.py reads them)."""
+        buf = self._buf
+        k = 0 if after_ns is None else bisect.bisect_right(buf, (after_ns, self.n))
+        return _batch(buf[k:], self._released)
+
+    def take_touched(self) -> int | None:
+        """The earliest body stamp of the samples accepted since the last call (None: none)."""
+        t, self._touched = self._touched, None
+        return t
 
     def release(self, until_ns: int | None = None, max_pending: int | None = None) -> Batch | None:
         """Pop every buffered sample at or below the watermark; None when the watermark did not move.
@@ -279,7 +290,7 @@ class Aligner:
             return None
         w = self.watermark()
         if until_ns is not None and (w < until_ns or until_ns < 0) and (
-                max_pending is None or len(self._heap) <= max_pending):
+                max_pending is None or len(self._buf) <= max_pending):
             return None                  # still dirty: re-examined at the next call
         self._dirty = False
         if w <= self._released:
@@ -290,7 +301,7 @@ class Aligner:
 
     def flush(self) -> Batch | None:
         """Release everything buffered (end of stream, before a reset)."""
-        if not self._heap:
+        if not self._buf:
             return None
         w = max(self._max_body, self._released)
         self._released = w
@@ -298,17 +309,18 @@ class Aligner:
         return self._pop_until(w)
 
     def _pop_until(self, w: int) -> Batch:
-        heap, keys, pend, out = self._heap, self._keys, self._pending_of, []
-        while heap and heap[0][0] <= w:
-            e = heapq.heappop(heap)
+        buf, keys, pend = self._buf, self._keys, self._pending_of
+        k = bisect.bisect_right(buf, (w, self.n))
+        out = buf[:k]
+        del buf[:k]
+        for e in out:
             keys.discard((e[0], e[1]))
             heapq.heappop(pend[e[1]])
-            out.append(e)
         return _batch(out, w)
 
 
 def _batch(out: list[tuple], w: int) -> Batch:
-    """Heap entries (body, sensor, stamp, gx, gy, gz, ax, ay, az), in order, as a :class:`Batch`."""
+    """Buffer entries (body, sensor, stamp, gx, gy, gz, ax, ay, az), in order, as a :class:`Batch`."""
     m = len(out)
     if m == 0:
         return Batch(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),

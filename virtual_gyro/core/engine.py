@@ -574,15 +574,15 @@ class FusionEngine:
         their P: the prediction the filter publishes between epochs."""
         return self._extrapolate(X, Pout, dt)
 
-    def grid_between(self, after_ns: int | None, until_ns: int) -> np.ndarray:
-        """The output grid k/``output_rate_hz`` in (after_ns, until_ns], from the next time the
-        filter will emit on (empty before its first call); the filter is not changed."""
-        if self.next_grid is None:
+    def grid_between(self, after_ns: int | None, until_ns: int, next_grid: int | None) -> np.ndarray:
+        """The output grid k/``output_rate_hz`` in (after_ns, until_ns], k from ``next_grid`` (the
+        filter's ``next_grid`` at some time; None: before its first call, empty)."""
+        if next_grid is None:
             return np.zeros(0, np.int64)
         per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
         per = per.limit_denominator(1000)
         num, den = per.numerator, per.denominator
-        ks = np.arange(self.next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64)
+        ks = np.arange(next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64)
         out_t = (ks // den) * num + ((ks % den) * num) // den
         return out_t if after_ns is None else out_t[out_t > after_ns]
 

@@ -31,13 +31,15 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
-from virtual_gyro.core.ahead import estimate_ahead, gate_threshold
-from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner
+from virtual_gyro.core.ahead import AheadReplay, gate_threshold
+from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner, Batch
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.live_commit import Committer
 from virtual_gyro.errors import UserError
 
 
@@ -73,22 +75,42 @@ class LiveSettings:
 #: the keys of :class:`LiveSettings`
 LIVE_KEYS = tuple(f.name for f in fields(LiveSettings))
 
+#: with publish ahead, the committed pass gets the samples right after an output was published, once
+#: the watermark has moved this far (s of stamp time) since their last release (or when more than
+#: ``max_pending`` samples wait): fewer, larger engine calls cost less (measured on the 4-sensor
+#: 50-200 Hz array of bench/live_latency.py, a loaded 2-core VM: 1.6 ms of CPU for 1 sample, 6.5 ms
+#: for 22, 15 ms for 90; one call per reference sample overran the node)
+COMMIT_EVERY_S = 0.05
+#: the publish-ahead step starts from the checkpoint of the newest committed batch released at
+#: least this many publish-ahead steps before: the committed pass has that long to finish it (in its
+#: thread), and the checkpoint in use depends on the order of events only
+AHEAD_LAG = 4
+
+
+class _Job(NamedTuple):
+    """A batch handed to the committed pass, the publish-ahead steps done before, and the earliest
+    stamp accepted since (``touched[0]``; its replay is cut there when it is taken up)."""
+
+    seq: int
+    released_at: int
+    batch: Batch
+    touched: list
+
 
 class LivePipeline:
     """Aligner + committed engine pass + publish ahead (see the module docstring).
 
-    ``on_reset(sensor, text)`` is called when the pipeline reset the filter: a backwards time jump
-    of ``sensor``'s stamps, or (sensor None) a batch the engine refused."""
+    ``threaded``: the committed pass runs in a background thread (core/live_commit.py; the same
+    numbers). ``on_reset(sensor, text)`` is called when the pipeline reset the filter: a backwards
+    time jump of ``sensor``'s stamps, or (sensor None) a batch the engine refused."""
 
     def __init__(self, engine: FusionEngine, settings: LiveSettings,
-                 on_reset: Callable[[int | None, str], None] | None = None) -> None:
-        self.engine = engine
+                 on_reset: Callable[[int | None, str], None] | None = None, threaded: bool = False) -> None:
         self.settings = settings
         self.on_reset = on_reset
         cal = engine.cal
         n = cal.n
-        self.offsets_ns = [int(v) for v in engine.offsets_ns]
-        self.aligner = Aligner(n, self.offsets_ns, round(settings.max_latency_s * 1e9),
+        self.aligner = Aligner(n, [int(v) for v in engine.offsets_ns], round(settings.max_latency_s * 1e9),
                                round(settings.sensor_timeout_s * 1e9),
                                round(engine.params.reset_on_backwards_s * 1e9),
                                periods_ns=[round(1e9 / s.rate_hz) for s in cal.sensors])
@@ -99,43 +121,81 @@ class LivePipeline:
         self.resets = 0
         #: outputs published ahead of the committed pass
         self.published_ahead = 0
-        #: durations of the pushes that ran the engine or the publish-ahead step (ns)
+        #: durations of the engine calls and publish-ahead steps (ns)
         self.work_ns: deque[int] = deque(maxlen=4000)
+        self._commit_every_ns = round(COMMIT_EVERY_S * 1e9)
+        self._threaded = threaded
+        self._committer: Committer | None = None
+        self._use(engine)
+
+    @property
+    def engine(self) -> FusionEngine:
+        return self._committer.engine
+
+    def _use(self, engine: FusionEngine) -> None:
+        """Go on with ``engine`` (no checkpoint yet)."""
+        if self._committer is not None:
+            self._committer.close()
+        self._committer = Committer(engine, self._threaded, self.work_ns.append)
+        self.aligner.time_jump_ns = round(engine.params.reset_on_backwards_s * 1e9)
         self._gate = gate_threshold(engine)
-        self._ran = False        # the last _commit ran the engine
+        self._replay: AheadReplay | None = None   # the replay from the checkpoint in use (core/ahead.py)
+        self._jobs: list[_Job] = []               # batches released to the committed pass after it
+        self._steps = 0                           # publish-ahead steps
+        self._due = False                         # a release is left for settle()
 
     # ------------------------------------------------------------------ input
 
     def push(self, sensor: int, stamp_ns: int, gyro: Sequence[float], accel: Sequence[float],
              arrival_ns: int) -> EstimateBatch | None:
         """One message (header stamp, sensor-frame values) that arrived at ``arrival_ns`` on the
-        clock of the timeouts; returns the estimates to publish now (None: none)."""
+        clock of the timeouts; returns the estimates to publish now (None: none). With publish ahead
+        the committed pass is left for :meth:`settle`, to run once these are published."""
+        if self._committer.error is not None:
+            self._reset(None, self._committer.error)
         r = self.aligner.push(sensor, stamp_ns, gyro, accel, arrival_ns)
         if r is ACCEPTED:
-            return self._accepted()
+            if self.settings.publish_ahead and self._replay is not None:
+                self._touch()
+                out = self._ahead()
+                # the committed pass right after an output: it has the most time before the next
+                self._due = out is not None or self.aligner.pending() > self.max_pending // 2
+                return out
+            out = self._commit()         # outputs from the committed pass (ahead from its first run)
+            return _join(out, self._ahead()) if self.settings.publish_ahead else out
         if r is JUMP:
             return self._jump(sensor, stamp_ns, gyro, accel, arrival_ns)
         return None
 
+    def settle(self) -> EstimateBatch | None:
+        """The committed pass left by :meth:`push`, and its estimates not yet published."""
+        if not self._due:
+            return None
+        self._due = False
+        return self._commit()
+
     def feed(self, sensor: Sequence[int], stamp_ns: Sequence[int], gyro: np.ndarray, accel: np.ndarray,
              arrival_ns: Sequence[int]) -> EstimateBatch:
-        """:meth:`push` of each message in the given (arrival) order; all the estimates to publish."""
+        """:meth:`push` and :meth:`settle` of each message in the given (arrival) order; all the
+        estimates to publish."""
         outs = []
         gl, al = np.asarray(gyro, float).tolist(), np.asarray(accel, float).tolist()
         for i, st, g, a, t in zip(np.asarray(sensor).tolist(), np.asarray(stamp_ns).tolist(), gl, al,
                                   np.asarray(arrival_ns).tolist(), strict=True):
-            o = self.push(i, st, g, a, t)
-            if o is not None:
-                outs.append(o)
+            for o in (self.push(i, st, g, a, t), self.settle()):
+                if o is not None:
+                    outs.append(o)
         return EstimateBatch.concat(outs) if outs else EstimateBatch.empty(self.engine.n)
 
     def tick(self, now_ns: int) -> EstimateBatch | None:
         """The clock's tick: exclude stale sensors (the watermark stops waiting for them), commit."""
         self.aligner.check_timeouts(now_ns)
+        self._due = False
         return self._commit()
 
     def flush(self) -> EstimateBatch | None:
         """Commit everything buffered (end of stream, before a reset or a new engine)."""
+        self._due = False
         return self._commit(flush=True)
 
     def apply(self, settings: LiveSettings) -> None:
@@ -148,78 +208,115 @@ class LivePipeline:
     def replace_engine(self, engine: FusionEngine) -> EstimateBatch | None:
         """Flush into the current engine, then go on with ``engine`` (new filter parameters)."""
         out = self.flush()
-        self.engine = engine
-        self.aligner.time_jump_ns = round(engine.params.reset_on_backwards_s * 1e9)
-        self._gate = gate_threshold(engine)
+        self._use(engine)
         return out
+
+    def close(self) -> None:
+        """Finish the committed pass and stop its thread."""
+        self._committer.close()
 
     # ------------------------------------------------------------------ steps
 
-    def _accepted(self) -> EstimateBatch | None:
-        t0 = time.perf_counter_ns()
-        out = self._commit()
-        ran = out is not None or self._ran
-        if self.settings.publish_ahead:
-            ahead = self._ahead()
-            if ahead is not None:
-                ran = True
-                out = ahead if out is None else EstimateBatch.concat([out, ahead])
-        if ran:
-            self.work_ns.append(time.perf_counter_ns() - t0)
-        return out
-
     def _commit(self, flush: bool = False) -> EstimateBatch | None:
-        """Release what the watermark allows (held in reference mode until the next reference sample
-        can be emitted: earlier releases only cost engine calls) into the engine."""
-        self._ran = False
+        """Release what the watermark allows to the committed pass: with publish ahead, once it has
+        moved :data:`COMMIT_EVERY_S`, not waiting for it (its estimates were published ahead); else
+        (and until the first checkpoint), in reference mode once the next reference sample can be
+        emitted (earlier releases only cost engine calls), waiting for its estimates. With publish
+        ahead it also replays the samples still buffered from its checkpoint (the next output then
+        adds only its own)."""
         al = self.aligner
-        eng = self.engine
+        p = self.engine.params
+        ahead = self.settings.publish_ahead
+        behind = ahead and self._replay is not None and not flush
         if flush:
             b = al.flush()
-        elif eng.params.output_mode == 'reference':
-            t = al.first_pending(eng.params.reference_sensor)
+        elif behind:
+            r = al.released_ns
+            b = al.release(None if r is None else r + self._commit_every_ns, self.max_pending)
+        elif p.output_mode == 'reference':
+            t = al.first_pending(p.reference_sensor)
             b = al.release(-1 if t is None else t, self.max_pending)
         else:
             b = al.release()
         if b is None:
             return None
-        self._ran = True
-        try:
-            est = eng.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
-        except ValueError as exc:        # never expected (the aligner sorts); do not die for it
-            self._reset(None, f'filter refused a batch ({exc})')
+        pend = al.peek() if ahead else None
+        al.take_touched()            # (the replay of the checkpoint to come starts from these)
+        if behind:
+            self._jobs.append(_Job(self._committer.submit(b, pend, self._gate), self._steps, b, [None]))
             return None
-        return self._fresh(est)
+        res = self._committer.result(self._committer.submit(b, pend, self._gate, wait=True))
+        if self._committer.error is not None:
+            self._reset(None, self._committer.error)
+            return None
+        self._jobs.clear()
+        if ahead and res.replay is not None:
+            self._replay = res.replay
+        return self._fresh(res.estimates) if res.estimates is not None else None
+
+    def _touch(self) -> None:
+        """Samples accepted with an earlier stamp than replayed: cut the replays there."""
+        lo = self.aligner.take_touched()
+        if lo is None:
+            return
+        self._replay.cut(lo)
+        for j in self._jobs:
+            if j.touched[0] is None or lo < j.touched[0]:
+                j.touched[0] = lo
+
+    def _checkpoint(self) -> list[Batch]:
+        """Take up the replay of the checkpoint for this publish-ahead step (:data:`AHEAD_LAG`);
+        the batches released to the committed pass after it (their samples are not in it)."""
+        jobs = self._jobs
+        k = 0
+        while k < len(jobs) and jobs[k].released_at <= self._steps - AHEAD_LAG:
+            k += 1
+        if k:
+            job = jobs[k - 1]
+            res = self._committer.result(job.seq)     # (waits only if it is not done yet)
+            if res.replay is not None:
+                self._replay = res.replay
+                if job.touched[0] is not None:
+                    self._replay.cut(job.touched[0])
+            del jobs[:k]
+        return [j.batch for j in jobs]
 
     def _ahead(self) -> EstimateBatch | None:
         """The outputs defined by the samples received so far and not yet published, published
         ahead of the committed pass: reference mode, at the buffered reference samples; rate mode,
         at the grid times up to the newest stamp (normally the sample just received defines them;
-        at the start, also those received before the filter's first commit)."""
-        eng = self.engine
-        if eng.t_last is None:
+        at the start, also those received before the filter's first checkpoint)."""
+        if self._replay is None:
             return None
+        eng = self.engine
         al = self.aligner
         pub = self.published_ns
-        if eng.params.output_mode == 'reference':
-            ref = eng.params.reference_sensor
-            newest = al.newest(ref)
-            if newest is None or (pub is not None and newest <= pub):
-                return None
-            times = np.array(al.pending_stamps(ref), dtype=np.int64)
+        ref = eng.params.reference_sensor if eng.params.output_mode == 'reference' else None
+        newest = al.newest(ref)
+        if newest is None or (pub is not None and newest <= pub):
+            return None
+        t0 = time.perf_counter_ns()
+        released = self._checkpoint()
+        rep = self._replay
+        ckpt = rep.ckpt
+        if ref is not None:
+            times = np.array([t for b in released for t in _bodies(eng, b, ref)] + al.pending_stamps(ref),
+                             dtype=np.int64)
             if pub is not None:
                 times = times[times > pub]
         else:
-            newest = al.newest()
-            if newest is None or (pub is not None and newest <= pub):
-                return None
-            times = eng.grid_between(pub, newest)
-        times = times[times >= eng.t_last]
+            times = eng.grid_between(pub, newest, ckpt.next_grid)
+        times = times[times >= ckpt.t_last]
         if not times.size:
             return None
-        est = estimate_ahead(eng, al.peek(int(times[-1])), times, self._gate)
-        self.published_ns = int(times[-1])
+        T = int(times[-1])
+        end = rep.end_ns
+        rep.extend(_concat([*released, al.peek(end)], end, eng))
+        est = rep.estimate(times)
+        self._steps += 1
+        self.published_ns = T
         self.published_ahead += len(times)
+        self.work_ns.append(time.perf_counter_ns() - t0)
         return est
 
     def _fresh(self, est: EstimateBatch) -> EstimateBatch | None:
@@ -242,18 +339,43 @@ class LivePipeline:
         ev = self.aligner.events
         text = ev.pop()[2] if ev and ev[-1][0] == 'jump' else 'stamp jumped back'
         self._reset(sensor, text)
-        again = self.push(sensor, stamp_ns, gyro, accel, arrival_ns)
-        if out is None:
-            return again
-        return out if again is None else EstimateBatch.concat([out, again])
+        return _join(out, self.push(sensor, stamp_ns, gyro, accel, arrival_ns))
 
     def _reset(self, sensor: int | None, text: str) -> None:
+        self._committer.close()
         self.engine.reset()
         self.aligner.reset()
         self.published_ns = None
         self.resets += 1
+        self._use(self.engine)
         if self.on_reset is not None:
             self.on_reset(sensor, text)
+
+
+def _bodies(engine: FusionEngine, b: Batch, sensor: int) -> list[int]:
+    """Body stamps of ``sensor``'s samples in a batch."""
+    sel = b.sensor == sensor
+    return engine.body_stamp(b.sensor[sel], b.stamp_ns[sel]).tolist()
+
+
+def _concat(batches: list[Batch], after_ns: int, engine: FusionEngine) -> Batch:
+    """The batches' samples with body stamp > ``after_ns``, in order, as one batch (the last one is
+    the aligner's, already > ``after_ns``)."""
+    parts = [b for b in batches[:-1] if len(b)]
+    if not parts:
+        return batches[-1]
+    parts.append(batches[-1])
+    sensor = np.concatenate([b.sensor for b in parts])
+    stamp = np.concatenate([b.stamp_ns for b in parts])
+    keep = engine.body_stamp(sensor, stamp) > after_ns
+    return Batch(sensor[keep], stamp[keep], np.concatenate([b.gyro for b in parts])[keep],
+                 np.concatenate([b.accel for b in parts])[keep], batches[-1].watermark_ns)
+
+
+def _join(a: EstimateBatch | None, b: EstimateBatch | None) -> EstimateBatch | None:
+    if a is None:
+        return b
+    return a if b is None else EstimateBatch.concat([a, b])
 
 
 def fuse_receive_order(engine: FusionEngine, series: Sequence, settings: LiveSettings,

@@ -115,7 +115,11 @@ class FusionNode(Node):
         #: each input's frame_id (from its first message): the frame of its bias topic
         self.frames: list[str | None] = [None] * self.cal.n
         n = self.cal.n
-        self.pipe = LivePipeline(FusionEngine(self.cal, self.params), self.settings.live(), self._on_reset)
+        # the committed pass in a background thread (core/live_commit.py): the data path takes the
+        # GIL from it within 0.5 ms (the interpreter's default switch interval is 5 ms)
+        sys.setswitchinterval(5e-4)
+        self.pipe = LivePipeline(FusionEngine(self.cal, self.params), self.settings.live(), self._on_reset,
+                                 threaded=True)
         self._now_ns = self.get_clock().now().nanoseconds
         self.zero = ZeroRate(self.settings.zero_rate_window_s)
         self._init_counters(n)
@@ -123,6 +127,12 @@ class FusionNode(Node):
         self.get_logger().info(
             f'fusing {n} sensors ({", ".join(self.topics)}) with {self.cal_path} -> '
             f'{self.resolve_topic_name(OUTPUT_TOPIC)} [{self.settings.qos}]')
+
+    def destroy_node(self) -> None:
+        pipe = getattr(self, 'pipe', None)
+        if pipe is not None:
+            pipe.close()
+        super().destroy_node()
 
     def _init_counters(self, n: int) -> None:
         """The output counters, the last estimate, the previous report's counters, the executor watch."""
@@ -252,6 +262,7 @@ class FusionNode(Node):
         est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
         if est is not None:
             self._publish(est)
+        self._publish(self.pipe.settle())    # the committed pass, once the outputs are out
 
     def _check_overrun(self) -> None:
         """One tick of the input-overrun watch (nodes/executor.py), at most once per second of wall

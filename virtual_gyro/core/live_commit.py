@@ -1,0 +1,138 @@
+"""The live pipeline's committed pass: engine calls on the released batches, in order, in the caller's
+thread or in a background one; after each, the filter's checkpoint and the publish-ahead replay from
+it over the samples then buffered. Pure numpy and threading.
+
+With publish ahead the outputs do not wait for the committed pass, only for the state it leaves. In a
+background thread its engine calls (several milliseconds for a batch of 50 ms of a 4-sensor array on
+a loaded 2-core machine) no longer hold up the messages that arrive meanwhile: the caller's thread
+takes the GIL between the worker's steps (fusion_node shortens the interpreter's switch interval to
+0.5 ms for that). Which checkpoint the publish-ahead step starts from is decided by the caller from
+the order of events alone (core/live_pipeline.py), never from the worker's progress, so a background
+and an in-thread committer give the same numbers; the caller waits only for a checkpoint it needs
+that is not ready yet.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import NamedTuple
+
+from virtual_gyro.core.ahead import AheadReplay, Checkpoint
+from virtual_gyro.core.align import Batch
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+
+
+class Job(NamedTuple):
+    """An engine call on ``batch``; then the replay from its checkpoint over ``pending``."""
+
+    seq: int
+    batch: Batch
+    pending: Batch | None       # the samples still buffered at the release (None: no replay)
+    gate: float | None
+
+
+class JobResult(NamedTuple):
+    """One engine call's estimates, the checkpoint after it (None: no state yet) and its replay."""
+
+    estimates: EstimateBatch | None
+    checkpoint: Checkpoint | None
+    replay: AheadReplay | None
+
+
+class Committer:
+    """Runs the jobs in submission order (see the module docstring); ``on_work(ns)`` receives each
+    job's duration."""
+
+    def __init__(self, engine: FusionEngine, threaded: bool, on_work: Callable[[int], None] | None = None
+                 ) -> None:
+        self.engine = engine
+        self.on_work = on_work
+        #: the first engine error ('filter refused a batch (...)'), for the caller to reset on
+        self.error: str | None = None
+        self._cv = threading.Condition()
+        self._queue: deque[Job] = deque()
+        self._done: dict[int, JobResult] = {}
+        self._next = 0
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._work, name='vg-commit', daemon=True)
+            self._thread.start()
+
+    def submit(self, batch: Batch, pending: Batch | None, gate: float | None, wait: bool = False) -> int:
+        """Queue a job (run now without a thread, or with ``wait``, after the queued ones); returns
+        its sequence number."""
+        job = Job(self._next, batch, pending, gate)
+        self._next += 1
+        if self._thread is None or wait:
+            self.wait_idle()
+            self._run(job)
+        else:
+            with self._cv:
+                self._queue.append(job)
+                self._cv.notify_all()
+        return job.seq
+
+    def result(self, seq: int) -> JobResult:
+        """The result of job ``seq``, once it is done; the results before it are dropped."""
+        with self._cv:
+            while seq not in self._done:
+                self._cv.wait()
+            for k in [k for k in self._done if k < seq]:
+                del self._done[k]
+            return self._done[seq]
+
+    def wait_idle(self) -> None:
+        """Wait until every queued job is done."""
+        with self._cv:
+            while self._queue:
+                self._cv.wait()
+
+    def close(self) -> None:
+        """Finish the queued jobs and stop the thread."""
+        if self._thread is not None:
+            self.wait_idle()
+            with self._cv:
+                self._stop = True
+                self._cv.notify_all()
+            self._thread.join(timeout=10)
+            self._thread = None
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                job = self._queue[0]
+            self._run(job)
+            with self._cv:
+                self._queue.popleft()
+                self._cv.notify_all()
+
+    def _run(self, job: Job) -> None:
+        eng = self.engine
+        b = job.batch
+        t0 = time.perf_counter_ns()
+        res = JobResult(None, None, None)
+        try:
+            est = eng.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
+            ckpt = Checkpoint.of(eng) if eng.t_last is not None else None
+            replay = None
+            if ckpt is not None and job.pending is not None:
+                replay = AheadReplay(eng, ckpt, job.gate)
+                replay.extend(job.pending)
+            res = JobResult(est, ckpt, replay)
+        except ValueError as exc:        # never expected (the aligner sorts); the caller resets
+            if self.error is None:
+                self.error = f'filter refused a batch ({exc})'
+        if self.on_work is not None:
+            self.on_work(time.perf_counter_ns() - t0)
+        with self._cv:
+            self._done[job.seq] = res
+            self._cv.notify_all()

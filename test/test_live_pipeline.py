@@ -56,10 +56,10 @@ def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None):
     order = np.lexsort((s, arr))
     outs, arrived = [], []
     for k, j in enumerate(order.tolist()):
-        o = pipe.push(int(s[j]), int(st[j]), g[j], a[j], int(arr[j]))
-        if o is not None:
-            outs.append(o)
-            arrived += [k + 1] * len(o)
+        for o in (pipe.push(int(s[j]), int(st[j]), g[j], a[j], int(arr[j])), pipe.settle()):
+            if o is not None:
+                outs.append(o)
+                arrived += [k + 1] * len(o)
     if (o := pipe.flush()) is not None:
         outs.append(o)
         arrived += [len(order)] * len(o)

@@ -63,6 +63,11 @@ class Committer:
             self._thread = threading.Thread(target=self._work, name='vg-commit', daemon=True)
             self._thread.start()
 
+    @property
+    def native_id(self) -> int | None:
+        """The worker thread's native id (None: no thread)."""
+        return self._thread.native_id if self._thread is not None else None
+
     def submit(self, batch: Batch, pending: Batch | None, gate: float | None, wait: bool = False) -> int:
         """Queue a job (run now without a thread, or with ``wait``, after the queued ones); returns
         its sequence number."""

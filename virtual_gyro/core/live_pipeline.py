@@ -1,7 +1,8 @@
 """The live pipeline: messages in arrival order in, the estimates to publish out. Pure numpy, no ROS.
 
 fusion_node and ``fuse_bag --order receive`` share it: the reorder buffer (:mod:`~virtual_gyro.core.align`),
-the engine's committed pass and the publish-ahead step (:mod:`~virtual_gyro.core.ahead`).
+the engine's committed pass (:mod:`~virtual_gyro.core.live_commit`) and the publish-ahead step
+(:mod:`~virtual_gyro.core.ahead`).
 
 - **The committed pass** is the truth for the state, the health and the offline stamp order: the
   aligner releases the samples in (body stamp, sensor) order up to its watermark (every active sensor
@@ -9,12 +10,19 @@ the engine's committed pass and the publish-ahead step (:mod:`~virtual_gyro.core
   with the full fault screening and the fast path, exactly as offline.
 - **Publish ahead** (``publish_ahead``, default on): an output is published the moment the sample that
   defines it arrives; reference mode: the reference sensor's sample at t; rate mode: the first sample
-  with body stamp ≥ the grid time t (with every grid time up to its stamp). If the committed pass has
-  already reached t, its estimate; else the estimate of :func:`~virtual_gyro.core.ahead.estimate_ahead`
-  from the committed state and the buffered samples up to t. **The published value at t is the
-  filter's estimate from the samples that had arrived when it was published**; a sample that comes
-  later with an earlier stamp (a slower sensor) is not dropped: it enters the committed pass and every
-  later publication. Nothing is published before the committed pass has run once.
+  with body stamp ≥ the grid time t (with every grid time up to its stamp). Its value: the exact
+  filter from a committed checkpoint over the samples received since, up to t, predicted to t
+  (:class:`~virtual_gyro.core.ahead.AheadReplay`). **The published value at t is the filter's estimate
+  from the samples that had arrived when it was published**; a sample that comes later with an earlier
+  stamp (a slower sensor) is not dropped: it enters the committed pass and every later publication.
+  Where every sample up to t has arrived, that is the committed estimate at t to rounding (the same
+  filter on the same samples; it differs only where the χ² gate and the fault detector decide a
+  sample differently). Until the committed pass has a state (the start, after a reset) the outputs
+  come from it.
+- The committed pass then gets the samples in batches of :data:`COMMIT_EVERY_S` (fewer, cheaper engine
+  calls), in a background thread in the node; the checkpoint the publish-ahead step starts from is
+  that of the newest batch released :data:`AHEAD_LAG` steps (or :data:`AHEAD_LAG_S`) before, a rule
+  on the order of events alone, so the numbers do not depend on the thread's progress.
 - Off: each output waits for the committed pass: the numbers of the offline stamp order.
 - Each output time is published once, in increasing order: the committed pass's estimate at a time
   already published is not published again (nor one at or before the newest published time). A
@@ -82,9 +90,11 @@ LIVE_KEYS = tuple(f.name for f in fields(LiveSettings))
 #: for 22, 15 ms for 90; one call per reference sample overran the node)
 COMMIT_EVERY_S = 0.05
 #: the publish-ahead step starts from the checkpoint of the newest committed batch released at
-#: least this many publish-ahead steps before: the committed pass has that long to finish it (in its
-#: thread), and the checkpoint in use depends on the order of events only
+#: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time (slow output
+#: rates): the committed pass has that long to finish it in its thread, and the checkpoint in use
+#: depends on the order of events only
 AHEAD_LAG = 4
+AHEAD_LAG_S = 0.02
 
 
 class _Job(NamedTuple):
@@ -124,6 +134,7 @@ class LivePipeline:
         #: durations of the engine calls and publish-ahead steps (ns)
         self.work_ns: deque[int] = deque(maxlen=4000)
         self._commit_every_ns = round(COMMIT_EVERY_S * 1e9)
+        self._lag_ns = round(AHEAD_LAG_S * 1e9)
         self._threaded = threaded
         self._committer: Committer | None = None
         self._use(engine)
@@ -215,6 +226,11 @@ class LivePipeline:
         """Finish the committed pass and stop its thread."""
         self._committer.close()
 
+    def thread_ids(self) -> list[int]:
+        """Native id of the committed pass's thread (none without one)."""
+        tid = self._committer.native_id
+        return [] if tid is None else [tid]
+
     # ------------------------------------------------------------------ steps
 
     def _commit(self, flush: bool = False) -> EstimateBatch | None:
@@ -264,12 +280,15 @@ class LivePipeline:
             if j.touched[0] is None or lo < j.touched[0]:
                 j.touched[0] = lo
 
-    def _checkpoint(self) -> list[Batch]:
-        """Take up the replay of the checkpoint for this publish-ahead step (:data:`AHEAD_LAG`);
-        the batches released to the committed pass after it (their samples are not in it)."""
+    def _checkpoint(self, now_ns: int) -> list[Batch]:
+        """Take up the replay of the checkpoint for a publish-ahead step up to stamp ``now_ns``
+        (:data:`AHEAD_LAG`); the batches released to the committed pass after it (their samples
+        are not in it)."""
         jobs = self._jobs
+        old = now_ns - self._lag_ns
         k = 0
-        while k < len(jobs) and jobs[k].released_at <= self._steps - AHEAD_LAG:
+        while k < len(jobs) and (jobs[k].released_at <= self._steps - AHEAD_LAG
+                                 or jobs[k].batch.watermark_ns <= old):
             k += 1
         if k:
             job = jobs[k - 1]
@@ -296,7 +315,7 @@ class LivePipeline:
         if newest is None or (pub is not None and newest <= pub):
             return None
         t0 = time.perf_counter_ns()
-        released = self._checkpoint()
+        released = self._checkpoint(newest)
         rep = self._replay
         ckpt = rep.ckpt
         if ref is not None:

@@ -7,16 +7,17 @@ event per arriving message, without bound (ros2/rclcpp#2771, #3213), so an input
 with grows the process's memory forever, and its timers starve.
 
 Overrun (:class:`ExecutorWatch`): in OVERRUN_TICKS of the last OVERRUN_WINDOW seconds the executor
-thread hardly idled (running or waiting for a CPU ≥ OVERRUN_BUSY of the time, from
-``/proc/thread-self/schedstat``) and more than OVERRUN_SHARE of the expected messages were lost
-(stamp gaps). Losses alone may be the link's or a stall's; a thread with time to spare sleeps in the
-executor's wait.
+thread and the committed pass's thread together hardly idled (running or waiting for a CPU ≥
+OVERRUN_BUSY of the time, from their ``schedstat``) and more than OVERRUN_SHARE of the expected
+messages were lost (stamp gaps). Losses alone may be the link's or a stall's; a thread with time
+to spare sleeps in the executor's wait.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import rclpy
@@ -38,12 +39,16 @@ def parse_schedstat(text: str) -> float:
     return (int(run_ns) + int(wait_ns)) * 1e-9
 
 
-def thread_busy_s() -> float:
-    """Seconds the calling thread has been running or runnable (waiting for a CPU): Linux
-    schedstat; elsewhere its CPU time."""
+def thread_busy_s(others: Sequence[int] = ()) -> float:
+    """Seconds the calling thread, and the threads of native ids ``others`` (the node's committed
+    pass, which holds the GIL while the executor thread waits for it), have been running or
+    runnable (waiting for a CPU): Linux schedstat; elsewhere the calling thread's CPU time."""
     try:
-        with open(SCHEDSTAT) as f:
-            return parse_schedstat(f.read())
+        total = 0.0
+        for path in (SCHEDSTAT, *(f'/proc/self/task/{tid}/schedstat' for tid in others)):
+            with open(path) as f:
+                total += parse_schedstat(f.read())
+        return total
     except (OSError, ValueError):
         return time.thread_time()
 

@@ -142,7 +142,7 @@ class FusionNode(Node):
         self._last_est: EstimateBatch | None = None
         self._diag_counters = Counters.start(n)
         #: the executor actually spinning the node (set by executor.spin), and the overrun check
-        self.executor_watch = ExecutorWatch(time.monotonic(), thread_busy_s())
+        self.executor_watch = ExecutorWatch(time.monotonic(), thread_busy_s(self.pipe.thread_ids()))
         self._n_msgs = 0
 
     def _wire(self) -> None:
@@ -271,7 +271,8 @@ class FusionNode(Node):
         watch = self.executor_watch
         if watch.due(now):
             stats = self.pipe.aligner.stats
-            watch.tick(now, thread_busy_s(), sum(st.lost for st in stats), sum(st.accepted for st in stats))
+            watch.tick(now, thread_busy_s(self.pipe.thread_ids()), sum(st.lost for st in stats),
+                       sum(st.accepted for st in stats))
 
     def _on_reset(self, sensor: int | None, text: str) -> None:
         """The pipeline reset the filter (core/live_pipeline.py): a backwards time jump of the

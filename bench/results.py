@@ -567,6 +567,19 @@ def section_speed(ctx: Ctx) -> None:
             rows.append(['fusion_node CPU (16 × 400 Hz)', f'{mn.group(1)}%',
                          'bare raw subscriber (SingleThreadedExecutor)',
                          f'{mn.group(2)}×{per}', f'dropped epochs {mn.group(5)}/{mn.group(6)}'])
+        pat = r'{} \(.*?\): healthy p50 [\d.]+ p99 ([\d.]+) .*?; silent p50 [\d.]+ p99 ([\d.]+)'
+        mx = {k: re.search(pat.format(re.escape(k)), txt)
+              for k in ('bare relay of the reference topic', 'publish_ahead false', 'publish_ahead true')}
+        if all(mx.values()):
+            now, old = mx['publish_ahead true'], mx['publish_ahead false']
+            floor = mx['bare relay of the reference topic']
+            rows.append(['fusion_node latency p99, 4 gyros 50-200 Hz: healthy / one silent (ms)',
+                         f'{now.group(1)} / {now.group(2)}',
+                         f'publish_ahead false {old.group(1)} / {old.group(2)}; '
+                         f'bare relay {floor.group(1)} / {floor.group(2)}',
+                         f'{float(old.group(1)) / max(float(now.group(1)), 1e-9):.1f}× / '
+                         f'{float(old.group(2)) / max(float(now.group(2)), 1e-9):.1f}× less',
+                         'bench/live_latency.py --scenario mixed'])
     for r in rows:
         src = r[4].split(' ')[0] if r[4].startswith('bench/') else 'bench/live_latency.py'
         txt = _read(ctx, Path(src).stem) or ''

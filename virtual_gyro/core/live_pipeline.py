@@ -90,19 +90,22 @@ LIVE_KEYS = tuple(f.name for f in fields(LiveSettings))
 #: for 22, 15 ms for 90; one call per reference sample overran the node)
 COMMIT_EVERY_S = 0.05
 #: the publish-ahead step starts from the checkpoint of the newest committed batch released at
-#: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time (slow output
-#: rates): the committed pass has that long to finish it in its thread, and the checkpoint in use
-#: depends on the order of events only
+#: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time before (the
+#: newest stamp then against the one now; slow output rates): the committed pass has that long to
+#: finish it in its thread (its 50 ms batches took 10 ms, 18 ms at p99, on the loaded VM), and the
+#: checkpoint in use depends on the order of events only
 AHEAD_LAG = 4
 AHEAD_LAG_S = 0.02
 
 
 class _Job(NamedTuple):
-    """A batch handed to the committed pass, the publish-ahead steps done before, and the earliest
-    stamp accepted since (``touched[0]``; its replay is cut there when it is taken up)."""
+    """A batch handed to the committed pass, the publish-ahead steps done and the newest stamp
+    received before, and the earliest stamp accepted since (``touched[0]``; its replay is cut there
+    when it is taken up)."""
 
     seq: int
     released_at: int
+    released_ns: int
     batch: Batch
     touched: list
 
@@ -259,7 +262,8 @@ class LivePipeline:
         pend = al.peek() if ahead else None
         al.take_touched()            # (the replay of the checkpoint to come starts from these)
         if behind:
-            self._jobs.append(_Job(self._committer.submit(b, pend, self._gate), self._steps, b, [None]))
+            self._jobs.append(_Job(self._committer.submit(b, pend, self._gate), self._steps, al.newest(), b,
+                                   [None]))
             return None
         res = self._committer.result(self._committer.submit(b, pend, self._gate, wait=True))
         if self._committer.error is not None:
@@ -288,7 +292,7 @@ class LivePipeline:
         old = now_ns - self._lag_ns
         k = 0
         while k < len(jobs) and (jobs[k].released_at <= self._steps - AHEAD_LAG
-                                 or jobs[k].batch.watermark_ns <= old):
+                                 or jobs[k].released_ns <= old):
             k += 1
         if k:
             job = jobs[k - 1]

@@ -494,7 +494,7 @@ class FusionEngine(EngineOutputs):
                 self.x = Phi @ self.x
                 self.P = Phi @ self.P @ Phi.T + Qd
         if jitter_var is not None:
-            R = self._with_jitter(R, sens, jitter_var)
+            R = self.jitter_noise(R, sens, jitter_var, self.x, self.P)
             fast = False
         self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
         blocks = self._count_nis(sens, sz, nu, S, Sinv)
@@ -505,11 +505,12 @@ class FusionEngine(EngineOutputs):
                 self.periodic = per
                 self.phase = 0
 
-    def _with_jitter(self, R: np.ndarray, sens: tuple[int, ...], var: np.ndarray) -> np.ndarray:
-        """R + σ_t²·R_iᵀ(α̂α̂ᵀ + P_αα)R_i per sample (core/stamp_jitter.py): a stamp error δt is a
-        rate error α·δt."""
+    def jitter_noise(self, R: np.ndarray, sens: tuple[int, ...], var: np.ndarray, x: np.ndarray,
+                     P: np.ndarray) -> np.ndarray:
+        """R + σ_t²·R_iᵀ(α̂α̂ᵀ + P_αα)R_i per sample (core/stamp_jitter.py), at the prior (x, P):
+        a stamp error δt is a rate error α·δt."""
         al = self.model.alpha
-        A = np.outer(self.x[al], self.x[al]) + self.P[al, al]
+        A = np.outer(x[al], x[al]) + P[al, al]
         R = R.copy()
         for p, i in enumerate(sens):
             v = var[p]
@@ -567,6 +568,7 @@ class FusionEngine(EngineOutputs):
             ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
+
 
 _EYE3 = np.eye(3)
 

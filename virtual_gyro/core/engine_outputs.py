@@ -155,3 +155,27 @@ class EngineOutputs:
         cov += q[None] * dt[:, None, None]
         cov += (drive_cov_many(dt, o, 1.0)[:, 0, 0] * drive ** 2)[:, None, None] * _EYE3[None]
         return w, cov
+
+    # ------------------------------------------------------------------ publish ahead (core/ahead.py)
+
+    def measurement(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        """The filter's stacked H, block-diagonal R and sensors (ascending) of a sensor mask."""
+        return self._hr(mask)
+
+    def predict_output(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray, level: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """ν and its covariance dt seconds past the states X (K, dim) with the out-blocks Pout of
+        their P, at a bandwidth level: the prediction the filter publishes between epochs."""
+        return self.extrapolate(X, Pout, dt, self.drive_at(np.full(np.shape(dt), level)))
+
+    def grid_between(self, after_ns: int | None, until_ns: int, next_grid: int | None) -> np.ndarray:
+        """The output grid k/``output_rate_hz`` in (after_ns, until_ns], k from ``next_grid`` (the
+        filter's ``next_grid`` at some time; None: before its first call, empty)."""
+        if next_grid is None:
+            return np.zeros(0, np.int64)
+        per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
+        per = per.limit_denominator(1000)
+        num, den = per.numerator, per.denominator
+        ks = np.arange(next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64)
+        out_t = (ks // den) * num + ((ks % den) * num) // den
+        return out_t if after_ns is None else out_t[out_t > after_ns]

@@ -35,6 +35,14 @@ class StampJitter:
         self.sum = np.zeros(n)
         self.count = np.zeros(n, dtype=np.int64)
 
+    def current(self) -> np.ndarray:
+        """Each sensor's σ_t² (s²) in force now (as :meth:`variance` gives its next sample)."""
+        n = self.period_ns.size
+        if self.fixed is not None:
+            return np.full(n, self.fixed ** 2 if self.fixed >= RESOLUTION_S else 0.0)
+        var = np.where(self.count >= MIN_COUNT, self.sum / np.maximum(self.count, 1) / 6.0, 0.0) * 1e-18
+        return np.where(var >= RESOLUTION_S ** 2, var, 0.0)
+
     @property
     def active(self) -> bool:
         """Whether any sensor may carry a jitter term."""

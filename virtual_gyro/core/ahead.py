@@ -1,0 +1,228 @@
+"""Publish ahead: the estimate at an output time from the committed filter and the samples not yet
+committed, without changing the filter. Pure numpy.
+
+The live pipeline (:mod:`virtual_gyro.core.live_pipeline`) commits samples in stamp order only once
+every active sensor has passed them (the watermark). An output is published before that, when the
+sample that defines it arrives. From a copy of the committed state (x, P at the filter's last epoch
+t_last) the exact filter runs over the buffered samples with body stamp ≤ t, in stamp order:
+predict x = Φx, P = ΦPΦᵀ + Q_d (Φ = I: P + Qc·Δt), update with the filter's own H and R (stacked
+per body stamp when ``batch_synchronous``), the same gain correction and bias subtraction. Then ν and
+its covariance are predicted to t as the filter does between epochs, with the same additions
+(σ_c²·I and the fault detector's inflation in force). Nothing of it is kept: it is a rewind-and-replay
+from the last committed checkpoint each time, so a sample with an earlier stamp that arrives later
+(a slower sensor) is in every later publication and in the committed pass.
+
+Screening: the committed pass screens each sample with the fault detector, whose leave-one-out
+residual needs the other sensors' samples around it. Ahead of it, samples of a sensor the detector
+has excluded are skipped, and so are saturated readings (|y| ≥ ``gyro_range_rad_s``); every other
+sample must pass a χ²(3) test on its filter innovation, νᵢᵀ S_ii⁻¹ νᵢ ≤ χ²₃(p), with p the
+detector's spike-test false-alarm probability (in an epoch with several failing samples the
+largest goes first and the rest are tested again). A failing sample is left out of that
+publication only; the committed pass decides it for good. Without fault detection nothing is
+screened, as in the committed pass.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from virtual_gyro.core.align import Batch
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.faults import EXCLUDED
+from virtual_gyro.core.faults.numerics import chi2_3
+from virtual_gyro.core.filter import update_with_inverse
+
+
+class Checkpoint(NamedTuple):
+    """What the publish-ahead step reads of the committed filter, taken after an engine call."""
+
+    t_last: int               # body stamp of the filter's last epoch
+    x: np.ndarray             # (dim,) its state
+    P: np.ndarray             # (dim, dim) its covariance
+    excluded: np.ndarray      # (N,) sensors the fault detector excludes
+    inflation: np.ndarray     # (3,) the detector's covariance inflation in force
+    accel_last: np.ndarray    # (N, 3) each sensor's latest accelerometer sample (body frame)
+    accel_seen: np.ndarray    # (N,) whether it has one
+    next_grid: int | None     # output_mode 'rate': index of the next grid time
+    level: int = 0            # the adaptive bandwidth's level in force (core/bandwidth.py)
+    jitter_var: np.ndarray | None = None   # (N,) each sensor's stamp-jitter σ_t² in force (s²)
+
+    @staticmethod
+    def of(engine: FusionEngine) -> Checkpoint:
+        """The engine's committed state now (copies: the engine goes on)."""
+        return Checkpoint(int(engine.t_last), engine.x.copy(), engine.P.copy(),
+                          engine.faults.status == EXCLUDED, engine.inflation.copy(),
+                          engine.accel.last.copy(), engine.accel.seen.copy(), engine.next_grid,
+                          int(engine.level),
+                          engine.jitter.current() if engine.jitter is not None else None)
+
+
+def gate_threshold(engine: FusionEngine) -> float | None:
+    """χ²₃(p) of the detector's spike test (p = its false-alarm probability); None without fault
+    detection."""
+    cfg = engine.faults.cfg
+    return chi2_3(cfg.false_alarm_probability) if cfg.enabled else None
+
+
+def estimate_ahead(engine: FusionEngine, pend: Batch, out_t: np.ndarray, gate: float | None,
+                   ckpt: Checkpoint | None = None) -> EstimateBatch:
+    """The estimates at ``out_t`` (sorted, each ≥ the checkpoint's t_last) from the committed filter
+    at ``ckpt`` (default: the engine's state now) and the pending samples ``pend`` (header stamps,
+    (body stamp, sensor) order, all after t_last); ``gate`` from :func:`gate_threshold`. The engine
+    is not changed (it lends its model, matrices and constants)."""
+    rep = AheadReplay(engine, ckpt or Checkpoint.of(engine), gate)
+    rep.extend(pend)
+    return rep.estimate(out_t)
+
+
+class _Epoch(NamedTuple):
+    """One replayed epoch: its body stamp and the state after it (``t_state``: the stamp of the last
+    epoch that updated), with each sensor's latest accepted accelerometer sample (body frame)."""
+
+    stamp: int
+    t_state: int
+    x: np.ndarray
+    P: np.ndarray
+    acc: np.ndarray          # (N, 3)
+    seen: np.ndarray         # (N,)
+
+
+class AheadReplay:
+    """The exact filter from a checkpoint over the pending samples, kept epoch by epoch: a sample
+    that arrives later with an earlier stamp (a slower sensor) cuts it there (:meth:`cut`), and
+    :meth:`extend` replays from the last epoch kept. The same arithmetic in the same order as one
+    replay of all the samples from the checkpoint, so the same numbers."""
+
+    def __init__(self, engine: FusionEngine, ckpt: Checkpoint, gate: float | None) -> None:
+        self.engine = engine
+        self.ckpt = ckpt
+        self.gate = gate
+        self.epochs: list[_Epoch] = []
+
+    @property
+    def end_ns(self) -> int:
+        """Body stamp of the last epoch (the checkpoint's with none)."""
+        return self.epochs[-1].stamp if self.epochs else self.ckpt.t_last
+
+    def cut(self, lo_ns: int) -> None:
+        """Forget the epochs at or after ``lo_ns`` (a sample stamped there came in)."""
+        eps = self.epochs
+        while eps and eps[-1].stamp >= lo_ns:
+            eps.pop()
+
+    def extend(self, pend: Batch) -> None:
+        """Replay the samples ``pend`` ((body stamp, sensor) order, all after :attr:`end_ns`), epoch by
+        epoch (runs of equal body stamp when ``batch_synchronous``, else single samples): predict,
+        the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and transition)."""
+        eng, ck = self.engine, self.ckpt
+        use = _usable(eng, ck, pend.sensor, pend.gyro)
+        sensor = pend.sensor[use]
+        M = sensor.size
+        if not M:
+            return
+        body = eng.body_stamp(sensor, pend.stamp_ns[use])
+        y = eng.gain_corrected(sensor, pend.gyro[use]) - eng.gyro_bias[sensor]
+        acc_body = np.einsum('kab,kb->ka', eng.model.rot[sensor], pend.accel[use] - eng.accel_bias[sensor])
+        last = self.epochs[-1] if self.epochs else None
+        if last is None:
+            t, x, P, acc, seen = ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen
+        else:
+            t, x, P, acc, seen = last.t_state, last.x, last.P, last.acc, last.seen
+        batch = eng.params.batch_synchronous
+        body_l = body.tolist()
+        a = 0
+        while a < M:
+            te = body_l[a]
+            b = a + 1
+            if batch:
+                while b < M and body_l[b] == te:
+                    b += 1
+            xp, Pp = x, P
+            if te != t:
+                Phi, Qd = eng.transition_ns(te - t, ck.level)
+                if Phi is None:
+                    Pp = P + Qd
+                else:
+                    xp, Pp = Phi @ x, Phi @ P @ Phi.T + Qd
+            done = _gated_update(eng, sensor, y, list(range(a, b)), xp, Pp, self.gate, ck.jitter_var)
+            if done is not None:
+                rows, x, P = done
+                t = te
+                acc, seen = acc.copy(), seen.copy()
+                acc[sensor[rows]] = acc_body[rows]        # (one sample per sensor in an epoch)
+                seen[sensor[rows]] = True
+            self.epochs.append(_Epoch(te, t, x, P, acc, seen))
+            a = b
+
+    def estimate(self, out_t: np.ndarray) -> EstimateBatch:
+        """The estimates at ``out_t`` (sorted, ≥ the checkpoint's t_last): the state after the last
+        epoch at or before each, ν and its covariance predicted to it as the filter does between
+        epochs, + σ_c²·I and the detector's inflation in force; the biases and the accelerometer
+        mean of that state."""
+        eng, ck = self.engine, self.ckpt
+        n = eng.n
+        eps = self.epochs
+        r = np.searchsorted(np.array([e.stamp for e in eps], dtype=np.int64), out_t, side='right') - 1
+        st = [eps[k] if k >= 0 else None for k in r.tolist()]
+        om = eng.model.out
+        X = np.array([e.x if e is not None else ck.x for e in st])
+        Pout = np.array([(e.P if e is not None else ck.P)[om, om] for e in st])
+        t0 = np.array([e.t_state if e is not None else ck.t_last for e in st], dtype=np.int64)
+        omega, cov = eng.predict_output(X, Pout, (out_t - t0) * 1e-9, ck.level)
+        if eng.sigma_c:
+            cov += (eng.sigma_c ** 2) * np.eye(3)
+        if ck.inflation.any():      # an unisolated fault: the detector's inflation in force
+            cov += ck.inflation[:, None] * np.eye(3)
+        K = out_t.size
+        biases = (X @ eng.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + eng.gyro_bias[None]
+        lat = np.array([e.acc if e is not None else ck.accel_last for e in st])
+        have = np.array([e.seen if e is not None else ck.accel_seen for e in st])
+        acc, acov = eng.accel.mean(lat, have)
+        return EstimateBatch(stamp_ns=np.asarray(out_t, np.int64), omega=omega.copy(), omega_cov=cov,
+                             accel=acc, accel_cov=acov, biases=biases,
+                             bandwidth_hz=eng.bandwidth_hz(np.full(K, ck.level)))
+
+
+def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+    """Samples that may enter: not of a sensor the detector excluded, not saturated."""
+    keep = np.ones(sensor.size, dtype=bool)
+    if engine.faults.cfg.enabled and sensor.size:
+        keep &= ~ckpt.excluded[sensor]
+        rng = engine.params.gyro_range_rad_s
+        if rng:
+            keep &= (np.abs(engine.gain_corrected(sensor, gyro)) < rng).all(axis=1)
+    return keep
+
+
+def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows: list[int],
+                  x: np.ndarray, P: np.ndarray, gate: float | None, jitter_var: np.ndarray | None = None
+                  ) -> tuple[list[int], np.ndarray, np.ndarray] | None:
+    """One epoch's update with its samples ``rows``, after the χ² gate drops the failing ones (the
+    largest first); None when none is left. The stamp-jitter term with each sensor's σ_t² in force
+    at the checkpoint (the committed pass updates it sample by sample)."""
+    while rows:
+        mask = 0
+        for k in rows:
+            mask |= 1 << int(sensor[k])
+        H, R, sens = engine.measurement(mask)
+        if jitter_var is not None and jitter_var[list(sens)].any():
+            R = engine.jitter_noise(R, sens, jitter_var[list(sens)], x, P)
+        sz = len(rows)
+        x1, P1, _K, nu, S, Sinv = update_with_inverse(x, P, H, R, y[rows].reshape(-1), inverse=sz == 1)
+        if gate is None:
+            return rows, x1, P1
+        if sz == 1:
+            nis = np.array([float(nu @ Sinv @ nu)])
+        else:
+            ar = np.arange(sz)
+            blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+            v = nu.reshape(-1, 3)
+            nis = np.einsum('ka,kab,kb->k', v, blocks, v)
+        worst = int(np.argmax(nis))
+        if nis[worst] <= gate:        # (a NaN innovation fails)
+            return rows, x1, P1
+        rows = rows[:worst] + rows[worst + 1:]
+    return None

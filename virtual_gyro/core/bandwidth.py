@@ -1,22 +1,22 @@
-"""Adaptive bandwidth of the motion model: the jerk noise density chosen from the data. Pure numpy.
+"""Adaptive bandwidth of the motion model: the drive density chosen from the data. Pure numpy.
 
-The angular-acceleration state α is driven by jerk white noise of density q_j (rad/s³/√Hz); q_j
-sets the filter's bandwidth, f_c ≈ (q_j / N_a)^(1/2) / 2π for an array white-noise density N_a
-(the steady-state filter of ν̇ = α, α̇ = w, y = ν + v has its poles on |s|² = q_j/N_a). A still
-array wants a small q_j (heavy smoothing), a moving one a large q_j (no lag).
+The highest state of the motion chain (core/motion.py: α, or the jerk j) is driven by white noise
+of density q; q sets the filter's bandwidth, f_c ≈ (q / N_a)^(1/(k+1)) / 2π for a chain of order k
+and an array white-noise density N_a (the steady-state filter's poles lie near |s| = (q/N_a)^(1/(k+1))).
+A still array wants a small q (heavy smoothing), a moving one a large q (no lag).
 
 **Multiple-model adaptive estimation** (Magill 1965; Bar-Shalom, Li & Kirubarajan 2001, §11.6): a
-bank of steady-state Kalman filters of (ν, α) per body axis, one per level of a ladder
+bank of steady-state Kalman filters of the chain per body axis, one per level of a ladder
 q_l = q_min·STEP^l, runs on each of up to ``BANK_SENSORS`` sensors' own accepted samples (body
 frame, calibrated bias removed), at the sensor's nominal period: no interpolation between sensors,
 so asynchronous sampling is not mistaken for motion. Each level scores its innovations e with the
 Gaussian log-likelihood ℓ_l = −½(e²/S_l + ln S_l). The scores are summed into bins of a fixed grid
 of the body clock (``step_s``) and averaged over ``time_constant_s`` (an exponential window). The
 level in force moves to the best-scoring one when the window's likelihood ratio exceeds
-``SWITCH_RATIO`` (hysteresis: q_j is constant between changes, so the main filter's frozen gains
+``SWITCH_RATIO`` (hysteresis: q is constant between changes, so the main filter's frozen gains
 hold).
 
-q_j is a property of the motion, not of the sensors, so the level that explains the sensors best is
+q is a property of the motion, not of the sensors, so the level that explains the sensors best is
 the one for the full filter too. The bank is a function of the accepted samples only (not of the
 main filter's state) and runs over the samples in order (BLOCK samples at a time, the same to
 rounding, ~1e-16, as one by one), and a grid bin is decided once a later sample is in: live and

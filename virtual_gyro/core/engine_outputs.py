@@ -100,15 +100,11 @@ class EngineOutputs:
             if t_prev is None:
                 out_t = out_t[out_t >= (ep.stamp[0] if ep.stamp.size else self.t_last)]
         else:
-            # grid k·period in exact integer arithmetic: period = num/den ns (den ≤ 1000)
-            per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
-            per = per.limit_denominator(1000)
-            num, den = per.numerator, per.denominator
+            num, den = self._grid_period()
             if self.next_grid is None:
                 self.next_grid = -((-int(ep.stamp[0]) * den) // num)       # ceil(t0 / period)
-            k1 = (wm * den) // num
-            ks = np.arange(self.next_grid, k1 + 1, dtype=np.int64)
-            out_t = (ks // den) * num + ((ks % den) * num) // den
+            ks = np.arange(self.next_grid, (wm * den) // num + 1, dtype=np.int64)
+            out_t = _grid_times(ks, num, den)
             if ks.size:
                 self.next_grid = int(ks[-1]) + 1
         return out_t[out_t <= wm]
@@ -173,9 +169,17 @@ class EngineOutputs:
         filter's ``next_grid`` at some time; None: before its first call, empty)."""
         if next_grid is None:
             return np.zeros(0, np.int64)
+        num, den = self._grid_period()
+        out_t = _grid_times(np.arange(next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64), num, den)
+        return out_t if after_ns is None else out_t[out_t > after_ns]
+
+    def _grid_period(self) -> tuple[int, int]:
+        """The output grid's period as num/den ns in exact integers (den ≤ 1000)."""
         per = Fraction(10 ** 9) / Fraction(self.params.output_rate_hz).limit_denominator(10 ** 6)
         per = per.limit_denominator(1000)
-        num, den = per.numerator, per.denominator
-        ks = np.arange(next_grid, (int(until_ns) * den) // num + 1, dtype=np.int64)
-        out_t = (ks // den) * num + ((ks % den) * num) // den
-        return out_t if after_ns is None else out_t[out_t > after_ns]
+        return per.numerator, per.denominator
+
+
+def _grid_times(ks: np.ndarray, num: int, den: int) -> np.ndarray:
+    """The grid times k·num/den ns (floored), in exact integer arithmetic."""
+    return (ks // den) * num + ((ks % den) * num) // den

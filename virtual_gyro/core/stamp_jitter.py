@@ -37,11 +37,12 @@ class StampJitter:
 
     def current(self) -> np.ndarray:
         """Each sensor's σ_t² (s²) in force now (as :meth:`variance` gives its next sample)."""
-        n = self.period_ns.size
         if self.fixed is not None:
-            return np.full(n, self.fixed ** 2 if self.fixed >= RESOLUTION_S else 0.0)
-        var = np.where(self.count >= MIN_COUNT, self.sum / np.maximum(self.count, 1) / 6.0, 0.0) * 1e-18
-        return np.where(var >= RESOLUTION_S ** 2, var, 0.0)
+            return np.full(self.period_ns.size, self._fixed_variance())
+        return _variance(self.sum, self.count)
+
+    def _fixed_variance(self) -> float:
+        return self.fixed ** 2 if self.fixed >= RESOLUTION_S else 0.0
 
     @property
     def active(self) -> bool:
@@ -52,8 +53,7 @@ class StampJitter:
         """σ_t² (s²) in force at each sample (sorted by stamp), counting the samples themselves."""
         out = np.zeros(sensor.size)
         if self.fixed is not None:
-            if self.fixed >= RESOLUTION_S:
-                out[:] = self.fixed ** 2
+            out[:] = self._fixed_variance()
             return out
         for i in np.unique(sensor):
             sel = np.flatnonzero(sensor == i)
@@ -78,5 +78,11 @@ class StampJitter:
         c = self.count[i] + np.cumsum(cnt[k0:])
         self.sum[i], self.count[i] = s[-1], c[-1]
         self.prev[i] = full[-2:] if full.size >= 2 else np.array([-1, full[-1]])
-        var = np.where(c >= MIN_COUNT, s / np.maximum(c, 1) / 6.0, 0.0) * 1e-18
-        return np.where(var >= RESOLUTION_S ** 2, var, 0.0)
+        return _variance(s, c)
+
+
+def _variance(sq_sum: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """σ_t² (s²) from running sums of (Δ²t)² (ns²) and their counts: mean/6, 0 before MIN_COUNT
+    second differences and below the resolution."""
+    var = np.where(count >= MIN_COUNT, sq_sum / np.maximum(count, 1) / 6.0, 0.0) * 1e-18
+    return np.where(var >= RESOLUTION_S ** 2, var, 0.0)

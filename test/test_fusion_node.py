@@ -212,11 +212,9 @@ def test_live_equals_fuse_bag_in_receive_order(exe, dynamic, ros_domain, tmp_pat
     30 ms after its stamps, imu1 8 ms, the others 1 ms, ±1 ms), one message every 2 ms so that they
     arrive in it; the node publishes what ``fuse_bag --order receive`` computes from a bag of the
     same messages with that order as log time, to 1e-9 rad/s; every output once, in order, none
-    non-finite; it does not wait for imu3 (its values differ from the stamp order's). At a fixed
-    bandwidth and stamp jitter: the publish-ahead replay takes the adaptive level and the jitter
-    estimates from its checkpoint, and with them the node and fuse_bag differed by up to 3e-7 rad/s
-    (measured; issue 15's note)."""
-    filt = {'omega_noise_density': 0.03, 'snap_noise_density': 30.0, 'stamp_jitter_s': 0.0}
+    non-finite; it does not wait for imu3 (its values differ from the stamp order's). With the
+    adaptive bandwidth and the estimated stamp jitter (the defaults)."""
+    filt = {'omega_noise_density': 0.03}
     t0 = min(int(s.stamp_ns[0]) for s in dynamic['series'])
     series = [s.slice(s.stamp_ns < t0 + int(3e9)) for s in dynamic['series']]
     cal = dynamic['cal']

@@ -39,10 +39,6 @@ def dyn():
     return sim, calibration_from_simulation(sim)
 
 
-#: the replay's mechanics are compared at a fixed bandwidth and stamp jitter: the publish-ahead step
-#: uses the level and the jitter estimates in force at its checkpoint, the committed pass each
-#: epoch's own (they differ only across a bandwidth switch; test_defaults_close_to_the_committed)
-FIXED = {'snap_noise_density': 30.0, 'stamp_jitter_s': 0.0}
 
 
 def offline(cal, params, series) -> tuple[FusionEngine, EstimateBatch]:
@@ -92,26 +88,27 @@ def test_ahead_over_in_order_input_equals_the_committed_estimate(dyn, mode):
     """Every output published ahead of the committed pass, from its checkpoint, equals the
     committed (offline, stamp-order) estimate at the same time: the same filter on the same samples."""
     sim, cal = dyn
-    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0, **FIXED})
+    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
     _, off = offline(cal, params, sim.sensors)
     pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
     assert pipe.published_ahead >= 0.95 * len(off), (pipe.published_ahead, len(off))
     assert_same(got, off, mode)
 
 
-def test_defaults_close_to_the_committed(dyn):
-    """With the defaults (adaptive bandwidth, estimated stamp jitter) the outputs published ahead
-    use the bandwidth level and jitter in force at their checkpoint (≤ 20 ms old): after the start-up
-    switches they equal the committed estimates to rounding, and overall they stay within a small
-    fraction of the output's own error (RMS difference ≤ 10 % of the committed output's σ)."""
+def test_defaults_equal_the_committed(dyn):
+    """With the defaults (adaptive bandwidth, estimated stamp jitter) the replay forks the level and
+    jitter estimators at its checkpoint and runs them on its own samples (core/replay_tracks.py):
+    every output published ahead, inputs in stamp order, equals the committed estimate to rounding,
+    across the bandwidth switches too (with the level frozen at the checkpoint they differed by up
+    to 8e-4 rad/s there)."""
     sim, cal = dyn
     params = FusionParams()
-    _, off = offline(cal, params, sim.sensors)
-    _, got, _ = run(cal, params, sim.sensors, in_order(0))
-    assert np.array_equal(got.stamp_ns, off.stamp_ns)
-    d = got.omega - off.omega
-    sig = np.sqrt(np.einsum('kaa->ka', off.omega_cov))
-    assert np.sqrt(np.mean(d ** 2)) <= 0.1 * np.mean(sig), (np.sqrt(np.mean(d ** 2)), np.mean(sig))
+    eng, off = offline(cal, params, sim.sensors)
+    assert eng.adapter.state.changes >= 2, 'no bandwidth switch: the test shows nothing'
+    for ref in (0, 3):
+        pipe, got, _ = run(cal, params, sim.sensors, in_order(ref))
+        assert pipe.published_ahead > 0.9 * len(got)
+        assert_same(got, off, f'reference last {ref}')
 
 
 STRONG = {'random_walk_deg_per_h_per_sqrt_h': 3000.0, 'bias_instability': 0.0, 'rate_ramp': 0.0}
@@ -138,7 +135,7 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     (test_filter.py)."""
     sim = simulate_array(SimulationConfig.from_dict(FAST_PATH_ARRAYS[array]), seed=2)
     cal = calibration_from_simulation(sim)
-    params = FusionParams(**FIXED)
+    params = FusionParams()
     eng, off = offline(cal, params, sim.sensors)
     assert eng.fast_epochs > 0.25 * (eng.fast_epochs + eng.exact_epochs), 'the fast path is in use'
     pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
@@ -156,7 +153,7 @@ def test_a_late_slow_sensor_sample_is_counted_and_enters_later_outputs(dyn):
     pass, whose end state is the offline one; each published value is the filter's estimate from the
     samples that had arrived when it was published (checked against the offline filter on them)."""
     sim, cal = dyn
-    params = FusionParams(**FIXED)
+    params = FusionParams()
     eng_off, _ = offline(cal, params, sim.sensors)
     rng = np.random.default_rng(5)
 
@@ -190,7 +187,7 @@ def test_results_do_not_depend_on_how_arrivals_are_batched(dyn, mode):
     watermark (instead of every 50 ms), or committed in a background thread publish the same
     estimates."""
     sim, cal = dyn
-    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0, **FIXED})
+    params = FusionParams.from_dict({'output_mode': mode, 'output_rate_hz': 150.0})
     rng = np.random.default_rng(2)
 
     def arrival_of(s, body):
@@ -230,7 +227,7 @@ def test_a_wild_sample_never_reaches_a_published_output(dyn):
     output is the one of the input without that sample (to rounding; let through, the spike moves
     the outputs after it by up to ~2e-3 rad/s)."""
     sim, cal = dyn
-    params = FusionParams(**FIXED)
+    params = FusionParams()
     without = [x.slice(slice(None)) for x in sim.sensors]
     without[1] = without[1].slice(np.r_[0:150, 151:len(without[1])])
     clean = run(cal, params, without, in_order(0))[1]
@@ -249,7 +246,7 @@ def test_saturated_and_excluded_sensor_stay_out_ahead_as_in_the_committed_pass(d
     committed ones throughout, none non-finite. (A readmission is decided in the committed pass:
     ahead of it the sensor counts as excluded until then.)"""
     sim, cal = dyn
-    params = FusionParams.from_dict({'gyro_range_rad_s': 2.0, **FIXED})
+    params = FusionParams.from_dict({'gyro_range_rad_s': 2.0})
     bad = [x.slice(slice(None)) for x in sim.sensors]
     bad[3].gyro = inject_fault(bad[3].gyro, bad[3].stamp_ns, 'saturation', 1.0, 9.0, 1e-3, gyro_range=2.0)
     eng, off = offline(cal, params, bad)
@@ -265,7 +262,7 @@ def test_invalid_and_jumping_input_publishes_nothing_non_finite(dyn):
     flushes, resets the filter (reported through on_reset) and starts a new timeline."""
     sim, cal = dyn
     resets = []
-    pipe = LivePipeline(FusionEngine(cal, FusionParams(**FIXED)), NO_TIMEOUT,
+    pipe = LivePipeline(FusionEngine(cal, FusionParams()), NO_TIMEOUT,
                         on_reset=lambda i, t: resets.append((i, t)))
     s, st, g, a, body = merge_samples(pipe.engine, sim.sensors)
     g = g.copy()

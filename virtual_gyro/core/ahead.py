@@ -34,6 +34,7 @@ from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
 from virtual_gyro.core.filter import update_with_inverse
+from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
 
 class Checkpoint(NamedTuple):
@@ -48,7 +49,8 @@ class Checkpoint(NamedTuple):
     accel_seen: np.ndarray    # (N,) whether it has one
     next_grid: int | None     # output_mode 'rate': index of the next grid time
     level: int = 0            # the adaptive bandwidth's level in force (core/bandwidth.py)
-    jitter_var: np.ndarray | None = None   # (N,) each sensor's stamp-jitter σ_t² in force (s²)
+    bandwidth: BandwidthTrack | None = None   # a fork of the adaptive bandwidth (None: fixed)
+    jitter: JitterTrack | None = None         # a copy of the stamp-jitter estimates (None: none)
 
     @staticmethod
     def of(engine: FusionEngine) -> Checkpoint:
@@ -57,7 +59,8 @@ class Checkpoint(NamedTuple):
                           engine.faults.status == EXCLUDED, engine.inflation.copy(),
                           engine.accel.last.copy(), engine.accel.seen.copy(), engine.next_grid,
                           int(engine.level),
-                          engine.jitter.current() if engine.jitter is not None else None)
+                          BandwidthTrack(engine.adapter.fork()) if engine.adapter is not None else None,
+                          JitterTrack.of(engine.jitter) if engine.jitter is not None else None)
 
 
 def gate_threshold(engine: FusionEngine) -> float | None:
@@ -80,7 +83,8 @@ def estimate_ahead(engine: FusionEngine, pend: Batch, out_t: np.ndarray, gate: f
 
 class _Epoch(NamedTuple):
     """One replayed epoch: its body stamp and the state after it (``t_state``: the stamp of the last
-    epoch that updated), with each sensor's latest accepted accelerometer sample (body frame)."""
+    epoch that updated, ``level`` its bandwidth level), with each sensor's latest accepted
+    accelerometer sample (body frame) and the adaptive estimators after it."""
 
     stamp: int
     t_state: int
@@ -88,6 +92,9 @@ class _Epoch(NamedTuple):
     P: np.ndarray
     acc: np.ndarray          # (N, 3)
     seen: np.ndarray         # (N,)
+    level: int
+    bandwidth: BandwidthTrack | None
+    jitter: JitterTrack | None
 
 
 class AheadReplay:
@@ -115,8 +122,9 @@ class AheadReplay:
 
     def extend(self, pend: Batch) -> None:
         """Replay the samples ``pend`` ((body stamp, sensor) order, all after :attr:`end_ns`), epoch by
-        epoch (runs of equal body stamp when ``batch_synchronous``, else single samples): predict,
-        the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and transition)."""
+        epoch (runs of equal body stamp when ``batch_synchronous``, else single samples): the level
+        in force, predict, the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and
+        transition), the accepted samples into the level and jitter tracks."""
         eng, ck = self.engine, self.ckpt
         use = _usable(eng, ck, pend.sensor, pend.gyro)
         sensor = pend.sensor[use]
@@ -125,14 +133,17 @@ class AheadReplay:
             return
         body = eng.body_stamp(sensor, pend.stamp_ns[use])
         y = eng.gain_corrected(sensor, pend.gyro[use]) - eng.gyro_bias[sensor]
-        acc_body = np.einsum('kab,kb->ka', eng.model.rot[sensor], pend.accel[use] - eng.accel_bias[sensor])
+        rot = eng.model.rot[sensor]
+        acc_body = np.einsum('kab,kb->ka', rot, pend.accel[use] - eng.accel_bias[sensor])
+        z = np.einsum('kab,kb->ka', rot, y)
         last = self.epochs[-1] if self.epochs else None
         if last is None:
-            t, x, P, acc, seen = ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen
+            st = _Epoch(ck.t_last, ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen, ck.level,
+                        ck.bandwidth, ck.jitter)
         else:
-            t, x, P, acc, seen = last.t_state, last.x, last.P, last.acc, last.seen
+            st = last
         batch = eng.params.batch_synchronous
-        body_l = body.tolist()
+        body_l, sensor_l = body.tolist(), sensor.tolist()
         a = 0
         while a < M:
             te = body_l[a]
@@ -140,22 +151,37 @@ class AheadReplay:
             if batch:
                 while b < M and body_l[b] == te:
                     b += 1
-            xp, Pp = x, P
-            if te != t:
-                Phi, Qd = eng.transition_ns(te - t, ck.level)
-                if Phi is None:
-                    Pp = P + Qd
-                else:
-                    xp, Pp = Phi @ x, Phi @ P @ Phi.T + Qd
-            done = _gated_update(eng, sensor, y, list(range(a, b)), xp, Pp, self.gate, ck.jitter_var)
-            if done is not None:
-                rows, x, P = done
-                t = te
-                acc, seen = acc.copy(), seen.copy()
-                acc[sensor[rows]] = acc_body[rows]        # (one sample per sensor in an epoch)
-                seen[sensor[rows]] = True
-            self.epochs.append(_Epoch(te, t, x, P, acc, seen))
+            st = self._epoch(st, te, list(range(a, b)), sensor, sensor_l, body_l, y, z, acc_body)
+            self.epochs.append(st)
             a = b
+
+    def _epoch(self, st: _Epoch, te: int, rows: list[int], sensor: np.ndarray, sensor_l: list[int],
+               body_l: list[int], y: np.ndarray, z: np.ndarray, acc_body: np.ndarray) -> _Epoch:
+        """One epoch at ``te`` with the samples ``rows`` from the replay's state ``st``."""
+        eng = self.engine
+        level, bw = st.bandwidth.level_at(te) if st.bandwidth is not None else (st.level, None)
+        x, P = st.x, st.P
+        if te != st.t_state:
+            Phi, Qd = eng.transition_ns(te - st.t_state, level)
+            if Phi is None:
+                P = P + Qd
+            else:
+                x, P = Phi @ x, Phi @ P @ Phi.T + Qd
+        jit = st.jitter.fork() if st.jitter is not None else None
+        var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
+        done = _gated_update(eng, sensor, y, rows, x, P, self.gate, var)
+        if done is None:
+            return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter)
+        kept, x, P = done
+        if jit is not None:
+            for k in set(rows) - set(kept):        # taken back: not counted (as in the committed pass)
+                jit.restore(sensor_l[k], st.jitter)
+        acc, seen = st.acc.copy(), st.seen.copy()
+        acc[sensor[kept]] = acc_body[kept]        # (one sample per sensor in an epoch)
+        seen[sensor[kept]] = True
+        if bw is not None:
+            bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], z[kept])
+        return _Epoch(te, te, x, P, acc, seen, level, bw, jit)
 
     def estimate(self, out_t: np.ndarray) -> EstimateBatch:
         """The estimates at ``out_t`` (sorted, ≥ the checkpoint's t_last): the state after the last
@@ -171,7 +197,8 @@ class AheadReplay:
         X = np.array([e.x if e is not None else ck.x for e in st])
         Pout = np.array([(e.P if e is not None else ck.P)[om, om] for e in st])
         t0 = np.array([e.t_state if e is not None else ck.t_last for e in st], dtype=np.int64)
-        omega, cov = eng.predict_output(X, Pout, (out_t - t0) * 1e-9, ck.level)
+        levels = np.array([e.level if e is not None else ck.level for e in st], dtype=np.int64)
+        omega, cov = eng.extrapolate(X, Pout, (out_t - t0) * 1e-9, eng.drive_at(levels))
         if eng.sigma_c:
             cov += (eng.sigma_c ** 2) * np.eye(3)
         if ck.inflation.any():      # an unisolated fault: the detector's inflation in force
@@ -183,7 +210,7 @@ class AheadReplay:
         acc, acov = eng.accel.mean(lat, have)
         return EstimateBatch(stamp_ns=np.asarray(out_t, np.int64), omega=omega.copy(), omega_cov=cov,
                              accel=acc, accel_cov=acov, biases=biases,
-                             bandwidth_hz=eng.bandwidth_hz(np.full(K, ck.level)))
+                             bandwidth_hz=eng.bandwidth_hz(levels))
 
 
 def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
@@ -198,18 +225,19 @@ def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np
 
 
 def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows: list[int],
-                  x: np.ndarray, P: np.ndarray, gate: float | None, jitter_var: np.ndarray | None = None
+                  x: np.ndarray, P: np.ndarray, gate: float | None, jitter_var: list[float] | None = None
                   ) -> tuple[list[int], np.ndarray, np.ndarray] | None:
     """One epoch's update with its samples ``rows``, after the χ² gate drops the failing ones (the
-    largest first); None when none is left. The stamp-jitter term with each sensor's σ_t² in force
-    at the checkpoint (the committed pass updates it sample by sample)."""
+    largest first); None when none is left. The stamp-jitter term with each row's σ_t²
+    (``jitter_var``, in the order of ``rows``: sensors ascending)."""
+    var = dict(zip(rows, jitter_var, strict=True)) if jitter_var is not None else None
     while rows:
         mask = 0
         for k in rows:
             mask |= 1 << int(sensor[k])
         H, R, sens = engine.measurement(mask)
-        if jitter_var is not None and jitter_var[list(sens)].any():
-            R = engine.jitter_noise(R, sens, jitter_var[list(sens)], x, P)
+        if var is not None and any(var[k] for k in rows):
+            R = engine.jitter_noise(R, sens, np.array([var[k] for k in rows]), x, P)
         sz = len(rows)
         x1, P1, _K, nu, S, Sinv = update_with_inverse(x, P, H, R, y[rows].reshape(-1), inverse=sz == 1)
         if gate is None:

@@ -27,6 +27,8 @@ seconds of start-up.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -156,6 +158,32 @@ class BandwidthSelector:
 
     def reset(self) -> None:
         self.state = SelectorState(self.start, x={})
+
+    def fork(self) -> BandwidthSelector:
+        """A copy that goes on alone (the banks shared, the state copied): the publish-ahead
+        replay's, from a checkpoint (core/ahead.py)."""
+        twin = copy.copy(self)
+        twin.state = dataclasses.replace(self.state, x=dict(self.state.x))
+        return twin
+
+    def feed(self, sensor: np.ndarray, body: np.ndarray, z: np.ndarray) -> None:
+        """Score accepted samples (body stamps sorted) and decide the bins they close."""
+        self._advance(sensor, body, z)
+
+    def level_before(self, t_ns: int) -> int:
+        """The level in force at ``t_ns``, every sample before it fed: the bins that end before it
+        decided (a later sample would close them; none can still fall in them)."""
+        st = self.state
+        if st.next_bin is None:
+            return st.level
+        last_closed = -(-int(t_ns) // self.step_ns) - 1
+        if last_closed >= st.next_bin:
+            per_bin = np.zeros((last_closed + 1 - st.next_bin, self.levels))
+            per_bin[0] += st.pending
+            st.pending = np.zeros(self.levels)
+            st.next_bin = last_closed + 1
+            self._decide(per_bin)
+        return st.level
 
     def levels_at(self, sensor: np.ndarray, body: np.ndarray, z: np.ndarray,
                   stamps: np.ndarray) -> np.ndarray:

@@ -158,12 +158,6 @@ class EngineOutputs:
         """The filter's stacked H, block-diagonal R and sensors (ascending) of a sensor mask."""
         return self._hr(mask)
 
-    def predict_output(self, X: np.ndarray, Pout: np.ndarray, dt: np.ndarray, level: int
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """ν and its covariance dt seconds past the states X (K, dim) with the out-blocks Pout of
-        their P, at a bandwidth level: the prediction the filter publishes between epochs."""
-        return self.extrapolate(X, Pout, dt, self.drive_at(np.full(np.shape(dt), level)))
-
     def grid_between(self, after_ns: int | None, until_ns: int, next_grid: int | None) -> np.ndarray:
         """The output grid k/``output_rate_hz`` in (after_ns, until_ns], k from ``next_grid`` (the
         filter's ``next_grid`` at some time; None: before its first call, empty)."""

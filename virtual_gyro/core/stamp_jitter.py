@@ -41,6 +41,10 @@ class StampJitter:
             return np.full(self.period_ns.size, self._fixed_variance())
         return _variance(self.sum, self.count)
 
+    def fixed_variance(self) -> float | None:
+        """The given σ_t² (s²) of every sample (None: estimated)."""
+        return None if self.fixed is None else self._fixed_variance()
+
     def _fixed_variance(self) -> float:
         return self.fixed ** 2 if self.fixed >= RESOLUTION_S else 0.0
 

@@ -33,7 +33,7 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
-from virtual_gyro.core.filter import update_with_inverse
+from virtual_gyro.core.filter import predict, update_with_inverse
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
 
@@ -163,10 +163,7 @@ class AheadReplay:
         x, P = st.x, st.P
         if te != st.t_state:
             Phi, Qd = eng.transition_ns(te - st.t_state, level)
-            if Phi is None:
-                P = P + Qd
-            else:
-                x, P = Phi @ x, Phi @ P @ Phi.T + Qd
+            x, P = predict(x, P, Phi, Qd, eng.model.out)
         jit = st.jitter.fork() if st.jitter is not None else None
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
         done = _gated_update(eng, sensor, y, rows, x, P, self.gate, var)

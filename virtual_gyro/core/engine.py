@@ -34,7 +34,7 @@ from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHe
 from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
-from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
+from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, predict, run_periodic, update_with_inverse
 from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.ieee952 import FLICKER
@@ -488,11 +488,7 @@ class FusionEngine(EngineOutputs):
         Phi = None
         if dt_ns:
             Phi, Qd = self.transition_ns(dt_ns)
-            if Phi is None:
-                self.P = self.P + Qd
-            else:
-                self.x = Phi @ self.x
-                self.P = Phi @ self.P @ Phi.T + Qd
+            self.x, self.P = predict(self.x, self.P, Phi, Qd, self.model.out)
         if jitter_var is not None:
             R = self.jitter_noise(R, sens, jitter_var, self.x, self.P)
             fast = False

@@ -21,6 +21,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: state dimension up to which :func:`predict` uses the full products (measured: 6 against 9 µs at
+#: d = 18, 26 against 12 µs at d = 54)
+SMALL_STATE = 30
+
+
+def predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray | None, Qd: np.ndarray, motion: slice
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Time update x⁻ = Φx, P⁻ = ΦPΦᵀ + Q_d for a Φ that is the identity but on the rows and columns
+    ``motion`` (the Taylor block of ν, α, j; None: Φ = I): only those rows and columns of P change,
+    O(d·k) instead of the O(d³) of the full products (below :data:`SMALL_STATE` rows the full
+    products cost less; the same numbers here)."""
+    if Phi is None:
+        return x, P + Qd
+    if P.shape[0] <= SMALL_STATE:
+        return Phi @ x, Phi @ P @ Phi.T + Qd
+    F = Phi[motion, motion]
+    x = x.copy()
+    x[motion] = F @ x[motion]
+    P = P.copy()
+    P[motion, :] = F @ P[motion, :]
+    P[:, motion] = P[:, motion] @ F.T
+    P += Qd
+    return x, P
+
 
 def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

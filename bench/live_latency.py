@@ -26,6 +26,7 @@ sensor, the reference sample too: the wait for the slower sensors is what the fi
     python bench/live_latency.py --duration 10         # quick
     python bench/live_latency.py --scenario mixed      # one of them
     python bench/live_latency.py --set fault_detection=false   # any extra node parameter
+    chrt -f 10 python bench/live_latency.py           # on a shared machine (root): real-time priority
 Run it with the package built (`make build; source install/setup.bash`).
 """
 
@@ -569,6 +570,11 @@ def main() -> int:
          'relay': role_relay, 'relay_mixed': role_relay_mixed, 'recorder': role_recorder}[a.role](a)
         return 0
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    policy = {os.SCHED_OTHER: 'SCHED_OTHER', os.SCHED_FIFO: 'SCHED_FIFO', os.SCHED_RR: 'SCHED_RR'}.get(
+        os.sched_getscheduler(0), str(os.sched_getscheduler(0)))
+    print(f'scheduling of the bench processes: {policy} priority {os.sched_getparam(0).sched_priority} '
+          '(on a shared machine: `chrt -f 10 python bench/live_latency.py`, as root; the processes then '
+          'preempt the others, as a quiet machine would let them run)')
     ok = True
     with tempfile.TemporaryDirectory(prefix='vg_live_') as d:
         tmp = Path(d)

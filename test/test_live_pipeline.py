@@ -47,12 +47,15 @@ def offline(cal, params, series) -> tuple[FusionEngine, EstimateBatch]:
     return eng, eng.process(s, st, g, a)
 
 
-def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None):
+def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None, memo=True):
     """The pipeline fed in the order of ``arrival_of(sensor, body)`` (arrival ns; ties by sensor);
-    returns the pipeline, the published estimates and, per estimate, how many messages had arrived."""
+    returns the pipeline, the published estimates and, per estimate, how many messages had arrived.
+    ``memo`` False: the publish-ahead replay computes every covariance step (core/replay_memo.py)."""
     pipe = LivePipeline(FusionEngine(cal, params), settings)
     if max_pending is not None:
         pipe.max_pending = max_pending
+    if not memo:
+        pipe._committer.memo = None
     s, st, g, a, body = merge_samples(pipe.engine, series)
     arr = arrival_of(s, body)
     order = np.lexsort((s, arr))
@@ -145,6 +148,11 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
     np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)    # (< fast_path_tol)
     np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
+    # from the frozen P of those checkpoints the replay looks its covariance steps up: the same numbers
+    memo = pipe._committer.memo
+    assert memo.hits > 0.5 * (memo.hits + memo.misses), (memo.hits, memo.misses)
+    _, plain, _ = run(cal, params, sim.sensors, in_order(0), memo=False)
+    assert_same(got, plain, f'{array}: memoized against computed steps')
 
 
 def test_a_late_slow_sensor_sample_is_counted_and_enters_later_outputs(dyn):

@@ -33,7 +33,8 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
-from virtual_gyro.core.filter import predict, update_with_inverse
+from virtual_gyro.core.filter import predict_covariance, predict_state, update_with_inverse
+from virtual_gyro.core.replay_memo import StepMemo
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
 
@@ -95,6 +96,7 @@ class _Epoch(NamedTuple):
     level: int
     bandwidth: BandwidthTrack | None
     jitter: JitterTrack | None
+    ptok: int | None         # the token of P in the step memo (None: not memoized)
 
 
 class AheadReplay:
@@ -103,10 +105,13 @@ class AheadReplay:
     :meth:`extend` replays from the last epoch kept. The same arithmetic in the same order as one
     replay of all the samples from the checkpoint, so the same numbers."""
 
-    def __init__(self, engine: FusionEngine, ckpt: Checkpoint, gate: float | None) -> None:
+    def __init__(self, engine: FusionEngine, ckpt: Checkpoint, gate: float | None,
+                 memo: StepMemo | None = None) -> None:
         self.engine = engine
         self.ckpt = ckpt
         self.gate = gate
+        self.memo = memo
+        self._ck_token = memo.token_of(ckpt.P) if memo is not None else None
         self.epochs: list[_Epoch] = []
 
     @property
@@ -139,7 +144,7 @@ class AheadReplay:
         last = self.epochs[-1] if self.epochs else None
         if last is None:
             st = _Epoch(ck.t_last, ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen, ck.level,
-                        ck.bandwidth, ck.jitter)
+                        ck.bandwidth, ck.jitter, self._ck_token)
         else:
             st = last
         batch = eng.params.batch_synchronous
@@ -160,16 +165,18 @@ class AheadReplay:
         """One epoch at ``te`` with the samples ``rows`` from the replay's state ``st``."""
         eng = self.engine
         level, bw = st.bandwidth.level_at(te) if st.bandwidth is not None else (st.level, None)
-        x, P = st.x, st.P
-        if te != st.t_state:
-            Phi, Qd = eng.transition_ns(te - st.t_state, level)
-            x, P = predict(x, P, Phi, Qd, eng.model.out)
+        dt = te - st.t_state
+        Phi, Qd = eng.transition_ns(dt, level) if dt else (None, None)
+        x = predict_state(st.x, Phi, eng.model.out) if dt else st.x
+        prior = _Prior(st.P, Phi, Qd, eng.model.out)
         jit = st.jitter.fork() if st.jitter is not None else None
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
-        done = _gated_update(eng, sensor, y, rows, x, P, self.gate, var)
+        memo = (self.memo, (st.ptok, dt, level)) if (
+            self.memo is not None and st.ptok is not None and not (var and any(var))) else None
+        done = _gated_update(eng, sensor, y, rows, x, prior, self.gate, var, memo)
         if done is None:
             return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter)
-        kept, x, P = done
+        kept, x, P, token = done
         if jit is not None:
             for k in set(rows) - set(kept):        # taken back: not counted (as in the committed pass)
                 jit.restore(sensor_l[k], st.jitter)
@@ -178,7 +185,7 @@ class AheadReplay:
         seen[sensor[kept]] = True
         if bw is not None:
             bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], z[kept])
-        return _Epoch(te, te, x, P, acc, seen, level, bw, jit)
+        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token)
 
     def estimate(self, out_t: np.ndarray) -> EstimateBatch:
         """The estimates at ``out_t`` (sorted, ≥ the checkpoint's t_last): the state after the last
@@ -221,33 +228,89 @@ def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np
     return keep
 
 
+class _Prior:
+    """An epoch's prior covariance P⁻ = ΦPΦᵀ + Q_d, computed when first needed (a memoized step
+    does not need it; Φ and Q_d None: the same stamp, P⁻ = P)."""
+
+    __slots__ = ('_P', '_Phi', '_Qd', '_motion', '_prior')
+
+    def __init__(self, P: np.ndarray, Phi: np.ndarray | None, Qd: np.ndarray | None, motion: slice) -> None:
+        self._P, self._Phi, self._Qd, self._motion = P, Phi, Qd, motion
+        self._prior: np.ndarray | None = None
+
+    @property
+    def P(self) -> np.ndarray:
+        if self._prior is None:
+            self._prior = (self._P if self._Qd is None
+                           else predict_covariance(self._P, self._Phi, self._Qd, self._motion))
+        return self._prior
+
+
 def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows: list[int],
-                  x: np.ndarray, P: np.ndarray, gate: float | None, jitter_var: list[float] | None = None
-                  ) -> tuple[list[int], np.ndarray, np.ndarray] | None:
-    """One epoch's update with its samples ``rows``, after the χ² gate drops the failing ones (the
-    largest first); None when none is left. The stamp-jitter term with each row's σ_t²
-    (``jitter_var``, in the order of ``rows``: sensors ascending)."""
+                  x: np.ndarray, prior: _Prior, gate: float | None, jitter_var: list[float] | None = None,
+                  memo: tuple[StepMemo, tuple] | None = None
+                  ) -> tuple[list[int], np.ndarray, np.ndarray, int | None] | None:
+    """One epoch's update with its samples ``rows`` from the prior (x⁻, P⁻), after the χ² gate drops
+    the failing ones (the largest first): (rows kept, x⁺, P⁺, P⁺'s memo token); None when none is
+    left. The stamp-jitter term with each row's σ_t² (``jitter_var``, in the order of ``rows``:
+    sensors ascending). ``memo``: the step memo and the key of this epoch's prior (core/replay_memo.py)."""
     var = dict(zip(rows, jitter_var, strict=True)) if jitter_var is not None else None
     while rows:
         mask = 0
         for k in rows:
             mask |= 1 << int(sensor[k])
-        H, R, sens = engine.measurement(mask)
-        if var is not None and any(var[k] for k in rows):
-            R = engine.jitter_noise(R, sens, np.array([var[k] for k in rows]), x, P)
         sz = len(rows)
-        x1, P1, _K, nu, S, Sinv = update_with_inverse(x, P, H, R, y[rows].reshape(-1), inverse=sz == 1)
+        yk = y[rows].reshape(-1)
+        step = memo[0].get(memo[1] + (mask,)) if memo is not None else None
+        if step is None:
+            u = _exact_update(engine, mask, yk, x, prior, gate, [var[k] for k in rows] if var else None, memo)
+            x1, P1, nu, Sinv, blocks, token = u
+        else:
+            nu = yk - step.H @ x
+            x1 = x + step.K @ nu
+            P1, Sinv, blocks, token = step.P, step.Sinv, step.blocks, step.token
         if gate is None:
-            return rows, x1, P1
+            return rows, x1, P1, token
         if sz == 1:
             nis = np.array([float(nu @ Sinv @ nu)])
         else:
-            ar = np.arange(sz)
-            blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
             v = nu.reshape(-1, 3)
             nis = np.einsum('ka,kab,kb->k', v, blocks, v)
         worst = int(np.argmax(nis))
         if nis[worst] <= gate:        # (a NaN innovation fails)
-            return rows, x1, P1
+            return rows, x1, P1, token
         rows = rows[:worst] + rows[worst + 1:]
     return None
+
+
+class _Update(NamedTuple):
+    """An exact update's result: x⁺, P⁺, the innovation, S⁻¹ (one sample) or the inverses of its
+    per-sample blocks (several, for the gate), and P⁺'s memo token (None: not memoized)."""
+
+    x: np.ndarray
+    P: np.ndarray
+    nu: np.ndarray
+    Sinv: np.ndarray | None
+    blocks: np.ndarray | None
+    token: int | None
+
+
+def _exact_update(engine: FusionEngine, mask: int, yk: np.ndarray, x: np.ndarray, prior: _Prior,
+                  gate: float | None, var: list[float] | None, memo: tuple[StepMemo, tuple] | None
+                  ) -> _Update:
+    """The update of paper eqs. 9-11 with the sensors of ``mask`` (σ_t² ``var`` per sample in the
+    noise), its covariance side kept in the memo when the step is memoized."""
+    H, R, sens = engine.measurement(mask)
+    sz = len(sens)
+    P = prior.P
+    if var is not None and any(var):
+        R = engine.jitter_noise(R, sens, np.array(var), x, P)
+    x1, P1, K, nu, S, Sinv = update_with_inverse(x, P, H, R, yk, inverse=sz == 1)
+    blocks = None
+    if gate is not None and sz > 1:
+        ar = np.arange(sz)
+        blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+    if memo is None:
+        return _Update(x1, P1, nu, Sinv, blocks, None)
+    step = memo[0].put(memo[1] + (mask,), H, K, P1, Sinv, blocks)
+    return _Update(x1, P1, nu, Sinv, blocks, step.token)

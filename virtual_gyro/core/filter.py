@@ -32,18 +32,32 @@ def predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray | None, Qd: np.ndarray
     ``motion`` (the Taylor block of ν, α, j; None: Φ = I): only those rows and columns of P change,
     O(d·k) instead of the O(d³) of the full products (below :data:`SMALL_STATE` rows the full
     products cost less; the same numbers here)."""
+    return predict_state(x, Phi, motion), predict_covariance(P, Phi, Qd, motion)
+
+
+def predict_state(x: np.ndarray, Phi: np.ndarray | None, motion: slice) -> np.ndarray:
+    """x⁻ = Φx of :func:`predict`."""
     if Phi is None:
-        return x, P + Qd
-    if P.shape[0] <= SMALL_STATE:
-        return Phi @ x, Phi @ P @ Phi.T + Qd
-    F = Phi[motion, motion]
+        return x
+    if x.shape[0] <= SMALL_STATE:
+        return Phi @ x
     x = x.copy()
-    x[motion] = F @ x[motion]
+    x[motion] = Phi[motion, motion] @ x[motion]
+    return x
+
+
+def predict_covariance(P: np.ndarray, Phi: np.ndarray | None, Qd: np.ndarray, motion: slice) -> np.ndarray:
+    """P⁻ = ΦPΦᵀ + Q_d of :func:`predict`."""
+    if Phi is None:
+        return P + Qd
+    if P.shape[0] <= SMALL_STATE:
+        return Phi @ P @ Phi.T + Qd
+    F = Phi[motion, motion]
     P = P.copy()
     P[motion, :] = F @ P[motion, :]
     P[:, motion] = P[:, motion] @ F.T
     P += Qd
-    return x, P
+    return P
 
 
 def update(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarray, y: np.ndarray

@@ -24,6 +24,7 @@ from virtual_gyro.core.ahead import AheadReplay, Checkpoint
 from virtual_gyro.core.align import Batch
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.replay_memo import StepMemo
 
 
 class Job(NamedTuple):
@@ -51,6 +52,8 @@ class Committer:
                  ) -> None:
         self.engine = engine
         self.on_work = on_work
+        #: the publish-ahead replays' memoized covariance steps (core/replay_memo.py)
+        self.memo = StepMemo()
         #: the first engine error ('filter refused a batch (...)'), for the caller to reset on
         self.error: str | None = None
         self._cv = threading.Condition()
@@ -130,7 +133,7 @@ class Committer:
             ckpt = Checkpoint.of(eng) if eng.t_last is not None else None
             replay = None
             if ckpt is not None and job.pending is not None:
-                replay = AheadReplay(eng, ckpt, job.gate)
+                replay = AheadReplay(eng, ckpt, job.gate, self.memo)
                 replay.extend(job.pending)
             res = JobResult(est, ckpt, replay)
         except ValueError as exc:        # never expected (the aligner sorts); the caller resets

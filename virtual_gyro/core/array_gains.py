@@ -42,6 +42,7 @@ unchanged (4.015 against 4.017 on exp1): nothing the data supports.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -51,6 +52,7 @@ from virtual_gyro.core.mounting import _unclipped
 from virtual_gyro.core.quaternion import rotation_matrix
 
 __all__ = ['GainFit', 'Moments', 'block_moments', 'fit_gains', 'misalignments', 'relative_gains',
+           'relative_residual',
            'scale_factors', 'undo_gain', 'unsaturated']
 
 #: the 3rd over the 4th eigenvalue of the whitened covariance: the motion must span 3 axes
@@ -76,7 +78,9 @@ class GainFit:
     ``gain`` (n, 3, 3) in each sensor's frame, ``gain_sd`` its bootstrap standard deviation and
     ``gain_interval_95`` (n, 3, 3, 2) [lo, hi]; ``bias`` (n, 3) rad/s, relative; ``residual_sd``
     (n, 3) rad/s the rms misfit per sensor axis, against ``noise_sd`` (n, 3) the white noise the
-    fit was weighted by; ``excitation`` the 3rd over the 4th eigenvalue of the whitened covariance.
+    fit was weighted by; ``relative_residual`` (n, 3) the misfit per rad/s of rate, κ (see
+    :func:`relative_residual`); ``excitation`` the 3rd over the 4th eigenvalue of the whitened
+    covariance.
     Not estimable: identity gains, zero-width intervals, and ``reason`` says why.
     """
 
@@ -90,6 +94,7 @@ class GainFit:
     n_samples: int
     excitation: float
     reason: str = ''
+    relative_residual: np.ndarray | None = None
 
 
 def unsaturated(gyro: np.ndarray, full_scale: float | None = None) -> np.ndarray:
@@ -204,8 +209,22 @@ def fit_gains(gyro: np.ndarray, rotations: np.ndarray, rate_hz: float, *, use: n
     bias = y_mean - np.einsum('iab,icb,c->ia', gain, rot, w_mean)
     sd = _bootstrap_sd(m, sigma, rot, n_boot, np.random.default_rng(seed))
     half = Z95 * sd
-    return GainFit(True, gain, sd, np.stack([gain - half, gain + half], axis=-1), bias,
-                   _residual_sd(cov, sigma).reshape(n, 3), noise, used, exc)
+    resid = _residual_sd(cov, sigma).reshape(n, 3)
+    return GainFit(True, gain, sd, np.stack([gain - half, gain + half], axis=-1), bias, resid, noise,
+                   used, exc, relative_residual=relative_residual(resid, cov, w_mean, rot))
+
+
+def relative_residual(residual_sd: np.ndarray, cov: np.ndarray, w_mean: np.ndarray,
+                      rot: np.ndarray) -> np.ndarray:
+    """κ_ia = √(n/(n − 1))·(rms misfit of sensor i, axis a) / (rms |ω| of the fitted samples)
+    (n, 3): the misfit per rad/s of rate, which the fusion adds to the measurement noise in motion
+    as κ²|ω|² (core/model.py). The misfit is measured off the array's consensus, which holds 1/n of
+    each sensor's own error: √(n/(n − 1)) restores it. E|ω|² = tr(A Σ Aᵀ) + |ω̄|², A the plain
+    mean (1/n)[R_1 … R_n] of the (centred) data covariance Σ."""
+    n = rot.shape[0]
+    a = np.concatenate(list(rot), axis=1) / n
+    ms = float(np.trace(a @ cov @ a.T) + w_mean @ w_mean)
+    return residual_sd * math.sqrt(n / (n - 1.0)) / math.sqrt(max(ms, 1e-300))
 
 
 def _misfit_weights(cov: np.ndarray, n: int) -> np.ndarray:

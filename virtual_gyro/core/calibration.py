@@ -12,6 +12,10 @@ Version 2 adds, per sensor (``sensors[i]``), the gyro's gain relative to the arr
   (small angles, rad). Relative: the array's mean body-frame gain (1/n) Σ R_i·gain_i·R_iᵀ is the
   identity, and the gain holds with the ``rotation`` written next to it. Absent: the identity.
 - ``gain_interval_95``: 3×3 [lo, hi] pairs (shape 3, 3, 2), the 95 % interval of each element.
+- ``gain_residual``: 3 numbers ≥ 0, dimensionless, per sensor axis: κ, the rms misfit of the gain
+  model in motion per rad/s of rate (lag, nonlinearity, what no 3×3 gain holds). Fusion adds
+  κ²·|ω|² to the sample's measurement noise and derives the fault screening's motion allowance from
+  it (core/model.py, :func:`gain_noise`). Absent: no such term, the fixed allowance.
 
 A version-1 document reads as version 2 with identity gains and no intervals. A document whose
 gains are all the identity and have no interval is written as version 1, as before version 2.
@@ -70,7 +74,8 @@ class SensorCalibration:
 
     ``time_offset_s``: add it to the header stamp to get the stamp on the body clock.
     ``gain`` (3, 3): the gyro's relative gain, y = gain·R(q)ᵀ·ω_body + bias (see the module
-    docstring); ``gain_interval_95`` (3, 3, 2) [lo, hi] per element, or None.
+    docstring); ``gain_interval_95`` (3, 3, 2) [lo, hi] per element, or None; ``gain_residual`` (3,)
+    κ per sensor axis, the gain model's rms misfit per rad/s of rate, or None.
     """
 
     name: str
@@ -82,11 +87,14 @@ class SensorCalibration:
     accel: NoiseTerms = field(default_factory=NoiseTerms)
     gain: np.ndarray = field(default_factory=lambda: np.eye(3))
     gain_interval_95: np.ndarray | None = None
+    gain_residual: np.ndarray | None = None
 
     @property
     def has_gain(self) -> bool:
-        """True when the gain is not exactly the identity or has an interval (a version-2 sensor)."""
-        return self.gain_interval_95 is not None or not np.array_equal(self.gain, np.eye(3))
+        """True when the gain is not exactly the identity or has an interval or a residual (a
+        version-2 sensor)."""
+        return (self.gain_interval_95 is not None or self.gain_residual is not None
+                or not np.array_equal(self.gain, np.eye(3)))
 
 
 @dataclass
@@ -168,6 +176,13 @@ def _gain(s: dict, key: str, path: str | Path | None) -> tuple[np.ndarray, np.nd
     if np.any(iv[..., 0] > iv[..., 1]):
         raise UserError(f'{_where(path, f"{key}.gain_interval_95")}: every [lo, hi] needs lo <= hi')
     return gain, iv
+
+
+def _gain_residual(s: dict, key: str, path: str | Path | None) -> np.ndarray | None:
+    """A sensor's ``gain_residual`` (3,) ≥ 0, or None when absent."""
+    if s.get('gain_residual') is None:
+        return None
+    return _vector(s['gain_residual'], f'{key}.gain_residual', path, nonneg=True)
 
 
 def _matrix(value: Any, key: str, path: str | Path | None, shape: tuple[int, ...]) -> np.ndarray:
@@ -254,13 +269,14 @@ def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibrati
                             f'must have unit norm, got {norm:.6g}')
         gyro = _noise_terms(s['gyro'], f'{key}.gyro', path)
         gain, gain_iv = _gain(s, key, path) if version >= 2 else (np.eye(3), None)
+        kappa = _gain_residual(s, key, path) if version >= 2 else None
         if np.any(gyro.noise_density <= 0):
             raise UserError(f'{_where(path, f"{key}.gyro.noise_density")}: must be > 0 on every axis')
         sensors.append(SensorCalibration(
             name=str(s['name']), topic=str(s['topic']), rate_hz=rate, rotation=q / norm,
             time_offset_s=float(s.get('time_offset_s', 0.0)),
             gyro=gyro, accel=_noise_terms(s.get('accel'), f'{key}.accel', path),
-            gain=gain, gain_interval_95=gain_iv))
+            gain=gain, gain_interval_95=gain_iv, gain_residual=kappa))
     topics = [s.topic for s in sensors]
     if len(set(topics)) != len(topics):
         raise UserError(f'{_where(path, "sensors")}: duplicate topic in {topics}')
@@ -306,6 +322,8 @@ def _sensor_to_dict(s: SensorCalibration, with_gain: bool) -> dict[str, Any]:
         d['gain'] = _list(s.gain)
         if s.gain_interval_95 is not None:
             d['gain_interval_95'] = _list(s.gain_interval_95)
+        if s.gain_residual is not None:
+            d['gain_residual'] = _list(s.gain_residual)
     d['gyro'] = _terms_to_dict(s.gyro)
     d['accel'] = _terms_to_dict(s.accel)
     return d

@@ -37,6 +37,7 @@ from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
 from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
+from virtual_gyro.core.gain_residual import GainResidual, fault_config, gain_noise
 from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
@@ -73,7 +74,9 @@ class _Inflation(NamedTuple):
 def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) -> FaultDetector:
     """The fault detector of these parameters, calibration and model: the filter's per-sample white
     noise N_w (N and Q, build_model) and the calibrated drift over the baseline T_b,
-    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms)."""
+    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms). The motion allowance's scale-factor
+    tolerance: from the calibrated residual gain error when there is one (core/gain_residual.py),
+    else ``fault_scale_factor_tolerance``."""
     tb = params.fault_baseline_s
     B = np.array([s.gyro.bias_instability for s in cal.sensors])
     Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
@@ -81,7 +84,7 @@ def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) ->
     rate = np.array([s.rate_hz for s in cal.sensors], float)
     white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
     return FaultDetector(model.rot, white, rate, drift,
-                         np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config())
+                         np.array([s.gyro.quantization for s in cal.sensors]), fault_config(cal, params))
 
 
 class FusionEngine(EngineOutputs):
@@ -133,6 +136,9 @@ class FusionEngine(EngineOutputs):
         #: G_i⁻¹ of each gyro's relative gain (calibration v2), None when all are the identity
         self.gain_inverse = (np.array([np.linalg.inv(s.gain) for s in calibration.sensors])
                              if any(s.has_gain for s in calibration.sensors) else None)
+        sg = gain_noise(calibration)
+        #: the residual gain error in motion (core/gain_residual.py), None without gain_residual
+        self.gain_residual = GainResidual(sg, np.einsum('naa->na', m.R)) if sg is not None else None
         self.accel_bias = np.array([s.accel.bias for s in calibration.sensors])
         self.accel = AccelMean(calibration, m.rot, params.accel_noise_density or DEFAULT_ACCEL_NOISE_DENSITY)
         self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
@@ -245,7 +251,8 @@ class FusionEngine(EngineOutputs):
         self._level_before = self.level
         levels = self._levels(x, y, ep)
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
-        Xr, Pr = self._filter_epochs(ep, y, levels, jv)
+        mv = self.gain_residual.moving(x.sensor, y, ep.starts) if self.gain_residual is not None else None
+        Xr, Pr = self._filter_epochs(ep, y, levels, jv, mv)
         if self.lag is not None:
             self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
                           Xr[1:], self._plist, x.sensor, x.body, acc_body)
@@ -381,14 +388,8 @@ class FusionEngine(EngineOutputs):
 
     def _epochs(self, x: Samples) -> _Epochs:
         M = x.sensor.size
-        if M:
-            if self.params.batch_synchronous:
-                brk = np.flatnonzero(np.diff(x.body) != 0) + 1
-            else:
-                brk = np.arange(1, M)
-            starts = np.concatenate([[0], brk]).astype(np.int64)
-        else:
-            starts = np.zeros(0, np.int64)
+        brk = np.flatnonzero(np.diff(x.body) != 0) + 1 if self.params.batch_synchronous else np.arange(1, M)
+        starts = np.concatenate([[0], brk]).astype(np.int64) if M else np.zeros(0, np.int64)
         E = starts.size
         stamp = x.body[starts]
         mask = np.bitwise_or.reduceat(np.left_shift(1, x.sensor), starts) if E else np.zeros(0, np.int64)
@@ -406,10 +407,11 @@ class FusionEngine(EngineOutputs):
         return self.adapter.levels_at(x.sensor, x.body, _rotate(self.model.rot, x.sensor, y), ep.stamp)
 
     def _filter_epochs(self, ep: _Epochs, y: np.ndarray, levels: np.ndarray | None = None,
-                       jitter_var: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       jitter_var: np.ndarray | None = None, moving: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
         """Predict and update through the epochs, on the frozen periodic gains where the pattern
-        repeats. Returns the records: the state and the out-block of P before the call (row 0)
-        and after each epoch."""
+        repeats (not at the ``moving`` epochs, with a residual gain term). Returns the records: the
+        state and the out-block of P before the call (row 0) and after each epoch."""
         E = ep.starts.size
         om = self.model.out
         no = om.stop - om.start
@@ -423,6 +425,8 @@ class FusionEngine(EngineOutputs):
         fast = self.params.fast_path and self.n < 63
         jit = (np.maximum.reduceat(jitter_var, ep.starts) > 0 if jitter_var is not None and E
                else None)                      # epochs with a stamp-jitter term: exact filter
+        exact = moving if jit is None else (jit if moving is None else jit | moving)
+        mv = moving.tolist() if moving is not None else [False] * E
         keep_p = self.recorder is not None or self.lag is not None
         lv = levels.tolist() if levels is not None else None
         e = 0
@@ -432,7 +436,7 @@ class FusionEngine(EngineOutputs):
                 self.periodic = None
                 self.monitor.reset()
             if self.periodic is not None:
-                run = self._run_length(e, ep.dt, ep.mask, levels, jit)
+                run = self._run_length(e, ep.dt, ep.mask, levels, exact)
                 if run:
                     self._periodic_run(e, run, ep.starts, y, Xr, Pr, Plist)
                     e += run
@@ -442,7 +446,7 @@ class FusionEngine(EngineOutputs):
                 self.monitor.reset()
             s0, sz = starts_l[e], size_l[e]
             jv = jitter_var[s0:s0 + sz] if jit is not None and jit[e] else None
-            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv)
+            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv, mv[e])
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
             if keep_p:
@@ -480,10 +484,11 @@ class FusionEngine(EngineOutputs):
         self.fast_epochs += run
 
     def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool,
-                     jitter_var: np.ndarray | None = None) -> None:
+                     jitter_var: np.ndarray | None = None, moving: bool = False) -> None:
         """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
-        samples ``y`` (their stamp jitter σ_t² in the noise), the NIS, and the convergence check
-        that enters the fast path (not with a jitter term: R then varies with α̂)."""
+        samples ``y`` (their stamp jitter σ_t² and, ``moving``, the residual gain error in the
+        noise), the NIS, and the convergence check that enters the fast path (not with either
+        term: R then varies with the state)."""
         H, R, sens = self._hr(mask)
         Phi = None
         if dt_ns:
@@ -496,6 +501,9 @@ class FusionEngine(EngineOutputs):
         if jitter_var is not None:
             R = self.jitter_noise(R, sens, jitter_var, self.x, self.P)
             fast = False
+        if moving:
+            om = self.model.omega
+            R, fast = self.gain_residual.add(R, sens, self.x[om], self.P[om, om]), False
         self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
         blocks = self._count_nis(sens, sz, nu, S, Sinv)
         self.exact_epochs += 1

@@ -28,6 +28,19 @@ gyro's rate including its minimum-variance common-mode bias; P stays bounded, an
 of ν is the optimum (Eᵀ Q_β⁻¹ E)⁻¹ per second. If Q_β is singular (no or degenerate drift terms) W
 falls back to the inverse-variance weights of the white noise, W ∝ Σ(R_i N_i⁻² R_iᵀ).
 
+**Residual gain error in motion.** With relative gains (calibration v2, core/array_gains.py) the
+engine undoes G_i before the filter; what the 3×3 gain model does not hold (κ_i per sensor axis,
+``gain_residual``: its rms misfit per rad/s of rate) and the gain's own uncertainty (σ_G,ab, from
+``gain_interval_95``) remain, an error e_i = ΔG_i ω. Its variance, per sensor axis a,
+
+    Σ_g,ia |ω|²,    Σ_g,ia = κ_ia² + Σ_b σ_G,ab²,
+
+is added to R_i at every sample (core/gain_residual.py; the engine takes |ω|² = |ν̂|² + tr P_νν at
+the prior). At rest it vanishes; in hand-held motion (κ ≈ 0.7 % on the MIMU4444 board, |ω| of
+hundreds of °/s) it is ~50× the white noise and nearly the same for every sensor, so the weights
+go from inverse white variance to nearly equal, and the bias states stop taking up the motion's
+misfit (the innovation's share they receive scales with R⁻¹).
+
 **Bias instability.** The state has no flicker state. With ``fold_bias_instability`` (default) the
 calibrated B and rate ramp R are folded into each sensor's bias random walk so that its Allan
 variance matches at the filter's own bias time constant τ_c = N/K_eff (IEEE Std 952 terms):

@@ -258,13 +258,15 @@ def _gain_step(usable: list[_Topic], mounts: list[mounting.MountingEstimate], ep
 
 
 def _set_gains(results: list[SensorResult], gains: GainStep) -> None:
-    """Each sensor's gain and its 95 % interval, when estimable (else the identity stays)."""
+    """Each sensor's gain, its 95 % interval and its misfit per rad/s κ, when estimable (else the
+    identity stays)."""
     fitted = gains.per_sensor()
     for r in results:
         if r.series.topic in fitted:
-            g, iv = fitted[r.series.topic]
-            r.calibration.gain = np.array(g, dtype=float)
-            r.calibration.gain_interval_95 = np.array(iv, dtype=float)
+            sg = fitted[r.series.topic]
+            r.calibration.gain = np.array(sg.gain, dtype=float)
+            r.calibration.gain_interval_95 = np.array(sg.interval_95, dtype=float)
+            r.calibration.gain_residual = np.array(sg.residual, dtype=float)
 
 
 def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEstimate],

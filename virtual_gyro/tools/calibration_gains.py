@@ -13,13 +13,22 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from virtual_gyro.core import array_gains, mounting, timing
 from virtual_gyro.core.series import ImuSeries
 
-__all__ = ['GainStep', 'fit_array_gains']
+__all__ = ['GainStep', 'SensorGain', 'fit_array_gains']
+
+
+class SensorGain(NamedTuple):
+    """One sensor's fitted gain (3, 3), its 95 % interval (3, 3, 2) and κ (3,), the misfit per rad/s."""
+
+    gain: np.ndarray
+    interval_95: np.ndarray
+    residual: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -35,12 +44,13 @@ class GainStep:
     def estimable(self) -> bool:
         return self.fit is not None and self.fit.estimable
 
-    def per_sensor(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Topic -> (gain (3, 3), gain_interval_95 (3, 3, 2)); empty when not estimable."""
+    def per_sensor(self) -> dict[str, SensorGain]:
+        """Topic -> its :class:`SensorGain`; empty when not estimable."""
         if not self.estimable:
             return {}
-        return {t: (g, iv) for t, g, iv in zip(self.topics, self.fit.gain, self.fit.gain_interval_95,
-                                               strict=True)}
+        f = self.fit
+        return {t: SensorGain(g, iv, k) for t, g, iv, k in zip(
+            self.topics, f.gain, f.gain_interval_95, f.relative_residual, strict=True)}
 
     def extra(self) -> dict:
         """The document's ``gain_fit`` section: what the fit used and how well it fitted."""

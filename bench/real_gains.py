@@ -1,22 +1,28 @@
 #!/usr/bin/env python3
 """Relative gyro gains (core.array_gains) on the MIMU4444 recordings: the split-array gain, before and after.
 
-    python bench/real_gains.py [--realdata DIR]
+    python bench/real_gains.py [--realdata DIR] [--out FILE]
 
 For each recording in ``DIR`` (default ../shared/realdata: mimu4444_exp1, mimu4444_exp2): the
 mountings (core.mounting, against IMU 1) and the gains are fitted on the first half of the motion,
-and the split-array variance gain of the plain mean is evaluated on the second half, before (the
-mountings only) and after the gain correction ω_i = R_i G_i⁻¹ y_i. Transfer: the mountings and gains
-fitted on all the motion of one recording, used on all the motion of the other. The estimated gains
-are printed against the board layout, so the two recordings compare (each fit holds with its own
-mountings, which differ by tenths of a degree).
+and the split-array variance gain is evaluated on the second half, before (the mountings only) and
+after the gain correction ω_i = R_i G_i⁻¹ y_i, of the plain mean and of ours: the engine (as
+fuse_bag runs it, default parameters) on each half of the array separately, with the calibration
+fusion reads: noise terms and turn-on biases from calibration_node on the still windows, the
+fitted mountings, and after, the gains and their misfit per rad/s κ (``gain_residual``, which the
+engine adds to the measurement noise as κ²|ω|², core/gain_residual.py). Transfer: the whole
+calibration (noise terms, biases, mountings, gains) of one recording, its gains fitted on all its
+motion, used on all the motion of the other. The estimated gains are printed against the board
+layout, so the two recordings compare (each fit holds with its own mountings, which differ by
+tenths of a degree).
 
 Split-array variance gain, per body axis: the mean over the 16 cross pairs (i ≤ 4 < j) of
 Var(ω_i − ω_j) over Var(mean₁₋₄ − mean₅₋₈), the same correction on both sides (ideal 4 for equal,
 independent sensors). Motion: |ω| of the plain mean (board layout) over 20 °/s, without the samples
 where any IMU axis is within 0.5 % of its ±2000 °/s range; still: the still windows of
-bench/results.py, variances about each window's mean. Bars (issue 16): in motion, after the
-correction, a gain ≥ 3 and ≥ 2 on every axis, also in transfer.
+bench/results.py, variances about each window's mean. Bars (issue 16), on ours after the
+correction: in motion a gain ≥ 3, ≥ 1.2× the plain mean's before, and ≥ 2 on every axis, also in
+transfer (≥ 3); in the still windows no lower than before.
 """
 
 from __future__ import annotations
@@ -28,28 +34,32 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import methods as M  # noqa: E402
 import results as R  # noqa: E402
 
 from virtual_gyro.core import array_gains as ag  # noqa: E402
+from virtual_gyro.core.calibration import Calibration  # noqa: E402
 from virtual_gyro.core.mounting import estimate_mounting  # noqa: E402
 from virtual_gyro.core.quaternion import rotation_matrix  # noqa: E402
 from virtual_gyro.io.bag import read_imu_bag  # noqa: E402
+from virtual_gyro.tools.calibrate import calibrate as calibration_node  # noqa: E402
 
 FULL_SCALE = math.radians(2000.0)
 MOTION_DEG_S = 20.0
-MOTION_BAR, AXIS_BAR = 3.0, 2.0
+MOTION_BAR, AXIS_BAR, OVER_MEAN = 3.0, 2.0, 1.2
 
 
 @dataclass
 class Recording:
-    """One recording's gyros (8, T, 3) on the shared clock, and its parts (T,) masks."""
+    """One recording's gyros (8, T, 3) on the shared clock, its parts (T,) masks, its ``series``
+    and ``noise``: calibration_node's calibration from the still windows (noise terms, biases)."""
 
     name: str
     t: np.ndarray
@@ -57,15 +67,29 @@ class Recording:
     rate_hz: float
     motion: np.ndarray
     still: np.ndarray
+    series: list
+    noise: Calibration
 
 
 @dataclass
 class Calibrated:
-    """What a fit gives the fusion: the mountings (8, 4) and the gains (the fit's record)."""
+    """What a fit gives the fusion: the mountings (8, 4), the gains (the fit's record) and the
+    noise terms and biases of the recording it comes from."""
 
     source: str
     rotations: np.ndarray
     fit: ag.GainFit
+    noise: Calibration
+
+    def calibration(self, with_gain: bool) -> Calibration:
+        """The document fusion reads: ``noise`` with these mountings and, ``with_gain``, the gains,
+        their intervals and κ."""
+        f = self.fit
+        sensors = [replace(s, rotation=np.asarray(q, float), gain=f.gain[i] if with_gain else np.eye(3),
+                           gain_interval_95=f.gain_interval_95[i] if with_gain else None,
+                           gain_residual=f.relative_residual[i] if with_gain else None)
+                   for i, (s, q) in enumerate(zip(self.noise.sensors, self.rotations, strict=True))]
+        return replace(self.noise, sensors=sensors)
 
 
 def load(path: Path) -> Recording:
@@ -78,7 +102,10 @@ def load(path: Path) -> Recording:
     layout = np.array([rotation_matrix(q) for q in R.REAL_LAYOUT])
     mean = np.einsum('iab,itb->ta', layout, gyro) / len(gyro)
     motion = (np.linalg.norm(mean, axis=1) > math.radians(MOTION_DEG_S)) & ag.unsaturated(gyro, FULL_SCALE)
-    return Recording(path.name, series[0].t, gyro, rate, motion, R.still_mask(series, rate))
+    still = R.still_mask(series, rate)
+    with contextlib.redirect_stderr(io.StringIO()):
+        noise = calibration_node([s.slice(still) for s in series]).calibration
+    return Recording(path.name, series[0].t, gyro, rate, motion, still, series, noise)
 
 
 def calibrate(rec: Recording, upto: int, use: np.ndarray, label: str) -> Calibrated:
@@ -89,7 +116,7 @@ def calibrate(rec: Recording, upto: int, use: np.ndarray, label: str) -> Calibra
     if late:
         print(f'note: {rec.name}: time offsets up to {max(late) * 1e3:.2f} ms ignored (one clock)')
     rotations = np.array([[1.0, 0.0, 0.0, 0.0]] + [m.rotation for m in mounts])
-    return Calibrated(label, rotations, ag.fit_gains(rec.gyro, rotations, rec.rate_hz, use=use))
+    return Calibrated(label, rotations, ag.fit_gains(rec.gyro, rotations, rec.rate_hz, use=use), rec.noise)
 
 
 def body_rates(gyro: np.ndarray, cal: Calibrated, with_gain: bool) -> np.ndarray:
@@ -99,9 +126,11 @@ def body_rates(gyro: np.ndarray, cal: Calibrated, with_gain: bool) -> np.ndarray
     return np.einsum('iab,itb->ita', rot, y)
 
 
-def split_variance_gain(body: np.ndarray, sel: np.ndarray, windows: bool) -> tuple[np.ndarray, float]:
-    """Per body axis the split-array variance gain (see the module docstring), and the rms over axes
-    of the split difference (rad/s). ``windows``: about each still window's mean, else about the mean."""
+def split_variance_gain(body: np.ndarray, split: np.ndarray, sel: np.ndarray, windows: bool
+                        ) -> tuple[np.ndarray, float]:
+    """Per body axis the split-array variance gain (see the module docstring) of the difference
+    ``split`` (T, 3) of the two halves' estimates, and the rms over axes of that difference
+    (rad/s). ``windows``: about each still window's mean, else about the mean."""
     if windows:
         wins = R._windows(sel)
 
@@ -111,16 +140,39 @@ def split_variance_gain(body: np.ndarray, sel: np.ndarray, windows: bool) -> tup
         def var(d: np.ndarray) -> np.ndarray:
             return np.var(d[sel], axis=0)
     pairs = np.mean([var(body[i] - body[j]) for i in range(4) for j in range(4, 8)], axis=0)
-    split = var(body[:4].mean(axis=0) - body[4:].mean(axis=0))
-    return pairs / split, float(np.sqrt(split.mean()))
+    v = var(split)
+    return pairs / v, float(np.sqrt(v.mean()))
 
 
-def gain_rows(rec: Recording, cal: Calibrated, part: str, sel: np.ndarray, windows: bool) -> list[list]:
+def ours_split(rec: Recording, cal: Calibration) -> np.ndarray:
+    """fused₁₋₄ − fused₅₋₈ (T, 3) of the engine on each half (one clock: both at IMU 1's samples)."""
+    fa = M.ours(M.subset_calibration(cal, range(4)), rec.series[:4])
+    fb = M.ours(M.subset_calibration(cal, range(4, 8)), rec.series[4:])
+    n = min(len(fa.omega), len(fb.omega))
+    if n != len(rec.t) or not np.array_equal(fa.stamp_ns[:n], fb.stamp_ns[:n]):
+        raise RuntimeError(f'{rec.name}: the halves\' estimates are not on one grid')
+    return fa.omega - fb.omega
+
+
+class Splits:
+    """Each correction's body rates and split differences of a recording, computed once per calibration."""
+
+    def __init__(self, rec: Recording, cal: Calibrated) -> None:
+        self.body = {g: body_rates(rec.gyro, cal, g) for g in (False, True)}
+        self.split = {('plain mean', g): b[:4].mean(axis=0) - b[4:].mean(axis=0)
+                      for g, b in self.body.items()}
+        for g in (False, True):
+            self.split[('ours', g)] = ours_split(rec, cal.calibration(g))
+
+
+def gain_rows(rec: Recording, cal: Calibrated, sp: Splits, part: str, sel: np.ndarray, windows: bool
+              ) -> list[list]:
     rows = []
-    for label, with_gain in (('mountings only', False), ('mountings + gains', True)):
-        vg, sd = split_variance_gain(body_rates(rec.gyro, cal, with_gain), sel, windows)
-        rows.append([rec.name, cal.source, part, f'{sel.sum() / rec.rate_hz:.0f} s', label,
-                     *[f'{v:.2f}' for v in vg], f'{vg.mean():.2f}', f'{math.degrees(sd):.3f}'])
+    for method in ('plain mean', 'ours'):
+        for label, with_gain in (('mountings only', False), ('mountings + gains', True)):
+            vg, sd = split_variance_gain(sp.body[with_gain], sp.split[(method, with_gain)], sel, windows)
+            rows.append([rec.name, cal.source, part, f'{sel.sum() / rec.rate_hz:.0f} s', method, label,
+                         *[f'{v:.2f}' for v in vg], f'{vg.mean():.2f}', f'{math.degrees(sd):.3f}'])
     return rows
 
 
@@ -190,35 +242,45 @@ def run(args: argparse.Namespace) -> int:
         first, second = rec.motion.copy(), rec.motion.copy()
         first[cut:], second[:cut] = False, False
         half = calibrate(rec, cut, first, f'{rec.name}, motion 1st half')
-        motion_rows = gain_rows(rec, half, 'motion, 2nd half', second, False)
-        rows += motion_rows + gain_rows(rec, half, 'still', rec.still, True)
-        ok &= _bars(motion_rows[-1])
+        sp = Splits(rec, half)
+        motion_rows = gain_rows(rec, half, sp, 'motion, 2nd half', second, False)
+        still_rows = gain_rows(rec, half, sp, 'still', rec.still, True)
+        rows += motion_rows + still_rows
+        ok &= _bars(motion_rows) & _still_bar(still_rows)
         t0 = time.perf_counter()
         full.append(calibrate(rec, len(rec.t), rec.motion, f'{rec.name}, all motion'))
         print(f'{rec.name}: mountings + gains of {len(rec.t)} epochs x 8 IMUs in '
               f'{time.perf_counter() - t0:.1f} s ({full[-1].fit.n_samples} motion samples fitted)')
     transfers = zip(full, recs[::-1], strict=True) if len(recs) == 2 else []
     for src, rec in transfers:
-        transfer_rows = gain_rows(rec, src, 'motion, all', rec.motion, False)
+        transfer_rows = gain_rows(rec, src, Splits(rec, src), 'motion, all', rec.motion, False)
         rows += transfer_rows
-        ok &= _bars(transfer_rows[-1])
-    print('\n### Split-array variance gain of the plain mean (IMUs 1-4 against 5-8)\n')
-    print(R.md_table(['recording', 'calibration from', 'evaluated on', 'length', 'correction', 'gain x',
-                      'gain y', 'gain z', 'mean', 'split σ (°/s)'], rows))
+        ok &= _bars(transfer_rows)
+    print('\n### Split-array variance gain, plain mean and ours (IMUs 1-4 against 5-8)\n')
+    print(R.md_table(['recording', 'calibration from', 'evaluated on', 'length', 'method', 'correction',
+                      'gain x', 'gain y', 'gain z', 'mean', 'split σ (°/s)'], rows))
     for cal in full:
         print(f'\n### Relative gains, {cal.source}: sensor frame, against the board layout '
               f'(95 % half-widths)\n')
         print(estimate_tables(cal))
     if len(full) == 2:
         print('\n' + repeatability(*full))
-    print(f'\nbars (motion, after the gains: mean ≥ {MOTION_BAR:g}, every axis ≥ {AXIS_BAR:g}): '
+    print(f'\nbars (ours in motion, after the gains: mean ≥ {MOTION_BAR:g} and ≥ {OVER_MEAN:g}× the plain '
+          f'mean\'s with the mountings only, every axis ≥ {AXIS_BAR:g}; still: not lower than before): '
           f'{"met" if ok else "NOT met"}')
     return 0 if ok else 1
 
 
-def _bars(row: list) -> bool:
-    axes, mean = [float(v) for v in row[5:8]], float(row[8])
-    return mean >= MOTION_BAR and min(axes) >= AXIS_BAR
+def _bars(rows: list[list]) -> bool:
+    """The motion bars on one block of :func:`gain_rows` (plain before, after; ours before, after)."""
+    mean_before = float(rows[0][9])
+    axes, mean = [float(v) for v in rows[3][6:9]], float(rows[3][9])
+    return mean >= MOTION_BAR and mean >= OVER_MEAN * mean_before and min(axes) >= AXIS_BAR
+
+
+def _still_bar(rows: list[list]) -> bool:
+    """Ours after the gains, still, no lower than before (to the table's 2 decimals)."""
+    return float(rows[3][9]) >= float(rows[2][9]) - 0.005
 
 
 if __name__ == '__main__':

@@ -48,7 +48,7 @@ fault_saturation_samples: 5           # consecutive readings at ±gyro_range_rad
 fault_readmit_samples: 200            # hysteresis: consecutive consistent samples before a sensor is taken back
 fault_readmit_probability: 0.01       # the window statistic must stay below χ²(3) at this tail to count as consistent
 fault_max_angular_accel: 10.0         # rad/s^2: motion allowance between samples of different stamps (asynchronous arrays)
-fault_scale_factor_tolerance: 0.02    # residual allowed per rad/s of rate: scale-factor and axis differences (2%)
+fault_scale_factor_tolerance: 0.02    # residual allowed per rad/s of rate: scale-factor and axis differences (2%); from the calibration's gain_residual when it has one
 fault_timing_tolerance_s: 0.002       # s: residual allowed per rad/s^2: lag and bandwidth differences between the gyros
 # gyro_range_rad_s: 34.9              # rad/s: the gyro's full scale (±2000 °/s); readings at ±range are saturated; unset = no check
 reset_on_backwards_s: 1.0             # s: a stamp this far behind the last one (restarted bag / sim time) resets the filter

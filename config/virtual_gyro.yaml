@@ -64,7 +64,7 @@
     fault_readmit_samples: 200      # consecutive consistent samples before an excluded sensor is taken back (hysteresis)
     fault_readmit_probability: 0.01 # the readmission test's chi-square(3) tail
     fault_max_angular_accel: 10.0   # rad/s^2: motion allowance between asynchronous samples in the residual
-    fault_scale_factor_tolerance: 0.02  # residual allowed per rad/s of rate (scale-factor and axis differences between the gyros)
+    fault_scale_factor_tolerance: 0.02  # residual allowed per rad/s of rate (scale-factor and axis differences between the gyros); derived from the calibration's gain_residual when it has one
     fault_timing_tolerance_s: 0.002 # s: residual allowed per rad/s^2 of angular acceleration (lag/bandwidth differences)
     # gyro_range_rad_s: 34.9        # rad/s: readings at +/- range are saturated; unset = no saturation check
     reset_on_backwards_s: 1.0       # s: a stamp this far behind its sensor's latest is a backwards time jump: the filter resets (must be > max_latency_s)

@@ -64,6 +64,7 @@ def test_version_2_read_and_version_3_refused() -> None:
     ('gain', [[1, 0, 0], [0, 1, 0], [0, 0, 'x']], 'expected an array'),
     ('gain_interval_95', [[[1, 0]] * 3] * 3, 'lo <= hi'),
     ('gain_interval_95', [[1, 1]] * 3, r'expected shape \(3, 3, 2\)'),
+    ('gain_residual', [0.01, -0.01, 0.0], r'sensors\[0\].gain_residual: values must be >= 0'),
 ])
 def test_bad_gain_one_line_errors(key, value, message) -> None:
     doc = dict(calibration_to_dict(two_sensors()), version=2)

@@ -75,6 +75,11 @@ def test_document_and_report(gain_run) -> None:
     assert all(len(s['gain']) == 3 and np.shape(s['gain_interval_95']) == (3, 3, 2) for s in doc['sensors'])
     fit = cal.extra['gain_fit']
     assert fit['estimated'] is True and fit['samples'] > 0.99 * 600 * 62.5
+    # κ: the misfit per rad/s, here only the white noise (0.198 °/s per sample, quantization +1 %)
+    # over the rms rate (√3 × 191 °/s); its estimate from 37 500 samples has an SE of 0.4 %
+    kappa = np.array([s['gain_residual'] for s in doc['sensors']])
+    want = SE_THEORY * math.sqrt(600 * 62.5) / math.sqrt(3)
+    assert np.allclose(kappa, want, rtol=0.1), (kappa.min(), kappa.max(), want)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith('  gain ')]
     assert len(lines) == 8 and all('scale factor [%]' in ln and 'misalignment [deg]' in ln for ln in lines)
     # the first sensor's x scale factor as printed, against the YAML

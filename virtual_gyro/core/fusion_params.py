@@ -80,7 +80,8 @@ class FusionParams:
       quantization, ≥ 10); ``fault_saturation_samples``; ``fault_readmit_samples`` and
       ``fault_readmit_probability`` (hysteresis); ``fault_max_angular_accel`` (rad/s², the motion
       allowance between asynchronous samples); ``fault_scale_factor_tolerance`` (the residual allowed
-      per rad/s of rate: scale-factor and axis differences, 0.02 = 2%) and
+      per rad/s of rate: scale-factor and axis differences, 0.02 = 2%; with a calibrated
+      ``gain_residual`` it is derived from that instead, core/gain_residual.py) and
       ``fault_timing_tolerance_s`` (s, the residual allowed per rad/s² of angular acceleration: lag
       and bandwidth differences), so that motion is not a fault; ``gyro_range_rad_s`` (rad/s,
       readings at ± range are saturated; None = no check); ``reset_on_backwards_s`` (s: a stamp

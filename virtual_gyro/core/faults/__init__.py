@@ -18,7 +18,8 @@ faulty sensor cannot hide by dragging the estimate: the filter's state is not us
 **Motion allowance.** Real gyros differ in scale factor, axis alignment and lag, so in motion the
 residual carries m = s_f·|ẑ| + τ_d·|α̂| that no noise model holds (on the real MIMU4444 board:
 up to ~100σ in hand-held motion). Each test adds m²·I to its covariance (the window test the
-window mean of m: a scale-factor offset does not average out). s_f = ``scale_factor_tolerance``,
+window mean of m: a scale-factor offset does not average out). s_f = ``scale_factor_tolerance``
+(from the calibrated residual gain error when there is one: core/gain_residual.py),
 τ_d = ``timing_tolerance_s``, α̂ = the change of ẑ since the sensor's previous sample over its
 interval; |ẑ|² and |Δẑ|² count only beyond 9× their own noise, so a static array gets m = 0 and
 keeps its full sensitivity. In motion a fault must exceed about χ²₃(p)^½·m to be seen.

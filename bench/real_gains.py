@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import math
 import sys
 import time
@@ -44,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import methods as M  # noqa: E402
 import results as R  # noqa: E402
 
+from virtual_gyro.atomic import write_text_atomic  # noqa: E402
 from virtual_gyro.core import array_gains as ag  # noqa: E402
 from virtual_gyro.core.calibration import Calibration  # noqa: E402
 from virtual_gyro.core.mounting import estimate_mounting  # noqa: E402
@@ -214,21 +216,34 @@ def repeatability(a: Calibrated, b: Calibrated) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--realdata', type=Path, default=R.REALDATA)
-    ap.add_argument('--out', type=Path, help='also write the tables to this markdown file (the Results)')
+    ap.add_argument('--out', type=Path, help='also write the tables to this markdown file (the Results) '
+                    'and the figures into facts.json beside it')
     args = ap.parse_args(argv)
     buf = io.StringIO()
+    facts: dict[str, float] = {}
     with contextlib.redirect_stdout(buf):
-        status = run(args)
+        status = run(args, facts)
     sys.stdout.write(buf.getvalue())
-    if args.out is not None:
+    if args.out is not None and facts:
         tables = buf.getvalue().split('\n### ', 1)[-1]
         footer = f'<sub>`python bench/real_gains.py`, on {R.machine()}</sub>'
-        args.out.write_text(f'### {tables.rstrip()}\n\n{footer}\n')
+        write_text_atomic(args.out, f'### {tables.rstrip()}\n\n{footer}\n')
+        path = args.out.parent / 'facts.json'
+        old = json.loads(path.read_text()) if path.exists() else {}
+        write_text_atomic(path, json.dumps({**old, **facts}, indent=1, sort_keys=True) + '\n')
     return status
 
 
-def run(args: argparse.Namespace) -> int:
-    """The measurement; prints the tables."""
+def _note(facts: dict[str, float], rows: list[list], part: str) -> None:
+    """The means of a :func:`gain_rows` block as facts
+    ``gains_<recording>_<part>_<method>_<before|after>``."""
+    for row in rows:
+        when = 'after' if 'gains' in row[5] else 'before'
+        facts[f'gains_{row[0]}_{part}_{row[4]}_{when}'] = float(row[9])
+
+
+def run(args: argparse.Namespace, facts: dict[str, float]) -> int:
+    """The measurement; prints the tables and puts the figures into ``facts``."""
     exps = sorted(p for p in args.realdata.glob('mimu4444_exp*') if p.is_dir()) \
         if args.realdata.is_dir() else []
     if not exps:
@@ -246,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
         motion_rows = gain_rows(rec, half, sp, 'motion, 2nd half', second, False)
         still_rows = gain_rows(rec, half, sp, 'still', rec.still, True)
         rows += motion_rows + still_rows
+        _note(facts, motion_rows, 'motion')
+        _note(facts, still_rows, 'still')
         ok &= _bars(motion_rows) & _still_bar(still_rows)
         t0 = time.perf_counter()
         full.append(calibrate(rec, len(rec.t), rec.motion, f'{rec.name}, all motion'))
@@ -255,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
     for src, rec in transfers:
         transfer_rows = gain_rows(rec, src, Splits(rec, src), 'motion, all', rec.motion, False)
         rows += transfer_rows
+        _note(facts, transfer_rows, 'transfer')
         ok &= _bars(transfer_rows)
     print('\n### Split-array variance gain, plain mean and ours (IMUs 1-4 against 5-8)\n')
     print(R.md_table(['recording', 'calibration from', 'evaluated on', 'length', 'method', 'correction',

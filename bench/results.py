@@ -833,9 +833,22 @@ DOC = [
      'independent IMUs 0.354; the filter weights the unequal IMUs by their per-sample noise). '
      'Splitting the board into two 4-IMU virtual gyros gives a variance gain of '
      '{split_mimu4444_exp1_still} still and {split_mimu4444_exp1_motion} in motion '
-     '(no ground truth needed). The relative gyro gains (scale factors, misalignments; issue 16) lift '
-     'the plain mean\'s split-array gain in motion from about 2.6 to about 4 (`bench/real_gains.py`).',
-     ['real_noise', 'real_split', 'real_mounting', 'real_gains']),
+     '(no ground truth needed; the board\'s layout as mountings, no gains). With the relative gyro gains '
+     '(scale factors, misalignments; issue 16) fitted on the first half of each recording\'s motion, and '
+     'their misfit per rad/s κ in the measurement noise (R_i + κ_i²|ω|², docs/theory.md), ours goes on '
+     'the second half from {gains_mimu4444_exp1_motion_ours_before} to '
+     '{gains_mimu4444_exp1_motion_ours_after} (exp1) and from {gains_mimu4444_exp2_motion_ours_before} '
+     'to {gains_mimu4444_exp2_motion_ours_after} (exp2), the plain mean from '
+     '{gains_mimu4444_exp1_motion_plain mean_before} to {gains_mimu4444_exp1_motion_plain mean_after} and '
+     'from {gains_mimu4444_exp2_motion_plain mean_before} to {gains_mimu4444_exp2_motion_plain mean_after}; '
+     'still, ours is {gains_mimu4444_exp1_still_ours_after} and {gains_mimu4444_exp2_still_ours_after} '
+     'with the gains ({gains_mimu4444_exp1_still_ours_before} and {gains_mimu4444_exp2_still_ours_before} '
+     'without). The whole calibration of one recording used on the other: ours '
+     '{gains_mimu4444_exp2_transfer_ours_after} on exp2 and {gains_mimu4444_exp1_transfer_ours_after} on '
+     'exp1 (the plain mean {gains_mimu4444_exp2_transfer_plain mean_after} and '
+     '{gains_mimu4444_exp1_transfer_plain mean_after}; `bench/real_gains.py`). On simulation, against '
+     'the truth, the gain fit meets the issue\'s bars on every seed (`bench/sim_gains.py`).',
+     ['real_noise', 'real_split', 'real_mounting', 'real_gains', 'sim_gains']),
 ]
 
 

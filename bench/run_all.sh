@@ -38,6 +38,7 @@ if [[ -n "$QUICK" ]]; then
   run soak_stress  $PY bench/soak.py --stress --duration 15
   run motion       $PY bench/motion.py --out "$OUT/motion.md" --plot "$OUT/motion_s4.png"
   $PY bench/real_gains.py --out "$OUT/real_gains.md"
+  $PY bench/sim_gains.py --seeds 3 --out "$OUT/sim_gains.md"
   $PY bench/results.py --quick --out "$OUT"
 else
   run bag_io       $PY bench/bag_io.py --repeat 3
@@ -49,5 +50,6 @@ else
   run soak_stress  $PY bench/soak.py --stress --duration 30
   run motion       $PY bench/motion.py --out "$OUT/motion.md" --plot "$OUT/motion_s4.png"
   $PY bench/real_gains.py --out "$OUT/real_gains.md"
+  $PY bench/sim_gains.py --seeds 10 --out "$OUT/sim_gains.md"
   $PY bench/results.py
 fi

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Relative gyro gains (core.array_gains) on simulation: the issue-16 bars over several seeds, and the speed.
 
-    python bench/sim_gains.py [--seeds 10] [--minutes 10]
+    python bench/sim_gains.py [--seeds 10] [--minutes 10] [--out FILE]
 
 Per seed: 8 gyros (turned mountings, MEMS noise 0.025 °/s/√Hz, 20 °/h bias instability, 0.061 °/s
 LSB) with a 1 % scale-factor spread, 0.3° misalignments and 0.02 °/s/g g-sensitivity, hand-held-like
@@ -16,14 +16,18 @@ misalignments within 0.02° (the worst element of every seed), the 95 % interval
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import math
 import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
+from virtual_gyro.atomic import write_text_atomic
 from virtual_gyro.core import array_gains as ag
 from virtual_gyro.core.mounting import estimate_mounting
 from virtual_gyro.core.quaternion import rotation_matrix
@@ -68,8 +72,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--seeds', type=int, default=10)
     ap.add_argument('--minutes', type=float, default=10.0)
+    ap.add_argument('--out', type=Path, help='also write the table to this markdown file (the Results)')
     a = ap.parse_args(argv)
-    print(f'load average {os.getloadavg()[0]:.2f} at the start; {a.seeds} seeds × {a.minutes:g} min, 8 gyros')
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        status = run(a)
+    sys.stdout.write(buf.getvalue())
+    if a.out is not None:
+        cmd = f'python bench/sim_gains.py --seeds {a.seeds} --minutes {a.minutes:g}'
+        write_text_atomic(a.out, '### Relative gains on simulation: 8 gyros, 1 % scale-factor spread, 0.3° '
+                          f'misalignments, {a.minutes:g} min of hand-held-like motion\n\n'
+                          f'{buf.getvalue().strip()}\n\n<sub>`{cmd}`</sub>\n')
+    return status
+
+
+def run(a: argparse.Namespace) -> int:
+    """The measurement; prints the table and the bars."""
+    print(f'load average {os.getloadavg()[0]:.2f} at the start; {a.seeds} seeds × {a.minutes:g} min, '
+          f'8 gyros\n')
     print('| seed | max Δ scale factor (%) | max Δ misalignment (°) | coverage of the 95 % intervals | '
           'mounting + gain fit (s) |\n|---|---|---|---|---|')
     res = []

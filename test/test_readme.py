@@ -45,6 +45,20 @@ FACT_FIGURES = [
     ('real_ratio_mimu4444_exp1_ours', 'fused noise {} of a single IMU'),
     ('real_ratio_mimu4444_exp1_plain mean', '(plain mean {},'),
     ('real_exclusions_mimu4444_exp1', '{} exclusions'),
+    ('gains_mimu4444_exp1_motion_ours_before', 'gain of ours {} →'),
+    ('gains_mimu4444_exp1_motion_ours_after', '→ {} on exp1 and'),
+    ('gains_mimu4444_exp2_motion_ours_before', 'on exp1 and {} →'),
+    ('gains_mimu4444_exp2_motion_ours_after', '→ {} on exp2 (the'),
+    ('gains_mimu4444_exp1_motion_plain mean_before', '(the plain mean {} →'),
+    ('gains_mimu4444_exp1_motion_plain mean_after', '→ {} and'),
+    ('gains_mimu4444_exp2_motion_plain mean_before', 'and {} → '),
+    ('gains_mimu4444_exp2_motion_plain mean_after', '→ {}; ideal 4)'),
+    ('gains_mimu4444_exp2_transfer_ours_after', 'ours {} on exp2 and'),
+    ('gains_mimu4444_exp1_transfer_ours_after', 'and {} on exp1;'),
+    ('gains_mimu4444_exp1_still_ours_before', 'still, ours {} →'),
+    ('gains_mimu4444_exp1_still_ours_after', '→ {} and'),
+    ('gains_mimu4444_exp2_still_ours_before', 'and {} →'),
+    ('gains_mimu4444_exp2_still_ours_after', '→ {} |'),
 ]
 #: README summary figure -> (row of the Results' speed table, its column, which number of the cell, phrase)
 SPEED_FIGURES = [

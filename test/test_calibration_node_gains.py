@@ -81,7 +81,8 @@ def test_document_and_report(gain_run) -> None:
     want = SE_THEORY * math.sqrt(600 * 62.5) / math.sqrt(3)
     assert np.allclose(kappa, want, rtol=0.1), (kappa.min(), kappa.max(), want)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith('  gain ')]
-    assert len(lines) == 8 and all('scale factor [%]' in ln and 'misalignment [deg]' in ln for ln in lines)
+    assert len(lines) == 8 and all('scale factor [%]' in ln and 'misalignment [deg]' in ln
+                                   and 'misfit per rate [%]' in ln for ln in lines)
     # the first sensor's x scale factor as printed, against the YAML
     want = f'x {(cal.sensors[0].gain[0, 0] - 1) * 100:+.3f}+-'
     assert want in lines[0]

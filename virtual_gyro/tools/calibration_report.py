@@ -102,7 +102,8 @@ def _array_summary(cr: CalibrationRun) -> list[str]:
 
 def _gain_lines(cr: CalibrationRun) -> list[str]:
     """With motion, one line per sensor: the relative scale factors G_aa − 1 (%) and the
-    misalignments G_ab (small angles, deg), each ± its 95% half-width; else nothing."""
+    misalignments G_ab (small angles, deg), each ± its 95% half-width, and κ (%, the misfit per
+    rad/s of rate); else nothing."""
     if cr.gains is None:
         return []
     if not cr.gains.estimable:
@@ -117,7 +118,9 @@ def _gain_lines(cr: CalibrationRun) -> list[str]:
                       for a, ax in enumerate('xyz'))
         mis = ' '.join(f'{"xyz"[a]}{"xyz"[b]} {np.degrees(g[a, b]):+.3f}+-{np.degrees(half[a, b]):.3f}'
                        for a in range(3) for b in range(3) if a != b)
-        lines.append(f'  gain {sc.name}: scale factor [%] {sf}; misalignment [deg] {mis}')
+        kappa = '' if sc.gain_residual is None else \
+            '; misfit per rate [%] ' + ' '.join(f'{k * 100:.2f}' for k in sc.gain_residual)
+        lines.append(f'  gain {sc.name}: scale factor [%] {sf}; misalignment [deg] {mis}{kappa}')
     return lines
 
 

@@ -287,3 +287,19 @@ def test_invalid_and_jumping_input_publishes_nothing_non_finite(dyn):
         assert len(o) and np.isfinite(o.omega).all() and np.isfinite(o.omega_cov).all()
         assert np.all(np.diff(o.stamp_ns) > 0)
     assert out2.stamp_ns[0] < out1.stamp_ns[-1] - back // 2
+
+
+def test_ahead_in_motion_with_a_residual_gain_term_equals_the_committed():
+    """A calibration with ``gain_residual`` (core/gain_residual.py): in motion the committed pass adds
+    the residual gain error, which depends on ν̂, to R; the replay adds it too (and memoizes no such
+    step), so what is published ahead, inputs in stamp order, is the committed estimate to rounding."""
+    from test_gain_residual import _off_gains, _sim
+    sim = _sim()
+    sensors = [s.slice(s.stamp_ns < s.stamp_ns[0] + int(4e9)) for s in sim.sensors]
+    cal = _off_gains(sim, kappa=True)
+    params = FusionParams()
+    eng, off = offline(cal, params, sensors)
+    assert eng.gain_residual is not None
+    pipe, got, _ = run(cal, params, sensors, in_order(0))
+    assert pipe.published_ahead > 0.9 * len(got)
+    assert_same(got, off, 'in motion, residual gain term')

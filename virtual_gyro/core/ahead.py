@@ -82,6 +82,21 @@ def estimate_ahead(engine: FusionEngine, pend: Batch, out_t: np.ndarray, gate: f
     return rep.estimate(out_t)
 
 
+class _Rows(NamedTuple):
+    """The samples of one :meth:`AheadReplay.extend`: sensors (array and list), body stamps, the
+    rates y (sensor frame, gain and bias undone) and z (body frame), the accelerations (body
+    frame), and per sample whether it is past its sensor's residual-gain onset (None: no gain
+    residual; core/gain_residual.py)."""
+
+    sensor: np.ndarray
+    sensor_l: list[int]
+    body_l: list[int]
+    y: np.ndarray
+    z: np.ndarray
+    acc_body: np.ndarray
+    moving: list[bool] | None
+
+
 class _Epoch(NamedTuple):
     """One replayed epoch: its body stamp and the state after it (``t_state``: the stamp of the last
     epoch that updated, ``level`` its bandwidth level), with each sensor's latest accepted
@@ -141,6 +156,9 @@ class AheadReplay:
         rot = eng.model.rot[sensor]
         acc_body = np.einsum('kab,kb->ka', rot, pend.accel[use] - eng.accel_bias[sensor])
         z = np.einsum('kab,kb->ka', rot, y)
+        gr = eng.gain_residual
+        moving = (np.einsum('ka,ka->k', y, y) >= gr.onset[sensor]).tolist() if gr is not None else None
+        smp = _Rows(sensor, sensor.tolist(), body.tolist(), y, z, acc_body, moving)
         last = self.epochs[-1] if self.epochs else None
         if last is None:
             st = _Epoch(ck.t_last, ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen, ck.level,
@@ -148,7 +166,7 @@ class AheadReplay:
         else:
             st = last
         batch = eng.params.batch_synchronous
-        body_l, sensor_l = body.tolist(), sensor.tolist()
+        body_l = smp.body_l
         a = 0
         while a < M:
             te = body_l[a]
@@ -156,14 +174,14 @@ class AheadReplay:
             if batch:
                 while b < M and body_l[b] == te:
                     b += 1
-            st = self._epoch(st, te, list(range(a, b)), sensor, sensor_l, body_l, y, z, acc_body)
+            st = self._epoch(st, te, list(range(a, b)), smp)
             self.epochs.append(st)
             a = b
 
-    def _epoch(self, st: _Epoch, te: int, rows: list[int], sensor: np.ndarray, sensor_l: list[int],
-               body_l: list[int], y: np.ndarray, z: np.ndarray, acc_body: np.ndarray) -> _Epoch:
-        """One epoch at ``te`` with the samples ``rows`` from the replay's state ``st``."""
+    def _epoch(self, st: _Epoch, te: int, rows: list[int], smp: _Rows) -> _Epoch:
+        """One epoch at ``te`` with the samples ``rows`` of ``smp`` from the replay's state ``st``."""
         eng = self.engine
+        sensor, sensor_l, body_l = smp.sensor, smp.sensor_l, smp.body_l
         level, bw = st.bandwidth.level_at(te) if st.bandwidth is not None else (st.level, None)
         dt = te - st.t_state
         Phi, Qd = eng.transition_ns(dt, level) if dt else (None, None)
@@ -173,7 +191,7 @@ class AheadReplay:
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
         memo = (self.memo, (st.ptok, dt, level)) if (
             self.memo is not None and st.ptok is not None and not (var and any(var))) else None
-        done = _gated_update(eng, sensor, y, rows, x, prior, self.gate, var, memo)
+        done = _gated_update(eng, smp, rows, x, prior, self.gate, var, memo)
         if done is None:
             return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter)
         kept, x, P, token = done
@@ -181,10 +199,10 @@ class AheadReplay:
             for k in set(rows) - set(kept):        # taken back: not counted (as in the committed pass)
                 jit.restore(sensor_l[k], st.jitter)
         acc, seen = st.acc.copy(), st.seen.copy()
-        acc[sensor[kept]] = acc_body[kept]        # (one sample per sensor in an epoch)
+        acc[sensor[kept]] = smp.acc_body[kept]    # (one sample per sensor in an epoch)
         seen[sensor[kept]] = True
         if bw is not None:
-            bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], z[kept])
+            bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], smp.z[kept])
         return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token)
 
     def estimate(self, out_t: np.ndarray) -> EstimateBatch:
@@ -246,24 +264,28 @@ class _Prior:
         return self._prior
 
 
-def _gated_update(engine: FusionEngine, sensor: np.ndarray, y: np.ndarray, rows: list[int],
-                  x: np.ndarray, prior: _Prior, gate: float | None, jitter_var: list[float] | None = None,
+def _gated_update(engine: FusionEngine, smp: _Rows, rows: list[int], x: np.ndarray, prior: _Prior,
+                  gate: float | None, jitter_var: list[float] | None = None,
                   memo: tuple[StepMemo, tuple] | None = None
                   ) -> tuple[list[int], np.ndarray, np.ndarray, int | None] | None:
     """One epoch's update with its samples ``rows`` from the prior (x⁻, P⁻), after the χ² gate drops
     the failing ones (the largest first): (rows kept, x⁺, P⁺, P⁺'s memo token); None when none is
     left. The stamp-jitter term with each row's σ_t² (``jitter_var``, in the order of ``rows``:
-    sensors ascending). ``memo``: the step memo and the key of this epoch's prior (core/replay_memo.py)."""
+    sensors ascending), and in motion the residual gain error's (as the committed pass: an epoch with
+    a sample past its onset). ``memo``: the step memo and the key of this epoch's prior
+    (core/replay_memo.py); not for a moving epoch (its R depends on ν̂)."""
     var = dict(zip(rows, jitter_var, strict=True)) if jitter_var is not None else None
     while rows:
         mask = 0
         for k in rows:
-            mask |= 1 << int(sensor[k])
+            mask |= 1 << smp.sensor_l[k]
         sz = len(rows)
-        yk = y[rows].reshape(-1)
-        step = memo[0].get(memo[1] + (mask,)) if memo is not None else None
+        yk = smp.y[rows].reshape(-1)
+        moving = smp.moving is not None and any(smp.moving[k] for k in rows)
+        step = memo[0].get(memo[1] + (mask,)) if memo is not None and not moving else None
         if step is None:
-            u = _exact_update(engine, mask, yk, x, prior, gate, [var[k] for k in rows] if var else None, memo)
+            u = _exact_update(engine, mask, yk, x, prior, gate, [var[k] for k in rows] if var else None,
+                              None if moving else memo, moving)
             x1, P1, nu, Sinv, blocks, token = u
         else:
             nu = yk - step.H @ x
@@ -296,15 +318,19 @@ class _Update(NamedTuple):
 
 
 def _exact_update(engine: FusionEngine, mask: int, yk: np.ndarray, x: np.ndarray, prior: _Prior,
-                  gate: float | None, var: list[float] | None, memo: tuple[StepMemo, tuple] | None
-                  ) -> _Update:
-    """The update of paper eqs. 9-11 with the sensors of ``mask`` (σ_t² ``var`` per sample in the
-    noise), its covariance side kept in the memo when the step is memoized."""
+                  gate: float | None, var: list[float] | None, memo: tuple[StepMemo, tuple] | None,
+                  moving: bool = False) -> _Update:
+    """The update of paper eqs. 9-11 with the sensors of ``mask`` (σ_t² ``var`` per sample and,
+    ``moving``, the residual gain error in the noise, as in the committed pass), its covariance side
+    kept in the memo when the step is memoized."""
     H, R, sens = engine.measurement(mask)
     sz = len(sens)
     P = prior.P
     if var is not None and any(var):
         R = engine.jitter_noise(R, sens, np.array(var), x, P)
+    if moving:
+        om = engine.model.omega
+        R = engine.gain_residual.add(R, sens, x[om], P[om, om])
     x1, P1, K, nu, S, Sinv = update_with_inverse(x, P, H, R, yk, inverse=sz == 1)
     blocks = None
     if gate is not None and sz > 1:

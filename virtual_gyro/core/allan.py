@@ -36,6 +36,14 @@ def _stride(m: int) -> int:
     return 1 << int(math.floor(math.log2(m / 16.0)))
 
 
+def phase_stride(m: int) -> int:
+    """The decimation of the phase used for cluster size m: the power of two ≤ m/16 that divides m."""
+    s = _stride(m)
+    while m % s:
+        s //= 2
+    return s
+
+
 def cluster_sizes(n: int, per_decade: int = 10, max_fraction: float = 0.25) -> np.ndarray:
     """Cluster sizes m = 1 … max_fraction·n: every integer up to 10, then log-spaced with
     ``per_decade`` points a decade. Large m are rounded to a multiple of their decimation stride
@@ -109,6 +117,31 @@ class AllanCovariance:
 _BLOCK = 16384
 
 
+def second_difference_sums(t: np.ndarray, q: int, k0: int, k1: int, sub: np.ndarray | None, kc: int,
+                           scratch: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Σ_k d_k² per channel and Σ_k d_kᵀd_k of the first ``kc`` channels (or of the channels
+    ``sub``), d_k = θ_{k+2q} − 2θ_{k+q} + θ_k for k in [k0, k1), in cache-sized blocks.
+    ``scratch``: per-thread buffers, reused across calls."""
+    acc = np.zeros(t.shape[1])
+    g = np.zeros((kc, kc))
+    # per-thread scratch: fresh multi-MB temporaries per block would each cost page faults
+    lag_buf, d_buf = scratch.get(threading.get_ident(), (None, None))
+    if lag_buf is None or lag_buf.shape[0] < _BLOCK + q or lag_buf.shape[1] != t.shape[1]:
+        lag_buf = np.empty((_BLOCK + max(q, 64), t.shape[1]))
+        d_buf = np.empty((_BLOCK, t.shape[1]))
+        scratch[threading.get_ident()] = (lag_buf, d_buf)
+    for b0 in range(k0, k1, _BLOCK):
+        b1 = min(k1, b0 + _BLOCK)
+        # θ_{k+q} − θ_k, then θ_{k+2q} − 2θ_{k+q} + θ_k
+        lag = np.subtract(t[b0 + q:b1 + 2 * q], t[b0:b1 + q], out=lag_buf[:b1 - b0 + q])
+        d = np.subtract(lag[q:], lag[:-q], out=d_buf[:b1 - b0])
+        acc += np.einsum('ij,ij->j', d, d)
+        if kc:
+            dk = d[:, :kc] if sub is None else d[:, sub]
+            g += dk.T @ dk
+    return acc, g
+
+
 def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | None = None,
                      cross: bool | Sequence[int] = False, progress=None) -> AllanCovariance:
     """Overlapping Allan variance of uniformly sampled rates, and the Allan covariance of the
@@ -148,34 +181,16 @@ def allan_covariance(segments: Sequence[np.ndarray], dt: float, m: np.ndarray | 
             mk = int(mk)
             if 2 * mk > seg_len:
                 continue
-            s = _stride(mk)
-            while mk % s:
-                s //= 2
+            s = phase_stride(mk)
             if s not in pyramid:
                 prev = max(p for p in pyramid if p < s and s % p == 0)
                 pyramid[s] = np.ascontiguousarray(pyramid[prev][:: s // prev])
             plan.append((k, pyramid[s], mk // s))
 
-        def one(task, sub=sub, kc=kc):
+        def one(task, sub=sub, kc=kc, leading=leading):
             k, t, q = task
             n_d = t.shape[0] - 2 * q
-            acc = np.zeros(t.shape[1])
-            g = np.zeros((kc, kc))
-            # per-thread scratch: fresh multi-MB temporaries per block would each cost page faults
-            lag_buf, d_buf = scratch.get(threading.get_ident(), (None, None))
-            if lag_buf is None or lag_buf.shape[0] < _BLOCK + q:
-                lag_buf = np.empty((_BLOCK + max(q, 64), t.shape[1]))
-                d_buf = np.empty((_BLOCK, t.shape[1]))
-                scratch[threading.get_ident()] = (lag_buf, d_buf)
-            for b0 in range(0, n_d, _BLOCK):
-                b1 = min(n_d, b0 + _BLOCK)
-                # θ_{k+q} − θ_k, then θ_{k+2q} − 2θ_{k+q} + θ_k
-                lag = np.subtract(t[b0 + q:b1 + 2 * q], t[b0:b1 + q], out=lag_buf[:b1 - b0 + q])
-                d = np.subtract(lag[q:], lag[:-q], out=d_buf[:b1 - b0])
-                acc += np.einsum('ij,ij->j', d, d)
-                if kc:
-                    dk = d[:, :kc] if leading else d[:, sub]
-                    g += dk.T @ dk
+            acc, g = second_difference_sums(t, q, 0, n_d, sub if kc and not leading else None, kc, scratch)
             return k, n_d, acc, g
 
         # numpy releases the GIL in the block operations: two threads use both cores

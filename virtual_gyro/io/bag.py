@@ -10,7 +10,7 @@ from structured arrays (no per-message Python) and a Jazzy-compatible ``metadata
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.errors import UserError
 from virtual_gyro.io import imu_cdr
 from virtual_gyro.io.imu_cdr import IMU_FIELDS
+from virtual_gyro.io.rosbag2.mcap_stream import NotStreamable, stream_mcap, streamable
 from virtual_gyro.io.rosbag2.metadata import open_bag
 from virtual_gyro.io.rosbag2.outgoing import outs_of
 from virtual_gyro.io.rosbag2.protocols import IMU_TYPE, VECTOR3_TYPE, WriteOptions
@@ -26,8 +27,8 @@ from virtual_gyro.io.rosbag2.reader import list_typed, read_topics, select
 from virtual_gyro.io.rosbag2.typeinfo import generic_decoder
 from virtual_gyro.io.rosbag2.writer import write_bag
 
-__all__ = ['IMU_FIELD_NAMES', 'IMU_TYPE', 'VECTOR3_TYPE', 'generic_decoder', 'list_imu_topics',
-           'read_imu_bag', 'read_vector3_bag', 'write_imu_bag']
+__all__ = ['IMU_FIELD_NAMES', 'IMU_TYPE', 'VECTOR3_TYPE', 'NotStreamable', 'generic_decoder', 'list_imu_topics',
+           'read_imu_bag', 'read_vector3_bag', 'stream_imu_bag', 'streams', 'write_imu_bag']
 
 #: what ``read_imu_bag(fields=...)`` can name (stamps, gyro and accel are always read)
 IMU_FIELD_NAMES = ('stamp', 'gyro', 'accel', 'orientation', 'orientation_cov', 'gyro_cov', 'accel_cov')
@@ -50,12 +51,7 @@ def read_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = No
     orientation and covariances only when named, else they are read-only broadcast views of the
     REP 145 defaults (identity, ``orientation_cov[0] = -1``, zero covariances).
     """
-    keep = None
-    if fields is not None:
-        bad = [f for f in fields if f not in IMU_FIELD_NAMES]
-        if bad:
-            raise ValueError(f'unknown Imu field(s) {bad}; choose from {", ".join(IMU_FIELD_NAMES)}')
-        keep = tuple(n for n, _ in IMU_FIELDS if n in ('gyro', 'accel') or n in fields)
+    keep = _kept(fields)
     bag = open_bag(path)
     names = select(bag, IMU_TYPE, topics)
     out = {}
@@ -70,6 +66,34 @@ def read_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = No
                 dec, recv = imu_cdr.take_decoded(dec, inside), recv[inside]
         out[name] = imu_cdr.decoded_to_imu(dec, name, recv)
     return out
+
+
+def streams(path: str | os.PathLike[str]) -> bool:
+    """True when :func:`stream_imu_bag` can read the bag (indexed MCAP, no file compression)."""
+    return streamable(open_bag(path))
+
+
+def stream_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = None, *,
+                   fields: Sequence[str] | None = None) -> Iterator[dict[str, ImuSeries]]:
+    """The Imu topics of an indexed MCAP bag a piece at a time (about 2¹⁹ messages): topic → its
+    next messages, in log order within the piece (:mod:`virtual_gyro.io.rosbag2.mcap_stream`).
+    ``fields`` as for :func:`read_imu_bag`. :class:`NotStreamable` (before the first piece) for
+    other storages: read the bag whole."""
+    keep = _kept(fields)
+    bag = open_bag(path)
+    names = select(bag, IMU_TYPE, topics)
+    for piece in stream_mcap(bag, IMU_TYPE, names, keep):
+        yield {name: imu_cdr.decoded_to_imu(dec, name, recv) for name, (dec, recv) in piece.items()}
+
+
+def _kept(fields: Sequence[str] | None) -> tuple[str, ...] | None:
+    """The float fields to decode for ``fields`` (None: all)."""
+    if fields is None:
+        return None
+    bad = [f for f in fields if f not in IMU_FIELD_NAMES]
+    if bad:
+        raise ValueError(f'unknown Imu field(s) {bad}; choose from {", ".join(IMU_FIELD_NAMES)}')
+    return tuple(n for n, _ in IMU_FIELDS if n in ('gyro', 'accel') or n in fields)
 
 
 def read_vector3_bag(path: str | os.PathLike[str],

@@ -82,14 +82,14 @@ class CalibrationRun:
     gains: GainStep | None = None      # the relative gains (a recording with motion), else None
 
 
-class _Topic(NamedTuple):
+class Topic(NamedTuple):
     """A usable topic: its finite samples and the timing of their stamps."""
 
     series: ImuSeries
     timing: timing.TimingReport
 
 
-class _SensorAllan(NamedTuple):
+class SensorAllan(NamedTuple):
     """One sensor's Allan variance: 6 channels (gyro x y z, accel x y z), their fits, and the
     gyro's uniform segments."""
 
@@ -98,14 +98,14 @@ class _SensorAllan(NamedTuple):
     gyro_segs: list[np.ndarray]
 
 
-class _Cross(NamedTuple):
+class Cross(NamedTuple):
     """The Allan covariance whose channel ``3·i + a`` is gyro i's axis a, and every channel's fit."""
 
     ac: allan.AllanCovariance
     fits: list[AllanFit]
 
 
-def _warn(msg: str, warnings: list[str], echo: bool) -> None:
+def warn(msg: str, warnings: list[str], echo: bool) -> None:
     warnings.append(msg)
     if echo:
         print(f'{PROG}: warning: {msg}', file=sys.stderr)
@@ -120,9 +120,9 @@ def _clean(s: ImuSeries, warnings: list[str], echo: bool) -> ImuSeries | None:
     if bad == 0:
         return s
     if bad > MAX_BAD_SAMPLES * len(s):
-        _warn(f'{s.topic}: {bad} of {len(s)} messages have NaN/Inf samples; topic skipped', warnings, echo)
+        warn(f'{s.topic}: {bad} of {len(s)} messages have NaN/Inf samples; topic skipped', warnings, echo)
         return None
-    _warn(f'{s.topic}: {bad} messages with NaN/Inf samples dropped', warnings, echo)
+    warn(f'{s.topic}: {bad} messages with NaN/Inf samples dropped', warnings, echo)
     return s.slice(ok)
 
 
@@ -154,10 +154,10 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     usable = _usable_topics(series, warnings, echo, gap_notes=_mounts is None)
     epoch = min(int(u.series.stamp_ns[0]) for u in usable)
     n = len(usable)
-    mounts = list(_mounts) if _mounts is not None else _mountings(usable, epoch, progress)
+    mounts = list(_mounts) if _mounts is not None else mountings(usable, epoch, progress)
     moving = any(m.estimable for m in mounts[1:])
     if n > 1 and not moving:
-        _warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
+        warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
     gains = _gains
     if moving and _mounts is None:
         gains = _gain_step(usable, mounts, epoch, warnings, echo, progress)
@@ -165,7 +165,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         if sub is not None:
             return sub
 
-    if _shares_grid(usable, moving):
+    if shares_grid(usable, moving):
         per_sensor, cross = _allan_shared(usable, keys, progress)
     else:
         per_sensor, cross = _allan_each(usable, keys, progress), None
@@ -174,9 +174,18 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         _set_gains(results, gains)
     if cross is None and n > 1:
         cross = _body_frame_covariance(results, per_sensor, epoch, keys, warnings, echo, progress)
-    rho = axis_correlations(cross.ac if cross else None, cross.fits if cross else [], n)
+    return assemble_run(results, cross, keys, source, warnings, motion=moving and _mounts is None,
+                        gains=gains)
+
+
+def assemble_run(results: list[SensorResult], cross: Cross | None, keys: tuple[str, ...],
+                 source: dict | None, warnings: list[str], *, motion: bool,
+                 gains: GainStep | None = None) -> CalibrationRun:
+    """The document from every sensor's result and the array's Allan covariance: correlations
+    (raw and projected), notes, source and extra sections."""
+    rho = axis_correlations(cross.ac if cross else None, cross.fits if cross else [], len(results))
     corr_rw, corr_wh = _projected(rho)
-    notes = _notes(rho, results, keys, motion=moving and _mounts is None)
+    notes = _notes(rho, results, keys, motion=motion)
     cal = Calibration(sensors=[r.calibration for r in results], gyro_random_walk_correlation=corr_rw,
                       gyro_white_correlation=corr_wh, source=_source(results, source),
                       notes=notes + warnings, extra=_extra(results, rho, keys))
@@ -190,7 +199,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
 # ---------------------------------------------------------------------------- the steps
 
 def _usable_topics(series: Sequence[ImuSeries], warnings: list[str], echo: bool, *,
-                   gap_notes: bool) -> list[_Topic]:
+                   gap_notes: bool) -> list[Topic]:
     """The topics with finite samples, monotonic stamps and enough of them; a topic that fails
     is skipped with a warning (raised when it is the only one); :class:`UserError` when none is
     left. ``gap_notes``: echo the timing report's notes (gaps, drops) as warnings."""
@@ -204,7 +213,7 @@ def _usable_topics(series: Sequence[ImuSeries], warnings: list[str], echo: bool,
         except UserError as exc:
             if len(series) == 1:
                 raise
-            _warn(f'{exc}; topic skipped', warnings, echo)
+            warn(f'{exc}; topic skipped', warnings, echo)
             continue
         n_grid = sum(b - a for a, b in rep.segments)
         if rep.duration_s < MIN_DURATION_S or n_grid < MIN_SAMPLES:
@@ -212,12 +221,12 @@ def _usable_topics(series: Sequence[ImuSeries], warnings: list[str], echo: bool,
                    f'{n_grid} samples; need {MIN_DURATION_S:g} s and {MIN_SAMPLES} samples)')
             if len(series) == 1:
                 raise UserError(msg)
-            _warn(msg + '; topic skipped', warnings, echo)
+            warn(msg + '; topic skipped', warnings, echo)
             continue
         if gap_notes:
             for note in rep.notes:
-                _warn(note, warnings, echo)
-        usable.append(_Topic(s2, rep))
+                warn(note, warnings, echo)
+        usable.append(Topic(s2, rep))
     if not usable:
         if not warnings:
             raise UserError('no Imu messages to analyse')
@@ -226,7 +235,7 @@ def _usable_topics(series: Sequence[ImuSeries], warnings: list[str], echo: bool,
     return usable
 
 
-def _mountings(usable: list[_Topic], epoch: int,
+def mountings(usable: list[Topic], epoch: int,
                progress: Callable[[str], None] | None) -> list[mounting.MountingEstimate]:
     """Each sensor's rotation and time offset relative to sensor 0, from the raw stamps."""
     s0 = usable[0].series
@@ -246,14 +255,14 @@ def _mountings(usable: list[_Topic], epoch: int,
     return mounts
 
 
-def _gain_step(usable: list[_Topic], mounts: list[mounting.MountingEstimate], epoch: int,
+def _gain_step(usable: list[Topic], mounts: list[mounting.MountingEstimate], epoch: int,
                warnings: list[str], echo: bool, progress: Callable[[str], None] | None) -> GainStep:
     """The gains relative to the array from the whole recording; a warning when not estimable."""
     if progress:
         progress('relative gains')
     step = fit_array_gains([u.series for u in usable], [u.timing for u in usable], mounts, epoch)
     if not step.estimable:
-        _warn(f'gains not estimated ({step.reason}): set to identity', warnings, echo)
+        warn(f'gains not estimated ({step.reason}): set to identity', warnings, echo)
     return step
 
 
@@ -267,7 +276,7 @@ def _set_gains(results: list[SensorResult], gains: GainStep) -> None:
             r.calibration.gain_interval_95 = np.array(iv, dtype=float)
 
 
-def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEstimate],
+def _from_still_stretches(usable: list[Topic], mounts: list[mounting.MountingEstimate],
                           terms: str | Sequence[str] | None, source: dict | None, warnings: list[str],
                           echo: bool, progress: Callable[[str], None] | None,
                           gains: GainStep) -> CalibrationRun | None:
@@ -276,7 +285,7 @@ def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEs
     still = stillness.majority([stillness.still_intervals(s.stamp_ns, s.gyro) for s, _ in usable])
     still_s = sum(b - a for a, b in still) * 1e-9
     if still_s < STILL_MIN_S:
-        _warn(f'the recording has motion and only {still_s:.0f} s of still stretches (need '
+        warn(f'the recording has motion and only {still_s:.0f} s of still stretches (need '
               f'{STILL_MIN_S:g} s): the noise terms include the motion (use --start/--end to select '
               'a static stretch)', warnings, echo)
         return None
@@ -288,13 +297,13 @@ def _from_still_stretches(usable: list[_Topic], mounts: list[mounting.MountingEs
     return _with_full_record(sub, usable, warnings, still, still_s, echo)
 
 
-def _with_full_record(sub: CalibrationRun, usable: list[_Topic], warnings: list[str],
+def _with_full_record(sub: CalibrationRun, usable: list[Topic], warnings: list[str],
                       still: list[tuple[int, int]], still_s: float, echo: bool) -> CalibrationRun:
     """The still-stretch pass's result, described as of the whole recording: its timing, its
     time span, its warnings, and a note of where the noise came from."""
     note = (f'the recording has motion: noise terms, biases and correlations from its '
             f'{len(still)} still stretches ({still_s:.0f} s); mounting from the whole recording')
-    _warn(note, warnings, echo)
+    warn(note, warnings, echo)
     cal = sub.calibration
     reps = {s.topic: rep for s, rep in usable}
     full = {s.topic: s for s, _ in usable}
@@ -311,7 +320,7 @@ def _with_full_record(sub: CalibrationRun, usable: list[_Topic], warnings: list[
     return sub
 
 
-def _shares_grid(usable: list[_Topic], moving: bool) -> bool:
+def shares_grid(usable: list[Topic], moving: bool) -> bool:
     """Several sensors on one grid (same clock, same stamps, no mounting to undo)."""
     r0 = usable[0].timing
     shared = len(usable) > 1 and not moving and all(
@@ -321,8 +330,8 @@ def _shares_grid(usable: list[_Topic], moving: bool) -> bool:
                           for s, r in usable)
 
 
-def _allan_shared(usable: list[_Topic], keys: tuple[str, ...],
-                  progress: Callable[[str], None] | None) -> tuple[list[_SensorAllan], _Cross]:
+def _allan_shared(usable: list[Topic], keys: tuple[str, ...],
+                  progress: Callable[[str], None] | None) -> tuple[list[SensorAllan], Cross]:
     """One pass over the shared grid: every channel's variance and the gyros' covariances."""
     n = len(usable)
     r0 = usable[0].timing
@@ -336,16 +345,23 @@ def _allan_shared(usable: list[_Topic], keys: tuple[str, ...],
         progress('Allan variance (all sensors)')
     jac = allan.allan_covariance(joint, r0.dt_s, cross=range(3 * n))
     jfits = [fit_allan(jac, c, keys) for c in range(6 * n)]
+    return split_joint(jac, jfits, [[g for g, _a in segs] for segs in segs_all]), Cross(jac, jfits)
+
+
+def split_joint(jac: allan.AllanCovariance, jfits: list[AllanFit],
+                gyro_segs: list[list[np.ndarray]]) -> list[SensorAllan]:
+    """Each sensor's 6 channels of the joint estimate (every gyro first, then every accelerometer)."""
+    n = len(gyro_segs)
     per_sensor = []
-    for i, segs in enumerate(segs_all):
+    for i, segs in enumerate(gyro_segs):
         cols = [3 * i, 3 * i + 1, 3 * i + 2, 3 * n + 3 * i, 3 * n + 3 * i + 1, 3 * n + 3 * i + 2]
         ac = allan.AllanCovariance(jac.tau, jac.m, jac.dt, jac.avar[:, cols], jac.count, jac.seg_n)
-        per_sensor.append(_SensorAllan(ac, [jfits[c] for c in cols], [g for g, _a in segs]))
-    return per_sensor, _Cross(jac, jfits)
+        per_sensor.append(SensorAllan(ac, [jfits[c] for c in cols], segs))
+    return per_sensor
 
 
-def _allan_each(usable: list[_Topic], keys: tuple[str, ...],
-                progress: Callable[[str], None] | None) -> list[_SensorAllan]:
+def _allan_each(usable: list[Topic], keys: tuple[str, ...],
+                progress: Callable[[str], None] | None) -> list[SensorAllan]:
     """Each sensor's variance on its own grid."""
     segs_all = [timing.uniform_segments(rep, np.hstack([s.gyro, s.accel])) for s, rep in usable]
     per_sensor = []
@@ -354,31 +370,42 @@ def _allan_each(usable: list[_Topic], keys: tuple[str, ...],
             progress(f'Allan variance {s.topic}')
         ac = allan.allan_covariance(segs, rep.dt_s)
         fits = [fit_allan(ac, c, keys) for c in range(6)]
-        per_sensor.append(_SensorAllan(ac, fits, [x[:, :3] for x in segs]))
+        per_sensor.append(SensorAllan(ac, fits, [x[:, :3] for x in segs]))
     return per_sensor
 
 
-def _sensor_result(u: _Topic, sa: _SensorAllan, m: mounting.MountingEstimate) -> SensorResult:
+def _sensor_result(u: Topic, sa: SensorAllan, m: mounting.MountingEstimate) -> SensorResult:
     """The sensor's noise terms, biases, bias stability and mounting."""
     s, rep = u
-    ac, fits = sa.ac, sa.fits
     bs = {w: allan.bias_stability(sa.gyro_segs, rep.dt_s, w) for w in BS_WINDOWS_S}
-    g_bias = np.mean(s.gyro, axis=0)
-    a_bias = np.mean(s.accel, axis=0)
+    return sensor_result(s, rep, sa, m, SampleMeans(np.mean(s.gyro, axis=0), np.mean(s.accel, axis=0)), bs)
+
+
+class SampleMeans(NamedTuple):
+    """A sensor's mean gyro (rad/s) and accelerometer (m/s²) sample: its biases."""
+
+    gyro: np.ndarray
+    accel: np.ndarray
+
+
+def sensor_result(s: ImuSeries, rep: timing.TimingReport, sa: SensorAllan, m: mounting.MountingEstimate,
+                  means: SampleMeans, bs: dict[float, np.ndarray]) -> SensorResult:
+    """One sensor's result from its Allan variance (6 channels), biases and bias stability."""
+    ac, fits = sa.ac, sa.fits
     name = s.frame_id or s.topic.strip('/').replace('/', '_')
     sc = SensorCalibration(name=name, topic=s.topic, rate_hz=float(rep.rate_hz),
                            rotation=np.asarray(m.rotation, dtype=float),
                            time_offset_s=float(m.time_offset_s),
-                           gyro=_noise_terms(fits[:3], g_bias), accel=_noise_terms(fits[3:], a_bias))
+                           gyro=_noise_terms(fits[:3], means.gyro), accel=_noise_terms(fits[3:], means.accel))
     return SensorResult(series=s, timing=rep, gyro_fits=fits[:3], accel_fits=fits[3:],
                         gyro_ac=allan.AllanCovariance(ac.tau, ac.m, ac.dt, ac.avar[:, :3],
                                                       ac.count, ac.seg_n),
                         bias_stability=bs, mount=m, calibration=sc)
 
 
-def _body_frame_covariance(results: list[SensorResult], per_sensor: list[_SensorAllan], epoch: int,
+def _body_frame_covariance(results: list[SensorResult], per_sensor: list[SensorAllan], epoch: int,
                            keys: tuple[str, ...], warnings: list[str], echo: bool,
-                           progress: Callable[[str], None] | None) -> _Cross | None:
+                           progress: Callable[[str], None] | None) -> Cross | None:
     """The gyros' Allan covariance on sensor 0's grid: body-frame rates (the mounting undone),
     over the stretches of time every sensor covers (None, with a warning, when there is none)."""
     if progress:
@@ -390,10 +417,10 @@ def _body_frame_covariance(results: list[SensorResult], per_sensor: list[_Sensor
         body.append([x @ rot.T for x in sa.gyro_segs])
     grid = timing.common_grid(starts, body, [r.timing.dt_s for r in results])
     if not grid:
-        _warn('the sensors share no common stretch of time: no cross-sensor correlation', warnings, echo)
+        warn('the sensors share no common stretch of time: no cross-sensor correlation', warnings, echo)
         return None
     cac = allan.allan_covariance(grid, results[0].timing.dt_s, cross=True)
-    return _Cross(cac, [fit_allan(cac, c, keys) for c in range(3 * len(results))])
+    return Cross(cac, [fit_allan(cac, c, keys) for c in range(3 * len(results))])
 
 
 def _projected(rho: AxisCorrelations) -> tuple[np.ndarray, np.ndarray]:

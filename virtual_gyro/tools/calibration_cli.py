@@ -27,10 +27,13 @@ from virtual_gyro.core.ieee952 import parse_terms
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.calibrate import PROG, CalibrationRun, calibrate
+from virtual_gyro.tools.calibrate_stream import NeedsWholeRecording, calibrate_stream
 from virtual_gyro.tools.calibration_report import format_report, write_kalibr
 
 #: Imu topics under this prefix are ground truth (``simulate``), not sensors
 TRUTH_PREFIX = '/truth/'
+#: recordings of at least this many sensor messages are streamed when they can be (about 380 MB read whole)
+STREAM_MIN_MESSAGES = 2_000_000
 
 
 def _writable(path: str | None, what: str) -> None:
@@ -112,12 +115,15 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.plot is not None:  # import matplotlib while the bag is read (numpy releases the GIL)
         preload = threading.Thread(target=_import_plotting, daemon=True)
         preload.start()
-    series, show = _read_sensors(args)
-    series = _window(series, args)
-    bar = _ProgressBar(len(series)) if show else None
-    cr = calibrate(series, terms=terms, source=_source(args), echo=True, progress=bar.step if bar else None)
-    if bar is not None:
-        bar.close()
+    cr = _streamed(args, terms)
+    if cr is None:
+        series, show = _read_sensors(args)
+        series = _window(series, args)
+        bar = _ProgressBar(len(series)) if show else None
+        cr = calibrate(series, terms=terms, source=_source(args), echo=True,
+                       progress=bar.step if bar else None)
+        if bar is not None:
+            bar.close()
     _write_outputs(cr, args, preload)
     if not args.quiet:
         print(format_report(cr))
@@ -174,6 +180,56 @@ def _read_sensors(args: argparse.Namespace) -> tuple[list[ImuSeries], bool]:
     if not series:
         raise UserError(f'{args.bag}: the Imu topics hold no messages')
     return series, show
+
+
+def _sensor_counts(args: argparse.Namespace, counts: dict[str, int]) -> dict[str, int]:
+    """Topic → message count of the sensors to analyse (ground truth left out unless named)."""
+    if args.topics is not None:
+        return {t: counts[t] for t in dict.fromkeys(args.topics) if t in counts}
+    return {t: c for t, c in counts.items() if not t.startswith(TRUTH_PREFIX)}
+
+
+def _streamed(args: argparse.Namespace, terms: tuple[str, ...] | None) -> CalibrationRun | None:
+    """The calibration in one streamed pass (:mod:`virtual_gyro.tools.calibrate_stream`) for a long
+    recording (``STREAM_MIN_MESSAGES``) that it covers; None: read the bag whole."""
+    from virtual_gyro.io.bag import list_imu_topics, stream_imu_bag, streams
+
+    if args.start is not None or args.end is not None:
+        return None
+    counts = list_imu_topics(args.bag)
+    want = _sensor_counts(args, counts)
+    if args.topics is not None and len(want) < len(set(args.topics)):
+        return None   # (the whole read names the missing topic)
+    total = sum(want.values())
+    if total < STREAM_MIN_MESSAGES or 0 in want.values() or not streams(args.bag):
+        return None
+    if args.topics is None:
+        for t in counts:
+            if t.startswith(TRUTH_PREFIX):
+                print(f'{PROG}: note: {t}: ground truth topic, not a sensor; skipped (name it in --topics '
+                      'to analyse it)', file=sys.stderr)
+    bar = _message_bar(total, 'calibration: read + Allan sums', args.progress)
+    try:
+        cr = calibrate_stream(stream_imu_bag(args.bag, list(want), fields=('stamp', 'gyro', 'accel')), want,
+                              terms=terms, source=_source(args), echo=True,
+                              advance=bar.update if bar is not None else None)
+    except NeedsWholeRecording as exc:
+        print(f'{PROG}: note: {exc}: reading the bag whole (memory grows with the recording)',
+              file=sys.stderr)
+        return None
+    finally:
+        if bar is not None:
+            bar.close()
+    return cr
+
+
+def _message_bar(total: int, desc: str, forced: bool):
+    """A tqdm bar over messages (rate in messages/s and ETA), or None without a TTY (unless forced)."""
+    if not (forced or sys.stderr.isatty()):
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit='msg', unit_scale=True, file=sys.stderr, leave=False)
 
 
 def _window(series: list[ImuSeries], args: argparse.Namespace) -> list[ImuSeries]:

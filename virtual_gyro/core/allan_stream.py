@@ -35,7 +35,8 @@ class AllanAccumulator:
         self.count = np.zeros(len(self.m), dtype=np.int64)
         self.seg_n: list[int] = []
         self.offset: np.ndarray | None = None
-        self._plan = [(k, phase_stride(int(mk)), int(mk) // phase_stride(int(mk))) for k, mk in enumerate(self.m)]
+        strides = [phase_stride(int(mk)) for mk in self.m]
+        self._plan = [(k, s, int(mk) // s) for k, (mk, s) in enumerate(zip(self.m, strides, strict=True))]
         self._keep = {}
         for _k, s, q in self._plan:
             self._keep[s] = max(self._keep.get(s, 0), 2 * q)

@@ -19,7 +19,7 @@ from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.errors import UserError
 from virtual_gyro.io import imu_cdr
 from virtual_gyro.io.imu_cdr import IMU_FIELDS
-from virtual_gyro.io.rosbag2.mcap_stream import NotStreamable, stream_mcap, streamable
+from virtual_gyro.io.rosbag2.mcap_stream import GROUP_MESSAGES, NotStreamable, stream_mcap, streamable
 from virtual_gyro.io.rosbag2.metadata import open_bag
 from virtual_gyro.io.rosbag2.outgoing import outs_of
 from virtual_gyro.io.rosbag2.protocols import IMU_TYPE, VECTOR3_TYPE, WriteOptions
@@ -27,8 +27,9 @@ from virtual_gyro.io.rosbag2.reader import list_typed, read_topics, select
 from virtual_gyro.io.rosbag2.typeinfo import generic_decoder
 from virtual_gyro.io.rosbag2.writer import write_bag
 
-__all__ = ['IMU_FIELD_NAMES', 'IMU_TYPE', 'VECTOR3_TYPE', 'NotStreamable', 'generic_decoder', 'list_imu_topics',
-           'read_imu_bag', 'read_vector3_bag', 'stream_imu_bag', 'streams', 'write_imu_bag']
+__all__ = ['IMU_FIELD_NAMES', 'IMU_TYPE', 'VECTOR3_TYPE', 'NotStreamable', 'generic_decoder',
+           'list_imu_topics', 'read_imu_bag', 'read_vector3_bag', 'stream_imu_bag', 'streams',
+           'write_imu_bag']
 
 #: what ``read_imu_bag(fields=...)`` can name (stamps, gyro and accel are always read)
 IMU_FIELD_NAMES = ('stamp', 'gyro', 'accel', 'orientation', 'orientation_cov', 'gyro_cov', 'accel_cov')
@@ -74,15 +75,16 @@ def streams(path: str | os.PathLike[str]) -> bool:
 
 
 def stream_imu_bag(path: str | os.PathLike[str], topics: Sequence[str] | None = None, *,
-                   fields: Sequence[str] | None = None) -> Iterator[dict[str, ImuSeries]]:
-    """The Imu topics of an indexed MCAP bag a piece at a time (about 2¹⁹ messages): topic → its
+                   fields: Sequence[str] | None = None,
+                   group_messages: int = GROUP_MESSAGES) -> Iterator[dict[str, ImuSeries]]:
+    """The Imu topics of an indexed MCAP bag a piece at a time (about ``group_messages``): topic → its
     next messages, in log order within the piece (:mod:`virtual_gyro.io.rosbag2.mcap_stream`).
     ``fields`` as for :func:`read_imu_bag`. :class:`NotStreamable` (before the first piece) for
     other storages: read the bag whole."""
     keep = _kept(fields)
     bag = open_bag(path)
     names = select(bag, IMU_TYPE, topics)
-    for piece in stream_mcap(bag, IMU_TYPE, names, keep):
+    for piece in stream_mcap(bag, IMU_TYPE, names, keep, group_messages):
         yield {name: imu_cdr.decoded_to_imu(dec, name, recv) for name, (dec, recv) in piece.items()}
 
 

@@ -147,10 +147,12 @@ def _stamps_only(t: _TopicSums, stamps: np.ndarray) -> ImuSeries:
     """The topic as a series of stamps: its samples were streamed (NaN views, no memory)."""
     m = len(stamps)
     nan3 = np.broadcast_to(np.full(3, np.nan), (m, 3))
+    zero9 = np.broadcast_to(np.zeros(9), (m, 9))
     return ImuSeries(topic=t.topic, frame_id=t.frames.most_common(1)[0][0], stamp_ns=stamps, gyro=nan3,
-                     accel=nan3, recv_ns=stamps, orientation=np.broadcast_to(np.array([0.0, 0, 0, 1]), (m, 4)),
+                     accel=nan3, recv_ns=stamps,
+                     orientation=np.broadcast_to(np.array([0.0, 0, 0, 1]), (m, 4)),
                      orientation_cov=np.broadcast_to(np.r_[-1.0, np.zeros(8)], (m, 9)),
-                     gyro_cov=np.broadcast_to(np.zeros(9), (m, 9)), accel_cov=np.broadcast_to(np.zeros(9), (m, 9)))
+                     gyro_cov=zero9, accel_cov=zero9)
 
 
 def _mount_series(t: _TopicSums) -> ImuSeries:

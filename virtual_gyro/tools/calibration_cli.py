@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--terms', metavar='Q,N,B,K,R', help='restrict the model, e.g. N,K (Kalibr)')
     ap.add_argument('--progress', action='store_true', help='show progress bars even without a TTY')
     ap.add_argument('--quiet', action='store_true', help='do not print the table')
+    ap.add_argument('--read', choices=('auto', 'stream', 'whole'), default='auto',
+                    help='stream: one pass in bounded memory when the recording allows it (static, regular '
+                         'stamps, one clock); whole: hold the recording; auto (default): stream from '
+                         f'{STREAM_MIN_MESSAGES:,} messages')
     return ap
 
 
@@ -194,14 +198,18 @@ def _streamed(args: argparse.Namespace, terms: tuple[str, ...] | None) -> Calibr
     recording (``STREAM_MIN_MESSAGES``) that it covers; None: read the bag whole."""
     from virtual_gyro.io.bag import list_imu_topics, stream_imu_bag, streams
 
-    if args.start is not None or args.end is not None:
+    if args.read == 'whole' or args.start is not None or args.end is not None:
         return None
     counts = list_imu_topics(args.bag)
     want = _sensor_counts(args, counts)
     if args.topics is not None and len(want) < len(set(args.topics)):
         return None   # (the whole read names the missing topic)
     total = sum(want.values())
-    if total < STREAM_MIN_MESSAGES or 0 in want.values() or not streams(args.bag):
+    if (args.read == 'auto' and total < STREAM_MIN_MESSAGES) or 0 in want.values():
+        return None
+    if not streams(args.bag):
+        if args.read == 'stream':
+            print(f'{PROG}: note: {args.bag}: not an indexed MCAP bag: reading it whole', file=sys.stderr)
         return None
     if args.topics is None:
         for t in counts:

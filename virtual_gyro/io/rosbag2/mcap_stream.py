@@ -79,7 +79,8 @@ def _tasks(m: Mcap, want: set[int], chunks: list) -> list[_Task]:
     for ch in chunks:
         sel = [c for c in ch.index_offsets if c in want]
         if sel:
-            tasks.append(_Task(ch.offset, [_Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]))
+            runs = [_Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]
+            tasks.append(_Task(ch.offset, runs))
     return tasks
 
 

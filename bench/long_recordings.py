@@ -8,7 +8,8 @@ TREE`` (a checkout with its own ``install/``, e.g. the main branch) the same run
 executables on the 1-h bag follow in the same run, for the "no slower than before" ratio (and with
 ``--ab-4h`` on the 4-h bag too: 4-5 GB there). The load average is printed next to each row.
 
-    python bench/long_recordings.py [--dir /tmp/vg_long] [--ab /work/main] [--ab-4h] [--out FILE]
+    python bench/long_recordings.py [--dir /tmp/vg_long] [--ab /work/main] [--ab-4h] [--repeat N]
+                                    [--tools calibration_node fuse_bag] [--out FILE]
 """
 
 from __future__ import annotations
@@ -40,10 +41,12 @@ def exe(tree: Path, name: str) -> str:
     return str(tree / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / name)
 
 
-def child(cmd: list[str]) -> tuple[float, float]:
-    """Wall time (s) and max RSS (GB) of one child process."""
+def child(tree: Path, cmd: list[str]) -> tuple[float, float]:
+    """Wall time (s) and max RSS (GB) of one child process, in ``tree``'s environment (its
+    env.sh: its own install on the Python path; the shell execs the command, one process)."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    shell = ['bash', '-c', f'. "{tree}/env.sh" >/dev/null && exec "$@"', 'bench']
+    p = subprocess.Popen(shell + cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _pid, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode(errors='replace') if p.stderr else ''
@@ -55,21 +58,26 @@ def child(cmd: list[str]) -> tuple[float, float]:
 def bag(dirpath: Path, hours: float) -> Path:
     out = dirpath / f'table1_{hours:g}h'
     if not (out / 'metadata.yaml').is_file():
-        subprocess.run([exe(ROOT, 'simulate'), '--config', str(CONFIG), '--duration', str(hours * 3600),
-                        '--quiet', str(out)], check=True)
+        child(ROOT, [exe(ROOT, 'simulate'), '--config', str(CONFIG), '--duration', str(hours * 3600),
+                     '--quiet', str(out)])
     return out
 
 
-def run(tool: str, tree: Path, label: str, hours: float, path: Path, work: Path) -> Row:
+def run(tool: str, tree: Path, label: str, hours: float, path: Path, work: Path, repeat: int) -> Row:
+    """The best wall time of ``repeat`` runs (the machine is shared) and the largest max RSS."""
     n_msgs = int(SENSORS * 100 * hours * 3600)
+    cal = work / f'cal_this_{hours:g}h.yaml'
     if tool == 'calibration_node':
         cmd = [exe(tree, tool), str(path), '-o', str(work / f'cal_{label}_{hours:g}h.yaml'), '--quiet']
     else:
-        out = work / f'fused_{label}_{hours:g}h'
-        cmd = [exe(tree, tool), str(path), str(out), '--calibration', str(work / f'cal_this_{hours:g}h.yaml'),
+        if not cal.exists():
+            child(ROOT, [exe(ROOT, 'calibration_node'), str(path), '-o', str(cal), '--quiet'])
+        cmd = [exe(tree, tool), str(path), str(work / f'fused_{label}_{hours:g}h'), '--calibration', str(cal),
                '--no-progress']
-    wall, rss = child(cmd)
-    return Row(tool, label, hours, wall, wall / n_msgs * 1e6, rss, os.getloadavg()[0])
+    load = os.getloadavg()[0]
+    runs = [child(tree, cmd) for _ in range(repeat)]
+    wall = min(w for w, _ in runs)
+    return Row(tool, label, hours, wall, wall / n_msgs * 1e6, max(r for _, r in runs), load)
 
 
 def table(rows: list[Row]) -> str:
@@ -87,8 +95,8 @@ def ratios(rows: list[Row]) -> list[str]:
     for tool in ('calibration_node', 'fuse_bag'):
         a, b = by.get((tool, 'this', 1.0)), by.get((tool, 'this', 4.0))
         if a and b:
-            out.append(f'{tool}: time per message 4 h / 1 h = {b.us_per_msg / a.us_per_msg:.2f} (bar ≤ 1.15); '
-                       f'4-h max RSS {b.rss_gb:.2f} GB (bar ≤ 1.0)')
+            out.append(f'{tool}: time per message 4 h / 1 h = {b.us_per_msg / a.us_per_msg:.2f} '
+                       f'(bar ≤ 1.15); 4-h max RSS {b.rss_gb:.2f} GB (bar ≤ 1.0)')
         m = by.get((tool, 'ab', 1.0))
         if a and m:
             out.append(f'{tool}: 1 h, this / A-B tree = {a.wall_s / m.wall_s:.2f} (bar ≤ 1)')
@@ -101,6 +109,7 @@ def main() -> int:
     ap.add_argument('--ab', type=Path, help='another checkout (with install/) to run on the 1-h bag')
     ap.add_argument('--ab-4h', action='store_true', help='run the A/B tree on the 4-h bag too')
     ap.add_argument('--tools', nargs='+', default=['calibration_node', 'fuse_bag'])
+    ap.add_argument('--repeat', type=int, default=1, help='runs per row: the best time is kept')
     ap.add_argument('--out', type=Path, help='also write the table here')
     args = ap.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
@@ -109,13 +118,13 @@ def main() -> int:
     bags = {h: bag(args.dir, h) for h in (1.0, 4.0)}
     rows = []
     for tool in ('calibration_node', 'fuse_bag'):
-        if tool not in args.tools and not (tool == 'calibration_node' and 'fuse_bag' in args.tools):
+        if tool not in args.tools:
             continue
         for hours in (1.0, 4.0):
-            rows.append(run(tool, ROOT, 'this', hours, bags[hours], work))
+            rows.append(run(tool, ROOT, 'this', hours, bags[hours], work, args.repeat))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
             if args.ab and (hours == 1.0 or args.ab_4h):
-                rows.append(run(tool, args.ab, 'ab', hours, bags[hours], work))
+                rows.append(run(tool, args.ab, 'ab', hours, bags[hours], work, args.repeat))
                 print(table(rows[-1:]).splitlines()[-1], flush=True)
     text = table(rows) + '\n\n' + '\n'.join(ratios(rows)) + '\n'
     print(text)

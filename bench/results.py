@@ -602,7 +602,26 @@ def section_speed(ctx: Ctx) -> None:
     note = (agree + ' ' if agree else '') + ('The machine is shared: the load average at the start of each '
                                              'script is given, and a live-node row measured under load '
                                              'says more about the load than about the node.')
+    note += _long_recordings(ctx)
     ctx.table('speed', 'Speed: each figure against its baseline, measured in the same run', body, note)
+
+
+def _long_recordings(ctx: Ctx) -> str:
+    """bench/long_recordings.py's table (1 h against 4 h of the Table 1 array, each run a child
+    process: time per message and max RSS) and its ratios, as printed."""
+    txt = _read(ctx, 'long_recordings')
+    if not txt:
+        return ''
+    rows = [ln for ln in txt.splitlines() if ln.startswith('|')]
+    head = rows[:2]
+    body = list(dict.fromkeys(rows[2:]))        # the script prints each row, then the whole table
+    ratios = [ln for ln in txt.splitlines() if ': time per message' in ln or '/ A-B tree' in ln]
+    load = re.search(r'# load average at start: (\S+)', txt)
+    return ('\n\nLong recordings, 16 gyros × 100 Hz (config/simulate_table1.yaml), 1 h (5.76 M sensor '
+            'messages) against 4 h (23.04 M), each run a child process (max RSS from its rusage); "ab" '
+            'is the main branch\'s executables in the same run (bench/long_recordings.py, load average '
+            f'{load.group(1) if load else "-"} at start):\n\n' + '\n'.join(head + body)
+            + ('\n\n' + '; '.join(ratios) + '.' if ratios else ''))
 
 
 def section_reliability(ctx: Ctx) -> None:

@@ -48,6 +48,8 @@ else
   run soak         $PY bench/soak.py --duration 30
   run soak_stress  $PY bench/soak.py --stress --duration 30
   run motion       $PY bench/motion.py --out "$OUT/motion.md" --plot "$OUT/motion_s4.png"
+  # 1 h against 4 h of 16 x 100 Hz (bags made once under /tmp, 2 GB; VG_AB=tree for the A/B rows)
+  run long_recordings $PY bench/long_recordings.py --dir "${TMPDIR:-/tmp}/vg_long" ${VG_AB:+--ab "$VG_AB"}
   $PY bench/real_gains.py --out "$OUT/real_gains.md"
   $PY bench/results.py
 fi

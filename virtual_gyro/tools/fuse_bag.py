@@ -177,7 +177,8 @@ class _Timer:
 
 
 class Progress:
-    """A one-line progress bar on stderr, for long bags."""
+    """A one-line progress bar on stderr, for long bags: the share done, the rate in messages
+    (samples) per second and the time left at that rate."""
 
     def __init__(self, label: str, enabled: bool) -> None:
         self.label = label
@@ -193,7 +194,10 @@ class Progress:
             return
         self.last = pct
         bar = '#' * (pct // 4)
-        sys.stderr.write(f'\r{self.label} [{bar:<25}] {pct:3d}% {time.monotonic() - self.t0:6.1f} s')
+        el = time.monotonic() - self.t0
+        rate = done / el if el > 0 else 0.0
+        eta = f'ETA {(total - done) / rate:5.0f} s' if rate > 0 and done < total else f'{el:6.1f} s'
+        sys.stderr.write(f'\r{self.label} [{bar:<25}] {pct:3d}% {rate / 1e6:5.2f} M msg/s {eta}')
         if done >= total:
             sys.stderr.write('\n')
         sys.stderr.flush()

@@ -67,11 +67,13 @@ def _mapped(f: Path) -> Iterator[tuple[memoryview, mmap.mmap]]:
             pass
 
 
-def _drop_pages(mm: mmap.mmap, upto: int) -> None:
-    """Release the mapped pages before file offset ``upto`` from the resident set."""
+def _drop_pages(mm: mmap.mmap, start: int, upto: int) -> int:
+    """Release the mapped pages of file offsets [start, upto) from the resident set (whole pages;
+    ``start`` page-aligned); returns where the next release starts."""
     end = upto - upto % mmap.PAGESIZE
-    if end > 0 and hasattr(mm, 'madvise'):
-        mm.madvise(mmap.MADV_DONTNEED, 0, end)
+    if end > start and hasattr(mm, 'madvise'):
+        mm.madvise(mmap.MADV_DONTNEED, start, end - start)
+    return max(start, end)
 
 
 def _tasks(m: Mcap, want: set[int], chunks: list) -> list[_Task]:
@@ -126,6 +128,7 @@ def _stream_file(f: Path, m: Mcap, mm: mmap.mmap, want: set[int], msgtype: str, 
     def load(t: _Task, j: int):
         return chunk_records(m.buf, t.source, scratch[j % 2])
 
+    dropped = 0
     with ThreadPoolExecutor(1) as pool:
         for chunks in _groups(m, want, group_messages):
             try:
@@ -145,5 +148,5 @@ def _stream_file(f: Path, m: Mcap, mm: mmap.mmap, want: set[int], msgtype: str, 
             except (Corrupt, struct.error) as exc:
                 raise UserError(f'{f}: corrupt bag file ({exc})') from None
             last = chunks[-1]
-            _drop_pages(mm, last.offset + last.length)
+            dropped = _drop_pages(mm, dropped, last.offset + last.length)
             yield {n: d.finish() for n, d in dests.items()}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -281,6 +282,8 @@ def _decode_file(plan: _FilePlan, dests: dict[str, _Dest], scratch: tuple[Scratc
                  message_compressed: bool, progress: bool) -> None:
     """Decode every task of one file (double buffer: the next chunk decompresses meanwhile)."""
     f, tasks = plan.path, plan.tasks
+    total = sum(ent.shape[0] for t in tasks for _c, ent in t.runs)
+    done, t0 = 0, time.monotonic()
     with ThreadPoolExecutor(1) as pool:
         nxt = pool.submit(_load, plan, scratch, 0) if tasks else None
         for i, t in enumerate(tasks):
@@ -290,8 +293,11 @@ def _decode_file(plan: _FilePlan, dests: dict[str, _Dest], scratch: tuple[Scratc
                 _decode_task(t, buf, plan.mcap, dests, message_compressed)
             except (Corrupt, struct.error) as exc:
                 raise UserError(f'{f}: corrupt bag file ({exc})') from None
+            done += sum(ent.shape[0] for _c, ent in t.runs)
             if progress and (i + 1) % max(1, len(tasks) // 10) == 0:
-                print(f'{f}: {100 * (i + 1) // len(tasks)}%', file=sys.stderr)
+                rate = done / max(time.monotonic() - t0, 1e-9)
+                print(f'{f}: {100 * (i + 1) // len(tasks)}%, {rate / 1e6:.2f} M msg/s, '
+                      f'ETA {(total - done) / rate:.0f} s', file=sys.stderr)
 
 
 def _decode_task(t: _Task, buf: np.ndarray, m: Mcap, dests: dict[str, _Dest],

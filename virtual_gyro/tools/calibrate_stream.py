@@ -90,8 +90,8 @@ class _TopicSums:
     """What the pass keeps of one topic."""
 
     topic: str
+    stamps: np.ndarray            # (the bag's message count) filled piece by piece: one allocation
     frames: Counter = field(default_factory=Counter)
-    stamps: list[np.ndarray] = field(default_factory=list)
     n: int = 0
     last_stamp: int = -(1 << 62)
     gyro_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -113,7 +113,9 @@ class _TopicSums:
         self.frames[s.frame_id] += len(s)
         if s.frame_ids is not None:
             raise NeedsWholeRecording(f'{self.topic}: frame_id varies')
-        self.stamps.append(st.copy())
+        if self.n + len(st) > len(self.stamps):
+            raise NeedsWholeRecording(f'{self.topic}: more messages than the bag index says')
+        self.stamps[self.n:self.n + len(st)] = st
         self.last_stamp = int(st[-1])
         self.n += len(s)
         self.gyro_sum += s.gyro.sum(axis=0)
@@ -174,9 +176,7 @@ def _timing(t: _TopicSums, index: np.ndarray) -> timing.TimingReport:
     """The topic's timing; a recording that is not one regular stretch needs the whole record.
     ``index``: arange(n), shared by every topic as its ``kept`` and ``grid_index`` (a regular
     stretch keeps every message, on consecutive grid indices)."""
-    stamps = np.concatenate(t.stamps)
-    t.stamps = [stamps]
-    rep = timing.analyze_stamps(stamps, t.topic)
+    rep = timing.analyze_stamps(t.stamps, t.topic)
     if rep.action != 'none' or rep.n_out_of_order or rep.segments != [(0, t.n)]:
         raise NeedsWholeRecording(f'{t.topic}: not one regular stretch ({rep.summary()})')
     if rep.duration_s < MIN_DURATION_S or t.n < MIN_SAMPLES:
@@ -199,7 +199,7 @@ def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, i
     n = len(names)
     if n > 1 and len(set(counts.values())) > 1:
         raise NeedsWholeRecording('the topics hold different message counts')
-    sums = [_TopicSums(t) for t in names]
+    sums = [_TopicSums(t, np.empty(counts[t], dtype=np.int64)) for t in names]
     acc = AllanAccumulator(allan.cluster_sizes(counts[names[0]]), 6 * n, 3 * n if n > 1 else 0, threads)
     for piece in pieces:
         for t in sums:
@@ -219,9 +219,9 @@ def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, i
     for rep in reps:
         for note in rep.notes:
             warn(note, warnings, echo)
-    full = [Topic(_stamps_only(t, t.stamps[0]), rep) for t, rep in zip(sums, reps, strict=True)]
+    full = [Topic(_stamps_only(t, t.stamps), rep) for t, rep in zip(sums, reps, strict=True)]
     mount_topics = [Topic(_mount_series(t), rep) for t, rep in zip(sums, reps, strict=True)]
-    epoch = min(int(t.stamps[0][0]) for t in sums)
+    epoch = min(int(t.stamps[0]) for t in sums)
     mounts = mountings(mount_topics, epoch, None)
     if any(m.estimable for m in mounts[1:]):
         raise NeedsWholeRecording('the recording has motion')

@@ -48,13 +48,20 @@ def file_bytes(f: Path, compressed: bool) -> Iterator[memoryview]:
                 raise UserError(f'{f}: corrupt zstd-compressed bag file ({exc})') from None
         yield memoryview(data)
         return
+    with mapped_file(f) as (mv, _mm):
+        yield mv
+
+
+@contextmanager
+def mapped_file(f: Path) -> Iterator[tuple[memoryview, mmap.mmap]]:
+    """The bytes of an uncompressed storage file, memory-mapped, and the map (for ``madvise``)."""
     with open(f, 'rb') as fh:
         if os.fstat(fh.fileno()).st_size == 0:
             raise UserError(f'{f}: empty file, not a bag')
         mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
     mv = memoryview(mm)
     try:
-        yield mv
+        yield mv, mm
     finally:
         mv.release()
         try:

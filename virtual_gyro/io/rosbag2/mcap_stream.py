@@ -14,17 +14,22 @@ reads the bag whole.
 from __future__ import annotations
 
 import mmap
-import os
 import struct
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 
 from virtual_gyro.errors import UserError
-from virtual_gyro.io.rosbag2.mcap_format import Mcap, Scratch, chunk_records, index_entries, parse_mcap
+from virtual_gyro.io.rosbag2.mcap_format import (
+    Mcap,
+    Scratch,
+    chunk_records,
+    index_entries,
+    mapped_file,
+    parse_mcap,
+)
 from virtual_gyro.io.rosbag2.protocols import FIELDS, Bag, Corrupt, Keep, TopicData
-from virtual_gyro.io.rosbag2.storage_mcap_reader import _decode_task, _Dest, _Run, _Task
+from virtual_gyro.io.rosbag2.storage_mcap_reader import Dest, Run, Task, decode_task
 
 #: about this many messages per yielded group (all topics together)
 GROUP_MESSAGES = 1 << 19
@@ -40,7 +45,7 @@ def streamable(bag: Bag) -> bool:
     if bag.storage != 'mcap' or bag.file_compressed:
         return False
     for f in bag.files:
-        with _mapped(f) as (mv, _mm):
+        with mapped_file(f) as (mv, _mm):
             try:
                 m = parse_mcap(mv)
             except (Corrupt, struct.error, ValueError) as exc:
@@ -48,23 +53,6 @@ def streamable(bag: Bag) -> bool:
             if not m.chunks or any(not c.index_offsets and c.index_length == 0 for c in m.chunks):
                 return False
     return True
-
-
-@contextmanager
-def _mapped(f: Path) -> Iterator[tuple[memoryview, mmap.mmap]]:
-    with open(f, 'rb') as fh:
-        if os.fstat(fh.fileno()).st_size == 0:
-            raise UserError(f'{f}: empty file, not a bag')
-        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-    mv = memoryview(mm)
-    try:
-        yield mv, mm
-    finally:
-        mv.release()
-        try:
-            mm.close()
-        except BufferError:
-            pass
 
 
 def _drop_pages(mm: mmap.mmap, start: int, upto: int) -> int:
@@ -76,13 +64,13 @@ def _drop_pages(mm: mmap.mmap, start: int, upto: int) -> int:
     return max(start, end)
 
 
-def _tasks(m: Mcap, want: set[int], chunks: list) -> list[_Task]:
+def _tasks(m: Mcap, want: set[int], chunks: list) -> list[Task]:
     tasks = []
     for ch in chunks:
         sel = [c for c in ch.index_offsets if c in want]
         if sel:
-            runs = [_Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]
-            tasks.append(_Task(ch.offset, runs))
+            runs = [Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]
+            tasks.append(Task(ch.offset, runs))
     return tasks
 
 
@@ -114,7 +102,7 @@ def stream_mcap(bag: Bag, msgtype: str, names: list[str], keep: Keep = None,
         raise NotStreamable(str(bag.path))
     scratch = (Scratch(), Scratch())
     for f in bag.files:
-        with _mapped(f) as (mv, mm):
+        with mapped_file(f) as (mv, mm):
             m = parse_mcap(mv)
             want = {cid for cid, ch in m.channels.items() if ch.topic in names and m.msgtype(cid) == msgtype}
             if want:
@@ -125,7 +113,7 @@ def _stream_file(f: Path, m: Mcap, mm: mmap.mmap, want: set[int], msgtype: str, 
                  keep: Keep, group_messages: int,
                  scratch: tuple[Scratch, Scratch]) -> Iterator[dict[str, TopicData]]:
     """One file's groups; the next chunk decompresses while one is decoded."""
-    def load(t: _Task, j: int):
+    def load(t: Task, j: int):
         return chunk_records(m.buf, t.source, scratch[j % 2])
 
     dropped = 0
@@ -133,7 +121,7 @@ def _stream_file(f: Path, m: Mcap, mm: mmap.mmap, want: set[int], msgtype: str, 
         for chunks in _groups(m, want, group_messages):
             try:
                 tasks = _tasks(m, want, chunks)
-                dests = {n: _Dest(FIELDS[msgtype], msgtype, keep) for n in names}
+                dests = {n: Dest(FIELDS[msgtype], msgtype, keep) for n in names}
                 for t in tasks:
                     for c, ent in t.runs:
                         dests[m.channels[c].topic].n += ent.shape[0]
@@ -144,7 +132,7 @@ def _stream_file(f: Path, m: Mcap, mm: mmap.mmap, want: set[int], msgtype: str, 
                     buf = nxt.result()
                     if i + 1 < len(tasks):
                         nxt = pool.submit(load, tasks[i + 1], i + 1)
-                    _decode_task(t, buf, m, dests, False)
+                    decode_task(t, buf, m, dests, False)
             except (Corrupt, struct.error) as exc:
                 raise UserError(f'{f}: corrupt bag file ({exc})') from None
             last = chunks[-1]

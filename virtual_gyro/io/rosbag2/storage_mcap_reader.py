@@ -46,7 +46,7 @@ _MSG_FIXED = 22  # the record length of an empty payload (channel u16, sequence 
 
 
 @dataclass
-class _Dest:
+class Dest:
     """Preallocated arrays of one topic, filled run by run."""
 
     fields: Fields
@@ -130,7 +130,7 @@ def _record_lengths(buf: np.ndarray, offs: np.ndarray) -> _Lengths:
     return _Lengths(lens, l0 if uniform else 0, d if even else 0)
 
 
-def _put(dest: _Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> None:
+def _put(dest: Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> None:
     """Write decoded rows into ``out[at]``, merging frame-id tables."""
     out.stamp_ns[at] = dec.stamp_ns
     for n, v in dec.values.items():
@@ -140,7 +140,7 @@ def _put(dest: _Dest, out: Decoded, at: slice | np.ndarray, dec: Decoded) -> Non
     out.frame_index[at] = idx
 
 
-def _decode_compressed(buf: np.ndarray, starts: np.ndarray, sizes: np.ndarray, dest: _Dest,
+def _decode_compressed(buf: np.ndarray, starts: np.ndarray, sizes: np.ndarray, dest: Dest,
                        out: Decoded) -> None:
     """rosbag2 'message' compression: every payload is its own zstd frame."""
     try:
@@ -153,7 +153,7 @@ def _decode_compressed(buf: np.ndarray, starts: np.ndarray, sizes: np.ndarray, d
     _put(dest, out, slice(None), dec)
 
 
-def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
+def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: Dest, out: Decoded,
                 message_compressed: bool = False) -> None:
     """Decode the Message records at ``offs`` of one channel in ``buf`` into ``out`` (views of dest)."""
     lens, l0, step = _record_lengths(buf, offs)
@@ -186,20 +186,20 @@ def _decode_run(buf: np.ndarray, offs: np.ndarray, dest: _Dest, out: Decoded,
             _put(dest, out, at, gen)
 
 
-class _Run(NamedTuple):
+class Run(NamedTuple):
     cid: int  # channel id
     entries: np.ndarray  # (k, 2) uint64 [log time, record offset]
 
 
 @dataclass
-class _Task:
+class Task:
     """Wanted messages of one chunk (``source`` = its file offset) or of an in-memory buffer."""
 
     source: int | np.ndarray
-    runs: list[_Run]
+    runs: list[Run]
 
 
-def _plan_mcap(m: Mcap, want: set[int]) -> list[_Task]:
+def _plan_mcap(m: Mcap, want: set[int]) -> list[Task]:
     """Message-index entries of the wanted channels, chunk by chunk (no decompression)."""
     if m.chunks is None or (not m.chunks and m.counts):
         return _plan_scan(m, want, 8, len(m.buf) - 8 - FOOTER)
@@ -207,15 +207,15 @@ def _plan_mcap(m: Mcap, want: set[int]) -> list[_Task]:
     for ch in m.chunks:
         sel = [c for c in ch.index_offsets if c in want]
         if sel:
-            runs = [_Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]
-            tasks.append(_Task(ch.offset, runs))
+            runs = [Run(c, index_entries(m.buf, ch.index_offsets[c], c)) for c in sel]
+            tasks.append(Task(ch.offset, runs))
         elif not ch.index_offsets and ch.index_length == 0:  # a chunk written without message index
             n = U64.unpack_from(m.buf, ch.offset + 1)[0]
             tasks.extend(_plan_scan(m, want, ch.offset, ch.offset + 9 + n))
     return tasks
 
 
-def _plan_scan(m: Mcap, want: set[int], start: int, end: int) -> list[_Task]:
+def _plan_scan(m: Mcap, want: set[int], start: int, end: int) -> list[Task]:
     """Tasks from a linear record scan (files without summary, chunks without index)."""
     sink: list = []
     scan_records(m.buf, start, end, m, want, sink)
@@ -229,8 +229,8 @@ def _plan_scan(m: Mcap, want: set[int], start: int, end: int) -> list[_Task]:
     tasks = []
     for arr, items in groups.values():
         a = np.array(items, dtype=np.int64).reshape(-1, 3)
-        runs = [_Run(c, a[a[:, 0] == c][:, 1:].astype(np.uint64)) for c in dict.fromkeys(a[:, 0].tolist())]
-        tasks.append(_Task(arr, runs))
+        runs = [Run(c, a[a[:, 0] == c][:, 1:].astype(np.uint64)) for c in dict.fromkeys(a[:, 0].tolist())]
+        tasks.append(Task(arr, runs))
     return tasks
 
 
@@ -255,10 +255,10 @@ class _FilePlan(NamedTuple):
     path: Path
     buf: memoryview
     mcap: Mcap
-    tasks: list[_Task]
+    tasks: list[Task]
 
 
-def _plan_file(f: Path, b: memoryview, msgtype: str, dests: dict[str, _Dest]) -> _FilePlan:
+def _plan_file(f: Path, b: memoryview, msgtype: str, dests: dict[str, Dest]) -> _FilePlan:
     """The tasks of one file; counts its wanted messages into ``dests``."""
     try:
         m = parse_mcap(b)
@@ -278,7 +278,7 @@ def _load(plan: _FilePlan, scratch: tuple[Scratch, Scratch], j: int) -> np.ndarr
     return chunk_records(plan.buf, src, scratch[j % 2]) if isinstance(src, int) else src
 
 
-def _decode_file(plan: _FilePlan, dests: dict[str, _Dest], scratch: tuple[Scratch, Scratch],
+def _decode_file(plan: _FilePlan, dests: dict[str, Dest], scratch: tuple[Scratch, Scratch],
                  message_compressed: bool, progress: bool) -> None:
     """Decode every task of one file (double buffer: the next chunk decompresses meanwhile)."""
     f, tasks = plan.path, plan.tasks
@@ -290,7 +290,7 @@ def _decode_file(plan: _FilePlan, dests: dict[str, _Dest], scratch: tuple[Scratc
             try:
                 buf = nxt.result()
                 nxt = pool.submit(_load, plan, scratch, i + 1) if i + 1 < len(tasks) else None
-                _decode_task(t, buf, plan.mcap, dests, message_compressed)
+                decode_task(t, buf, plan.mcap, dests, message_compressed)
             except (Corrupt, struct.error) as exc:
                 raise UserError(f'{f}: corrupt bag file ({exc})') from None
             done += sum(ent.shape[0] for _c, ent in t.runs)
@@ -300,7 +300,7 @@ def _decode_file(plan: _FilePlan, dests: dict[str, _Dest], scratch: tuple[Scratc
                       f'ETA {(total - done) / rate:.0f} s', file=sys.stderr)
 
 
-def _decode_task(t: _Task, buf: np.ndarray, m: Mcap, dests: dict[str, _Dest],
+def decode_task(t: Task, buf: np.ndarray, m: Mcap, dests: dict[str, Dest],
                  message_compressed: bool) -> None:
     """Decode the wanted runs of one chunk into their topics' arrays."""
     for c, ent in t.runs:
@@ -319,7 +319,7 @@ class McapReader:
 
     def read(self, bag: Bag, msgtype: str, names: list[str], progress: bool,
              keep: Keep) -> dict[str, TopicData]:
-        dests = {n: _Dest(FIELDS[msgtype], msgtype, keep) for n in names}
+        dests = {n: Dest(FIELDS[msgtype], msgtype, keep) for n in names}
         with ExitStack() as stack:
             plans = [_plan_file(f, stack.enter_context(file_bytes(f, bag.file_compressed)), msgtype, dests)
                      for f in bag.files]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -163,13 +164,35 @@ def _mount_series(t: _TopicSums) -> ImuSeries:
                      accel=np.zeros_like(g))
 
 
-def _feed(sums: list[_TopicSums], acc: AllanAccumulator) -> None:
+def _joint_rows(sums: list[_TopicSums]) -> np.ndarray | None:
     """The rows every topic has pending, side by side: every gyro, then every accelerometer."""
     k = min(t.n_pending() for t in sums)
     if k == 0:
-        return
+        return None
     rows = [t.take(k) for t in sums]
-    acc.add(np.hstack([r[:, :3] for r in rows] + [r[:, 3:] for r in rows]))
+    return np.hstack([r[:, :3] for r in rows] + [r[:, 3:] for r in rows])
+
+
+def _pass(pieces: Iterable[dict[str, ImuSeries]], sums: list[_TopicSums], acc: AllanAccumulator,
+          advance: Callable[[int], None] | None, overlap: bool) -> None:
+    """Every piece into the topics' sums and the joint Allan sums; with ``overlap`` the Allan
+    sums of one piece run in a thread while the next piece is read (numpy releases the GIL)."""
+    with ThreadPoolExecutor(1) as feeder:
+        job = None
+        for piece in pieces:
+            for t in sums:
+                if t.topic in piece:
+                    t.add(piece[t.topic])
+            rows = _joint_rows(sums)
+            if job is not None:
+                job.result()
+                job = None
+            if rows is not None:
+                job = feeder.submit(acc.add, rows) if overlap else acc.add(rows)
+            if advance is not None:
+                advance(sum(len(s) for s in piece.values()))
+        if job is not None:
+            job.result()
 
 
 def _timing(t: _TopicSums, index: np.ndarray) -> timing.TimingReport:
@@ -190,9 +213,11 @@ def _timing(t: _TopicSums, index: np.ndarray) -> timing.TimingReport:
 def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, int], *,
                      terms: str | Sequence[str] | None = None, source: dict | None = None,
                      echo: bool = False, advance: Callable[[int], None] | None = None,
-                     threads: int | None = None) -> CalibrationRun:
+                     threads: int | None = None, overlap: bool = True) -> CalibrationRun:
     """The calibration of the topics ``counts`` (topic → message count) from ``pieces`` (each:
-    topic → its next messages, in log order). ``advance(k)``: k more messages done.
+    topic → its next messages, in log order). ``advance(k)``: k more messages done. ``overlap``:
+    the Allan sums of a piece in a thread while the next is read; ``threads``: the Allan sums'
+    own threads (default 1 with ``overlap``, else 2).
     Raises :class:`NeedsWholeRecording` when the recording is not one this pass covers."""
     keys = parse_terms(terms)
     names = list(counts)
@@ -200,14 +225,11 @@ def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, i
     if n > 1 and len(set(counts.values())) > 1:
         raise NeedsWholeRecording('the topics hold different message counts')
     sums = [_TopicSums(t, np.empty(counts[t], dtype=np.int64)) for t in names]
+    # the Allan sums on one thread beside the read: measured the fastest on 2 cores (two threads
+    # for the sums as well oversubscribe them; see docs/results/speed.md)
+    threads = threads if threads is not None else (1 if overlap else None)
     acc = AllanAccumulator(allan.cluster_sizes(counts[names[0]]), 6 * n, 3 * n if n > 1 else 0, threads)
-    for piece in pieces:
-        for t in sums:
-            if t.topic in piece:
-                t.add(piece[t.topic])
-        _feed(sums, acc)
-        if advance is not None:
-            advance(sum(len(s) for s in piece.values()))
+    _pass(pieces, sums, acc, advance, overlap)
     if any(t.n_pending() for t in sums) or any(t.n != counts[t.topic] for t in sums):
         raise NeedsWholeRecording('the topics hold different message counts')
     warnings: list[str] = []

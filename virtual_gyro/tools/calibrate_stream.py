@@ -12,7 +12,10 @@ sensor), every topic regular (finite samples, stamps in order, no gap, one segme
   bias-stability window sums;
 - the first ``MOUNT_SAMPLES`` gyro samples of each topic: the mounting step, which on a static
   array says "no motion" (an array with motion in them is not static: see below);
-- one piece (about 2¹⁹ messages) in flight.
+- one piece (about 2¹⁹ messages) being read and the previous one in the Allan sums.
+
+Measured (bench/long_recordings.py, 16 × 100 Hz): 0.48 GB max RSS for 1 h, 0.63 GB for 4 h, i.e.
+about 0.42 GB + 9 bytes a message (16 × 400 Hz × 8 h, 184 M messages: about 2.1 GB, the stamps).
 
 For any other recording (motion, gaps, NaN samples, several clocks) it returns the reason, and the
 command line reads the bag whole as before (memory ∝ the recording: about 190 bytes a message).

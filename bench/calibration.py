@@ -7,6 +7,13 @@ in ≤ 10 s, and ≥ 5x faster than rosbags' generic deserializer + allantools' 
 Also prints the agreement of our deviations with allantools' at common τ.
 
     python bench/calibration.py [--minutes 60] [--sensors 4] [--bag DIR] [--keep]
+
+Section ``values`` (issue 17, honest calibration values): does the curve of the written values
+follow the measured Allan deviation, do the 95 % intervals hold the truth, and does ``fuse_bag
+predict`` from the calibration give the bias stability fusion then achieves (simulated Table-1
+arrays of 16 and 4 gyros, 1 h, several seeds; the real MIMU4444 still stretches):
+
+    python bench/calibration.py values [--seeds 0 1 2] [--real DIR ...]
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / 'bench'))
 
 
 def make_bag(path: Path, minutes: float, sensors: int) -> int:
@@ -101,7 +109,136 @@ def agreement(arrays: dict, devs: dict) -> tuple[float, float, int]:
     return full, part, n
 
 
+# ---------------------------------------------------------------------------- section values
+
+#: the bar's τ range: up to T/10 of the record (T: the longest uniform segment)
+CURVE_FRACTION = 0.1
+#: the bar's tolerance on the curve, and the relative standard error of a measured σ below which
+#: a miss of that size is more than 3 of the measurement's own sd (so the fit, not the data, misses)
+CURVE_TOL = 0.10
+RESOLVABLE_SE = CURVE_TOL / 3
+
+
+def curve_misfit(ac, fits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per channel, max |σ_values(τ)/σ_measured(τ) − 1| over τ ≤ T/10, and over the τ among them
+    where the measured σ has a relative sd ≤ RESOLVABLE_SE (1/√(2·EDF)); and the (C, T') ratios."""
+    from virtual_gyro.core.ieee952 import basis
+
+    t_max = CURVE_FRACTION * max(ac.seg_n) * ac.dt
+    sel = ac.tau <= t_max
+    a = basis(ac.tau[sel])
+    ratio = np.array([np.sqrt(a @ (f.value ** 2) / ac.avar[sel, c]) - 1 for c, f in enumerate(fits)])
+    se = np.array([1 / np.sqrt(2 * f.edf[sel]) for f in fits])
+    fine = np.where(se <= RESOLVABLE_SE, np.abs(ratio), 0.0)
+    return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio
+
+
+def predicted_bs1(cal, path: Path) -> float:
+    """``fuse_bag predict --calibration PATH``'s 1-s bias stability, mean over the axes (°/h)."""
+    from virtual_gyro.core.calibration import save_calibration
+
+    save_calibration(cal, path)
+    exe = ROOT / 'install' / 'virtual_gyro' / 'lib' / 'virtual_gyro' / 'fuse_bag'
+    cmd = [str(exe)] if exe.exists() else [sys.executable, '-m', 'virtual_gyro.tools.fuse_bag']
+    out = subprocess.run(cmd + ['predict', '--calibration', str(path)], check=True, capture_output=True,
+                         text=True).stdout
+    line = next(x for x in out.splitlines() if x.startswith('bias stability (1 s'))
+    return float(np.mean([float(v) for v in line.split(':')[1].replace('°/h', '').split('/')]))
+
+
+def _coverage(cal, sim) -> dict[str, float]:
+    terms = ('noise_density', 'bias_instability', 'random_walk', 'rate_ramp')
+    out = {}
+    for t in terms:
+        truth = np.array([getattr(p.config.gyro, t) for p in sim.params])       # (n, 3)
+        iv = np.array([s.gyro.interval_95[t] for s in cal.sensors])              # (n, 3, 2)
+        out[t] = float(np.mean((iv[..., 0] <= truth) & (truth <= iv[..., 1])))
+    return out
+
+
+def values_simulated(seed: int, work: Path) -> dict:
+    """One Table-1 seed: the 16-gyro calibration's curve misfit and coverage; achieved against
+    predicted 1-s bias stability for its 16 gyros and for a 1-h calibration of the first 4."""
+    from results import stats_of, table1_sim
+
+    import methods as M
+    from virtual_gyro.tools.calibrate import calibrate
+
+    sim = table1_sim(3600.0, 16, seed)
+    row: dict = {'seed': seed}
+    for n in (16, 4):
+        cr = calibrate(sim.sensors[:n])
+        if n == 16:
+            mis = [curve_misfit(r.gyro_ac, r.gyro_fits) for r in cr.sensors]
+            row['misfit'] = np.concatenate([m[0] for m in mis])
+            row['misfit_fine'] = np.concatenate([m[1] for m in mis])
+            ratio = np.concatenate([m[2] for m in mis])
+            row['median_curve'] = float(np.abs(np.median(ratio, axis=0)).max())
+            row['coverage'] = _coverage(cr.calibration, sim)
+        achieved = stats_of(M.ours(cr.calibration, sim.sensors[:n]), sim.truth).bias_stability[1.0]
+        row[f'bs{n}'] = (achieved, predicted_bs1(cr.calibration, work / f'cal{n}_{seed}.yaml'))
+    return row
+
+
+def values_real(bag: Path) -> dict:
+    """A real recording's still stretches: the curve misfit of every gyro channel."""
+    from virtual_gyro.io.bag import read_imu_bag
+    from virtual_gyro.tools.calibrate import calibrate
+
+    cr = calibrate(list(read_imu_bag(bag, None, fields=('stamp', 'gyro', 'accel')).values()))
+    mis = [curve_misfit(r.gyro_ac, r.gyro_fits) for r in cr.sensors]
+    ac = cr.sensors[0].gyro_ac
+    return {'bag': bag.name, 'misfit': np.concatenate([m[0] for m in mis]),
+            'misfit_fine': np.concatenate([m[1] for m in mis]),
+            't_max': CURVE_FRACTION * max(ac.seg_n) * ac.dt, 'stretches': len(ac.seg_n)}
+
+
+def _pct(v: np.ndarray) -> str:
+    return (f'median {100 * np.median(v):.1f} %, max {100 * v.max():.1f} %, '
+            f'{100 * np.mean(v <= CURVE_TOL):.0f} % of {len(v)} channels within {100 * CURVE_TOL:g} %')
+
+
+def values_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog='bench/calibration.py values')
+    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
+    ap.add_argument('--real', type=Path, nargs='*', default=[Path('/work/shared/realdata/mimu4444_exp1'),
+                                                             Path('/work/shared/realdata/mimu4444_exp2')])
+    args = ap.parse_args(argv)
+    print(f'load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores')
+    work = Path(tempfile.mkdtemp(prefix='vg_bench_values_'))
+    try:
+        rows = []
+        for seed in args.seeds:
+            r = values_simulated(seed, work)
+            rows.append(r)
+            cov = ', '.join(f'{k} {100 * v:.0f} %' for k, v in r['coverage'].items())
+            print(f'seed {seed}: curve of the values vs measured ADEV, tau <= T/10: {_pct(r["misfit"])}; '
+                  f'where the measured sigma has sd <= {100 * RESOLVABLE_SE:.1f} %: {_pct(r["misfit_fine"])}; '
+                  f'median over the 48 channels within {100 * r["median_curve"]:.1f} % at every tau')
+            print(f'seed {seed}: truth inside interval_95: {cov}')
+            for n in (16, 4):
+                a, p = r[f'bs{n}']
+                print(f'seed {seed}: {n:2d} gyros: 1-s bias stability achieved {a:.3g} °/h, '
+                      f'fuse_bag predict {p:.3g} °/h ({100 * (p / a - 1):+.1f} %)')
+        for n in (16, 4):
+            ratio = np.array([r[f'bs{n}'][1] / r[f'bs{n}'][0] for r in rows])
+            print(f'{n:2d} gyros over {len(rows)} seeds: predicted/achieved mean {ratio.mean():.3f}, '
+                  f'range {ratio.min():.3f}..{ratio.max():.3f} (bar: within 15 %)')
+        for bag in args.real:
+            if not bag.exists():
+                print(f'{bag}: absent, skipped')
+                continue
+            r = values_real(bag)
+            print(f'{r["bag"]} ({r["stretches"]} still stretches, tau <= {r["t_max"]:.2f} s): '
+                  f'{_pct(r["misfit"])}; where resolvable: {_pct(r["misfit_fine"])}')
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
 def main() -> int:
+    if sys.argv[1:2] == ['values']:
+        return values_main(sys.argv[2:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--minutes', type=float, default=60.0)
     ap.add_argument('--sensors', type=int, default=4)

@@ -165,6 +165,44 @@ def test_table1_intervals_cover_truth(table1_fits):
     assert np.all(cover >= 0.80), dict(zip(ieee952.TERM_KEYS, cover, strict=True))
 
 
+def _values_curve_ratio(fits, t_max):
+    """(C, T') σ of the written values over the measured σ, minus 1, at τ ≤ t_max."""
+    tau = fits[0].tau[fits[0].tau <= t_max]
+    k = len(tau)
+    return tau, np.array([np.sqrt(ieee952.basis(tau) @ f.value**2 / f.avar[:k]) - 1 for f in fits])
+
+
+def test_table1_values_curve_follows_measured_adev(table1_fits):
+    """Issue 17's bar: the curve of the written values within 10 % of the measured Allan deviation
+    at every τ ≤ T/10 (values are best estimates, unresolved terms included).
+
+    Statistics: one channel's measured σ at T/10 has a relative sd of ~20-26 % (EDF ~7-13 for the
+    rate random walk and white noise over 1 h), so a single curve cannot be held to 10 % there.
+    Checked instead: (1) the median over the 48 identical channels at every τ ≤ T/10 (sampling sd
+    ≲ 1.25·26 %/√48 ≈ 4.7 % at T/10, far less below; measured ≤ 4.2 % on seeds 0-3 of the bench),
+    and (2) every channel within 10 % at every τ where its measured σ has a relative sd
+    1/√(2·EDF) ≤ 3.3 %, so that 10 % is 3 of the measurement's own sd (measured max 5.7 %).
+    The former values (the upper bound of each unresolved term) miss (1) by ≥ 30 %.
+    """
+    tau, ratio = _values_curve_ratio(table1_fits, 360.0)
+    med = np.median(ratio, axis=0)
+    worst = int(np.argmax(np.abs(med)))
+    assert np.abs(med).max() <= 0.10, f'median curve off by {med[worst]:+.3f} at τ = {tau[worst]:.3g} s'
+    se = np.array([1 / np.sqrt(2 * f.edf[:len(tau)]) for f in table1_fits])
+    fine = np.where(se <= 0.1 / 3, np.abs(ratio), 0.0)
+    c, t = np.unravel_index(np.argmax(fine), fine.shape)
+    assert fine.max() <= 0.10, f'channel {c} off by {ratio[c, t]:+.3f} at τ = {tau[t]:.3g} s'
+    bounds = [np.sqrt(ieee952.basis(tau) @ f.interval[:, 1]**2 / f.avar[:len(tau)]) - 1 for f in table1_fits]
+    assert np.median(bounds, axis=0).max() > 0.30  # the test tells values from bounds
+
+
+def test_table1_unresolved_values_inside_intervals(table1_fits):
+    """Each value lies in its 95 % interval; unresolved ones ([0, ub]) strictly below the bound."""
+    for f in table1_fits:
+        assert np.all((f.interval[:, 0] <= f.value) & (f.value <= f.interval[:, 1]))
+        assert np.all(f.value[~f.supported] < f.interval[~f.supported, 1])
+
+
 def test_six_hour_random_walk_median():
     # 6 h of the Table-1 gyros at 10 Hz (τ ≥ 10 s, where K shows, does not depend on the
     # rate): 48 realizations; the issue's bar is the median of K within 10%
@@ -179,15 +217,17 @@ def test_six_hour_random_walk_median():
     assert abs(med - 1) < 0.10, med
 
 
-def test_unsupported_terms_are_upper_bounds():
-    # pure white noise: N is measured, every other term is an upper bound [0, ub] above truth 0
+def test_unresolved_terms_best_estimate_and_bound():
+    # pure white noise: N is resolved; every other term is not: its interval is [0, ub] (covering
+    # the truth 0) and its value the best estimate inside it, so the curve of the values is the fit
     rng = np.random.default_rng(4)
     y = _white(100_000, 1e-3 / math.sqrt(DT), rng)
     f = allan_fit.fit_allan(allan.allan_covariance([y], DT, ), 0)
     assert f.supported.tolist() == [False, True, False, False, False]
     assert abs(f.value[1] / 1e-3 - 1) < 0.02  # EDF ~ 1e5 at τ = dt: sd 0.3%
     for k in (0, 2, 3, 4):
-        assert f.interval[k, 0] == 0.0 and f.value[k] == f.interval[k, 1] > 0
+        assert f.interval[k, 0] == 0.0 and 0.0 <= f.value[k] < f.interval[k, 1]
+    assert np.allclose(ieee952.basis(f.tau) @ f.value ** 2, f.model(f.tau), rtol=1e-12)
 
 
 def test_terms_restriction_n_k():

@@ -87,9 +87,12 @@ class AllanFit:
     """Result of the weighted IEEE Std 952 fit of one channel (SI units).
 
     ``coef`` [Q², N², B², K², R²] (0 for excluded terms), ``coef_cov`` its (5, 5) sandwich
-    covariance; ``value`` the reported coefficient (the upper bound where not supported),
-    ``interval`` (5, 2) 95% intervals ([0, ub] for upper bounds), ``supported`` (5,) bool.
-    ``edf`` and ``ci`` are the per-τ EDF and 95% χ² interval of σ².
+    covariance; ``value`` the best estimate √coef of each coefficient (resolved or not: the curve
+    of the values is the fitted curve), ``interval`` (5, 2) its 95% interval ([0, ub] where the
+    term is not resolved), ``supported`` (5,) bool: resolved, the interval excludes 0.
+    ``edf`` and ``ci`` are the per-τ EDF and 95% χ² interval of σ². ``model_error`` ε: the relative
+    misfit of the five-term model beyond the estimates' own scatter (0 when they explain it), added
+    to each σ²'s variance as (ε σ²)² in the weights and the intervals.
     """
 
     terms: tuple[str, ...]
@@ -101,6 +104,7 @@ class AllanFit:
     interval: np.ndarray
     supported: np.ndarray
     edf: np.ndarray
+    model_error: float = 0.0
     weights_g: np.ndarray = field(repr=False, default=None)
 
     @property
@@ -185,7 +189,9 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     χ² maximum-likelihood estimate, mean-unbiased. Coefficients are kept ≥ 0 (NNLS). Their
     covariance is a sandwich estimate with the correlation of σ̂² between neighbouring τ
     (:func:`_kernel`). A term whose 95% interval on its squared coefficient reaches 0 is not
-    supported: its value is then the upper bound of that interval.
+    resolved (``supported`` False): its interval is then [0, upper bound], and its value stays the
+    best estimate, so that the model curve of the values is the fit (an upper bound as the value
+    would lift the curve above the data wherever that term matters).
     """
     keys = parse_terms(terms)
     sel = np.array([k in keys for k in TERM_KEYS])
@@ -200,16 +206,18 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     # first pass: weights from the data assuming white FM, then from the model
     w = edf_t[:, 1] / np.maximum(y, floor) ** 2
     coef = np.zeros(5)
+    eps2 = 0.0
     for _ in range(iterations):
         x = _wnnls(a, y, w)
         new = np.zeros(5)
         new[sel] = x
         model = np.maximum(a_full @ new, floor)
         edf, g = _mix(a_full * new, edf_t)
-        var = 2.0 * model**2 / edf
+        eps2_new = _model_error(y - model, 2.0 * model**2 / edf, model, len(y) - np.count_nonzero(x))
+        var = 2.0 * model**2 / edf + eps2_new * model**2
         w = 1.0 / var
-        done = np.allclose(new, coef, rtol=1e-5, atol=0)
-        coef = new
+        done = np.allclose(new, coef, rtol=1e-5, atol=0) and abs(eps2_new - eps2) <= 1e-3 * eps2_new
+        coef, eps2 = new, eps2_new
         if done:
             break
     cov = np.zeros((5, 5))
@@ -221,14 +229,35 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     lo_c = coef - _Z95 * sd
     hi_c = coef + _Z95 * sd
     supported = sel & (lo_c > 0)
-    value = np.where(supported, np.sqrt(coef), np.sqrt(np.maximum(hi_c, 0.0)))
+    value = np.sqrt(np.maximum(coef, 0.0))
     interval = np.stack([np.where(supported, np.sqrt(np.maximum(lo_c, 0.0)), 0.0),
                          np.sqrt(np.maximum(hi_c, 0.0))], axis=1)
     value[~sel] = 0.0
     interval[~sel] = 0.0
     return AllanFit(terms=keys, tau=tau, avar=y, coef=coef, coef_cov=cov, value=value,
-                    interval=interval, supported=supported, edf=edf,
+                    interval=interval, supported=supported, edf=edf, model_error=math.sqrt(eps2),
                     weights_g=g)
+
+
+def _model_error(r: np.ndarray, var: np.ndarray, model: np.ndarray, dof: int) -> float:
+    """Relative model error ε² of a fit (a random-effects term, as in meta-analysis): the ε² ≥ 0
+    with Σ r²/(var + ε²·model²) = dof, 0 when the estimates' own variances explain the residuals
+    r. (E[Σ r²/var] ≈ dof holds whatever the correlation between neighbouring τ.) A real sensor
+    with noise outside the five terms (tones, a filter's roll-off) gets ε > 0 instead of letting
+    its thousands-of-EDF short-τ points drag the long-τ terms."""
+    def chi2(e2: float) -> float:
+        return float(np.sum(r**2 / (var + e2 * model**2)))
+
+    dof = max(int(dof), 1)
+    if chi2(0.0) <= dof:
+        return 0.0
+    lo, hi = 0.0, 1e-4
+    while chi2(hi) > dof and hi < 1e6:
+        lo, hi = hi, 4.0 * hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2(mid) > dof else (lo, mid)
+    return hi
 
 
 # ---------------------------------------------------------------------------- cross-sensor

@@ -45,7 +45,10 @@ TERMS = TERM_NAMES
 class NoiseTerms:
     """Per-axis noise terms of one sensor (gyro: rad, rad/s, ...; accel: m/s-based).
 
-    ``interval_95[term]`` is a (3, 2) array of [lo, hi]; lo == 0 marks an upper bound.
+    Each term's value is its best estimate. ``interval_95[term]`` is a (3, 2) array of [lo, hi];
+    ``resolved[term]`` (3,) bool says where the data resolve the term (the interval excludes 0).
+    Without ``resolved`` (documents written before it, hand-written ones) lo == 0 marks a term not
+    resolved, whose value was then written as the upper bound hi.
     """
 
     bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -55,13 +58,27 @@ class NoiseTerms:
     random_walk: np.ndarray = field(default_factory=lambda: np.zeros(3))
     rate_ramp: np.ndarray = field(default_factory=lambda: np.zeros(3))
     interval_95: dict[str, np.ndarray] = field(default_factory=dict)
+    resolved: dict[str, np.ndarray] = field(default_factory=dict)
 
     def upper_bound(self, term: str) -> np.ndarray:
-        """Boolean per axis: True where ``term`` is only an upper bound."""
+        """Boolean per axis: True where ``term`` is not resolved (known only up to a bound)."""
+        if term in self.resolved:
+            return ~np.asarray(self.resolved[term], dtype=bool)
         iv = self.interval_95.get(term)
         if iv is None:
             return np.zeros(3, dtype=bool)
         return iv[:, 0] <= 0.0
+
+    def conservative(self) -> NoiseTerms:
+        """These terms with each unresolved one at the top of its 95 % interval (the bound, for a
+        filter that must not under-model the drift); resolved terms keep their best estimate."""
+        out = replace(self, interval_95=dict(self.interval_95), resolved=dict(self.resolved))
+        for term, iv in self.interval_95.items():
+            ub = self.upper_bound(term)
+            if ub.any():
+                setattr(out, term, np.where(ub, np.maximum(getattr(self, term), iv[:, 1]),
+                                            getattr(self, term)))
+        return out
 
 
 @dataclass
@@ -200,6 +217,13 @@ def _noise_terms(d: Any, key: str, path: str | Path | None) -> NoiseTerms:
             raise UserError(f'{_where(path, f"{key}.interval_95.{term}")}: '
                             f'expected 3 [lo, hi] pairs, got shape {arr.shape}')
         out.interval_95[term] = arr
+    for term, flags in (d.get('resolved') or {}).items():
+        if term not in TERMS:
+            raise UserError(f'{_where(path, f"{key}.resolved.{term}")}: unknown term')
+        if not (isinstance(flags, list) and len(flags) == 3 and all(isinstance(f, bool) for f in flags)):
+            raise UserError(f'{_where(path, f"{key}.resolved.{term}")}: expected 3 booleans '
+                            f'[x, y, z], got {flags!r}')
+        out.resolved[term] = np.array(flags, dtype=bool)
     return out
 
 
@@ -296,6 +320,8 @@ def _terms_to_dict(t: NoiseTerms) -> dict[str, Any]:
         d[term] = _list(getattr(t, term))
     if t.interval_95:
         d['interval_95'] = {k: _list(v) for k, v in t.interval_95.items()}
+    if t.resolved:
+        d['resolved'] = {k: [bool(x) for x in v] for k, v in t.resolved.items()}
     return d
 
 
@@ -331,6 +357,17 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
     """Write ``cal`` atomically (temp file, then rename)."""
     text = yaml.safe_dump(calibration_to_dict(cal), sort_keys=False, default_flow_style=None, width=120)
     write_text_atomic(path, text)
+
+
+def conservative_calibration(cal: Calibration) -> Calibration:
+    """The calibration the filter runs on: every gyro term the data did not resolve at the top of
+    its 95 % interval (:meth:`NoiseTerms.conservative`). A filter whose drift model Q bounds the
+    true drift keeps a covariance that bounds its error; an unresolved K or R taken at its best
+    estimate (often 0) would make the bias estimates overconfident and the fault screening's
+    drift allowance too tight. Predictions of the noise use the best estimates (core/predict.py)."""
+    if not any(s.gyro.upper_bound(t).any() for s in cal.sensors for t in TERMS):
+        return cal
+    return replace(cal, sensors=[replace(s, gyro=s.gyro.conservative()) for s in cal.sensors])
 
 
 #: the noise terms that :func:`pool_noise_estimates` pools across the sensors

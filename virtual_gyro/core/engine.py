@@ -28,7 +28,7 @@ import numpy as np
 
 from virtual_gyro.core.accel_mean import AccelMean
 from virtual_gyro.core.bandwidth import BandwidthSelector
-from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
+from virtual_gyro.core.calibration import Calibration, conservative_calibration, pool_noise_estimates
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.engine_outputs import EngineOutputs
@@ -94,7 +94,7 @@ class FusionEngine(EngineOutputs):
     def __init__(self, calibration: Calibration, params: FusionParams) -> None:
         params.validate()
         params.check_calibration(calibration)
-        calibration = params.apply(calibration)
+        calibration = conservative_calibration(params.apply(calibration))   # unresolved: the bound
         if params.pool_noise_estimates:
             calibration = pool_noise_estimates(calibration)
         self.cal = calibration

@@ -16,7 +16,13 @@ With the angular-acceleration state (``rate_model='acceleration'``) Φ = I + T·
 F = (I - K·H)Φ is decomposed with a general (complex) eigen-decomposition; the sums are the same.
 
 The paper's "bias stability" over a window w on a record of length D adds the drift seen about the
-record mean: K_c²·D/6 + R_c²·D²/12 + (2 ln2/π)·B_c².
+record mean: K_c²·D/6 + R_c²·D²/12 + (B_c²/π)·ln(D/w). The last is the flicker part: 1/f noise of
+one-sided PSD B²/(π f) (IEEE Std 952) has Var(ȳ_w) − Var(ȳ_D) = (B²/π)·ln(D/w) exactly (Frullani's
+integral of sinc²), several times its Allan floor (2 ln2/π)·B² for D/w = 3600.
+
+The filter runs on :func:`~virtual_gyro.core.calibration.conservative_calibration` (unresolved terms
+at their 95 % bound, as the engine does); the sensors' noise it filters is the calibration's best
+estimates. The prediction takes the filter's gain from the first and the noise from the second.
 
 Bandwidth and lag, from the same steady-state filter: G(z) = C (I - F z⁻¹)⁻¹ K H_ω is the transfer
 from the true rate to ν̂; its -3 dB frequency is the output bandwidth, and its impulse response's
@@ -32,7 +38,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg
 
-from virtual_gyro.core.calibration import Calibration, SensorCalibration, pool_noise_estimates
+from virtual_gyro.core.calibration import (
+    Calibration,
+    SensorCalibration,
+    conservative_calibration,
+    pool_noise_estimates,
+)
 from virtual_gyro.core.model import FLICKER, Model, build_model, common_mode_drift, epoch_noise
 
 DEFAULT_TAUS = np.logspace(-2, 3, 26)
@@ -148,10 +159,14 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
             pool: bool = True, **model_kw) -> Prediction:
     """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro (``pool``:
     the noise terms pooled as the filter pools them, FusionParams.pool_noise_estimates)."""
-    arr = array_calibration(pool_noise_estimates(cal) if pool else cal, n_sensors)
-    model = build_model(arr, omega_noise_density, **model_kw)
+    best = pool_noise_estimates(cal) if pool else cal
+    arr = array_calibration(best, n_sensors)                       # the sensors' noise
+    arr_f = array_calibration(conservative_calibration(best), n_sensors)   # the filter's model
+    model = build_model(arr_f, omega_noise_density, **model_kw)
     T = 1.0 / arr.sensors[0].rate_hz
-    Pm, Pp, K, H, R = steady_state(model, T, arr, use_white_correlation)
+    Pm, Pp, K, H, _ = steady_state(model, T, arr_f, use_white_correlation)
+    R = epoch_noise(build_model(arr, omega_noise_density, **model_kw), arr, tuple(range(arr.n)),
+                    use_white_correlation)
     Phi, _ = model.transition(T)
     F = np.eye(model.dim) - K @ H
     if Phi is not None:
@@ -183,7 +198,7 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
         D, _ = _sums(np.array([[mw]]), lam[None, :])
         var_w = np.real(D @ a)[0] / mw ** 2
         var_d = (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
-                 + FLICKER * drift['bias_instability'] ** 2)
+                 + drift['bias_instability'] ** 2 / math.pi * math.log(max(duration_s / (mw * T), 1.0)))
         bs[w] = np.sqrt(np.maximum(var_w, 0) + var_d)
     # transfer from the true rate: G(z) = C (I - F z⁻¹)⁻¹ K H_ω
     Hw = H[:, om]

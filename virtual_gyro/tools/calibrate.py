@@ -131,6 +131,7 @@ def _noise_terms(fits: list[AllanFit], bias: np.ndarray) -> NoiseTerms:
     for k, name in enumerate(TERMS):
         setattr(t, name, np.array([f.value[k] for f in fits]))
         t.interval_95[name] = np.array([f.interval[k] for f in fits])
+        t.resolved[name] = np.array([bool(f.supported[k]) for f in fits])
     return t
 
 
@@ -484,5 +485,6 @@ def _extra(results: list[SensorResult], rho: AxisCorrelations, keys: tuple[str, 
         },
         'fit': {'terms': list(keys), 'tau_grid_points': int(len(results[0].gyro_ac.tau)),
                 'method': 'joint weighted least squares on the Allan variance (IEEE Std 952), '
-                          'weights from EDF, 95% intervals; lower bound 0 = upper bound only'},
+                          'weights from EDF; values are the best estimates, 95% intervals beside them; '
+                          'resolved false (lower bound 0): only the upper bound is significant'},
     }

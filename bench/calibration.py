@@ -159,9 +159,9 @@ def _coverage(cal, sim) -> dict[str, float]:
 def values_simulated(seed: int, work: Path) -> dict:
     """One Table-1 seed: the 16-gyro calibration's curve misfit and coverage; achieved against
     predicted 1-s bias stability for its 16 gyros and for a 1-h calibration of the first 4."""
+    import methods as M
     from results import stats_of, table1_sim
 
-    import methods as M
     from virtual_gyro.tools.calibrate import calibrate
 
     sim = table1_sim(3600.0, 16, seed)
@@ -198,22 +198,69 @@ def _pct(v: np.ndarray) -> str:
             f'{100 * np.mean(v <= CURVE_TOL):.0f} % of {len(v)} channels within {100 * CURVE_TOL:g} %')
 
 
+def _cells(r: dict) -> list[str]:
+    """The curve columns of a row: channels within 10 % at every τ ≤ T/10 (max miss), the same
+    where the measured σ resolves 10 %, and the median curve's largest miss."""
+    mis, fine = r['misfit'], r['misfit_fine']
+    med = f'{100 * r["median_curve"]:.1f} %' if 'median_curve' in r else '-'
+    return [f'{np.sum(mis <= CURVE_TOL)}/{len(mis)} ({100 * mis.max():.0f} %)',
+            f'{np.sum(fine <= CURVE_TOL)}/{len(fine)} ({100 * fine.max():.1f} %)', med]
+
+
+def values_table(rows: list[dict], real: list[dict], command: str) -> str:
+    """docs/results/calibration_values.md: the rows of every seed and recording."""
+    heads = ['data', 'channels within 10 % at every τ ≤ T/10 (max miss)',
+             'within 10 % where σ̂ resolves it (max)', 'median curve, max miss',
+             'truth in interval_95 N/B/K/R',
+             '16 gyros: achieved → predicted °/h', '4 gyros: achieved → predicted °/h']
+    lines = ['| ' + ' | '.join(heads) + ' |', '|' + '---|' * len(heads)]
+    for r in rows:
+        cov = '/'.join(f'{100 * v:.0f}' for v in r['coverage'].values()) + ' %'
+        bs = [f'{a:.3g} → {p:.3g} ({100 * (p / a - 1):+.0f} %)' for a, p in (r['bs16'], r['bs4'])]
+        lines.append('| ' + ' | '.join([f'Table-1 sim, seed {r["seed"]}', *_cells(r), cov, *bs]) + ' |')
+    for r in real:
+        lines.append('| ' + ' | '.join([f'{r["bag"]} still stretches (τ ≤ {r["t_max"]:.2g} s)', *_cells(r),
+                                        '-', '-', '-']) + ' |')
+    ratio = {n: np.array([r[f'bs{n}'][1] / r[f'bs{n}'][0] for r in rows]) for n in (16, 4)}
+    note = (f'Simulated: the Table-1 array (16 gyros, 100 Hz, 1 h), calibrated by `calibrate()`; the 4-gyro '
+            'column is a separate 1-h calibration of its first 4 gyros. Curve: the Allan deviation of the '
+            'written values (IEEE Std 952 model) against the measured one, per gyro axis, at every τ of the '
+            'grid up to T/10 (T: the longest uniform stretch). One channel\'s measured σ at T/10 has a '
+            'relative sd of 20-26 % over 1 h, so "where σ̂ resolves it" restricts to the τ whose measured σ '
+            f'has a relative sd ≤ {100 * RESOLVABLE_SE:.1f} % (10 % = 3 sd), and "median curve" is the '
+            'median over the 48 identical channels. Predicted: `fuse_bag predict --calibration CAL`; '
+            'achieved: the 1-s bias stability of the fusion (default parameters) against the truth, mean '
+            'over the axes. '
+            f'predicted/achieved over the seeds: 16 gyros {ratio[16].mean():.3f} '
+            f'({ratio[16].min():.3f}..{ratio[16].max():.3f}), 4 gyros {ratio[4].mean():.3f} '
+            f'({ratio[4].min():.3f}..{ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
+            'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.05-0.3 °/s at 1-27 Hz, '
+            'different per sensor axis (aliased MEMS drive tones), that no IEEE Std 952 power-law term '
+            'holds; the fit then reports its model error ε (`model_error`). No ADIS16405 recording is here.')
+    load = os.getloadavg()[0]
+    return ('### Calibration values against the measured Allan deviation, and `fuse_bag predict`\n\n'
+            + '\n'.join(lines) + f'\n\n{note}\n\n<sub>`{command}`, on {platform.machine()}, '
+            f'{os.cpu_count()} cores (load average {load:.1f})</sub>\n')
+
+
 def values_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog='bench/calibration.py values')
-    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
+    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2, 3])
     ap.add_argument('--real', type=Path, nargs='*', default=[Path('/work/shared/realdata/mimu4444_exp1'),
                                                              Path('/work/shared/realdata/mimu4444_exp2')])
+    ap.add_argument('--out', type=Path, help='also write the markdown table here')
     args = ap.parse_args(argv)
     print(f'load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores')
     work = Path(tempfile.mkdtemp(prefix='vg_bench_values_'))
     try:
-        rows = []
+        rows, real = [], []
         for seed in args.seeds:
             r = values_simulated(seed, work)
             rows.append(r)
             cov = ', '.join(f'{k} {100 * v:.0f} %' for k, v in r['coverage'].items())
             print(f'seed {seed}: curve of the values vs measured ADEV, tau <= T/10: {_pct(r["misfit"])}; '
-                  f'where the measured sigma has sd <= {100 * RESOLVABLE_SE:.1f} %: {_pct(r["misfit_fine"])}; '
+                  f'where the measured sigma has sd <= {100 * RESOLVABLE_SE:.1f} %: '
+                  f'{_pct(r["misfit_fine"])}; '
                   f'median over the 48 channels within {100 * r["median_curve"]:.1f} % at every tau')
             print(f'seed {seed}: truth inside interval_95: {cov}')
             for n in (16, 4):
@@ -229,8 +276,13 @@ def values_main(argv: list[str]) -> int:
                 print(f'{bag}: absent, skipped')
                 continue
             r = values_real(bag)
+            real.append(r)
             print(f'{r["bag"]} ({r["stretches"]} still stretches, tau <= {r["t_max"]:.2f} s): '
                   f'{_pct(r["misfit"])}; where resolvable: {_pct(r["misfit_fine"])}')
+        if args.out is not None:
+            from virtual_gyro.atomic import write_text_atomic
+            cmd = 'python bench/calibration.py values --seeds ' + ' '.join(map(str, args.seeds))
+            write_text_atomic(args.out, values_table(rows, real, cmd))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

@@ -1,0 +1,136 @@
+"""Honest calibration values (issue 17): best estimates as the values, the 95 % bound beside them
+with ``resolved``; the filter runs unresolved terms at their bound; ``predict`` uses the filter's
+conservative gains and the sensors' best-estimate noise."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from virtual_gyro.core.allan import bias_stability
+from virtual_gyro.core.calibration import (
+    calibration_from_dict,
+    calibration_to_dict,
+    conservative_calibration,
+    load_calibration,
+    save_calibration,
+)
+from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.model import calibration_from_simulation
+from virtual_gyro.core.noise_processes import flicker_rate_noise
+from virtual_gyro.core.predict import predict
+from virtual_gyro.core.simulator import SimulationConfig, simulate_array
+from virtual_gyro.errors import UserError
+
+#: the drift terms a 1-h Table-1 calibration leaves unresolved, and the bound over the best estimate
+UNRESOLVED = ('random_walk', 'rate_ramp')
+BOUND = 3.0
+
+
+@pytest.fixture(scope='module')
+def truth_cal():
+    sim = simulate_array(SimulationConfig.from_dict({'duration_s': 5.0, 'sensor_count': 4}), seed=3)
+    return calibration_from_simulation(sim)
+
+
+def with_flags(cal, legacy: bool = False):
+    """``cal`` as calibration_node writes it: N and B resolved (±5 %), K and R not ([0, 3×value]);
+    ``legacy``: as written before ``resolved`` existed (an unresolved value was its bound)."""
+    sensors = []
+    for s in cal.sensors:
+        g = s.gyro
+        iv, res, kw = {}, {}, {}
+        for t in ('noise_density', 'bias_instability', *UNRESOLVED):
+            v = np.asarray(getattr(g, t), float)
+            if t in UNRESOLVED:
+                iv[t] = np.stack([np.zeros(3), BOUND * v], axis=1)
+                res[t] = np.zeros(3, bool)
+                if legacy:
+                    kw[t] = BOUND * v
+            else:
+                iv[t] = np.stack([0.95 * v, 1.05 * v], axis=1)
+                res[t] = np.ones(3, bool)
+        sensors.append(replace(s, gyro=replace(g, interval_95=iv, resolved={} if legacy else res, **kw)))
+    return replace(cal, sensors=sensors)
+
+
+def test_resolved_round_trip_and_errors(truth_cal, tmp_path):
+    cal = with_flags(truth_cal)
+    path = tmp_path / 'cal.yaml'
+    save_calibration(cal, path)
+    back = load_calibration(path)
+    for s, b in zip(cal.sensors, back.sensors, strict=True):
+        for t in UNRESOLVED:
+            assert b.gyro.upper_bound(t).all() and not b.gyro.upper_bound('noise_density').any()
+            assert np.array_equal(b.gyro.resolved[t], s.gyro.resolved[t])
+    doc = calibration_to_dict(cal)
+    doc['sensors'][1]['gyro']['resolved']['rate_ramp'] = ['no', True, True]
+    with pytest.raises(UserError, match=r'sensors\[1\]\.gyro\.resolved\.rate_ramp: expected 3 booleans'):
+        calibration_from_dict(doc, 'cal.yaml')
+
+
+def test_conservative_calibration_takes_the_bound(truth_cal):
+    """Unresolved terms at the top of their interval, resolved ones and the N-only datasheet-style
+    calibration untouched; a legacy document (values already the bounds) gives the same."""
+    cal = with_flags(truth_cal)
+    cons = conservative_calibration(cal)
+    legacy = conservative_calibration(with_flags(truth_cal, legacy=True))
+    for s, c, lg, t0 in zip(cal.sensors, cons.sensors, legacy.sensors, truth_cal.sensors, strict=True):
+        for t in UNRESOLVED:
+            assert np.allclose(getattr(c.gyro, t), BOUND * getattr(t0.gyro, t), rtol=1e-12)
+            assert np.array_equal(getattr(c.gyro, t), getattr(lg.gyro, t))
+            assert np.array_equal(getattr(s.gyro, t), getattr(t0.gyro, t))   # the input is not changed
+        for t in ('noise_density', 'bias_instability'):
+            assert np.array_equal(getattr(c.gyro, t), getattr(t0.gyro, t))
+    assert conservative_calibration(truth_cal) is truth_cal     # no intervals: taken as given
+
+
+def test_engine_runs_on_the_bound(truth_cal):
+    """The filter built from best estimates + flags is the filter of the former bound-valued file."""
+    p = FusionParams()
+    new = FusionEngine(with_flags(truth_cal), p).model
+    old = FusionEngine(with_flags(truth_cal, legacy=True), p).model
+    assert np.array_equal(new.Qc, old.Qc) and np.array_equal(new.K_eff, old.K_eff)
+
+
+def test_predict_uses_best_estimates_for_the_noise(truth_cal):
+    """Prediction from best estimates + bounds: the filter's gains from the bounds barely matter
+    (within 3 % of the prediction from the truth), where reading the bounds as the noise (the
+    former values) inflates the 1-s bias stability over 1 h by > 30 %."""
+    kw = dict(omega_noise_density=0.1, duration_s=3600.0, tau=[1.0])
+    truth = predict(truth_cal, **kw).bias_stability[1.0].mean()
+    ours = predict(with_flags(truth_cal), **kw).bias_stability[1.0].mean()
+    bounds = predict(with_flags(truth_cal, legacy=True), **kw).bias_stability[1.0].mean()
+    assert ours == pytest.approx(truth, rel=0.03)
+    assert bounds > 1.3 * truth
+
+
+def test_flicker_bias_stability_about_the_record_mean():
+    """The flicker part of the bias stability over a record D is (B²/π)·ln(D/w), not the Allan floor
+    (2 ln2/π)·B² (IEEE Std 952 PSD B²/(π f); Frullani's integral of sinc²).
+
+    Statistics: 64 independent 1/f channels of 3600 s; the variance of one channel's 1-s window
+    means about its record mean has a relative sd of ~0.35 (a log-spread spectrum: few effective
+    degrees of freedom), so the mean of 64 has ~4.4 %; 12 % is ~2.7σ. The Allan floor is 5.9× lower.
+    """
+    n, dt, d, b = 64, 0.01, 3600.0, 1e-4
+    x = flicker_rate_noise(int(d / dt), dt, np.full(n, b), np.random.default_rng(8))
+    measured = float(np.mean(bias_stability([x], dt, 1.0) ** 2))
+    expected = b**2 / math.pi * math.log(d / 1.0)
+    assert measured == pytest.approx(expected, rel=0.12), (measured / expected)
+    # the prediction for an array whose drift is only B: its bias stability is that of the flicker
+    cal = with_flags(simulate_cal_b_only(b))
+    pr = predict(cal, omega_noise_density=0.1, duration_s=d, tau=[1.0])
+    bc2 = b**2 / cal.n          # equal weights on identical, independent sensors
+    assert float(np.mean(pr.bias_stability[1.0] ** 2)) == pytest.approx(
+        bc2 / math.pi * math.log(d) + float(np.mean(pr.adev_white[0] ** 2)), rel=0.02)
+
+
+def simulate_cal_b_only(b: float):
+    cfg = SimulationConfig.from_dict({'duration_s': 5.0, 'sensor_count': 4, 'defaults': {'gyro': {
+        'bias_instability': b, 'random_walk': 0.0, 'rate_ramp': 0.0}}})
+    return calibration_from_simulation(simulate_array(cfg, seed=1))

@@ -202,10 +202,15 @@ def fault_sim(duration: float, seed: int = 5) -> tuple[SimulatedArray, int]:
 # ---------------------------------------------------------------------------- sections
 
 def predict_bs(cal: Calibration, duration: float) -> list[float]:
-    """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes)."""
+    """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes), with
+    the default parameters as ``fuse_bag predict`` takes them (a still array: the adaptive bandwidth at
+    the bottom of its ladder)."""
     from virtual_gyro.core.fusion_params import FusionParams
     from virtual_gyro.core.predict import predict
-    pr = predict(cal, FusionParams(rate_model='random_walk').omega_density(), duration_s=duration)
+    p = FusionParams()
+    pr = predict(cal, p.omega_density(), duration_s=duration, mode=p.model_mode,
+                 fold_bias_instability=p.fold_bias_instability, use_white_correlation=p.use_white_correlation,
+                 rate_model=p.rate_model, drive_density=p.drive_range()[0])
     return [float(from_si(np.mean(pr.bias_stability[w]), 'deg_per_h')) for w in (0.01, 1.0)]
 
 
@@ -234,14 +239,15 @@ def section_static(ctx: Ctx) -> None:
         for t, _k, u, _ in units:
             ub = s.gyro.upper_bound(t)[0]
             v = fmt(float(from_si(est[t][i, 0], u)))
-            cells.append(f'≤ {v}' if ub else v)
+            hi = fmt(float(from_si(s.gyro.interval_95[t][0, 1], u)))
+            cells.append(f'{v} (≤ {hi})' if ub else v)
         rows.append(cells)
     rows.append(['truth'] + [fmt(float(from_si(truth[t][0, 0], u))) for t, _k, u, _ in units])
     sup = {t: np.array([~s.gyro.upper_bound(t) for s in cal.sensors]) for t, *_ in units}
     rows.append(['median ours/truth, supported values (count of 48)'] + [
         f'{fmt(float(np.median((est[t] / truth[t])[sup[t]])))} ({int(sup[t].sum())})' if sup[t].any() else '-'
         for t, *_ in units])
-    rows.append(['median ours/truth, all 48 (upper bounds included)'] + [
+    rows.append(['median ours/truth, all 48 (unresolved best estimates included)'] + [
         fmt(float(np.median(est[t] / truth[t]))) for t, *_ in units])
     rows.append(['95% interval covers the truth'] + [f'{100 * cover[t]:.0f}%' for t, *_ in units])
     heads = ['gyro (x axis)'] + [f'{k} ({sym})' for _t, k, _u, sym in units]
@@ -251,9 +257,10 @@ def section_static(ctx: Ctx) -> None:
     ctx.table('static_table2', f'Table 2: identified noise terms of 16 gyros, ours against the truth '
               f'({span(dur)} at 100 Hz)', md_table(heads, rows),
               'calibration_node\'s joint weighted IEEE Std 952 fit (`calibrate()`), on the simulated Table-1 '
-              'array; "≤" marks a term reported as an upper bound. The paper\'s own Table 2 is 29% low on B '
-              'and 31% low on K (issue 3); with 1 h of data K and R trade off, so their single values '
-              'scatter more than N and B.', t_cal)
+              'array; every value is the best estimate, and "(≤ ub)" marks a term the data do not resolve, '
+              'with the upper end of its 95 % interval (`resolved: false`; the filter runs on that bound). '
+              'The paper\'s own Table 2 is 29% low on B and 31% low on K (issue 3); with 1 h of data K and '
+              'R trade off, so their single values scatter more than N and B.', t_cal)
 
     # Table 4: before/after, 16 gyros, fused with the identified calibration
     t0 = time.perf_counter()

@@ -42,6 +42,7 @@ if [[ -n "$QUICK" ]]; then
 else
   run bag_io       $PY bench/bag_io.py --repeat 3
   run calibration  $PY bench/calibration.py --minutes 60
+  run calibration_values $PY bench/calibration.py values --out "$OUT/calibration_values.md"
   run fusion       $PY bench/fusion.py --duration 3600 --baseline-samples 200000
   run live_latency $PY bench/live_latency.py --duration 60
   run faults       $PY bench/faults.py --quick

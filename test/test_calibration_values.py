@@ -134,3 +134,25 @@ def simulate_cal_b_only(b: float):
     cfg = SimulationConfig.from_dict({'duration_s': 5.0, 'sensor_count': 4, 'defaults': {'gyro': {
         'bias_instability': b, 'random_walk': 0.0, 'rate_ramp': 0.0}}})
     return calibration_from_simulation(simulate_array(cfg, seed=1))
+
+
+def test_array_level_fit_resolves_k():
+    """16 identical Table-1 gyros, 1 h (at 10 Hz: K shows at τ ≥ 10 s, where the Allan statistics do
+    not depend on the rate): no single gyro resolves K, the fit of their mean Allan variance does
+    (16× the EDF), and the sensors take its best estimate (interval and resolved flag their own).
+
+    Statistics: one 1-h fit's K² has a relative sd of ~60 % (K and R trade off); the array's, over
+    16 independent sensors, ~15 % on K² (~8 % on K): 30 % on K is > 3σ."""
+    from virtual_gyro.tools.calibrate import calibrate
+
+    cfg = SimulationConfig.from_dict({'sensor_count': 16, 'duration_s': 3600.0, 'defaults': {'rate_hz': 10.0}})
+    sim = simulate_array(cfg, seed=21)
+    cal = calibrate(sim.sensors).calibration
+    k_true = sim.params[0].config.gyro.random_walk
+    rec = cal.extra['array_fit']['random_walk']
+    assert all(len(s) == 16 for s in rec['sensors']), [len(s) for s in rec['sensors']]
+    np.testing.assert_allclose(rec['value'], k_true, rtol=0.30)
+    for s in cal.sensors:
+        assert np.array_equal(s.gyro.random_walk, np.array(rec['value']))
+        assert not s.gyro.resolved['random_walk'].any()            # one sensor alone does not resolve it
+        assert np.all(s.gyro.interval_95['random_walk'][:, 0] == 0)

@@ -171,6 +171,7 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     else:
         per_sensor, cross = _allan_each(usable, keys, progress), None
     results = [_sensor_result(u, per_sensor[i], mounts[i]) for i, u in enumerate(usable)]
+    array_fit = _array_level(results, keys)
     if gains is not None:
         _set_gains(results, gains)
     if cross is None and n > 1:
@@ -181,6 +182,8 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
     cal = Calibration(sensors=[r.calibration for r in results], gyro_random_walk_correlation=corr_rw,
                       gyro_white_correlation=corr_wh, source=_source(results, source),
                       notes=notes + warnings, extra=_extra(results, rho, keys))
+    if array_fit:
+        cal.extra['array_fit'] = array_fit
     if gains is not None:
         cal.extra['gain_fit'] = gains.extra()
     return CalibrationRun(calibration=cal, sensors=results, rho_rw=rho.random_walk,
@@ -375,6 +378,40 @@ def _sensor_result(u: _Topic, sa: _SensorAllan, m: mounting.MountingEstimate) ->
                         gyro_ac=allan.AllanCovariance(ac.tau, ac.m, ac.dt, ac.avar[:, :3],
                                                       ac.count, ac.seg_n),
                         bias_stability=bs, mount=m, calibration=sc)
+
+
+def _array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
+    """The array-level joint fit: per axis, the IEEE Std 952 fit of the sensors' mean Allan
+    variance (their EDF add up, as for identical, independent sensors). Where a sensor's own fit
+    does not resolve a term, the array's does, and the array's value lies in the sensor's own 95 %
+    interval, the sensor's value becomes the array's best estimate (its interval and ``resolved``
+    stay its own: the filter's bound is unchanged). Empty for one sensor or unequal τ grids."""
+    ac0 = results[0].gyro_ac
+    if len(results) < 2 or any(not np.array_equal(r.gyro_ac.tau, ac0.tau) for r in results):
+        return {}
+    seg_n = tuple(n for r in results for n in r.gyro_ac.seg_n)
+    out: dict[str, dict[str, list]] = {}
+    for a in range(3):
+        mean = np.mean([r.gyro_ac.avar[:, a] for r in results], axis=0)
+        pooled = allan.AllanCovariance(ac0.tau, ac0.m, ac0.dt, mean[:, None], ac0.count, seg_n)
+        fit = fit_allan(pooled, 0, keys)
+        for k, term in enumerate(TERMS):
+            if not fit.supported[k]:
+                continue
+            took = []
+            for r in results:
+                g = r.calibration.gyro
+                lo, hi = g.interval_95[term][a]
+                if g.upper_bound(term)[a] and lo <= fit.value[k] <= hi:
+                    getattr(g, term)[a] = fit.value[k]
+                    took.append(r.series.topic)
+            if took:
+                rec = out.setdefault(term, {'value': [None] * 3, 'interval_95': [None] * 3,
+                                            'sensors': [[], [], []]})
+                rec['value'][a] = float(fit.value[k])
+                rec['interval_95'][a] = [float(v) for v in fit.interval[k]]
+                rec['sensors'][a] = took
+    return out
 
 
 def _body_frame_covariance(results: list[SensorResult], per_sensor: list[_SensorAllan], epoch: int,

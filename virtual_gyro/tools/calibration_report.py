@@ -24,8 +24,8 @@ def _cell(t: NoiseTerms, term: str, unit: str, a: int) -> str:
     iv = from_si(t.interval_95[term][a], unit)
     if iv[1] <= 0:
         return '-'
-    if t.upper_bound(term)[a]:
-        return f'< {v:.3g}'
+    if t.upper_bound(term)[a]:   # not resolved: the best estimate and the 95 % bound
+        return f'{v:.3g} [0, <{iv[1]:.3g}]'
     return f'{v:.3g} [{iv[0]:.3g}, {iv[1]:.3g}]'
 
 
@@ -52,7 +52,8 @@ def _sensor_tables(cr: CalibrationRun) -> list[str]:
     head = 'axis ' + ''.join(f'{h:<{w}}' for _, h, _ in _COLS) + 'BS 0.01s [deg/h]  BS 1s [deg/h]'
     for r in cr.sensors:
         sc = r.calibration
-        lines.append(f'{sc.name} ({sc.topic}), {sc.rate_hz:.3f} Hz, gyro; 95% intervals, "< x" = upper bound')
+        lines.append(f'{sc.name} ({sc.topic}), {sc.rate_hz:.3f} Hz, gyro; best estimates [95% intervals]; '
+                     '"[0, <ub]" = not resolved')
         lines.append(head)
         for a, ax in enumerate('xyz'):
             cells = ''.join(f'{_cell(sc.gyro, term, unit, a):<{w}}' for term, _, unit in _COLS)
@@ -70,7 +71,7 @@ def _array_summary(cr: CalibrationRun) -> list[str]:
     for term, h, unit in _COLS:
         vals = np.concatenate([from_si(getattr(r.calibration.gyro, term), unit) for r in cr.sensors])
         ub = np.concatenate([r.calibration.gyro.upper_bound(term) for r in cr.sensors])
-        tag = f'  ({int(ub.sum())} of {ub.size} upper bounds)' if ub.any() else ''
+        tag = f'  ({int(ub.sum())} of {ub.size} not resolved)' if ub.any() else ''
         lines.append(f'  {h:<20} {np.median(vals):.4g} [{vals.min():.4g}, {vals.max():.4g}]{tag}')
     for win in BS_WINDOWS_S:
         vals = np.concatenate([from_si(r.bias_stability[win], 'deg_per_h') for r in cr.sensors])

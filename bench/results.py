@@ -794,10 +794,17 @@ DOC = [
      '(the paper: ~22.7 → 5.62 °/h). The gain is below 4 for two reasons, both visible in the tables: '
      'over a 1-h record the paper\'s bias stability also holds each gyro\'s drift about the record mean, '
      'and one realization of 16 drifts does not average to exactly a quarter (so even the plain mean and '
-     'the filter with the true calibration stop short of 4); and with 1 h of data the calibration can only '
-     'bound K and estimates the cross-correlations with noise, which skews the common-mode weights a '
-     'little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
+     'the filter with the true calibration stop short of 4); and with 1 h of data no single gyro resolves '
+     'K (the array-level fit does) and the cross-correlations are estimated with noise, which skews the '
+     'common-mode weights a little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
      ['static_table2', 'static_table4', 'static_table5']),
+    ('Calibration values and `fuse_bag predict`',
+     'bench/calibration.py values (issue 17): the calibration\'s values are best estimates, so the Allan '
+     'deviation of the values follows the measured one; the terms the data do not resolve keep their '
+     'bound in `interval_95` (`resolved: false`) and the filter runs on that bound '
+     '([docs/calibration_file.md](calibration_file.md#values-intervals-and-resolved)). `fuse_bag predict` '
+     'from a 1-h calibration against the 1-s bias stability fusion then achieves, on several seeds.',
+     ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '
      'identical, uncorrelated gyros, all averaging methods reach the white-noise limit; the paper\'s '

@@ -145,7 +145,8 @@ def test_array_level_fit_resolves_k():
     16 independent sensors, ~15 % on K² (~8 % on K): 30 % on K is > 3σ."""
     from virtual_gyro.tools.calibrate import calibrate
 
-    cfg = SimulationConfig.from_dict({'sensor_count': 16, 'duration_s': 3600.0, 'defaults': {'rate_hz': 10.0}})
+    cfg = SimulationConfig.from_dict({'sensor_count': 16, 'duration_s': 3600.0,
+                                      'defaults': {'rate_hz': 10.0}})
     sim = simulate_array(cfg, seed=21)
     cal = calibrate(sim.sensors).calibration
     k_true = sim.params[0].config.gyro.random_walk

@@ -50,6 +50,10 @@ MIN_SAMPLES = 200
 BS_WINDOWS_S = (0.01, 1.0)
 #: |ρ_white| above this, and significant, contradicts the paper's diagonal R
 WHITE_RHO_NOTE = 0.05
+#: terms the array-level fit leaves to each sensor: the rate ramp is a trend, not a shared intensity
+PER_SENSOR_TERMS = ('rate_ramp',)
+#: a fit's relative model error (AllanFit.model_error) above this gets a note
+MODEL_ERROR_NOTE = 0.1
 #: a recording with motion: its noise analysis uses the still stretches if they hold this much
 STILL_MIN_S = 30.0
 
@@ -383,9 +387,11 @@ def _sensor_result(u: _Topic, sa: _SensorAllan, m: mounting.MountingEstimate) ->
 def _array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
     """The array-level joint fit: per axis, the IEEE Std 952 fit of the sensors' mean Allan
     variance (their EDF add up, as for identical, independent sensors). Where a sensor's own fit
-    does not resolve a term, the array's does, and the array's value lies in the sensor's own 95 %
-    interval, the sensor's value becomes the array's best estimate (its interval and ``resolved``
-    stay its own: the filter's bound is unchanged). Empty for one sensor or unequal τ grids."""
+    does not resolve a noise term, the array's does, and the array's value lies in the sensor's own
+    95 % interval, the sensor's value becomes the array's best estimate (its interval and
+    ``resolved`` stay its own: the filter's bound is unchanged). The noise intensities Q, N, B, K
+    are what identical sensors share; the rate ramp R is a deterministic trend of each sensor's own
+    (its slope), so it stays per sensor. Empty for one sensor or unequal τ grids."""
     ac0 = results[0].gyro_ac
     if len(results) < 2 or any(not np.array_equal(r.gyro_ac.tau, ac0.tau) for r in results):
         return {}
@@ -396,7 +402,7 @@ def _array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
         pooled = allan.AllanCovariance(ac0.tau, ac0.m, ac0.dt, mean[:, None], ac0.count, seg_n)
         fit = fit_allan(pooled, 0, keys)
         for k, term in enumerate(TERMS):
-            if not fit.supported[k]:
+            if not fit.supported[k] or term in PER_SENSOR_TERMS:
                 continue
             took = []
             for r in results:
@@ -474,6 +480,12 @@ def _notes(rho: AxisCorrelations, results: list[SensorResult], keys: tuple[str, 
         if r.timing.dt_s > min(BS_WINDOWS_S) * 1.5:
             notes.append(f'{r.series.topic}: sample period {r.timing.dt_s * 1e3:.1f} ms is longer than '
                          f'{min(BS_WINDOWS_S):g} s: that bias stability is of single samples')
+    for r in results:
+        eps = max(f.model_error for f in r.gyro_fits)
+        if eps > MODEL_ERROR_NOTE:
+            notes.append(f'{r.series.topic}: the IEEE Std 952 terms miss its gyro Allan deviation by '
+                         f'~{eps:.0%} beyond the scatter (tones or filtering the five terms do not hold): '
+                         'values are the best fit, intervals widened (fit.model_error)')
     for k in TERM_KEYS:
         if k not in keys:
             notes.append(f'term {k} not fitted (--terms {",".join(keys)}): reported as 0')
@@ -521,6 +533,7 @@ def _extra(results: list[SensorResult], rho: AxisCorrelations, keys: tuple[str, 
             'note': 'raw pairwise estimates before the nearest-correlation-matrix projection',
         },
         'fit': {'terms': list(keys), 'tau_grid_points': int(len(results[0].gyro_ac.tau)),
+                'model_error': {r.series.topic: [float(f.model_error) for f in r.gyro_fits] for r in results},
                 'method': 'joint weighted least squares on the Allan variance (IEEE Std 952), '
                           'weights from EDF; values are the best estimates, 95% intervals beside them; '
                           'resolved false (lower bound 0): only the upper bound is significant'},

@@ -157,3 +157,28 @@ def test_array_level_fit_resolves_k():
         assert np.array_equal(s.gyro.random_walk, np.array(rec['value']))
         assert not s.gyro.resolved['random_walk'].any()            # one sensor alone does not resolve it
         assert np.all(s.gyro.interval_95['random_walk'][:, 0] == 0)
+
+
+def test_predict_from_a_1h_calibration_matches_fusion():
+    """Issue 17's bar: ``fuse_bag predict`` (default parameters) from a 1-h calibration of 4 Table-1
+    gyros within 15 % of the 1-s bias stability the fusion then achieves on the same recording.
+
+    The achieved figure is one realization (the 4 ramps' signs and random walks: ~4 % sd); the
+    calibration's K/R split over 1 h adds ~5 % sd and a bias of about +5 % (NNLS keeps them ≥ 0).
+    Measured by bench/calibration.py values on the Table-1 arrays of seeds 0-3: +14.5, +3.7, +8.5,
+    +5.3 % (their first 4 gyros), -0.6, +9.8, +10.5, -0.6 % (16 gyros); the former prediction (bounds
+    as values, the flicker at its Allan floor) was +61 % (4) and +42 % (16) on seed 0."""
+    from virtual_gyro.core.offline import fuse_all
+    from virtual_gyro.tools.calibrate import calibrate
+
+    sim = simulate_array(SimulationConfig.from_dict({'sensor_count': 4, 'duration_s': 3600.0}), seed=3)
+    cal = calibrate(sim.sensors).calibration
+    p = FusionParams()
+    out = fuse_all(FusionEngine(cal, p), sim.sensors)
+    assert np.array_equal(out.stamp_ns, sim.truth.stamp_ns[:len(out)])
+    achieved = bias_stability([out.omega - sim.truth.gyro[:len(out)]], 0.01, 1.0).mean()
+    pr = predict(cal, p.omega_density(), duration_s=3600.0, tau=[1.0], mode=p.model_mode,
+                 fold_bias_instability=p.fold_bias_instability, use_white_correlation=p.use_white_correlation,
+                 rate_model=p.rate_model, drive_density=p.drive_range()[0])
+    ratio = float(pr.bias_stability[1.0].mean() / achieved)
+    assert abs(ratio - 1) <= 0.15, f'predicted/achieved = {ratio:.3f}'

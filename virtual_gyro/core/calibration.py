@@ -278,7 +278,7 @@ def calibration_from_dict(doc: Any, path: str | Path | None = None) -> Calibrati
                             f'must have unit norm, got {norm:.6g}')
         gyro = _noise_terms(s['gyro'], f'{key}.gyro', path)
         gain, gain_iv = _gain(s, key, path) if version >= 2 else (np.eye(3), None)
-        if np.any(gyro.noise_density <= 0):
+        if np.any(gyro.conservative().noise_density <= 0):   # an unresolved N: its bound counts
             raise UserError(f'{_where(path, f"{key}.gyro.noise_density")}: must be > 0 on every axis')
         sensors.append(SensorCalibration(
             name=str(s['name']), topic=str(s['topic']), rate_hz=rate, rotation=q / norm,

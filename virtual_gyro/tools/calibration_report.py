@@ -123,18 +123,20 @@ def _gain_lines(cr: CalibrationRun) -> list[str]:
 
 
 def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
-    """One Kalibr imu.yaml per sensor (the largest axis value, Kalibr's SI units)."""
+    """One Kalibr imu.yaml per sensor (the largest axis value, Kalibr's SI units; a term the data do
+    not resolve at its 95 % bound, as a filter should take it)."""
     d = Path(directory)
     out = []
     for r in cr.sensors:
         sc = r.calibration
+        gyro, accel = sc.gyro.conservative(), sc.accel.conservative()
         doc = {
             'rostopic': sc.topic,
             'update_rate': float(round(sc.rate_hz, 6)),
-            'accelerometer_noise_density': float(np.max(sc.accel.noise_density)),
-            'accelerometer_random_walk': float(np.max(sc.accel.random_walk)),
-            'gyroscope_noise_density': float(np.max(sc.gyro.noise_density)),
-            'gyroscope_random_walk': float(np.max(sc.gyro.random_walk)),
+            'accelerometer_noise_density': float(np.max(accel.noise_density)),
+            'accelerometer_random_walk': float(np.max(accel.random_walk)),
+            'gyroscope_noise_density': float(np.max(gyro.noise_density)),
+            'gyroscope_random_walk': float(np.max(gyro.random_walk)),
         }
         p = d / f'imu_{sc.name}.yaml'
         write_text_atomic(p, yaml.safe_dump(doc, sort_keys=False))

@@ -258,7 +258,8 @@ def section_static(ctx: Ctx) -> None:
               f'({span(dur)} at 100 Hz)', md_table(heads, rows),
               'calibration_node\'s joint weighted IEEE Std 952 fit (`calibrate()`), on the simulated Table-1 '
               'array; every value is the best estimate, and "(≤ ub)" marks a term the data do not resolve, '
-              'with the upper end of its 95 % interval (`resolved: false`; the filter runs on that bound). '
+              'with the upper end of its 95 % interval (`resolved: false`; the filter runs on that bound); '
+              'K is the array-level fit\'s (the 16 gyros\' mean Allan variance), which resolves it. '
               'The paper\'s own Table 2 is 29% low on B and 31% low on K (issue 3); with 1 h of data K and '
               'R trade off, so their single values scatter more than N and B.', t_cal)
 
@@ -803,7 +804,13 @@ DOC = [
      'deviation of the values follows the measured one; the terms the data do not resolve keep their '
      'bound in `interval_95` (`resolved: false`) and the filter runs on that bound '
      '([docs/calibration_file.md](calibration_file.md#values-intervals-and-resolved)). `fuse_bag predict` '
-     'from a 1-h calibration against the 1-s bias stability fusion then achieves, on several seeds.',
+     'from a 1-h calibration against the 1-s bias stability fusion then achieves, on several seeds. Before '
+     '(each unresolved value written as its 95 % bound, the flicker of B at its Allan floor in the '
+     'prediction), the curve of the values missed the measured one by a median 68 % (max 126 %) on seed 0, '
+     'and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). The real MIMU4444 still '
+     'stretches are not met: their tones lie outside the five terms (the fit\'s model error ε, a '
+     'random-effects term, keeps the worst miss on exp1 at 142 % where it was 347 %, and the notes of '
+     'the calibration say so); on the simulations ε stays 0 on 44 of 48 channels and below 2 % on the rest.',
      ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '

@@ -202,10 +202,15 @@ def fault_sim(duration: float, seed: int = 5) -> tuple[SimulatedArray, int]:
 # ---------------------------------------------------------------------------- sections
 
 def predict_bs(cal: Calibration, duration: float) -> list[float]:
-    """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes)."""
+    """The steady-state prediction of the fused BS(0.01 s), BS(1 s) in °/h (mean over the axes), with
+    the default parameters as ``fuse_bag predict`` takes them (a still array: the adaptive bandwidth at
+    the bottom of its ladder)."""
     from virtual_gyro.core.fusion_params import FusionParams
     from virtual_gyro.core.predict import predict
-    pr = predict(cal, FusionParams(rate_model='random_walk').omega_density(), duration_s=duration)
+    p = FusionParams()
+    pr = predict(cal, p.omega_density(), duration_s=duration, mode=p.model_mode,
+                 fold_bias_instability=p.fold_bias_instability, use_white_correlation=p.use_white_correlation,
+                 rate_model=p.rate_model, drive_density=p.drive_range()[0])
     return [float(from_si(np.mean(pr.bias_stability[w]), 'deg_per_h')) for w in (0.01, 1.0)]
 
 
@@ -234,14 +239,15 @@ def section_static(ctx: Ctx) -> None:
         for t, _k, u, _ in units:
             ub = s.gyro.upper_bound(t)[0]
             v = fmt(float(from_si(est[t][i, 0], u)))
-            cells.append(f'≤ {v}' if ub else v)
+            hi = fmt(float(from_si(s.gyro.interval_95[t][0, 1], u)))
+            cells.append(f'{v} (≤ {hi})' if ub else v)
         rows.append(cells)
     rows.append(['truth'] + [fmt(float(from_si(truth[t][0, 0], u))) for t, _k, u, _ in units])
     sup = {t: np.array([~s.gyro.upper_bound(t) for s in cal.sensors]) for t, *_ in units}
     rows.append(['median ours/truth, supported values (count of 48)'] + [
         f'{fmt(float(np.median((est[t] / truth[t])[sup[t]])))} ({int(sup[t].sum())})' if sup[t].any() else '-'
         for t, *_ in units])
-    rows.append(['median ours/truth, all 48 (upper bounds included)'] + [
+    rows.append(['median ours/truth, all 48 (unresolved best estimates included)'] + [
         fmt(float(np.median(est[t] / truth[t]))) for t, *_ in units])
     rows.append(['95% interval covers the truth'] + [f'{100 * cover[t]:.0f}%' for t, *_ in units])
     heads = ['gyro (x axis)'] + [f'{k} ({sym})' for _t, k, _u, sym in units]
@@ -251,9 +257,11 @@ def section_static(ctx: Ctx) -> None:
     ctx.table('static_table2', f'Table 2: identified noise terms of 16 gyros, ours against the truth '
               f'({span(dur)} at 100 Hz)', md_table(heads, rows),
               'calibration_node\'s joint weighted IEEE Std 952 fit (`calibrate()`), on the simulated Table-1 '
-              'array; "≤" marks a term reported as an upper bound. The paper\'s own Table 2 is 29% low on B '
-              'and 31% low on K (issue 3); with 1 h of data K and R trade off, so their single values '
-              'scatter more than N and B.', t_cal)
+              'array; every value is the best estimate, and "(≤ ub)" marks a term the data do not resolve, '
+              'with the upper end of its 95 % interval (`resolved: false`; the filter runs on that bound); '
+              'K is the array-level fit\'s (the 16 gyros\' mean Allan variance), which resolves it. '
+              'The paper\'s own Table 2 is 29% low on B and 31% low on K (issue 3); with 1 h of data K and '
+              'R trade off, so their single values scatter more than N and B.', t_cal)
 
     # Table 4: before/after, 16 gyros, fused with the identified calibration
     t0 = time.perf_counter()
@@ -806,10 +814,24 @@ DOC = [
      '(the paper: ~22.7 → 5.62 °/h). The gain is below 4 for two reasons, both visible in the tables: '
      'over a 1-h record the paper\'s bias stability also holds each gyro\'s drift about the record mean, '
      'and one realization of 16 drifts does not average to exactly a quarter (so even the plain mean and '
-     'the filter with the true calibration stop short of 4); and with 1 h of data the calibration can only '
-     'bound K and estimates the cross-correlations with noise, which skews the common-mode weights a '
-     'little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
+     'the filter with the true calibration stop short of 4); and with 1 h of data no single gyro resolves '
+     'K (the array-level fit does) and the cross-correlations are estimated with noise, which skews the '
+     'common-mode weights a little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
      ['static_table2', 'static_table4', 'static_table5']),
+    ('Calibration values and `fuse_bag predict`',
+     'bench/calibration.py values (issue 17): the calibration\'s values are best estimates, so the Allan '
+     'deviation of the values follows the measured one; the terms the data do not resolve keep their '
+     'bound in `interval_95` (`resolved: false`) and the filter runs on that bound '
+     '([docs/calibration_file.md](calibration_file.md#values-intervals-and-resolved)). `fuse_bag predict` '
+     'from a 1-h calibration against the 1-s bias stability fusion then achieves, on several seeds. Before '
+     '(main at 0861d64: each unresolved value written as its 95 % bound, the flicker of B at its Allan floor '
+     'in the prediction), the curve of the values missed the measured one by a median 68 % (max 126 %) on '
+     'seed 0, '
+     'and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). The real MIMU4444 still '
+     'stretches are not met: their tones lie outside the five terms (the fit\'s model error ε, a '
+     'random-effects term, keeps the worst miss on exp1 at 142 % where it was 347 %, and the notes of '
+     'the calibration say so); on the simulations ε stays 0 on 44 of 48 channels and below 2 % on the rest.',
+     ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '
      'identical, uncorrelated gyros, all averaging methods reach the white-noise limit; the paper\'s '

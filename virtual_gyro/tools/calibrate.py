@@ -50,6 +50,10 @@ MIN_SAMPLES = 200
 BS_WINDOWS_S = (0.01, 1.0)
 #: |ρ_white| above this, and significant, contradicts the paper's diagonal R
 WHITE_RHO_NOTE = 0.05
+#: terms the array-level fit leaves to each sensor: the rate ramp is a trend, not a shared intensity
+PER_SENSOR_TERMS = ('rate_ramp',)
+#: a fit's relative model error (AllanFit.model_error) above this gets a note
+MODEL_ERROR_NOTE = 0.1
 #: a recording with motion: its noise analysis uses the still stretches if they hold this much
 STILL_MIN_S = 30.0
 
@@ -131,6 +135,7 @@ def _noise_terms(fits: list[AllanFit], bias: np.ndarray) -> NoiseTerms:
     for k, name in enumerate(TERMS):
         setattr(t, name, np.array([f.value[k] for f in fits]))
         t.interval_95[name] = np.array([f.interval[k] for f in fits])
+        t.resolved[name] = np.array([bool(f.supported[k]) for f in fits])
     return t
 
 
@@ -181,14 +186,18 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
 def assemble_run(results: list[SensorResult], cross: Cross | None, keys: tuple[str, ...],
                  source: dict | None, warnings: list[str], *, motion: bool,
                  gains: GainStep | None = None) -> CalibrationRun:
-    """The document from every sensor's result and the array's Allan covariance: correlations
-    (raw and projected), notes, source and extra sections."""
+    """The document from every sensor's result and the array's Allan covariance: the array-level
+    joint fit of the terms a sensor does not resolve alone, correlations (raw and projected), notes,
+    source and extra sections."""
+    array_fit = array_level(results, keys)
     rho = axis_correlations(cross.ac if cross else None, cross.fits if cross else [], len(results))
     corr_rw, corr_wh = _projected(rho)
     notes = _notes(rho, results, keys, motion=motion)
     cal = Calibration(sensors=[r.calibration for r in results], gyro_random_walk_correlation=corr_rw,
                       gyro_white_correlation=corr_wh, source=_source(results, source),
                       notes=notes + warnings, extra=_extra(results, rho, keys))
+    if array_fit:
+        cal.extra['array_fit'] = array_fit
     if gains is not None:
         cal.extra['gain_fit'] = gains.extra()
     return CalibrationRun(calibration=cal, sensors=results, rho_rw=rho.random_walk,
@@ -405,6 +414,42 @@ def sensor_result(s: ImuSeries, rep: timing.TimingReport, sa: SensorAllan, m: mo
                         bias_stability=bs, mount=m, calibration=sc)
 
 
+def array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
+    """The array-level joint fit: per axis, the IEEE Std 952 fit of the sensors' mean Allan
+    variance (their EDF add up, as for identical, independent sensors). Where a sensor's own fit
+    does not resolve a noise term, the array's does, and the array's value lies in the sensor's own
+    95 % interval, the sensor's value becomes the array's best estimate (its interval and
+    ``resolved`` stay its own: the filter's bound is unchanged). The noise intensities Q, N, B, K
+    are what identical sensors share; the rate ramp R is a deterministic trend of each sensor's own
+    (its slope), so it stays per sensor. Empty for one sensor or unequal τ grids."""
+    ac0 = results[0].gyro_ac
+    if len(results) < 2 or any(not np.array_equal(r.gyro_ac.tau, ac0.tau) for r in results):
+        return {}
+    seg_n = tuple(n for r in results for n in r.gyro_ac.seg_n)
+    out: dict[str, dict[str, list]] = {}
+    for a in range(3):
+        mean = np.mean([r.gyro_ac.avar[:, a] for r in results], axis=0)
+        pooled = allan.AllanCovariance(ac0.tau, ac0.m, ac0.dt, mean[:, None], ac0.count, seg_n)
+        fit = fit_allan(pooled, 0, keys)
+        for k, term in enumerate(TERMS):
+            if not fit.supported[k] or term in PER_SENSOR_TERMS:
+                continue
+            took = []
+            for r in results:
+                g = r.calibration.gyro
+                lo, hi = g.interval_95[term][a]
+                if g.upper_bound(term)[a] and lo <= fit.value[k] <= hi:
+                    getattr(g, term)[a] = fit.value[k]
+                    took.append(r.series.topic)
+            if took:
+                rec = out.setdefault(term, {'value': [None] * 3, 'interval_95': [None] * 3,
+                                            'sensors': [[], [], []]})
+                rec['value'][a] = float(fit.value[k])
+                rec['interval_95'][a] = [float(v) for v in fit.interval[k]]
+                rec['sensors'][a] = took
+    return out
+
+
 def _body_frame_covariance(results: list[SensorResult], per_sensor: list[SensorAllan], epoch: int,
                            keys: tuple[str, ...], warnings: list[str], echo: bool,
                            progress: Callable[[str], None] | None) -> Cross | None:
@@ -465,6 +510,12 @@ def _notes(rho: AxisCorrelations, results: list[SensorResult], keys: tuple[str, 
         if r.timing.dt_s > min(BS_WINDOWS_S) * 1.5:
             notes.append(f'{r.series.topic}: sample period {r.timing.dt_s * 1e3:.1f} ms is longer than '
                          f'{min(BS_WINDOWS_S):g} s: that bias stability is of single samples')
+    for r in results:
+        eps = max(f.model_error for f in r.gyro_fits)
+        if eps > MODEL_ERROR_NOTE:
+            notes.append(f'{r.series.topic}: the IEEE Std 952 terms miss its gyro Allan deviation by '
+                         f'~{eps:.0%} beyond the scatter (tones or filtering the five terms do not hold): '
+                         'values are the best fit, intervals widened (fit.model_error)')
     for k in TERM_KEYS:
         if k not in keys:
             notes.append(f'term {k} not fitted (--terms {",".join(keys)}): reported as 0')
@@ -512,6 +563,8 @@ def _extra(results: list[SensorResult], rho: AxisCorrelations, keys: tuple[str, 
             'note': 'raw pairwise estimates before the nearest-correlation-matrix projection',
         },
         'fit': {'terms': list(keys), 'tau_grid_points': int(len(results[0].gyro_ac.tau)),
+                'model_error': {r.series.topic: [float(f.model_error) for f in r.gyro_fits] for r in results},
                 'method': 'joint weighted least squares on the Allan variance (IEEE Std 952), '
-                          'weights from EDF, 95% intervals; lower bound 0 = upper bound only'},
+                          'weights from EDF; values are the best estimates, 95% intervals beside them; '
+                          'resolved false (lower bound 0): only the upper bound is significant'},
     }

@@ -6,9 +6,12 @@ every active sensor has passed them (the watermark). An output is published befo
 sample that defines it arrives. From a copy of the committed state (x, P at the filter's last epoch
 t_last) the exact filter runs over the buffered samples with body stamp ≤ t, in stamp order:
 predict x = Φx, P = ΦPΦᵀ + Q_d (Φ = I: P + Qc·Δt), update with the filter's own H and R (stacked
-per body stamp when ``batch_synchronous``), the same gain correction and bias subtraction. Then ν and
-its covariance are predicted to t as the filter does between epochs, with the same additions
-(σ_c²·I and the fault detector's inflation in force). Nothing of it is kept: it is a rewind-and-replay
+per body stamp when ``batch_synchronous``; with the stamp-jitter and residual-gain terms where the
+committed pass has them), the same gain correction and bias subtraction, at the bandwidth level the
+committed pass will have at each epoch (the level and jitter estimators forked at the checkpoint,
+core/replay_tracks.py; covariance steps memoized, core/replay_memo.py). Then ν and its covariance
+are predicted to t as the filter does between epochs, with the same additions (σ_c²·I and the
+fault detector's inflation in force). Nothing of it is kept: it is a rewind-and-replay
 from the last committed checkpoint each time, so a sample with an earlier stamp that arrives later
 (a slower sensor) is in every later publication and in the committed pass.
 

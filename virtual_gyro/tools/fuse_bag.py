@@ -395,6 +395,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
     cal, params = _load_config(args)
     _check_paths(args)
     timer = _Timer()
+    from virtual_gyro.tools.fuse_stream import fuse_streamed
+    if fuse_streamed(args, cal, params, timer):   # a long indexed MCAP bag, piece by piece
+        timer.done()
+        return 0
     ld = _load(args, cal, params, timer)
     fu = _fuse(args, ld, timer)
     _write(args, ld, fu)
@@ -495,18 +499,39 @@ def _write(args: argparse.Namespace, ld: _Loaded, fu: _Fused) -> None:
                   vectors=bias_series(fu.final, ld.cal, frames, args.bias_rate), storage=args.storage)
 
 
+class ReportInput(NamedTuple):
+    """What the table and the summary lines are made of (whole-record or streamed run)."""
+
+    engine: FusionEngine
+    rows: list                     # the inputs' table rows
+    frows: list                    # the fused outputs' rows
+    estimates: int                 # estimates written
+    elapsed: float                 # s, filter (and smoother)
+    coverage: dict[str, float]     # fused output -> share of |error| > 3σ (with a truth topic)
+
+
 def _report(args: argparse.Namespace, ld: _Loaded, fu: _Fused, timer: _Timer) -> None:
     """The table and summary lines (printed unless --quiet), the --report file and the --plot."""
-    from virtual_gyro.tools.fusion_report import table_text
-
     rows, frows = fu.pending_rows(), fused_rows(fu.engine, fu.fused, ld.truth, curve=bool(args.plot))
     timer('table')
-    health = fu.engine.health_record()
+    cover = {name: covariance_coverage(o, ld.truth) for name, o in fu.fused.items()} \
+        if ld.truth is not None else {}
+    write_report(args, ReportInput(fu.engine, rows, frows, len(fu.final), fu.elapsed, cover))
+    if args.plot:
+        _plot(args, ld, fu, rows, frows)
+
+
+def write_report(args: argparse.Namespace, ri: ReportInput) -> None:
+    """The table and summary lines (printed unless --quiet) and the --report file."""
+    from virtual_gyro.tools.fusion_report import table_text
+
+    rows, frows = ri.rows, ri.frows
+    health = ri.engine.health_record()
     for r, hs in zip(rows, health.sensors, strict=True):
         if hs.exclusions or hs.fault != 'ok':
             r.name = f'{r.name} (excl. {hs.exclusions}×)' if hs.exclusions else f'{r.name} (suspect)'
     text = table_text(rows + frows)
-    extra = _summary_lines(args, ld, fu, health, rows, frows)
+    extra = _summary_lines(args, ri, health)
     if not args.quiet:
         print(text)
         print('\n'.join(e for e in extra if e))
@@ -515,29 +540,25 @@ def _report(args: argparse.Namespace, ld: _Loaded, fu: _Fused, timer: _Timer) ->
         md += [f'- {e}' for e in extra if e]
         md += ['', '## Health', '', '```', yaml.safe_dump(health.as_dict(), sort_keys=False), '```', '']
         write_text_atomic(args.report, '\n'.join(md))
-    if args.plot:
-        _plot(args, ld, fu, rows, frows)
 
 
-def _summary_lines(args: argparse.Namespace, ld: _Loaded, fu: _Fused, health: EngineHealth,
-                   rows: list, frows: list) -> list[str]:
+def _summary_lines(args: argparse.Namespace, ri: ReportInput, health: EngineHealth) -> list[str]:
     """Below the table: the improvement, the faults, the output and the filter's cost, the 3σ coverage."""
     from virtual_gyro.tools.fusion_report import fault_lines, improvement_line
 
-    extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
+    extra = [improvement_line(ri.rows, ri.frows[-1])] + fault_lines(health)
     h = health.filter
-    extra.append(f'{len(fu.final)} estimates on {args.output_topic} -> {args.out}; filter {fu.elapsed:.2f} s '
+    extra.append(f'{ri.estimates} estimates on {args.output_topic} -> {args.out}; filter {ri.elapsed:.2f} s '
                  f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '
                  f'steady-state fast path); common-mode allowance σ_c = '
-                 f'{fu.engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
+                 f'{ri.engine.sigma_c * 180 / math.pi * 3600:.3g} °/h')
     if args.order == 'receive':
         live = load_live_settings(args.params)
         extra.append(f'receive (log-time) order through the live pipeline: publish_ahead '
                      f'{str(live.publish_ahead).lower()}, max_latency_s {live.max_latency_s:g}, '
                      f'sensor_timeout_s {live.sensor_timeout_s:g} (of log time)')
-    if ld.truth is not None:
-        for name, o in fu.fused.items():
-            extra.append(f'{name}: |error| > 3σ in {100 * covariance_coverage(o, ld.truth):.2f}% of samples')
+    for name, c in ri.coverage.items():
+        extra.append(f'{name}: |error| > 3σ in {100 * c:.2f}% of samples')
     return extra
 
 

@@ -121,3 +121,25 @@ def test_merger_releases_the_whole_merge():
     for f in ('sensor', 'stamp_ns', 'gyro', 'accel', 'body'):
         got = np.concatenate([getattr(p, f) for p in parts])
         assert np.array_equal(got, getattr(whole, f)), f
+
+
+def test_backward_stamp_found_while_streaming_reads_whole(exe, tmp_path):
+    """An out-of-order message late in the bag: the streamed part is discarded, the run is the whole path's."""
+    cfg = SimulationConfig.from_dict({'duration_s': 10.0, 'sensor_count': 3, 'profile': 'dynamic'})
+    sim = simulate_array(cfg, seed=5)
+    s1 = sim.sensors[1]
+    k = int(0.8 * len(s1))
+    s1.stamp_ns[[k, k + 1]] = s1.stamp_ns[[k + 1, k]]        # two messages swapped
+    bag = tmp_path / 'swapped'
+    write_imu_bag(bag, [*sim.sensors, sim.truth], chunk_bytes=1 << 15)
+    cal = tmp_path / 'cal.yaml'
+    save_calibration(calibration_from_simulation(sim), cal)
+    r = _run(exe, bag, tmp_path / 'whole', cal)
+    assert r.returncode == 0, r.stderr
+    r = _run(exe, bag, tmp_path / 'streamed', cal, piece='500')
+    assert r.returncode == 0, r.stderr
+    assert 'stamps step back (out-of-order or restarted): reading the whole recording' in r.stderr
+    assert '1 out-of-order messages' in Path(str(tmp_path / 'streamed') + '.md').read_text()
+    assert _report_lines(tmp_path / 'whole') == _report_lines(tmp_path / 'streamed')
+    assert len(list((tmp_path / 'streamed').glob('*.mcap'))) == 1
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith('.')]   # no temporary left

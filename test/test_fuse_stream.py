@@ -124,7 +124,7 @@ def test_merger_releases_the_whole_merge():
 
 
 def test_backward_stamp_found_while_streaming_reads_whole(exe, tmp_path):
-    """An out-of-order message late in the bag: the streamed part is discarded, the run is the whole path's."""
+    """An out-of-order message late in the bag: the streamed part is discarded, the whole path runs."""
     cfg = SimulationConfig.from_dict({'duration_s': 10.0, 'sensor_count': 3, 'profile': 'dynamic'})
     sim = simulate_array(cfg, seed=5)
     s1 = sim.sensors[1]

@@ -19,13 +19,13 @@ import math
 
 import numpy as np
 from test_array_gains import MEMS_GYRO, MOTION, RATE, ROTATIONS
+from test_engine_gains import _rms_error
 
 from virtual_gyro.core.calibration import calibration_from_dict, calibration_to_dict
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.gain_residual import gain_noise, scale_factor_tolerance
 from virtual_gyro.core.model import calibration_from_simulation
-from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.quaternion import rotation_matrix
 from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 
@@ -56,14 +56,6 @@ def _off_gains(sim, kappa: bool):
         s.gain = np.asarray(p.gain, float) + di
         s.gain_residual = np.full(3, SPREAD) if kappa else None
     return cal
-
-
-def _rms_error(cal, sim) -> float:
-    out = fuse_all(FusionEngine(cal, FusionParams(fault_detection=False)), sim.sensors)
-    t = sim.truth.stamp_ns
-    truth = np.stack([np.interp(out.stamp_ns, t, sim.truth.gyro[:, a]) for a in range(3)], axis=1)
-    keep = out.stamp_ns > out.stamp_ns[0] + int(5e9)            # after the start-up transient
-    return float(np.sqrt(np.mean((out.omega[keep] - truth[keep]) ** 2)))
 
 
 def test_motion_term_weights_the_array_evenly() -> None:

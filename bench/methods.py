@@ -152,14 +152,16 @@ def _engine_output(name: str, cal: Calibration, params: FusionParams, series: Se
 
 
 def without_drift(cal: Calibration) -> Calibration:
-    """The calibration with B, K and R set to 0 (white noise only)."""
+    """The calibration with B and R set to 0 and K to N·1e-12 /s (white noise only: a bias time
+    constant of 1e12 s; declared, so the engine's default drift (core/calibration_defaults.py)
+    stays out, and the common-mode weights are the white noise's)."""
     sensors = []
     for s in cal.sensors:
         g = s.gyro
         z = np.zeros(3)
         sensors.append(replace(s, gyro=NoiseTerms(bias=g.bias, quantization=g.quantization,
                                                   noise_density=g.noise_density, bias_instability=z,
-                                                  random_walk=z, rate_ramp=z)))
+                                                  random_walk=g.noise_density * 1e-12, rate_ramp=z)))
     return replace(cal, sensors=sensors)
 
 

@@ -287,7 +287,10 @@ def test_quiet_epochs_take_the_full_paths_decisions(monkeypatch):
     for quiet in (True, False):
         if not quiet:
             monkeypatch.setattr(FaultDetector, '_quiet_epoch', lambda *_a: False)
-        eng = FusionEngine(cal, FusionParams())
+        # the simulation's offsets are calibrated exactly: a turn-on bias prior of 1 µrad/s lets
+        # the baselines converge at the first sample (with the default 3 °/s prior the first
+        # 10·W samples of each sensor take the full path while they learn the offsets)
+        eng = FusionEngine(cal, FusionParams(initial_bias_stddev=1e-6))
         s, st, gg, a, body = merge_samples(eng, ser)
         outs = [eng.process(s[k:k + 4], st[k:k + 4], gg[k:k + 4], a[k:k + 4], int(body[k + 3]))
                 for k in range(0, len(s), 4)]

@@ -29,6 +29,11 @@ import numpy as np
 from virtual_gyro.core.accel_mean import AccelMean
 from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
+from virtual_gyro.core.calibration_defaults import (
+    DEFAULT_BIAS_TIME_CONSTANT_S,
+    turn_on_bias_stddev,
+    with_default_drift,
+)
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.engine_outputs import EngineOutputs
@@ -70,10 +75,14 @@ class _Inflation(NamedTuple):
     before: np.ndarray        # (3,) the inflation in force before the call
 
 
-def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) -> FaultDetector:
+def make_fault_detector(cal: Calibration, params: FusionParams, model: Model,
+                        bias_prior: np.ndarray | None = None) -> FaultDetector:
     """The fault detector of these parameters, calibration and model: the filter's per-sample white
-    noise N_w (N and Q, build_model) and the calibrated drift over the baseline T_b,
-    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms)."""
+    noise N_w (N and Q, build_model), the calibrated drift over the baseline T_b,
+    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms), and the turn-on bias prior σ₀
+    (N,) rad/s (core/calibration_defaults.py; None: from the calibration and ``params``)."""
+    if bias_prior is None:
+        bias_prior = turn_on_bias_stddev(cal, params.initial_bias_stddev)
     tb = params.fault_baseline_s
     B = np.array([s.gyro.bias_instability for s in cal.sensors])
     Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
@@ -81,7 +90,8 @@ def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) ->
     rate = np.array([s.rate_hz for s in cal.sensors], float)
     white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
     return FaultDetector(model.rot, white, rate, drift,
-                         np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config())
+                         np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config(),
+                         bias_prior=bias_prior)
 
 
 class FusionEngine(EngineOutputs):
@@ -97,11 +107,14 @@ class FusionEngine(EngineOutputs):
         calibration = params.apply(calibration)
         if params.pool_noise_estimates:
             calibration = pool_noise_estimates(calibration)
+        calibration, no_drift = with_default_drift(calibration)
         self.cal = calibration
         self.params = params
+        #: (N,) rad/s: the turn-on bias prior σ₀ (core/calibration_defaults.py)
+        self.bias_prior = turn_on_bias_stddev(calibration, params.initial_bias_stddev)
         self.model: Model = build_model(
             calibration, params.omega_density(), mode=params.model_mode,
-            initial_bias_stddev=params.initial_bias_stddev,
+            initial_bias_stddev=float(self.bias_prior.max()),
             initial_rate_stddev=params.initial_rate_stddev,
             fold_bias_instability=params.fold_bias_instability, rate_model=params.rate_model,
             drive_density=(params.drive_density() if params.drive_density() is not None
@@ -142,9 +155,12 @@ class FusionEngine(EngineOutputs):
         self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
-        self.faults: Detector = make_fault_detector(calibration, params, m)
+        self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior)
         self.resets = 0
         self.warnings: list[str] = []
+        if no_drift:
+            self.warn(f'calibration: no drift terms (K, B, R) for {_names(calibration, no_drift)}: '
+                      f'using K = N/{DEFAULT_BIAS_TIME_CONSTANT_S:g} s (a conservative default)')
         #: offline input screening counts per sensor (fuse_all; never reset)
         self.input_counts = [dict.fromkeys(('bad_stamps', 'out_of_order', 'duplicates', 'restarts'), 0)
                              for _ in range(n)]
@@ -571,6 +587,13 @@ class FusionEngine(EngineOutputs):
 
 
 _EYE3 = np.eye(3)
+
+
+def _names(cal: Calibration, idx: list[int]) -> str:
+    """'every sensor' or the sensors' names, for a warning."""
+    if len(idx) == cal.n:
+        return 'every sensor'
+    return ', '.join(cal.sensors[i].name for i in idx)
 
 
 def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:

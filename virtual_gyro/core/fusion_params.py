@@ -44,7 +44,11 @@ class FusionParams:
       the published covariance; None = derived from the calibration.
     - ``model_mode``: 'reduced' (observable state, default) or 'paper' (the paper's un-reduced state;
       its covariance grows without bound along the common mode).
-    - ``initial_bias_stddev`` (rad/s), ``initial_rate_stddev`` (rad/s): the prior of P.
+    - ``initial_bias_stddev`` (rad/s; in a file or the node best as ``initial_bias_stddev_deg_per_s``):
+      the turn-on bias prior σ₀, each sensor's offset that the calibrated bias does not remove (a
+      new power-up); the filter's bias prior and the fault screening's baseline prior. None = from
+      the calibration (the spread of its biases; 3 °/s without biases: core/calibration_defaults.py).
+      ``initial_rate_stddev`` (rad/s): the prior of ν.
     - ``fold_bias_instability``: fold B and rate ramp into the bias random walk (model.py).
     - ``accel_noise_density`` (m/s²/√Hz): used where the calibration has none; None = 2e-3.
     - ``fast_path``: use the frozen periodic gains once converged (tolerance ``fast_path_tol``).
@@ -93,7 +97,7 @@ class FusionParams:
     output_rate_hz: float = 100.0
     common_mode_bias_stddev: float | None = None
     model_mode: str = 'reduced'
-    initial_bias_stddev: float = 0.01
+    initial_bias_stddev: float | None = None
     initial_rate_stddev: float = 1.0
     fold_bias_instability: bool = True
     accel_noise_density: float | None = None

@@ -8,9 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from virtual_gyro.core.faults.numerics import ewma
 from virtual_gyro.core.faults.records import OK, BlockIndex, Commit
-from virtual_gyro.core.faults.stages import ring
+from virtual_gyro.core.faults.stages import baseline_updates, ring
 
 if TYPE_CHECKING:
     from virtual_gyro.core.faults.detector import FaultDetector
@@ -51,7 +50,17 @@ def commit_epoch(det: FaultDetector, c: Commit) -> None:
     if wrap.size:      # re-sum once per W samples: the running sums do not drift
         det.rsum[wrap] = det.ring[wrap].sum(axis=1)
         det.rsum_m[wrap] = det.ring_m[wrap].sum(axis=1)
-    ok = (det.status[sw] == OK) & still[w]
+    ok = det.status[sw] == OK
+    learn = ok & (det.base_var[sw] > 0)
+    if learn.any():      # converging: one Kalman step of a constant (stages.baseline_updates)
+        wl, sl = w[learn], sw[learn]
+        c = det.lam[sl] + m[wl] * m[wl]
+        v = 1.0 / (1.0 / det.base_var[sl] + 1.0 / c)
+        det.base[sl] = det.base[sl] + (v / c)[:, None] * (r[wl] - det.base[sl])
+        det.base_learnt[sl] += 1
+        det.base_var[sl] = np.where((v <= det.v_conv[sl]) | (det.base_learnt[sl] >= det.n_conv), 0.0, v)
+        det.base_cnt[sl] += still[wl]
+    ok &= ~learn & still[w]
     wo, so = w[ok], sw[ok]
     al = np.maximum(1.0 / det.nb[so], 1.0 / (det.base_cnt[so] + 1))
     det.base[so] = det.base[so] + al[:, None] * (r[wo] - det.base[so])
@@ -90,14 +99,17 @@ def commit_block(det: FaultDetector, c: Commit, idx: BlockIndex) -> None:
         if not w.size:
             continue
         _refill_ring(det, i, w, r, m)
-        wu = w[still[w]]
-        if det.status[i] == OK and wu.size:
+        if det.status[i] == OK:
             hit = idx.base_after.get(i) if e0 == s.size else None
-            if hit is not None and hit[0] == wu.size:
-                det.base[i] = hit[1]
+            if hit is not None and np.array_equal(hit[0], w):     # the baseline stage's result
+                up = hit[1]
             else:
-                det.base[i] = ewma(r[wu], det.base[i], 1.0 / det.nb[i], det.base_cnt[i])[-1].copy()
-            det.base_cnt[i] += wu.size
+                up = baseline_updates(det, i, w, still[w], r[w], m[w])
+            if up.rows.size:
+                det.base_learnt[i] += up.learnt
+                det.base[i] = up.b[-1].copy()
+                det.base_var[i] = up.v[-1]
+                det.base_cnt[i] = up.cnt[-1]
 
 
 def _refill_ring(det: FaultDetector, i: int, w: np.ndarray, r: np.ndarray, m: np.ndarray) -> None:

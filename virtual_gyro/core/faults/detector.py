@@ -32,11 +32,18 @@ class FaultDetector:
 
     BLOCK = 8192
 
+    #: the baseline counts as converged after this many windows of samples: its variance is then
+    #: ≤ 10 % of the window mean's (C/W + m̄²), and is left out (the steady state's C/(2·n_b) stays)
+    CONVERGED_WINDOWS = 10
+
     def __init__(self, rot: np.ndarray, noise_density: np.ndarray, rate_hz: np.ndarray,
-                 drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig) -> None:
+                 drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig,
+                 bias_prior: np.ndarray | None = None) -> None:
         """rot (N,3,3) sensor→body; noise_density (N,3) the white density N_w (rad/s/√Hz: the
         per-sample variance is N_w²·rate); rate_hz (N,); drift_var (N,)
-        the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad)."""
+        the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad);
+        bias_prior (N,) rad/s: the 1σ of each sensor's offset not in the calibration (the turn-on
+        bias prior; None = 0, every offset calibrated)."""
         self.cfg = cfg
         n = self.n = rot.shape[0]
         self.rot = rot
@@ -59,7 +66,24 @@ class FaultDetector:
                                             np.log(np.clip(prep, 1e-300, 0.999999))) + 1, 1e9)
             self.stuck_k = np.maximum(10, k).astype(np.int64)
         self._cache: dict[bytes, Entry] = {}
+        self._bias_prior(np.zeros(n) if bias_prior is None else np.asarray(bias_prior, float))
         self.reset()
+
+    def _bias_prior(self, sigma0: np.ndarray) -> None:
+        """The residual offset's prior variance σ_i² + Σ_{j≠i} σ_j²/(n−1)² (the reference is a mean
+        of n−1 others) and the residual's largest variance λ_i (a bound over the active sets)."""
+        n = self.n
+        s2 = sigma0 ** 2
+        self.prior_var = s2 + (s2.sum() - s2) / max(n - 1, 1) ** 2
+        top = np.linalg.eigvalsh(self.cov)[:, -1]
+        self.lam = top + top.max()
+        self.n_conv = self.CONVERGED_WINDOWS * self.cfg.window_samples
+
+        self.v_conv = self.lam / self.n_conv
+
+    def converged(self) -> bool:
+        """Every baseline has converged (or no offset is unknown): the tests take no v_b."""
+        return not bool(self.base_var.any())
 
     def reset(self) -> None:
         n = self.n
@@ -83,6 +107,8 @@ class FaultDetector:
         self.rsum_m = np.zeros(n)
         self.base = np.zeros((n, 3))
         self.base_cnt = np.zeros(n)
+        self.base_var = self.prior_var.copy()     # v_b: 0 once converged
+        self.base_learnt = np.zeros(n, dtype=np.int64)   # its converging updates
         self.g_prev = np.full((n, 3), np.nan)
         self.rep = np.zeros(n, dtype=np.int64)
         self.sat_run = np.zeros(n, dtype=np.int64)
@@ -171,9 +197,9 @@ class FaultDetector:
         res = stages.residuals(blk, gat)
         mo = stages.motion_allowance(self, res, blk.t, self.ref_last[s], self.tref_last[s])
         cov = stages.covariances(self, s, res, mo)
-        bprev = self.base[s]
-        spk = stages.spike_test(self, use, res, cov, bprev)
-        win = stages.window_epoch(self, blk, a, res, mo, cov, bprev, spk)
+        base = stages.baseline_epoch(self, s)
+        spk = stages.spike_test(self, use, res, cov, mo, base)
+        win = stages.window_epoch(self, blk, a, res, mo, cov, base, spk)
         st = self.status[s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win,
@@ -195,9 +221,9 @@ class FaultDetector:
         pref, ptim = stages.previous_ref_block(self, blk, res, idx)
         mo = stages.motion_allowance(self, res, blk.t, pref, ptim)
         cov = stages.covariances(self, blk.s, res, mo)
-        bprev = stages.baseline_block(self, blk, a, res, cov, idx)
-        spk = stages.spike_test(self, use, res, cov, bprev)
-        win = stages.window_block(self, blk, a, res, mo, cov, bprev, spk, idx)
+        base = stages.baseline_block(self, blk, a, res, cov, mo, idx)
+        spk = stages.spike_test(self, use, res, cov, mo, base)
+        win = stages.window_block(self, blk, a, res, mo, cov, base, spk, idx)
         st = self.status[blk.s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win, stages.good_runs_block(self, good, idx))
@@ -213,7 +239,7 @@ class FaultDetector:
         cfg = self.cfg
         n = self.n
         if (n < 3 or t[0] != t[-1] or bool(bad.any()) or bool(self.status.any())
-                or not bool(self.seen.all())):
+                or not bool(self.seen.all()) or not self.converged()):
             return False
         if cfg.gyro_range is not None and bool((np.abs(g) >= cfg.gyro_range).any()):
             return False
@@ -375,7 +401,8 @@ class FaultDetector:
             ref_last=self.ref_last.copy(), tref_last=self.tref_last.copy(),
             ring=self.ring.copy(), ring_m=self.ring_m.copy(), rlen=self.rlen.copy(), rhead=self.rhead.copy(),
             rsum=self.rsum.copy(), rsum_m=self.rsum_m.copy(),
-            base=self.base.copy(), base_cnt=self.base_cnt.copy(),
+            base=self.base.copy(), base_cnt=self.base_cnt.copy(), base_var=self.base_var.copy(),
+            base_learnt=self.base_learnt.copy(),
             g_prev=self.g_prev.copy(), rep=self.rep.copy(), sat_run=self.sat_run.copy(),
             good_run=self.good_run.copy(), spike_hist=tuple(h.copy() for h in self.spike_hist),
             count=self.count.copy(), unisolated_alarms=int(self.unisolated_alarms),
@@ -402,6 +429,8 @@ class FaultDetector:
         self.rsum_m = state.rsum_m.copy()
         self.base = state.base.copy()
         self.base_cnt = state.base_cnt.copy()
+        self.base_var = state.base_var.copy()
+        self.base_learnt = state.base_learnt.copy()
         self.g_prev = state.g_prev.copy()
         self.rep = state.rep.copy()
         self.sat_run = state.sat_run.copy()

@@ -69,11 +69,12 @@ class Runs(NamedTuple):
 
 @dataclass
 class BlockIndex:
-    """The block path's per-sensor bookkeeping: its rows, and each sensor's baseline after the
-    block when nothing interrupts it (the commit's result, computed once by the baseline stage)."""
+    """The block path's per-sensor bookkeeping: its rows, and each sensor's baseline updates over
+    its window rows when nothing interrupts the block (the commit's result, computed once by the
+    baseline stage)."""
 
     rows: list[np.ndarray]                  # per sensor: its rows, in order
-    base_after: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
+    base_after: dict[int, tuple[np.ndarray, BaselineUpdates]] = field(default_factory=dict)
 
 
 class Gathered(NamedTuple):
@@ -114,6 +115,25 @@ class Covariances(NamedTuple):
     C: np.ndarray            # (B, 3, 3)
     C_inv: np.ndarray        # (B, 3, 3) (C + m² I)⁻¹
     still: np.ndarray        # (B,) m² ≤ tr C / (3W)
+
+
+class Baseline(NamedTuple):
+    """Each row's baseline before it (its sensor's relative bias estimate) and its variance v_b
+    (rad²/s², per axis; 0 once converged: :func:`~virtual_gyro.core.faults.stages.baseline_updates`)."""
+
+    b: np.ndarray            # (B, 3)
+    v: np.ndarray            # (B,)
+
+
+class BaselineUpdates(NamedTuple):
+    """One sensor's baseline updates over some of its rows: which rows, and after each of them
+    the baseline, its variance and the count of still samples in it."""
+
+    rows: np.ndarray         # (k,) row indices, ascending
+    b: np.ndarray            # (k, 3)
+    v: np.ndarray            # (k,)
+    cnt: np.ndarray          # (k,)
+    learnt: int = 0          # of them, the converging updates (the Kalman steps)
 
 
 class SpikeTest(NamedTuple):
@@ -192,6 +212,8 @@ class DetectorState:
     rsum_m: np.ndarray
     base: np.ndarray         # (N, 3) the residual baseline and its sample count
     base_cnt: np.ndarray
+    base_var: np.ndarray     # (N,) the baseline's variance v_b while it converges (0 after)
+    base_learnt: np.ndarray  # (N,) its converging updates so far
     g_prev: np.ndarray       # (N, 3) the previous raw reading (stuck test)
     rep: np.ndarray          # (N,) run lengths: repeats, saturated, consistent (readmission)
     sat_run: np.ndarray

@@ -18,6 +18,8 @@ from virtual_gyro.core.faults.numerics import all3, any3, ewma, quad, run_length
 from virtual_gyro.core.faults.records import (
     EXCLUDED,
     OK,
+    Baseline,
+    BaselineUpdates,
     BlockIndex,
     Commit,
     Covariances,
@@ -263,42 +265,87 @@ def covariances(det: FaultDetector, s: np.ndarray, res: Residuals, mo: Motion) -
 
 
 def baseline_block(det: FaultDetector, blk: Samples, a: np.ndarray, res: Residuals, cov: Covariances,
-                   idx: BlockIndex) -> np.ndarray:
-    """Each row's baseline before it, any block: the exponential mean over the earlier rows that
-    enter the window while still (frozen in motion and while the sensor is not ok)."""
+                   mo: Motion, idx: BlockIndex) -> Baseline:
+    """Each row's baseline before it and its variance, any block (:func:`baseline_updates` over
+    the rows that enter the window)."""
     cand = a & ~blk.sat & res.has_ref
     bprev = np.empty((blk.s.size, 3))
+    vprev = np.empty(blk.s.size)
     for i in range(det.n):
-        bprev[idx.rows[i]] = _baseline(det, i, idx.rows[i], cand, cov.still, res.r, idx.base_after)
-    return bprev
+        rows = idx.rows[i]
+        c = rows[cand[rows]]
+        up = baseline_updates(det, i, c, cov.still[c], res.r[c], mo.m[c])
+        idx.base_after[i] = (c, up)
+        pos = np.searchsorted(up.rows, rows, side='left') - 1
+        have = pos >= 0
+        p = np.maximum(pos, 0)
+        if up.rows.size:
+            bprev[rows] = np.where(have[:, None], up.b[p], det.base[i])
+            vprev[rows] = np.where(have, up.v[p], det.base_var[i])
+        else:
+            bprev[rows], vprev[rows] = det.base[i], det.base_var[i]
+    return Baseline(bprev, vprev)
 
 
-def _baseline(det: FaultDetector, i: int, rows: np.ndarray, cand: np.ndarray, still: np.ndarray,
-              r: np.ndarray, after: dict[int, tuple[int, np.ndarray]]) -> np.ndarray:
-    """Sensor i's baseline before each of its ``rows``, if every ``cand`` row among them enters
-    the window and the ``still`` ones update the baseline (only while the sensor is ok); the
-    baseline after them goes to ``after`` (the commit's result when the block has no event)."""
-    upd = rows[cand[rows] & still[rows]]
-    if det.status[i] != OK or not upd.size:
-        return np.broadcast_to(det.base[i], (rows.size, 3))
-    b = ewma(r[upd], det.base[i], 1.0 / det.nb[i], det.base_cnt[i])
-    after[i] = (upd.size, b[-1].copy())
-    if upd.size == rows.size:     # every row updates: the baseline before row j is after row j-1
-        out = np.empty_like(b)
-        out[0] = det.base[i]
-        out[1:] = b[:-1]
-        return out
-    pos = np.searchsorted(upd, rows, side='left') - 1
-    return np.where((pos >= 0)[:, None], b[np.maximum(pos, 0)], det.base[i])
+def baseline_epoch(det: FaultDetector, s: np.ndarray) -> Baseline:
+    """Each sensor at most once: its baseline and the baseline's variance before this sample."""
+    return Baseline(det.base[s], det.base_var[s])
+
+
+def baseline_updates(det: FaultDetector, i: int, rows: np.ndarray, still: np.ndarray, r: np.ndarray,
+                     m: np.ndarray) -> BaselineUpdates:
+    """Sensor i's baseline over its window ``rows`` (only while the sensor is ok).
+
+    While it converges (v_b > 0) every row updates it, as a Kalman filter of a constant from the
+    offset prior (1/v_b += 1/(λ + m²): a moving row weighs less), until v_b ≤ λ/(10·W) or after
+    10·W rows (in motion: v_b ≤ (λ + m²)/(10·W), small beside the window's C/W + m̄²); after, the
+    exponential mean over the still rows (frozen in motion)."""
+    none = BaselineUpdates(rows[:0], np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    if det.status[i] != OK or not rows.size:
+        return none
+    b0, v0, n0 = det.base[i], float(det.base_var[i]), float(det.base_cnt[i])
+    k = 0
+    parts = []
+    if v0 > 0:
+        info = 1.0 / v0 + np.cumsum(1.0 / (det.lam[i] + m * m))
+        seen = det.base_learnt[i] + 1 + np.arange(rows.size)
+        done = np.flatnonzero((info >= 1.0 / det.v_conv[i]) | (seen >= det.n_conv))
+        k = int(done[0]) + 1 if done.size else rows.size
+        w = 1.0 / (det.lam[i] + m[:k] * m[:k])
+        bl = (b0 / v0 + np.cumsum(r[:k] * w[:, None], axis=0)) / info[:k, None]
+        vl = 1.0 / info[:k]
+        if done.size:
+            vl[-1] = 0.0
+        cl = n0 + np.cumsum(still[:k])
+        parts.append(BaselineUpdates(rows[:k], bl, vl, cl, k))
+        b0, n0 = bl[-1], float(cl[-1])
+        if not done.size:
+            return parts[0]
+    su = np.flatnonzero(still[k:]) + k
+    if su.size:
+        be = ewma(r[su], b0, 1.0 / det.nb[i], n0)
+        parts.append(BaselineUpdates(rows[su], be, np.zeros(su.size), n0 + 1.0 + np.arange(su.size)))
+    if not parts:
+        return none
+    if len(parts) == 1:
+        return parts[0]
+    return BaselineUpdates(*(np.concatenate([p[j] for p in parts]) for j in range(4)), k)
 
 # ------------------------------------------------------------------ tests
 
 
-def spike_test(det: FaultDetector, use: np.ndarray, res: Residuals, cov: Covariances,
-               bprev: np.ndarray) -> SpikeTest:
-    """eᵀ(C + m²I)⁻¹e > χ²₃(p) on usable rows with a reference (never an event without isolation)."""
-    e = res.r - bprev
-    nis = quad(e, cov.C_inv)
+def spike_test(det: FaultDetector, use: np.ndarray, res: Residuals, cov: Covariances, mo: Motion,
+               base: Baseline) -> SpikeTest:
+    """eᵀ(C + (m² + v_b)I)⁻¹e > χ²₃(p) on usable rows with a reference (never an event without
+    isolation); v_b the baseline's variance while it converges (0 after)."""
+    e = res.r - base.b
+    Ci = cov.C_inv
+    learning = base.v > 0
+    if learning.any():
+        Ci = Ci.copy()
+        Ci[learning] = np.linalg.inv(cov.C[learning]
+                                     + (mo.m2[learning] + base.v[learning])[:, None, None] * np.eye(3))
+    nis = quad(e, Ci)
     nis[~res.has_ref] = 0.0
     iso = det.isolating()
     spike = use & res.has_ref & (nis > det.thr)
@@ -307,7 +354,7 @@ def spike_test(det: FaultDetector, use: np.ndarray, res: Residuals, cov: Covaria
 
 
 def window_epoch(det: FaultDetector, blk: Samples, a: np.ndarray, res: Residuals, mo: Motion,
-                 cov: Covariances, bprev: np.ndarray, spk: SpikeTest) -> WindowTest:
+                 cov: Covariances, base: Baseline, spk: SpikeTest) -> WindowTest:
     """The window test, each sensor at most once: the window means from the running sums."""
     B = blk.s.size
     wn = np.zeros(B)
@@ -315,15 +362,15 @@ def window_epoch(det: FaultDetector, blk: Samples, a: np.ndarray, res: Residuals
     rows = np.flatnonzero((np.arange(B) < spk.first) & a & ~blk.sat & res.has_ref)
     si = blk.s[rows]
     m, mw, w = ring_means(det, si, res.r[rows], mo.m[rows])
-    d = m - bprev[rows]
-    Si = window_info(det, cov.C[rows], w, si, mw, res.ent if res.sync else None)
+    d = m - base.b[rows]
+    Si = window_info(det, cov.C[rows], w, si, mw, res.ent if res.sync else None, base.v[rows])
     wn[rows] = quad(d, Si)
     dwin[rows] = d
     return WindowTest(wn, dwin, rows)
 
 
 def window_block(det: FaultDetector, blk: Samples, a: np.ndarray, res: Residuals, mo: Motion,
-                 cov: Covariances, bprev: np.ndarray, spk: SpikeTest, idx: BlockIndex) -> WindowTest:
+                 cov: Covariances, base: Baseline, spk: SpikeTest, idx: BlockIndex) -> WindowTest:
     """The window test, any block: per sensor, the window means over its ring and its rows."""
     W, ent = det.cfg.window_samples, res.ent
     B = blk.s.size
@@ -337,11 +384,12 @@ def window_block(det: FaultDetector, blk: Samples, a: np.ndarray, res: Residuals
         if not sel.size:
             continue
         m, mw, w = _window(det, i, res.r[sel], mo.m[sel])
-        d = m - bprev[sel]
-        if ent is not None and res.sync and not ((mw != 0) | (w != W)).any():
+        d = m - base.b[sel]
+        v = base.v[sel]
+        if ent is not None and res.sync and not ((mw != 0) | (w != W) | (v != 0)).any():
             wn[sel] = np.einsum('ka,ka->k', d @ ent.window_inv[i], d)     # full windows, no motion
         else:
-            Si = window_info(det, cov.C[sel], w, np.full(sel.size, i), mw, ent if res.sync else None)
+            Si = window_info(det, cov.C[sel], w, np.full(sel.size, i), mw, ent if res.sync else None, v)
             wn[sel] = quad(d, Si)
         dwin[sel] = d
     return WindowTest(wn, dwin, rows)
@@ -390,23 +438,25 @@ def ring_means(det: FaultDetector, si: np.ndarray, r: np.ndarray, mot: np.ndarra
 
 
 def window_info(det: FaultDetector, C: np.ndarray, w: np.ndarray, si: np.ndarray, mw: np.ndarray,
-                ent: Entry | None) -> np.ndarray:
+                ent: Entry | None, v: np.ndarray | None = None) -> np.ndarray:
     """Inverse covariance of the window statistic d: C/w + C/(2·n_b) + drift + (mean motion
-    allowance)² per axis (a scale-factor offset does not average out)."""
+    allowance)² per axis (a scale-factor offset does not average out) + v_b (the baseline's
+    variance while it converges)."""
+    v = np.zeros(si.size) if v is None else v
     if ent is None:
-        return window_inv(det, C, w, si, mw)
-    odd = (mw != 0) | (w != det.cfg.window_samples)
+        return window_inv(det, C, w, si, mw, v)
+    odd = (mw != 0) | (w != det.cfg.window_samples) | (v != 0)
     out = ent.window_inv[si]
-    if odd.any():            # invert only where the window is short or motion enters
-        out[odd] = window_inv(det, C[odd], w[odd], si[odd], mw[odd])
+    if odd.any():            # invert only where the window is short, motion enters or the baseline learns
+        out[odd] = window_inv(det, C[odd], w[odd], si[odd], mw[odd], v[odd])
     return out
 
 
-def window_inv(det: FaultDetector, C: np.ndarray, w: np.ndarray, si: np.ndarray, mw: np.ndarray
-               ) -> np.ndarray:
-    """(C/w + C/(2·n_b) + (drift + m̄²)·I)⁻¹ per row."""
+def window_inv(det: FaultDetector, C: np.ndarray, w: np.ndarray, si: np.ndarray, mw: np.ndarray,
+               v: np.ndarray) -> np.ndarray:
+    """(C/w + C/(2·n_b) + (drift + m̄² + v_b)·I)⁻¹ per row."""
     return np.linalg.inv(C * (1.0 / w + 1.0 / (2.0 * det.nb[si]))[:, None, None]
-                         + (det.drift_var[si] + mw ** 2)[:, None, None] * np.eye(3)[None])
+                         + (det.drift_var[si] + mw ** 2 + v)[:, None, None] * np.eye(3)[None])
 
 # ------------------------------------------------------------------ decision
 

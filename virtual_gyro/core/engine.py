@@ -34,6 +34,7 @@ from virtual_gyro.core.calibration_defaults import (
     turn_on_bias_stddev,
     with_default_drift,
 )
+from virtual_gyro.core.consistency import ConsistencyMonitor
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.engine_outputs import EngineOutputs
@@ -156,6 +157,8 @@ class FusionEngine(EngineOutputs):
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
         self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior)
+        #: does the calibration fit? (core/consistency.py)
+        self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors])
         self.resets = 0
         self.warnings: list[str] = []
         if no_drift:
@@ -205,6 +208,7 @@ class FusionEngine(EngineOutputs):
         self.nonfinite = np.zeros(n, dtype=np.int64)
         self.inflation = np.zeros(3)
         self.faults.reset()
+        self.consistency.reset()
         if self.adapter is not None:
             self.adapter.reset()
         if self.lag is not None:
@@ -292,10 +296,12 @@ class FusionEngine(EngineOutputs):
 
     def _sensor_health(self, i: int) -> SensorHealth:
         s = self.cal.sensors[i]
+        c = self.consistency.sensors[i]
         nis = float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i] else float('nan')
         return SensorHealth(name=s.name, topic=s.topic, samples_used=int(self.samples_used[i]),
                             dropped=int(self.dropped[i]), last_stamp_ns=int(self.last_stamp[i]), nis=nis,
-                            nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i))
+                            nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i),
+                            consistency=c.kind, consistency_nis=c.nis, consistency_mean=c.mean_stat)
 
     def _filter_health(self) -> FilterHealth:
         m = self.model
@@ -312,7 +318,9 @@ class FusionEngine(EngineOutputs):
             unisolated_fault=det.unisolated, unisolated_alarms=int(det.unisolated_alarms),
             excluded_sensors=[names[i] for i in range(self.n) if det.status[i] == EXCLUDED],
             suspect_sensors=[names[i] for i in range(self.n) if det.status[i] == SUSPECT],
-            resets=int(self.resets), warnings=list(self.warnings[-10:]),
+            resets=int(self.resets), consistency=self.consistency.array.kind,
+            consistency_nis=self.consistency.array.nis,
+            consistency_warnings=list(self.consistency.warned), warnings=list(self.warnings[-10:]),
             fault_events=[f'{t} {names[i]}: {w}' for t, i, w in det.events[-10:]])
 
     # ------------------------------------------------------------------ samples
@@ -441,6 +449,7 @@ class FusionEngine(EngineOutputs):
                else None)                      # epochs with a stamp-jitter term: exact filter
         keep_p = self.recorder is not None or self.lag is not None
         lv = levels.tolist() if levels is not None else None
+        self._white = np.full((E, self.n, 3), np.nan)      # whitened innovations (core/consistency.py)
         e = 0
         while e < E:
             if lv is not None and lv[e] != self.level:     # a new bandwidth: new gains
@@ -458,7 +467,7 @@ class FusionEngine(EngineOutputs):
                 self.monitor.reset()
             s0, sz = starts_l[e], size_l[e]
             jv = jitter_var[s0:s0 + sz] if jit is not None and jit[e] else None
-            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv)
+            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv, e)
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
             if keep_p:
@@ -469,6 +478,8 @@ class FusionEngine(EngineOutputs):
             lvl = levels.copy() if levels is not None else np.zeros(E, np.int64)
             self.recorder.append(EpochRecord(ep.stamp.copy(), lvl, Xr[1:].copy(), Plist))
         self._plist = Plist
+        for w in self.consistency.push(ep.stamp, self._white, Xr[1:, self.model.omega]):
+            self.warn(w)
         if E and self.first_stamp is None:
             self.first_stamp = int(ep.stamp[0])
         return Xr, Pr
@@ -478,7 +489,7 @@ class FusionEngine(EngineOutputs):
         """Epochs [e, e + run) on the frozen periodic gains (:func:`~.filter.run_periodic`)."""
         per = self.periodic
         om = self.model.out
-        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n)
+        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n, self._white[e:e + run])
         Xr[e + 1:e + 1 + run] = X
         p = per.p
         Pww = np.stack([P[om, om] for P in per.P_post])   # out block
@@ -496,7 +507,7 @@ class FusionEngine(EngineOutputs):
         self.fast_epochs += run
 
     def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool,
-                     jitter_var: np.ndarray | None = None) -> None:
+                     jitter_var: np.ndarray | None = None, e: int = 0) -> None:
         """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
         samples ``y`` (their stamp jitter σ_t² in the noise), the NIS, and the convergence check
         that enters the fast path (not with a jitter term: R then varies with α̂)."""
@@ -514,6 +525,7 @@ class FusionEngine(EngineOutputs):
             fast = False
         self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
         blocks = self._count_nis(sens, sz, nu, S, Sinv)
+        self._white[e, list(sens)] = np.einsum('ka,kab->kb', nu.reshape(-1, 3), np.linalg.cholesky(blocks))
         self.exact_epochs += 1
         if fast:
             per = self.monitor.push((dt_ns, mask), (sens, K, H, blocks, self.P, Phi), self.P)

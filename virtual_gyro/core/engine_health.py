@@ -36,6 +36,9 @@ class SensorHealth:
     exclusions: int
     rejected_samples: int      # spikes
     saturated_samples: int
+    consistency: str           # '' (the calibration fits) or 'drift' | 'white' | 'low' (core/consistency.py)
+    consistency_nis: float     # the last still second's NIS per axis (≈ 1)
+    consistency_mean: float    # its mean test (χ²(3) under the model)
 
     @property
     def excluded(self) -> bool:
@@ -71,6 +74,9 @@ class FilterHealth:
     excluded_sensors: list[str]
     suspect_sensors: list[str]
     resets: int                        # filter resets on stamps jumping back
+    consistency: str                   # '' or the array's misfit: 'drift' | 'white' | 'low'
+    consistency_nis: float             # the array's last still second's NIS per axis
+    consistency_warnings: list[str]    # every calibration misfit said (once each)
     warnings: list[str]                # the last 10
     fault_events: list[str]            # the last 10, '<stamp> <sensor>: <what>'
 

@@ -105,12 +105,13 @@ def affine_scan(A: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = 4096)
 
 
 def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, starts: np.ndarray,
-                 n_sensors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 n_sensors: int, white: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run the frozen periodic filter over E = len(starts) epochs starting at ``phase0``.
 
     Epoch e's samples are rows ``starts[e] : starts[e] + s_e`` of ``gyro`` (sensor frame, calibrated
     bias removed, in the phase's sensor order). Returns the posterior states (E, d) and, per sensor,
-    the sum and count of the normalized innovation squared (NIS).
+    the sum and count of the normalized innovation squared (NIS). ``white`` (E, N, 3), if given,
+    receives each sample's whitened innovation νL (S⁻¹ = LLᵀ; core/consistency.py).
     """
     E = starts.shape[0]
     p = per.p
@@ -121,6 +122,7 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
     sizes = [len(m) for m in per.masks]
 
     Phis = per.Phi or [None] * p
+    Ls = [np.linalg.cholesky(b) for b in per.S_inv_blocks] if white is not None else None
 
     def one(e: int, x: np.ndarray) -> np.ndarray:
         j = (phase0 + e) % p
@@ -132,6 +134,8 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
         v = nu.reshape(-1, 3)
         np.add.at(nis_sum, list(per.masks[j]), np.einsum('ka,kab,kb->k', v, per.S_inv_blocks[j], v))
         nis_cnt[list(per.masks[j])] += 1
+        if Ls is not None:
+            white[e, list(per.masks[j])] = np.einsum('ka,kab->kb', v, Ls[j])
         X[e] = x
         return x
 
@@ -163,6 +167,8 @@ def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, s
             w = np.matmul(v, L)
             nis_sum[list(per.masks[j])] += np.einsum('kma,kma->k', w, w)
             nis_cnt[list(per.masks[j])] += n_per
+            if white is not None:
+                white[e + j:e + n_per * p:p, list(per.masks[j])] = w.transpose(1, 0, 2)
         x = X[e + n_per * p - 1]
         e += n_per * p
     while e < E:

@@ -88,6 +88,7 @@ class FaultDetector:
     def reset(self) -> None:
         n = self.n
         self.status = np.zeros(n, dtype=np.int64)
+        self.kept = np.zeros(n, dtype=bool)     # suspect because most would be excluded ('model')
         self.reason = [''] * n
         self.since = np.full(n, -1, dtype=np.int64)
         self.exclusions = np.zeros(n, dtype=np.int64)
@@ -133,7 +134,7 @@ class FaultDetector:
     @property
     def unisolated(self) -> str:
         """'' or the test of a fault detected but not isolated (a 'suspect' sensor)."""
-        r = sorted({self.reason[i] for i in range(self.n) if self.status[i] == SUSPECT})
+        r = sorted({self.reason[i] for i in range(self.n) if self.status[i] == SUSPECT and not self.kept[i]})
         return ', '.join(r)
 
     def screen(self, sensor: np.ndarray, body: np.ndarray, raw: np.ndarray, z: np.ndarray,
@@ -324,6 +325,7 @@ class FaultDetector:
         elif dec.kind == 'readmit':
             self._log(stamp, i, 'readmitted' if self.status[i] == EXCLUDED else 'consistent again')
             self.status[i] = OK
+            self.kept[i] = False
             self.reason[i] = ''
             self.since[i] = -1
             self.good_run[i] = 0
@@ -332,6 +334,16 @@ class FaultDetector:
             self._exclude(i, stamp, dec.kind)
 
     def _exclude(self, i: int, stamp: int, why: str) -> None:
+        if why in ('spikes', 'bias') and int(np.sum(self.status == EXCLUDED)) + 1 > (self.n - 1) // 2:
+            # most of the array would be out for a statistical test: the model is wrong, not the
+            # sensors. Kept as suspect (its covariance inflated), readmitted as a suspect is.
+            self.status[i] = SUSPECT
+            self.reason[i] = 'model'
+            self.kept[i] = True
+            self.since[i] = stamp
+            self.good_run[i] = 0
+            self._log(stamp, i, f'kept ({why}): most sensors would be excluded, the model does not fit')
+            return
         self.status[i] = EXCLUDED
         self.reason[i] = why
         self.since[i] = stamp
@@ -395,7 +407,7 @@ class FaultDetector:
         """Everything :meth:`screen` learned (status, counters, events, windows, baselines), copied:
         for :meth:`import_state` in another process (screen_ahead)."""
         return DetectorState(
-            status=self.status.copy(), reason=tuple(self.reason), since=self.since.copy(),
+            status=self.status.copy(), kept=self.kept.copy(), reason=tuple(self.reason), since=self.since.copy(),
             exclusions=self.exclusions.copy(), rejected=self.rejected.copy(), saturated=self.saturated.copy(),
             z_last=self.z_last.copy(), t_last=self.t_last.copy(), seen=self.seen.copy(),
             ref_last=self.ref_last.copy(), tref_last=self.tref_last.copy(),
@@ -411,6 +423,7 @@ class FaultDetector:
     def import_state(self, state: DetectorState) -> None:
         """Take over (a copy of) the state of :meth:`export_state` of a detector of the same configuration."""
         self.status = state.status.copy()
+        self.kept = state.kept.copy()
         self.reason = list(state.reason)
         self.since = state.since.copy()
         self.exclusions = state.exclusions.copy()

@@ -194,6 +194,7 @@ class DetectorState:
     copies, never the detector's own."""
 
     status: np.ndarray       # (N,) OK / EXCLUDED / SUSPECT
+    kept: np.ndarray         # (N,) suspect because most would be excluded (reason 'model')
     reason: tuple[str, ...]  # the test that excluded (or made suspect) each sensor; '' when ok
     since: np.ndarray        # (N,) body stamp of the exclusion (ns); -1 when ok
     exclusions: np.ndarray   # (N,) counters: exclusions, spike-rejected and saturated samples

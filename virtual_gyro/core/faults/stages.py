@@ -491,7 +491,7 @@ def decide(det: FaultDetector, st: np.ndarray, blk: Samples, runs: Runs, use: np
     if spk.first < B:
         cand.append((spk.first, 'spike'))
     if spk.iso:
-        bias = (st != EXCLUDED) & (win.wn > thr)
+        bias = (st != EXCLUDED) & ~det.kept[blk.s] & (win.wn > thr)
         if bias.any():
             cand.append((int(np.flatnonzero(bias)[0]), 'bias'))
     else:   # detected, not isolated: the sensor turns 'suspect' (kept, baseline frozen)

@@ -6,8 +6,9 @@ components are independent, unit variance, and white in time). Per sensor and pe
 :data:`BIN_S` (body clock), with M samples in the bin:
 
 - the NIS, Σ|w|²/(3M) ~ χ²(3M)/(3M): the white level (≈ 1);
-- the mean test, |Σw|²/M ~ χ²(3): a slowly varying offset the filter does not absorb, i.e. a
-  bias that drifts faster than its process noise (K, B, R) allows.
+- the mean test over the last :data:`MEAN_BINS` still bins, |Σw|²/M ~ χ²(3): a slowly varying
+  offset the filter does not absorb, i.e. a bias that drifts faster than its process noise (K, B,
+  R) allows (tail :data:`MEAN_PROBABILITY`).
 
 A bin fails when either lies outside its two-sided χ² band at :data:`BAND_PROBABILITY` (per side,
 per test). :data:`SUSTAINED_BINS` failing bins in a row (still bins only: in motion, uncalibrated
@@ -31,10 +32,16 @@ BIN_S = 1.0
 #: per side and test: a consistent model fails a bin this often (and SUSTAINED_BINS in a row ~never)
 BAND_PROBABILITY = 1e-3
 #: failing still bins in a row that make a warning
-SUSTAINED_BINS = 5
+SUSTAINED_BINS = 3
+#: still bins (the last ones) of the mean test: a drift's offset grows, so a longer mean sees it sooner
+MEAN_BINS = 3
+#: the mean test's tail (its windows overlap: a smaller p than the NIS band's)
+MEAN_PROBABILITY = 1e-5
 #: rad/s: a bin whose fused |ω| exceeds this is a moving bin (not judged)
 MOTION_RAD_S = 0.05
 
+#: the misfits said in a warning line (and a WARN on /diagnostics); 'low' shows in the health only
+WARN_KINDS = ('drift', 'white')
 KINDS = {
     'drift': 'drift larger than calibrated: recalibrate, or raise its random_walk / bias_instability',
     'white': 'white noise larger than calibrated: recalibrate, or raise its noise_density',
@@ -59,7 +66,7 @@ class ConsistencyMonitor:
         self.names = list(names)
         self.n = len(names)
         self.bin_ns = int(round(BIN_S * 1e9))
-        self.thr_mean = float(chi2_upper_quantile(np.array([3.0]), BAND_PROBABILITY)[0])
+        self.thr_mean = float(chi2_upper_quantile(np.array([3.0]), MEAN_PROBABILITY)[0])
         self.warned: list[str] = []
         self.sensors = [SensorConsistency() for _ in range(self.n)]
         self.array = SensorConsistency()
@@ -70,6 +77,7 @@ class ConsistencyMonitor:
         self._bin: int | None = None
         self._acc = np.zeros((self.n, 5))    # per sensor: M, Σw (3), Σ|w|²
         self._moving = False
+        self._recent: list[np.ndarray] = []     # the last MEAN_BINS still bins' sums
 
     def push(self, stamp_ns: np.ndarray, white: np.ndarray, omega: np.ndarray) -> list[str]:
         """Feed epochs (stamps (E,), whitened innovations (E, N, 3), NaN where a sensor has no
@@ -100,11 +108,16 @@ class ConsistencyMonitor:
         self._acc = np.zeros((self.n, 5))
         self._moving = False
         if moving:
+            self._recent = []
             return []
-        hit = [i for i in range(self.n) if acc[i, 0] > 0 and self._judge(self.sensors[i], acc[i])]
+        self._recent.append(acc)
+        del self._recent[:-MEAN_BINS]
+        span = np.sum(self._recent, axis=0)
+        hit = [i for i in range(self.n) if acc[i, 0] > 0 and self._judge(self.sensors[i], acc[i], span[i])]
         tot = acc.sum(axis=0)
         if tot[0] > 0:
-            self._judge(self.array, tot)
+            self._judge(self.array, tot, span.sum(axis=0))
+        hit = [i for i in hit if self.sensors[i].kind in WARN_KINDS]
         if not hit or self.warned:
             return []
         kind = self.sensors[hit[0]].kind
@@ -119,12 +132,13 @@ class ConsistencyMonitor:
         self.warned.append(line)
         return [line]
 
-    def _judge(self, st: SensorConsistency, acc: np.ndarray) -> bool:
-        """Test one closed bin; True when the misfit has just become sustained."""
+    def _judge(self, st: SensorConsistency, acc: np.ndarray, span: np.ndarray) -> bool:
+        """Test one closed bin (the NIS) and the last :data:`MEAN_BINS` (the mean test); True when
+        the misfit has just become sustained."""
         m = acc[0]
         dof = 3.0 * m
         st.nis = float(acc[4] / dof)
-        st.mean_stat = float(acc[1:4] @ acc[1:4] / m)
+        st.mean_stat = float(span[1:4] @ span[1:4] / span[0])
         hi = float(chi2_upper_quantile(np.array([dof]), BAND_PROBABILITY)[0]) / dof
         lo = float(chi2_upper_quantile(np.array([dof]), 1.0 - BAND_PROBABILITY)[0]) / dof
         # the mean test at the white level seen (a larger white noise inflates it too)

@@ -22,6 +22,7 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -77,11 +78,13 @@ class _Inflation(NamedTuple):
 
 
 def make_fault_detector(cal: Calibration, params: FusionParams, model: Model,
-                        bias_prior: np.ndarray | None = None) -> FaultDetector:
+                        bias_prior: np.ndarray | None = None, defaulted: Sequence[int] = ()) -> FaultDetector:
     """The fault detector of these parameters, calibration and model: the filter's per-sample white
     noise N_w (N and Q, build_model), the calibrated drift over the baseline T_b,
     K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms), and the turn-on bias prior σ₀
-    (N,) rad/s (core/calibration_defaults.py; None: from the calibration and ``params``)."""
+    (N,) rad/s (core/calibration_defaults.py; None: from the calibration and ``params``).
+    ``defaulted``: sensors without calibrated drift; their drift allowance is at least one
+    sample's white variance (an unknown drift and a step smaller than a sample's noise look alike)."""
     if bias_prior is None:
         bias_prior = turn_on_bias_stddev(cal, params.initial_bias_stddev)
     tb = params.fault_baseline_s
@@ -90,6 +93,8 @@ def make_fault_detector(cal: Calibration, params: FusionParams, model: Model,
     drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
     rate = np.array([s.rate_hz for s in cal.sensors], float)
     white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
+    for i in defaulted:
+        drift[i] = max(drift[i], float(np.max(np.diag(model.R[i]))))
     return FaultDetector(model.rot, white, rate, drift,
                          np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config(),
                          bias_prior=bias_prior)
@@ -156,7 +161,7 @@ class FusionEngine(EngineOutputs):
         self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
-        self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior)
+        self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
         #: does the calibration fit? (core/consistency.py)
         self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors])
         self.resets = 0

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from virtual_gyro.core.align import SensorStats
+from virtual_gyro.core.consistency import KINDS, WARN_KINDS
 from virtual_gyro.core.engine_health import EngineHealth, SensorHealth
 from virtual_gyro.core.zero_rate import vector_text
 from virtual_gyro.io.diagnostics_cdr import Status
@@ -96,6 +97,9 @@ def _sensor_status(node: NodeState, i: int, st: SensorStats, h: SensorHealth, no
     elif h.suspect:
         s.level = WARN
         s.message = f'suspect: {h.fault_reason or "inconsistent with the others"}'
+    elif h.consistency in WARN_KINDS:
+        s.level = WARN
+        s.message = f'calibration does not fit: {KINDS[h.consistency]}'
     elif st.rejected > prev.rejected[i]:
         s.level = WARN
         s.message = (f'rejected samples in the last {dt:.1f} s: '
@@ -141,6 +145,8 @@ def _filter_status(node: NodeState, stats: Sequence[SensorStats], health: Engine
         f.message = f'fault: {", ".join(health.filter.excluded_sensors)} excluded by the filter'
     elif health.filter.unisolated_fault:
         f.level, f.message = WARN, 'a fault is detected but cannot be isolated'
+    elif health.filter.consistency_warnings:
+        f.level, f.message = WARN, health.filter.consistency_warnings[0]
     elif node.unpublishable:
         f.level, f.message = WARN, f'{node.unpublishable} unpublishable estimates dropped'
     else:

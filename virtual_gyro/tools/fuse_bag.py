@@ -267,7 +267,7 @@ def report_rows(engine: FusionEngine, series: Sequence[ImuSeries], fused: dict[s
     With a truth topic the statistics are of the error against it (so motion does not enter the
     Allan deviation); without, of the rate itself (a static recording, as in the paper).
     """
-    return input_rows(engine, series, truth, curve), fused_rows(engine, fused, truth, curve)
+    return input_rows(engine, series, truth, curve), fused_rows(engine, fused, truth, curve, series)
 
 
 def input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None,
@@ -276,26 +276,41 @@ def input_rows(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeri
     from virtual_gyro.tools.fusion_report import series_stats
     cal = engine.cal
     rows = []
+    basis = report_basis(engine, series, truth)
     for i, s in enumerate(series):
         yb = (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T
         body = np.asarray(s.stamp_ns, dtype=np.int64) + engine.offsets_ns[i]   # engine.body_stamp
         err = yb - interp_truth(truth, body) if truth is not None else None
         rows.append(series_stats(cal.sensors[i].name, yb if err is None else err,
-                                 1.0 / cal.sensors[i].rate_hz, err, curve))
+                                 1.0 / cal.sensors[i].rate_hz, err, curve)
+                    if err is not None else
+                    series_stats(cal.sensors[i].name, basis.select(body, yb), 1.0 / cal.sensors[i].rate_hz,
+                                 None, curve))
     return rows
 
 
+def report_basis(engine: FusionEngine, series: Sequence[ImuSeries], truth: ImuSeries | None):
+    """What the table measures (fusion_report.table_basis): the truth, the whole or the still stretches."""
+    from virtual_gyro.tools.fusion_report import table_basis
+    bodies = [(np.asarray(s.stamp_ns, dtype=np.int64) + engine.offsets_ns[i],
+               (s.gyro - engine.gyro_bias[i]) @ engine.model.rot[i].T) for i, s in enumerate(series)]
+    return table_basis(bodies, truth is not None)
+
+
 def fused_rows(engine: FusionEngine, fused: dict[str, EstimateBatch], truth: ImuSeries | None,
-               curve: bool = True) -> list:
-    """The table rows of the fused outputs (see :func:`report_rows`)."""
+               curve: bool = True, series: Sequence[ImuSeries] | None = None) -> list:
+    """The table rows of the fused outputs (see :func:`report_rows`; ``series``: the inputs, for
+    the still stretches of a recording with motion and no truth)."""
     from virtual_gyro.tools.fusion_report import series_stats
     cal = engine.cal
     frows = []
+    basis = report_basis(engine, series, truth) if series is not None and truth is None else None
     p = engine.params
     dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
     for name, out in fused.items():
         err = out.omega - interp_truth(truth, out.stamp_ns) if truth is not None else None
-        frows.append(series_stats(name, out.omega if err is None else err, dt, err, curve))
+        y = out.omega if err is not None or basis is None else basis.select(out.stamp_ns, out.omega)
+        frows.append(series_stats(name, y if err is None else err, dt, err, curve))
     return frows
 
 
@@ -493,7 +508,7 @@ def _report(args: argparse.Namespace, ld: _Loaded, fu: _Fused, timer: _Timer) ->
     """The table and summary lines (printed unless --quiet), the --report file and the --plot."""
     from virtual_gyro.tools.fusion_report import table_text
 
-    rows, frows = fu.pending_rows(), fused_rows(fu.engine, fu.fused, ld.truth, curve=bool(args.plot))
+    rows, frows = fu.pending_rows(), fused_rows(fu.engine, fu.fused, ld.truth, bool(args.plot), ld.series)
     timer('table')
     health = fu.engine.health_record()
     for r, hs in zip(rows, health.sensors, strict=True):
@@ -518,7 +533,8 @@ def _summary_lines(args: argparse.Namespace, ld: _Loaded, fu: _Fused, health: En
     """Below the table: the improvement, the faults, the output and the filter's cost, the 3σ coverage."""
     from virtual_gyro.tools.fusion_report import fault_lines, improvement_line
 
-    extra = [improvement_line(rows, frows[-1])] + fault_lines(health)
+    extra = [report_basis(fu.engine, ld.series, ld.truth).note(), improvement_line(rows, frows[-1])]
+    extra += fault_lines(health)
     h = health.filter
     extra.append(f'{len(fu.final)} estimates on {args.output_topic} -> {args.out}; filter {fu.elapsed:.2f} s '
                  f'({h.fast_epochs} of {h.fast_epochs + h.exact_epochs} epochs on the '

@@ -74,6 +74,60 @@ def series_stats(name: str, y: np.ndarray, dt: float, error: np.ndarray | None =
     return st
 
 
+#: a recording whose still stretches cover at least this fraction is static: the whole is used
+STATIC_FRACTION = 0.9
+
+
+@dataclass(frozen=True)
+class TableBasis:
+    """What the table's statistics were computed on: 'truth' (the error against /truth/imu),
+    'whole' (a static recording: the rates as recorded) or 'still' (a recording with motion and no
+    truth: the still stretches, each about its own mean; body stamps (start, end) ns)."""
+
+    kind: str
+    intervals: tuple[tuple[int, int], ...] = ()
+    fraction: float = 1.0
+
+    def note(self) -> str:
+        """The line that says what the table measured."""
+        if self.kind == 'truth':
+            return 'table: the error against /truth/imu'
+        if self.kind == 'whole':
+            return 'table: the whole recording (static: no motion found)'
+        if not self.intervals:
+            return ('table: the whole recording, WITH its motion (no truth and no still stretch of '
+                    '≥ 3 s): the statistics are of the motion, not of the noise')
+        secs = sum(b - a for a, b in self.intervals) * 1e-9
+        return (f'table: the still stretches only ({len(self.intervals)} of them, {secs:.0f} s, '
+                f'{100 * self.fraction:.0f}% of the recording; no truth, the motion left out), each '
+                f'about its own mean')
+
+    def select(self, stamp_ns: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The rows the statistics take: all, or the still stretches each about its own mean."""
+        if self.kind != 'still' or not self.intervals:
+            return y
+        t = np.asarray(stamp_ns, dtype=np.int64)
+        parts = [y[(t >= a) & (t < b)] for a, b in self.intervals]
+        parts = [p - p.mean(axis=0) for p in parts if p.shape[0]]
+        return np.concatenate(parts) if parts else y[:0]
+
+
+def table_basis(bodies: Sequence[tuple[np.ndarray, np.ndarray]], has_truth: bool) -> TableBasis:
+    """The basis of the table from the inputs (body stamps, body-frame rates per sensor): the
+    stretches most sensors call still (core/stillness.py) unless there is a truth or the recording
+    is static."""
+    from virtual_gyro.core.stillness import majority, still_intervals
+    if has_truth:
+        return TableBasis('truth')
+    iv = majority([still_intervals(t, y) for t, y in bodies if t.size])
+    t0 = min(int(t[0]) for t, _ in bodies if t.size)
+    t1 = max(int(t[-1]) for t, _ in bodies if t.size)
+    frac = sum(b - a for a, b in iv) / max(t1 - t0, 1)
+    if frac >= STATIC_FRACTION:
+        return TableBasis('whole')
+    return TableBasis('still', tuple(iv), frac)
+
+
 def _cell(v: float | None, width: int) -> str:
     if v is None or not math.isfinite(v):
         return f'{"-":>{width}}'

@@ -378,6 +378,39 @@ def test_silent_sensor_diagnostics_and_zero_rate(exe, ros_domain, tmp_path):
         np.testing.assert_allclose(s.gyro.bias, bias, atol=3e-3)
 
 
+def test_calibration_misfit_is_a_warn_on_diagnostics(exe, ros_domain, tmp_path):
+    """Drift 100× larger than calibrated (K of 4 gyros at 100 Hz, core/consistency.py): within
+    10 s of the first message a sensor's /diagnostics status is WARN and names the term, and the
+    filter's status carries the one warning line; nothing of it is printed as a traceback."""
+    from dataclasses import replace as _replace
+    cfg = SimulationConfig.from_dict({'duration_s': 12.0, 'defaults': {'gyro': {
+        'random_walk_deg_per_h_per_sqrt_h': 2700.0}}}, sensor_count=4, rate_hz=100.0)
+    sim = simulate_array(cfg, seed=4)
+    cal = calibration_from_simulation(sim)
+    cal = _replace(cal, sensors=[_replace(s, gyro=_replace(s.gyro, random_walk=s.gyro.random_walk / 100.0))
+                                 for s in cal.sensors])
+    save_calibration(cal, tmp_path / 'cal.yaml')
+    params = write_params(tmp_path / 'p.yaml', {'calibration_file': str(tmp_path / 'cal.yaml'),
+                                                'qos': 'reliable', 'qos_depth': 2000})
+    node = NodeProcess(exe('fusion_node'), params, domain=ros_domain)
+    first: list[int] = []
+    with node, Graph(ros_domain) as g:
+        rec = Recorder(g, {'/diagnostics': DiagnosticArray})
+        player = Player(g, sim.sensors)
+        player.wait_matched(timeout=30)
+        player.play(speed=1.0, on_publish=lambda i, st, mono: first.append(mono) if not first else None)
+        time.sleep(1.5)
+        diags = list(rec.msgs['/diagnostics'])
+        rc = node.interrupt()
+    assert rc == 0 and 'Traceback' not in node.stderr, node.stderr
+    warn = [(t, st) for t, m in diags for st in m.status
+            if level(st) == DiagnosticStatus.WARN[0] and 'drift larger than calibrated' in st.message]
+    assert warn, [st.message for _, m in diags for st in m.status][-10:]
+    assert (warn[0][0] - first[0]) * 1e-9 <= 10.0, (warn[0][0] - first[0]) * 1e-9
+    filt = [st for _, m in diags for st in m.status if st.name.endswith(': filter')]
+    assert any('calibration does not fit' in st.message for st in filt)
+
+
 def test_input_overrun_leaves_the_events_executor(exe, ros_domain, tmp_path):
     """'auto' starts on the EventsExecutor; an input it cannot keep up with (its thread hardly idles
     and more than 25% of the messages are lost, in 5 of 6 s) makes it switch to the

@@ -82,7 +82,8 @@ def rows_for(name: str, cal: Calibration, series, wins, wins10, params: FusionPa
         exc = R.exclusions(o, 0)[0]
         rej = sum(1 for _t, _i, w in o.fault_events if 'spike rejected' in w)
         out.append(f'{name:<22s} {label:<14s} fused/plain {ratio:6.4f} (1-s means {ratio1:6.4f})   '
-                   f'after 10 s vs full {after10 / full:7.5f}   exclusions {exc:3d}   spike rejections {rej:4d}')
+                   f'after 10 s vs full {after10 / full:7.5f}   exclusions {exc:3d}   '
+                   f'spike rejections {rej:4d}')
     return out
 
 
@@ -123,7 +124,8 @@ def sim(duration: float, params: FusionParams, seed: int) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--realdata', type=Path, default=R.REALDATA if R.REALDATA.is_dir() else ROOT.parents[1] / 'shared' / 'realdata')
+    default = R.REALDATA if R.REALDATA.is_dir() else ROOT.parents[1] / 'shared' / 'realdata'
+    ap.add_argument('--realdata', type=Path, default=default)
     ap.add_argument('--sim-duration', type=float, default=300.0)
     ap.add_argument('--seed', type=int, default=1)
     ap.add_argument('--only', choices=('real', 'sim'))

@@ -11,7 +11,8 @@ output_rate_hz: 100.0             # Hz, body clock (output_mode: rate)
                                   #   unset = the virtual gyro's predicted bias instability from the calibration;
                                   #   0 for a downstream estimator with its own gyro-bias state
 model_mode: reduced               # reduced = observable state (default); paper = the paper's state (its covariance grows without bound)
-initial_bias_stddev: 0.01         # rad/s: prior standard deviation of each sensor's bias (after the calibrated turn-on bias is removed)
+# initial_bias_stddev_deg_per_s: 3.0  # deg/s: turn-on bias prior, each sensor's offset the calibrated bias does not remove
+                                  #   (a new power-up); unset = the spread of the calibrated biases, 3 deg/s without biases
 initial_rate_stddev: 1.0          # rad/s: prior standard deviation of the rate state
 fold_bias_instability: true       # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
 # accel_noise_density: 0.002      # m/s^2/sqrt(Hz) for sensors whose calibration has no accelerometer noise density; unset = 2e-3

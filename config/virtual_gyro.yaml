@@ -32,7 +32,7 @@
     output_rate_hz: 100.0           # Hz, body clock (output_mode: rate)
     # common_mode_bias_stddev: 0.0  # rad/s added to angular_velocity_covariance for the unobservable common-mode bias; unset = from the calibration
     model_mode: reduced             # reduced = observable state (default); paper = the paper's state (its covariance grows without bound)
-    initial_bias_stddev: 0.01       # rad/s: prior standard deviation of each sensor's bias (after the calibrated turn-on bias is removed)
+    # initial_bias_stddev_deg_per_s: 3.0  # deg/s: turn-on bias prior, each sensor's offset the calibrated bias does not remove (a new power-up); unset = the spread of the calibrated biases, 3 deg/s without biases
     initial_rate_stddev: 1.0        # rad/s: prior standard deviation of the rate state
     fold_bias_instability: true     # fold the calibrated bias instability B and rate ramp R into each bias random walk (core/model.py)
     # accel_noise_density: 0.002    # m/s^2/sqrt(Hz) for sensors whose calibration has none; unset = 2e-3

@@ -106,6 +106,21 @@ def test_stale_unseen_and_the_filter_verdicts():
     assert values(f)['active_sensors'] == '3' and values(f)['p_trace'] == '0.25'
 
 
+def test_a_calibration_misfit_is_a_warn_naming_the_term():
+    """core/consistency.py: a sustained misfit turns the sensor WARN with the likely term, the
+    filter WARN with the one line said; a noise smaller than calibrated stays OK (health only)."""
+    line = 'calibration does not fit sensor imu1: drift larger than calibrated: ...'
+    engine = health(3, {1: {'consistency': 'drift', 'consistency_nis': 1.3},
+                        2: {'consistency': 'low'}}, consistency_warnings=[line])
+    rep = build_statuses(node_state(3), [seen(), seen(), seen()], engine, 1, Counters.start(3))
+    s0, s1, s2, f = rep.statuses
+    assert s0.level == 0 and s2.level == 0, (s0.message, s2.message)
+    assert s1.level == WARN
+    assert s1.message.startswith('calibration does not fit: drift larger than calibrated'), s1.message
+    assert values(s1)['filter_consistency'] == 'drift' and values(s2)['filter_consistency'] == 'low'
+    assert (f.level, f.message) == (WARN, line)
+
+
 def test_filter_levels_in_order():
     def filt(stats, engine=None, **kw):
         rep = build_statuses(node_state(len(stats), **kw), stats, engine or health(len(stats)), 1,

@@ -72,7 +72,8 @@ def test_white_only_calibration_is_no_worse_than_the_plain_mean(biased8):
     plain = np.mean([s.gyro for s in sim.sensors], axis=0)[k:]
     fused = out.omega[k:]
     assert window_noise(fused, 1000) <= 1.05 * window_noise(plain, 1000)
-    one_s = (lambda y: y[:y.shape[0] // 100 * 100].reshape(-1, 100, 3).mean(axis=1))
+    def one_s(y):
+        return y[:y.shape[0] // 100 * 100].reshape(-1, 100, 3).mean(axis=1)
     assert window_noise(one_s(fused), 10) <= 1.05 * window_noise(one_s(plain), 10)
 
 
@@ -112,8 +113,8 @@ def _drift_run(drift_factor: float, seed: int, seconds: float = 15.0):
     """Drift (K) drift_factor× the calibrated, fed epoch by epoch; the time of the first misfit line."""
     sim = simulate(4, seconds, seed, turn_on_deg_h=0.0, drift_factor=drift_factor)
     cal = calibration_from_simulation(sim)
-    cal = replace(cal, sensors=[replace(s, gyro=replace(s.gyro, random_walk=s.gyro.random_walk / drift_factor))
-                                for s in cal.sensors])
+    cal = replace(cal, sensors=[replace(s, gyro=replace(s.gyro, random_walk=s.gyro.random_walk
+                                                        / drift_factor)) for s in cal.sensors])
     eng = FusionEngine(cal, FusionParams())
     s, st, g, a, body = merge_samples(eng, sim.sensors)
     when = None

@@ -10,7 +10,8 @@ the drift terms. Pure numpy.
   datasheets' ±1–5 °/s). The filter's bias prior and the fault screening's baseline prior.
 - **Drift** (IEEE Std 952): a sensor whose calibration has none of K, B, R gets the rate random
   walk K = N/τ_c, τ_c = :data:`DEFAULT_BIAS_TIME_CONSTANT_S` (the filter's bias time constant
-  N/K: 100 s, a drift larger than MEMS datasheets give for N, so the bias states keep tracking).
+  N/K: 10 s, a drift larger than MEMS datasheets give for N, so the bias states keep tracking),
+  and the fault screening a drift allowance of one sample's white variance (engine.py).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def turn_on_bias_stddev(cal: Calibration, given: float | None = None) -> np.ndar
 def without_drift(cal: Calibration) -> list[int]:
     """The sensors whose gyro calibration has no drift term (K, B and R all 0 on every axis)."""
     return [i for i, s in enumerate(cal.sensors)
-            if not (np.any(s.gyro.random_walk) or np.any(s.gyro.bias_instability) or np.any(s.gyro.rate_ramp))]
+            if not (np.any(s.gyro.random_walk) or np.any(s.gyro.bias_instability)
+                    or np.any(s.gyro.rate_ramp))]
 
 
 def with_default_drift(cal: Calibration) -> tuple[Calibration, list[int]]:

@@ -494,7 +494,8 @@ class FusionEngine(EngineOutputs):
         """Epochs [e, e + run) on the frozen periodic gains (:func:`~.filter.run_periodic`)."""
         per = self.periodic
         om = self.model.out
-        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n, self._white[e:e + run])
+        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n,
+                                 self._white[e:e + run])
         Xr[e + 1:e + 1 + run] = X
         p = per.p
         Pww = np.stack([P[om, om] for P in per.P_post])   # out block

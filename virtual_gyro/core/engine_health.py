@@ -7,7 +7,7 @@ with the fields in the order declared here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 
@@ -36,9 +36,9 @@ class SensorHealth:
     exclusions: int
     rejected_samples: int      # spikes
     saturated_samples: int
-    consistency: str           # '' (the calibration fits) or 'drift' | 'white' | 'low' (core/consistency.py)
-    consistency_nis: float     # the last still second's NIS per axis (≈ 1)
-    consistency_mean: float    # its mean test (χ²(3) under the model)
+    consistency: str = ''      # '' (the calibration fits) or 'drift' | 'white' | 'low' (core/consistency.py)
+    consistency_nis: float = float('nan')    # the last still second's NIS per axis (≈ 1)
+    consistency_mean: float = float('nan')   # its mean test (χ²(3) under the model)
 
     @property
     def excluded(self) -> bool:
@@ -74,11 +74,11 @@ class FilterHealth:
     excluded_sensors: list[str]
     suspect_sensors: list[str]
     resets: int                        # filter resets on stamps jumping back
-    consistency: str                   # '' or the array's misfit: 'drift' | 'white' | 'low'
-    consistency_nis: float             # the array's last still second's NIS per axis
-    consistency_warnings: list[str]    # every calibration misfit said (once each)
     warnings: list[str]                # the last 10
     fault_events: list[str]            # the last 10, '<stamp> <sensor>: <what>'
+    consistency: str = ''              # '' or the array's misfit: 'drift' | 'white' | 'low' (core/consistency)
+    consistency_nis: float = float('nan')    # the array's last still second's NIS per axis
+    consistency_warnings: list[str] = field(default_factory=list)   # the misfit line said (once)
 
     def as_dict(self) -> dict[str, Any]:
         return _fields_dict(self)

@@ -105,7 +105,8 @@ def affine_scan(A: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = 4096)
 
 
 def run_periodic(per: Periodic, x0: np.ndarray, phase0: int, gyro: np.ndarray, starts: np.ndarray,
-                 n_sensors: int, white: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 n_sensors: int, white: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run the frozen periodic filter over E = len(starts) epochs starting at ``phase0``.
 
     Epoch e's samples are rows ``starts[e] : starts[e] + s_e`` of ``gyro`` (sensor frame, calibrated

@@ -407,7 +407,8 @@ class FaultDetector:
         """Everything :meth:`screen` learned (status, counters, events, windows, baselines), copied:
         for :meth:`import_state` in another process (screen_ahead)."""
         return DetectorState(
-            status=self.status.copy(), kept=self.kept.copy(), reason=tuple(self.reason), since=self.since.copy(),
+            status=self.status.copy(), kept=self.kept.copy(), reason=tuple(self.reason),
+            since=self.since.copy(),
             exclusions=self.exclusions.copy(), rejected=self.rejected.copy(), saturated=self.saturated.copy(),
             z_last=self.z_last.copy(), t_last=self.t_last.copy(), seen=self.seen.copy(),
             ref_last=self.ref_last.copy(), tref_last=self.tref_last.copy(),

@@ -76,7 +76,7 @@ class FilterHealth:
     resets: int                        # filter resets on stamps jumping back
     warnings: list[str]                # the last 10
     fault_events: list[str]            # the last 10, '<stamp> <sensor>: <what>'
-    consistency: str = ''              # '' or the array's misfit: 'drift' | 'white' | 'low' (core/consistency)
+    consistency: str = ''              # '' or the array's misfit: 'drift', 'white', 'low'
     consistency_nis: float = float('nan')    # the array's last still second's NIS per axis
     consistency_warnings: list[str] = field(default_factory=list)   # the misfit line said (once)
 

@@ -169,3 +169,32 @@ def test_the_table_basis_is_the_still_stretches_of_a_moving_recording():
     assert b.select(t, moving).shape[0] < 4000
     assert table_basis([(t, y)] * 3, has_truth=False).kind == 'whole'
     assert table_basis([(t, moving)] * 3, has_truth=True).kind == 'truth'
+
+
+def test_a_restart_after_a_stream_gap_learns_the_new_turn_on_bias():
+    """Sensor 2 stops for 2 s (> RESTART_GAP_S) and comes back with a new turn-on bias of 3 °/s
+    (a power cycle): it is not excluded (on main: excluded for 'bias', never readmitted), and from
+    3 s after its return the fused noise (about 1-s means: its share δ/4 of the unobservable
+    common-mode bias enters the output, as turn-on biases do at start-up) is within 5 % of the run
+    without the gap (σ of the ratio over 1700 samples × 3 axes ≈ 1 %)."""
+    sim = simulate(4, 40.0, seed=7, turn_on_deg_h=0.0)
+    cal = calibration_from_simulation(sim)
+    s2 = sim.sensors[2]
+    t = (s2.stamp_ns - s2.stamp_ns[0]) * 1e-9
+    keep = (t < 15.0) | (t >= 17.0)
+    g = s2.gyro.copy()
+    g[t >= 17.0] += float(to_si(3.0, 'deg_per_s'))
+    gap = list(sim.sensors)
+    gap[2] = replace(s2, stamp_ns=s2.stamp_ns[keep], gyro=g[keep], accel=s2.accel[keep])
+    tt = sim.truth.stamp_ns.astype(float)
+    err = {}
+    for name, ser in (('plain', sim.sensors), ('gap', gap)):
+        eng = FusionEngine(cal, FusionParams())
+        o = fuse_all(eng, ser)
+        assert exclusions(eng) == 0, (name, eng.faults.events[:4])
+        sel = o.stamp_ns >= s2.stamp_ns[0] + int(20e9)
+        tr = np.stack([np.interp(o.stamp_ns[sel].astype(float), tt, sim.truth.gyro[:, a]) for a in range(3)],
+                      axis=1)
+        err[name] = window_noise(o.omega[sel] - tr, 100)
+    assert any('restarted' in w for _, _, w in eng.faults.events)
+    assert err['gap'] < 1.05 * err['plain'], err

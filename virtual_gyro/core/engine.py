@@ -46,6 +46,7 @@ from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
+from virtual_gyro.core.restarts import restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
 
@@ -261,6 +262,7 @@ class FusionEngine(EngineOutputs):
         screening ahead); one that raises leaves the filter and its counters as they were."""
         x = self._samples(sensor, stamp_ns, gyro, accel)
         self._reset_on_time_jump(x.body)
+        self._restart_biases(x)
         t_prev = self.t_last
         x, ref_t, infl = self._select(x, screener)
         self.samples_used += np.bincount(x.sensor, minlength=self.n)
@@ -346,6 +348,20 @@ class FusionEngine(EngineOutputs):
             return gyro
         b = self.gyro_bias[sensor]
         return np.einsum('kab,kb->ka', self.gain_inverse[sensor], gyro - b) + b
+
+    def _restart_biases(self, x: Samples) -> None:
+        """A sensor back after a stream gap (core/restarts.py: a power cycle, a new turn-on bias):
+        its bias covariance grows back by the prior, P += σ₀²·T_i T_iᵀ (T_i: its bias columns of
+        the state map), and the filter learns the new offset within seconds. Its share W_i·δ of
+        the common-mode bias c = Wβ enters ν, as the turn-on biases do at start-up (unobservable:
+        the zero-rate update removes it). Applied at the call's start (offline, fuse_all cuts its
+        chunks at the gaps)."""
+        rows = restart_rows(x.sensor, x.body, self.last_stamp)
+        for i in sorted(set(x.sensor[rows].tolist())):
+            Ti = self.model.T[:, 3 * i:3 * i + 3]
+            self.P = self.P + float(self.bias_prior[i]) ** 2 * (Ti @ Ti.T)
+            self.periodic = None
+            self.monitor.reset()
 
     def _reset_on_time_jump(self, body: np.ndarray) -> None:
         """A first stamp ``reset_on_backwards_s`` before the last epoch (a restarted bag or sim time)

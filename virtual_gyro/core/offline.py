@@ -19,6 +19,7 @@ import numpy as np
 from virtual_gyro.core.detector_protocol import Screener
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.restarts import restart_rows
 
 #: fewest samples for which :func:`fuse_all`'s ``screen_ahead`` forks (below, a fork costs more)
 SCREEN_AHEAD_MIN_SAMPLES = 200_000
@@ -224,7 +225,9 @@ def _fuse_sorted(engine: FusionEngine, series: Sequence, chunk_epochs: int, prog
     if ahead:
         chunk_epochs = min(chunk_epochs, SCREEN_AHEAD_CHUNK_EPOCHS)
     cuts = np.flatnonzero(np.diff(mg.body) != 0) + 1 if mg.epoch_starts is None else mg.epoch_starts[1:]
-    bounds = np.r_[0, cuts[chunk_epochs - 1::chunk_epochs], M]
+    gaps = restart_rows(mg.sensor, mg.body, engine.last_stamp)     # a restart starts a call
+    gap_starts = np.searchsorted(mg.body, mg.body[gaps], side='left')
+    bounds = np.r_[0, cuts[chunk_epochs - 1::chunk_epochs], gap_starts, M]
     bounds = np.unique(bounds)
     if ahead:
         return _fuse_screened_ahead(engine, mg, bounds, progress)

@@ -25,6 +25,7 @@ from virtual_gyro.core.faults.records import (
     SpikeTest,
     WindowTest,
 )
+from virtual_gyro.core.restarts import epoch_start, restart_rows
 
 
 class FaultDetector:
@@ -73,6 +74,7 @@ class FaultDetector:
         """The residual offset's prior variance σ_i² + Σ_{j≠i} σ_j²/(n−1)² (the reference is a mean
         of n−1 others) and the residual's largest variance λ_i (a bound over the active sets)."""
         n = self.n
+        self.sigma0 = sigma0
         s2 = sigma0 ** 2
         self.prior_var = s2 + (s2.sum() - s2) / max(n - 1, 1) ** 2
         top = np.linalg.eigvalsh(self.cov)[:, -1]
@@ -110,6 +112,7 @@ class FaultDetector:
         self.base_cnt = np.zeros(n)
         self.base_var = self.prior_var.copy()     # v_b: 0 once converged
         self.base_learnt = np.zeros(n, dtype=np.int64)   # its converging updates
+        self.t_screen = np.full(n, -1, dtype=np.int64)   # each sensor's latest screened stamp
         self.g_prev = np.full((n, 3), np.nan)
         self.rep = np.zeros(n, dtype=np.int64)
         self.sat_run = np.zeros(n, dtype=np.int64)
@@ -148,16 +151,45 @@ class FaultDetector:
         infl = np.zeros((M, 3))
         if not self.cfg.enabled or M == 0:
             return acc, infl
-        if M == self.n and self._quiet_epoch(sensor, body, raw, z, bad):   # the live steady state
+        gaps = restart_rows(sensor, body, self.t_screen)
+        starts = np.array([epoch_start(body, int(r)) for r in gaps], dtype=np.int64)
+        np.maximum.at(self.t_screen, sensor, body)
+        if (not gaps.size and M == self.n
+                and self._quiet_epoch(sensor, body, raw, z, bad)):   # the live steady state
             return acc, infl
         k0 = 0
         while k0 < M:
+            for r in gaps[starts == k0]:      # a stream gap: the sensor learns its offset again
+                self.restart(int(sensor[r]), int(body[r]))
             k1 = self._chunk_end(sensor, body, k0, M)
+            later = starts[starts > k0]
+            k1 = min(k1, int(later.min())) if later.size else k1
             blk = stages.samples(self, sensor, body, raw, z, bad, k0, k1)
             B = k1 - k0
             one_each = B <= self.n and len(set(blk.s.tolist())) == B
             k0 = (self._epoch if one_each else self._block)(blk, acc[k0:k1], infl, k0)
         return acc, infl
+
+    def restart(self, i: int, stamp: int) -> None:
+        """Sensor i restarted (core/restarts.py): its baseline learns again from the offset prior,
+        and so do the others' (i's new offset enters their references with weight ≈ 1/(n−1))."""
+        if self.prior_var[i] <= 0:
+            return
+        others = np.arange(self.n) != i
+        share = self.sigma0[i] ** 2 / max(self.n - 1, 1) ** 2
+        self.base_var[others] = np.maximum(self.base_var[others], share)
+        self.base_learnt[others] = 0
+        self.base_var[i] = self.prior_var[i]
+        self.base_learnt[i] = 0
+        self.base_cnt[i] = 0
+        # the windows hold residuals of the old offsets: they start again
+        self.ring[:] = 0.0
+        self.ring_m[:] = 0.0
+        self.rlen[:] = 0
+        self.rhead[:] = 0
+        self.rsum[:] = 0.0
+        self.rsum_m[:] = 0.0
+        self._log(stamp, i, 'restarted (stream gap): learning its offset again')
 
     def _chunk_end(self, sensor: np.ndarray, body: np.ndarray, k0: int, M: int) -> int:
         """End of the next chunk: whole epochs. A short call (a live node's one or few epochs) is cut
@@ -415,7 +447,7 @@ class FaultDetector:
             ring=self.ring.copy(), ring_m=self.ring_m.copy(), rlen=self.rlen.copy(), rhead=self.rhead.copy(),
             rsum=self.rsum.copy(), rsum_m=self.rsum_m.copy(),
             base=self.base.copy(), base_cnt=self.base_cnt.copy(), base_var=self.base_var.copy(),
-            base_learnt=self.base_learnt.copy(),
+            base_learnt=self.base_learnt.copy(), t_screen=self.t_screen.copy(),
             g_prev=self.g_prev.copy(), rep=self.rep.copy(), sat_run=self.sat_run.copy(),
             good_run=self.good_run.copy(), spike_hist=tuple(h.copy() for h in self.spike_hist),
             count=self.count.copy(), unisolated_alarms=int(self.unisolated_alarms),
@@ -445,6 +477,7 @@ class FaultDetector:
         self.base_cnt = state.base_cnt.copy()
         self.base_var = state.base_var.copy()
         self.base_learnt = state.base_learnt.copy()
+        self.t_screen = state.t_screen.copy()
         self.g_prev = state.g_prev.copy()
         self.rep = state.rep.copy()
         self.sat_run = state.sat_run.copy()

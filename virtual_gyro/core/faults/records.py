@@ -215,6 +215,7 @@ class DetectorState:
     base_cnt: np.ndarray
     base_var: np.ndarray     # (N,) the baseline's variance v_b while it converges (0 after)
     base_learnt: np.ndarray  # (N,) its converging updates so far
+    t_screen: np.ndarray     # (N,) each sensor's latest screened body stamp (restarts: core/restarts.py)
     g_prev: np.ndarray       # (N, 3) the previous raw reading (stuck test)
     rep: np.ndarray          # (N,) run lengths: repeats, saturated, consistent (readmission)
     sat_run: np.ndarray

@@ -60,3 +60,10 @@ def with_default_drift(cal: Calibration) -> tuple[Calibration, list[int]]:
         sensors[i] = replace(sensors[i], gyro=replace(
             g, random_walk=g.noise_density / DEFAULT_BIAS_TIME_CONSTANT_S))
     return replace(cal, sensors=sensors), missing
+
+
+def default_drift_warning(cal: Calibration, missing: list[int]) -> str:
+    """The warning of :func:`with_default_drift`, naming the sensors."""
+    who = 'every sensor' if len(missing) == cal.n else ', '.join(cal.sensors[i].name for i in missing)
+    return (f'calibration: no drift terms (K, B, R) for {who}: using K = '
+            f'N/{DEFAULT_BIAS_TIME_CONSTANT_S:g} s (a conservative default)')

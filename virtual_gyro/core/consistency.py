@@ -21,6 +21,7 @@ keeps the majority: core/faults).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,8 +63,10 @@ class SensorConsistency:
 class ConsistencyMonitor:
     """The running NIS and mean tests per sensor and for the array (see the module docstring)."""
 
-    def __init__(self, names: list[str]) -> None:
+    def __init__(self, names: list[str], on_warning: Callable[[str], None] | None = None) -> None:
+        """``names``: the sensors'; ``on_warning``: called with the misfit line when it is said."""
         self.names = list(names)
+        self.on_warning = on_warning
         self.n = len(names)
         self.bin_ns = int(round(BIN_S * 1e9))
         self.thr_mean = float(chi2_upper_quantile(np.array([3.0]), MEAN_PROBABILITY)[0])
@@ -78,6 +81,11 @@ class ConsistencyMonitor:
         self._acc = np.zeros((self.n, 5))    # per sensor: M, Σw (3), Σ|w|²
         self._moving = False
         self._recent: list[np.ndarray] = []     # the last MEAN_BINS still bins' sums
+
+    def health(self, i: int) -> dict:
+        """Sensor i's fields of the engine's SensorHealth: its misfit, last NIS and mean test."""
+        c = self.sensors[i]
+        return {'consistency': c.kind, 'consistency_nis': c.nis, 'consistency_mean': c.mean_stat}
 
     def push(self, stamp_ns: np.ndarray, white: np.ndarray, omega: np.ndarray) -> list[str]:
         """Feed epochs (stamps (E,), whitened innovations (E, N, 3), NaN where a sensor has no
@@ -130,6 +138,8 @@ class ConsistencyMonitor:
         if failing > self.n // 2:
             line += '; most sensors disagree with the model at once: the model is wrong, not the sensors'
         self.warned.append(line)
+        if self.on_warning is not None:
+            self.on_warning(line)
         return [line]
 
     def _judge(self, st: SensorConsistency, acc: np.ndarray, span: np.ndarray) -> bool:

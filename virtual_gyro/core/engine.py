@@ -22,31 +22,26 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 
+from virtual_gyro.core import calibration_defaults as defaults
 from virtual_gyro.core.accel_mean import AccelMean
 from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.calibration import Calibration, pool_noise_estimates
-from virtual_gyro.core.calibration_defaults import (
-    DEFAULT_BIAS_TIME_CONSTANT_S,
-    turn_on_bias_stddev,
-    with_default_drift,
-)
 from virtual_gyro.core.consistency import ConsistencyMonitor
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
-from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
+from virtual_gyro.core.fault_setup import make_fault_detector
+from virtual_gyro.core.faults import EXCLUDED, SUSPECT
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, run_periodic, update_with_inverse
 from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
-from virtual_gyro.core.ieee952 import FLICKER
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
-from virtual_gyro.core.restarts import restart_rows
+from virtual_gyro.core.restarts import regrow_bias, restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
 
@@ -78,29 +73,6 @@ class _Inflation(NamedTuple):
     before: np.ndarray        # (3,) the inflation in force before the call
 
 
-def make_fault_detector(cal: Calibration, params: FusionParams, model: Model,
-                        bias_prior: np.ndarray | None = None, defaulted: Sequence[int] = ()) -> FaultDetector:
-    """The fault detector of these parameters, calibration and model: the filter's per-sample white
-    noise N_w (N and Q, build_model), the calibrated drift over the baseline T_b,
-    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms), and the turn-on bias prior σ₀
-    (N,) rad/s (core/calibration_defaults.py; None: from the calibration and ``params``).
-    ``defaulted``: sensors without calibrated drift; their drift allowance is at least one
-    sample's white variance (an unknown drift and a step smaller than a sample's noise look alike)."""
-    if bias_prior is None:
-        bias_prior = turn_on_bias_stddev(cal, params.initial_bias_stddev)
-    tb = params.fault_baseline_s
-    B = np.array([s.gyro.bias_instability for s in cal.sensors])
-    Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
-    drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
-    rate = np.array([s.rate_hz for s in cal.sensors], float)
-    white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
-    for i in defaulted:
-        drift[i] = max(drift[i], float(np.max(np.diag(model.R[i]))))
-    return FaultDetector(model.rot, white, rate, drift,
-                         np.array([s.gyro.quantization for s in cal.sensors]), params.fault_config(),
-                         bias_prior=bias_prior)
-
-
 class FusionEngine(EngineOutputs):
     """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
 
@@ -114,11 +86,10 @@ class FusionEngine(EngineOutputs):
         calibration = params.apply(calibration)
         if params.pool_noise_estimates:
             calibration = pool_noise_estimates(calibration)
-        calibration, no_drift = with_default_drift(calibration)
+        calibration, no_drift = defaults.with_default_drift(calibration)
         self.cal = calibration
         self.params = params
-        #: (N,) rad/s: the turn-on bias prior σ₀ (core/calibration_defaults.py)
-        self.bias_prior = turn_on_bias_stddev(calibration, params.initial_bias_stddev)
+        self.bias_prior = defaults.turn_on_bias_stddev(calibration, params.initial_bias_stddev)   # σ₀ (N,)
         self.model: Model = build_model(
             calibration, params.omega_density(), mode=params.model_mode,
             initial_bias_stddev=float(self.bias_prior.max()),
@@ -163,13 +134,11 @@ class FusionEngine(EngineOutputs):
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
         self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
-        #: does the calibration fit? (core/consistency.py)
-        self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors])
+        self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors], self.warn)
         self.resets = 0
         self.warnings: list[str] = []
         if no_drift:
-            self.warn(f'calibration: no drift terms (K, B, R) for {_names(calibration, no_drift)}: '
-                      f'using K = N/{DEFAULT_BIAS_TIME_CONSTANT_S:g} s (a conservative default)')
+            self.warn(defaults.default_drift_warning(calibration, no_drift))
         #: offline input screening counts per sensor (fuse_all; never reset)
         self.input_counts = [dict.fromkeys(('bad_stamps', 'out_of_order', 'duplicates', 'restarts'), 0)
                              for _ in range(n)]
@@ -303,12 +272,11 @@ class FusionEngine(EngineOutputs):
 
     def _sensor_health(self, i: int) -> SensorHealth:
         s = self.cal.sensors[i]
-        c = self.consistency.sensors[i]
         nis = float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i] else float('nan')
         return SensorHealth(name=s.name, topic=s.topic, samples_used=int(self.samples_used[i]),
                             dropped=int(self.dropped[i]), last_stamp_ns=int(self.last_stamp[i]), nis=nis,
                             nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i),
-                            consistency=c.kind, consistency_nis=c.nis, consistency_mean=c.mean_stat)
+                            **self.consistency.health(i))
 
     def _filter_health(self) -> FilterHealth:
         m = self.model
@@ -350,16 +318,9 @@ class FusionEngine(EngineOutputs):
         return np.einsum('kab,kb->ka', self.gain_inverse[sensor], gyro - b) + b
 
     def _restart_biases(self, x: Samples) -> None:
-        """A sensor back after a stream gap (core/restarts.py: a power cycle, a new turn-on bias):
-        its bias covariance grows back by the prior, P += σ₀²·T_i T_iᵀ (T_i: its bias columns of
-        the state map), and the filter learns the new offset within seconds. Its share W_i·δ of
-        the common-mode bias c = Wβ enters ν, as the turn-on biases do at start-up (unobservable:
-        the zero-rate update removes it). Applied at the call's start (offline, fuse_all cuts its
-        chunks at the gaps)."""
-        rows = restart_rows(x.sensor, x.body, self.last_stamp)
-        for i in sorted(set(x.sensor[rows].tolist())):
-            Ti = self.model.T[:, 3 * i:3 * i + 3]
-            self.P = self.P + float(self.bias_prior[i]) ** 2 * (Ti @ Ti.T)
+        """A sensor back after a stream gap (core/restarts.py): its bias prior again, at the call's start."""
+        for i in sorted(set(x.sensor[restart_rows(x.sensor, x.body, self.last_stamp)].tolist())):
+            self.P = regrow_bias(self.P, self.model.T, i, float(self.bias_prior[i]))
             self.periodic = None
             self.monitor.reset()
 
@@ -499,8 +460,7 @@ class FusionEngine(EngineOutputs):
             lvl = levels.copy() if levels is not None else np.zeros(E, np.int64)
             self.recorder.append(EpochRecord(ep.stamp.copy(), lvl, Xr[1:].copy(), Plist))
         self._plist = Plist
-        for w in self.consistency.push(ep.stamp, self._white, Xr[1:, self.model.omega]):
-            self.warn(w)
+        self.consistency.push(ep.stamp, self._white, Xr[1:, self.model.omega])     # warns via self.warn
         if E and self.first_stamp is None:
             self.first_stamp = int(ep.stamp[0])
         return Xr, Pr
@@ -622,12 +582,6 @@ class FusionEngine(EngineOutputs):
 
 _EYE3 = np.eye(3)
 
-
-def _names(cal: Calibration, idx: list[int]) -> str:
-    """'every sensor' or the sensors' names, for a warning."""
-    if len(idx) == cal.n:
-        return 'every sensor'
-    return ', '.join(cal.sensors[i].name for i in idx)
 
 
 def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -33,3 +33,10 @@ def restart_rows(sensor: np.ndarray, body: np.ndarray, last_stamp: np.ndarray) -
 def epoch_start(body: np.ndarray, row: int) -> int:
     """The first row of the epoch (the run of equal body stamps) of ``row``."""
     return int(np.searchsorted(body, body[row], side='left'))
+
+
+def regrow_bias(P: np.ndarray, T: np.ndarray, i: int, sigma0: float) -> np.ndarray:
+    """P + σ₀²·T_i T_iᵀ: sensor i's bias (paper-state columns 3i..3i+2 of the state map T) back to
+    its turn-on prior."""
+    Ti = T[:, 3 * i:3 * i + 3]
+    return P + sigma0 ** 2 * (Ti @ Ti.T)

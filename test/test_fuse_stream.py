@@ -143,3 +143,23 @@ def test_backward_stamp_found_while_streaming_reads_whole(exe, tmp_path):
     assert _report_lines(tmp_path / 'whole') == _report_lines(tmp_path / 'streamed')
     assert len(list((tmp_path / 'streamed').glob('*.mcap'))) == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith('.')]   # no temporary left
+
+
+@pytest.mark.parametrize('profile', ['static', 'dynamic'])
+def test_without_truth_the_table_basis_is_the_whole_paths(exe, tmp_path, profile):
+    """No truth topic: a static recording streams, its table on the whole recording as the whole path
+    says (fusion_report.table_basis); one with motion is read whole, for its still stretches."""
+    cfg = SimulationConfig.from_dict({'duration_s': 20.0, 'sensor_count': 3, 'profile': profile})
+    sim = simulate_array(cfg, seed=7)
+    bag = tmp_path / profile
+    write_imu_bag(bag, sim.sensors, chunk_bytes=1 << 15)
+    cal = tmp_path / 'cal.yaml'
+    save_calibration(calibration_from_simulation(sim), cal)
+    r = _run(exe, bag, tmp_path / 'whole', cal)
+    assert r.returncode == 0, r.stderr
+    r = _run(exe, bag, tmp_path / 'streamed', cal, piece='500')
+    assert r.returncode == 0, r.stderr
+    fell_back = 'motion and no truth' in r.stderr
+    assert fell_back == (profile == 'dynamic'), r.stderr
+    assert _report_lines(tmp_path / 'whole') == _report_lines(tmp_path / 'streamed')
+    assert ('table: the whole recording (static' in r.stdout) == (profile == 'static'), r.stdout

@@ -26,20 +26,23 @@ from typing import NamedTuple
 
 import numpy as np
 
+from virtual_gyro.core import calibration_defaults as defaults
 from virtual_gyro.core.accel_mean import AccelMean
 from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.calibration import Calibration, conservative_calibration, pool_noise_estimates
+from virtual_gyro.core.consistency import ConsistencyMonitor
 from virtual_gyro.core.detector_protocol import Detector, Screener, ScreenInput
 from virtual_gyro.core.engine_health import EngineHealth, FilterHealth, SensorHealth
 from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
-from virtual_gyro.core.faults import EXCLUDED, SUSPECT, FaultDetector
+from virtual_gyro.core.fault_setup import make_fault_detector
+from virtual_gyro.core.faults import EXCLUDED, SUSPECT
 from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, predict, run_periodic, update_with_inverse
 from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
-from virtual_gyro.core.gain_residual import GainResidual, fault_config, gain_noise
-from virtual_gyro.core.ieee952 import FLICKER
+from virtual_gyro.core.gain_residual import GainResidual, gain_noise
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
+from virtual_gyro.core.restarts import regrow_bias, restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
 
@@ -71,22 +74,6 @@ class _Inflation(NamedTuple):
     before: np.ndarray        # (3,) the inflation in force before the call
 
 
-def make_fault_detector(cal: Calibration, params: FusionParams, model: Model) -> FaultDetector:
-    """The fault detector of these parameters, calibration and model: the filter's per-sample white
-    noise N_w (N and Q, build_model) and the calibrated drift over the baseline T_b,
-    K_eff²·T_b + 2·(2 ln2/π)·B² + (R·T_b)² (IEEE Std 952 terms). The motion allowance's scale-factor
-    tolerance: from the calibrated residual gain error when there is one (core/gain_residual.py),
-    else ``fault_scale_factor_tolerance``."""
-    tb = params.fault_baseline_s
-    B = np.array([s.gyro.bias_instability for s in cal.sensors])
-    Rr = np.array([s.gyro.rate_ramp for s in cal.sensors])
-    drift = (model.K_eff ** 2 * tb + 2 * FLICKER * B ** 2 + (Rr * tb) ** 2).max(axis=1)
-    rate = np.array([s.rate_hz for s in cal.sensors], float)
-    white = np.sqrt(np.einsum('naa->na', model.R) / rate[:, None])
-    return FaultDetector(model.rot, white, rate, drift,
-                         np.array([s.gyro.quantization for s in cal.sensors]), fault_config(cal, params))
-
-
 class FusionEngine(EngineOutputs):
     """Asynchronous sequential Kalman fusion of N gyros (see the module docstring)."""
 
@@ -100,11 +87,13 @@ class FusionEngine(EngineOutputs):
         calibration = conservative_calibration(params.apply(calibration))   # unresolved: the bound
         if params.pool_noise_estimates:
             calibration = pool_noise_estimates(calibration)
+        calibration, no_drift = defaults.with_default_drift(calibration)
         self.cal = calibration
         self.params = params
+        self.bias_prior = defaults.turn_on_bias_stddev(calibration, params.initial_bias_stddev)   # σ₀ (N,)
         self.model: Model = build_model(
             calibration, params.omega_density(), mode=params.model_mode,
-            initial_bias_stddev=params.initial_bias_stddev,
+            initial_bias_stddev=float(self.bias_prior.max()),
             initial_rate_stddev=params.initial_rate_stddev,
             fold_bias_instability=params.fold_bias_instability, rate_model=params.rate_model,
             drive_density=(params.drive_density() if params.drive_density() is not None
@@ -148,9 +137,12 @@ class FusionEngine(EngineOutputs):
         self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
-        self.faults: Detector = make_fault_detector(calibration, params, m)
+        self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
+        self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors], self.warn)
         self.resets = 0
         self.warnings: list[str] = []
+        if no_drift:
+            self.warn(defaults.default_drift_warning(calibration, no_drift))
         #: offline input screening counts per sensor (fuse_all; never reset)
         self.input_counts = [dict.fromkeys(('bad_stamps', 'out_of_order', 'duplicates', 'restarts'), 0)
                              for _ in range(n)]
@@ -195,6 +187,7 @@ class FusionEngine(EngineOutputs):
         self.nonfinite = np.zeros(n, dtype=np.int64)
         self.inflation = np.zeros(3)
         self.faults.reset()
+        self.consistency.reset()
         if self.adapter is not None:
             self.adapter.reset()
         if self.lag is not None:
@@ -242,6 +235,7 @@ class FusionEngine(EngineOutputs):
         screening ahead); one that raises leaves the filter and its counters as they were."""
         x = self._samples(sensor, stamp_ns, gyro, accel)
         self._reset_on_time_jump(x.body)
+        self._restart_biases(x)
         t_prev = self.t_last
         x, ref_t, infl = self._select(x, screener)
         self.samples_used += np.bincount(x.sensor, minlength=self.n)
@@ -286,7 +280,8 @@ class FusionEngine(EngineOutputs):
         nis = float(self.nis_sum[i] / (3 * self.nis_cnt[i])) if self.nis_cnt[i] else float('nan')
         return SensorHealth(name=s.name, topic=s.topic, samples_used=int(self.samples_used[i]),
                             dropped=int(self.dropped[i]), last_stamp_ns=int(self.last_stamp[i]), nis=nis,
-                            nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i))
+                            nonfinite=int(self.nonfinite[i]), **self.input_counts[i], **self.faults.health(i),
+                            **self.consistency.health(i))
 
     def _filter_health(self) -> FilterHealth:
         m = self.model
@@ -303,7 +298,9 @@ class FusionEngine(EngineOutputs):
             unisolated_fault=det.unisolated, unisolated_alarms=int(det.unisolated_alarms),
             excluded_sensors=[names[i] for i in range(self.n) if det.status[i] == EXCLUDED],
             suspect_sensors=[names[i] for i in range(self.n) if det.status[i] == SUSPECT],
-            resets=int(self.resets), warnings=list(self.warnings[-10:]),
+            resets=int(self.resets), consistency=self.consistency.array.kind,
+            consistency_nis=self.consistency.array.nis,
+            consistency_warnings=list(self.consistency.warned), warnings=list(self.warnings[-10:]),
             fault_events=[f'{t} {names[i]}: {w}' for t, i, w in det.events[-10:]])
 
     # ------------------------------------------------------------------ samples
@@ -324,6 +321,13 @@ class FusionEngine(EngineOutputs):
             return gyro
         b = self.gyro_bias[sensor]
         return np.einsum('kab,kb->ka', self.gain_inverse[sensor], gyro - b) + b
+
+    def _restart_biases(self, x: Samples) -> None:
+        """A sensor back after a stream gap (core/restarts.py): its bias prior again, at the call's start."""
+        for i in sorted(set(x.sensor[restart_rows(x.sensor, x.body, self.last_stamp)].tolist())):
+            self.P = regrow_bias(self.P, self.model.T, i, float(self.bias_prior[i]))
+            self.periodic = None
+            self.monitor.reset()
 
     def _reset_on_time_jump(self, body: np.ndarray) -> None:
         """A first stamp ``reset_on_backwards_s`` before the last epoch (a restarted bag or sim time)
@@ -429,6 +433,7 @@ class FusionEngine(EngineOutputs):
         mv = moving.tolist() if moving is not None else [False] * E
         keep_p = self.recorder is not None or self.lag is not None
         lv = levels.tolist() if levels is not None else None
+        self._white = np.full((E, self.n, 3), np.nan)      # whitened innovations (core/consistency.py)
         e = 0
         while e < E:
             if lv is not None and lv[e] != self.level:     # a new bandwidth: new gains
@@ -446,7 +451,7 @@ class FusionEngine(EngineOutputs):
                 self.monitor.reset()
             s0, sz = starts_l[e], size_l[e]
             jv = jitter_var[s0:s0 + sz] if jit is not None and jit[e] else None
-            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv, mv[e])
+            self._exact_epoch(mask_l[e], dt_l[e], y[s0:s0 + sz].reshape(-1), sz, fast, jv, mv[e], e)
             Xr[e + 1] = self.x
             Pr[e + 1] = self.P[om, om]
             if keep_p:
@@ -457,6 +462,7 @@ class FusionEngine(EngineOutputs):
             lvl = levels.copy() if levels is not None else np.zeros(E, np.int64)
             self.recorder.append(EpochRecord(ep.stamp.copy(), lvl, Xr[1:].copy(), Plist))
         self._plist = Plist
+        self.consistency.push(ep.stamp, self._white, Xr[1:, self.model.omega])     # warns via self.warn
         if E and self.first_stamp is None:
             self.first_stamp = int(ep.stamp[0])
         return Xr, Pr
@@ -466,7 +472,8 @@ class FusionEngine(EngineOutputs):
         """Epochs [e, e + run) on the frozen periodic gains (:func:`~.filter.run_periodic`)."""
         per = self.periodic
         om = self.model.out
-        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n)
+        X, ns, nc = run_periodic(per, self.x, self.phase, y, starts[e:e + run], self.n,
+                                 self._white[e:e + run])
         Xr[e + 1:e + 1 + run] = X
         p = per.p
         Pww = np.stack([P[om, om] for P in per.P_post])   # out block
@@ -484,7 +491,7 @@ class FusionEngine(EngineOutputs):
         self.fast_epochs += run
 
     def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool,
-                     jitter_var: np.ndarray | None = None, moving: bool = False) -> None:
+                     jitter_var: np.ndarray | None = None, moving: bool = False, e: int = 0) -> None:
         """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
         samples ``y`` (their stamp jitter σ_t² and, ``moving``, the residual gain error in the
         noise), the NIS, and the convergence check that enters the fast path (not with either
@@ -502,6 +509,7 @@ class FusionEngine(EngineOutputs):
             R, fast = self.gain_residual.add(R, sens, self.x[om], self.P[om, om]), False
         self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
         blocks = self._count_nis(sens, sz, nu, S, Sinv)
+        self._white[e, list(sens)] = np.einsum('ka,kab->kb', nu.reshape(-1, 3), np.linalg.cholesky(blocks))
         self.exact_epochs += 1
         if fast:
             per = self.monitor.push((dt_ns, mask), (sens, K, H, blocks, self.P, Phi), self.P)
@@ -575,6 +583,7 @@ class FusionEngine(EngineOutputs):
 
 
 _EYE3 = np.eye(3)
+
 
 
 def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:

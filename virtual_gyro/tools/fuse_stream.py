@@ -30,8 +30,10 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.core.stillness import majority, still_intervals
 from virtual_gyro.core.stream_merge import NeedsWholeRecord, Piece, StreamMerger
 from virtual_gyro.errors import UserError
+from virtual_gyro.tools.fusion_report import STATIC_FRACTION, TableBasis
 from virtual_gyro.tools.report_stream import ErrorFeed, RowAccumulator, TruthTrack
 
 #: the fewest messages (inputs and truth) for which fuse_bag streams (about 10 min of 16 × 100 Hz)
@@ -93,6 +95,10 @@ class _Run:
         self.frow = RowAccumulator('fused', dt, err)
         self.feeds = [ErrorFeed(r) for r in self.rows + [self.frow]] if err else []
         self.frames: list[str | None] = [None] * len(cal.sensors)
+        #: without a truth: each sensor's still runs, piece by piece, and the body-stamp span (the
+        #: table's basis, fusion_report.table_basis)
+        self.still: list[list[tuple[int, int]]] = [[] for _ in cal.sensors]
+        self.span: list[int] = []
         self.warn_at = 0
         self.buffer: list[EstimateBatch] = []
         self.buffered = 0
@@ -129,13 +135,26 @@ class _Run:
                 raise UserError(f'{self.args.inp}: no fused estimate (no sample of the reference sensor '
                                 f'{ref})')
             self._flush()
+            basis = self._basis()          # (may still send the run to the whole path)
         self.progress(self.total, self.total)
         timer('stream (read, filter, write)')
         self._rate_warnings()
         cover = {'fused': self.feeds[-1].coverage()} if self.feeds else {}
         write_report(self.args, ReportInput(self.engine, [r.stats() for r in self.rows], [self.frow.stats()],
-                                            self.estimates, self.elapsed, cover))
+                                            self.estimates, self.elapsed, cover, basis))
         timer('report')
+
+    def _basis(self) -> str:
+        """What the table measured: the error against the truth, or a static recording's whole
+        (fusion_report.table_basis); a recording with motion and no truth is read whole instead,
+        for its still stretches (NeedsWholeRecord)."""
+        if self.truth_topic:
+            return TableBasis('truth').note()
+        iv = majority(self.still)
+        frac = sum(b - a for a, b in iv) / max(self.span[1] - self.span[0], 1) if self.span else 0.0
+        if frac < STATIC_FRACTION:
+            raise NeedsWholeRecord('motion and no truth: the table takes the still stretches')
+        return TableBasis('whole').note()
 
     def _piece(self, series: list[ImuSeries | None], truth: ImuSeries | None) -> None:
         self._note_frames(series)
@@ -149,10 +168,13 @@ class _Run:
                 continue
             pieces.append(Piece(s.stamp_ns, s.gyro, s.accel))
             yb = (s.gyro - eng.gyro_bias[i]) @ eng.model.rot[i].T
+            body = np.asarray(s.stamp_ns, np.int64) + eng.offsets_ns[i]
             if self.truth is not None:
-                self.feeds[i].push(np.asarray(s.stamp_ns, np.int64) + eng.offsets_ns[i], yb, self.truth)
+                self.feeds[i].push(body, yb, self.truth)
             else:
                 self.rows[i].add(yb)
+                self.still[i] += still_intervals(body, yb)
+                self.span = [min(self.span[:1] + [int(body[0])]), max(self.span[1:] + [int(body[-1])])]
         self._estimates(self._filter(self.merger.push(pieces)))
         if self.truth is not None:
             floors = [f.oldest() for f in self.feeds]

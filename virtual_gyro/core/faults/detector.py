@@ -25,6 +25,7 @@ from virtual_gyro.core.faults.records import (
     SpikeTest,
     WindowTest,
 )
+from virtual_gyro.core.restarts import epoch_start, restart_rows
 
 
 class FaultDetector:
@@ -32,11 +33,18 @@ class FaultDetector:
 
     BLOCK = 8192
 
+    #: the baseline counts as converged after this many windows of samples: its variance is then
+    #: ≤ 10 % of the window mean's (C/W + m̄²), and is left out (the steady state's C/(2·n_b) stays)
+    CONVERGED_WINDOWS = 10
+
     def __init__(self, rot: np.ndarray, noise_density: np.ndarray, rate_hz: np.ndarray,
-                 drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig) -> None:
+                 drift_var: np.ndarray, quantization: np.ndarray, cfg: FaultConfig,
+                 bias_prior: np.ndarray | None = None) -> None:
         """rot (N,3,3) sensor→body; noise_density (N,3) the white density N_w (rad/s/√Hz: the
         per-sample variance is N_w²·rate); rate_hz (N,); drift_var (N,)
-        the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad)."""
+        the calibrated bias-drift variance over the baseline (rad²/s²); quantization (N,3) Q (rad);
+        bias_prior (N,) rad/s: the 1σ of each sensor's offset not in the calibration (the turn-on
+        bias prior; None = 0, every offset calibrated)."""
         self.cfg = cfg
         n = self.n = rot.shape[0]
         self.rot = rot
@@ -59,11 +67,30 @@ class FaultDetector:
                                             np.log(np.clip(prep, 1e-300, 0.999999))) + 1, 1e9)
             self.stuck_k = np.maximum(10, k).astype(np.int64)
         self._cache: dict[bytes, Entry] = {}
+        self._bias_prior(np.zeros(n) if bias_prior is None else np.asarray(bias_prior, float))
         self.reset()
+
+    def _bias_prior(self, sigma0: np.ndarray) -> None:
+        """The residual offset's prior variance σ_i² + Σ_{j≠i} σ_j²/(n−1)² (the reference is a mean
+        of n−1 others) and the residual's largest variance λ_i (a bound over the active sets)."""
+        n = self.n
+        self.sigma0 = sigma0
+        s2 = sigma0 ** 2
+        self.prior_var = s2 + (s2.sum() - s2) / max(n - 1, 1) ** 2
+        top = np.linalg.eigvalsh(self.cov)[:, -1]
+        self.lam = top + top.max()
+        self.n_conv = self.CONVERGED_WINDOWS * self.cfg.window_samples
+
+        self.v_conv = self.lam / self.n_conv
+
+    def converged(self) -> bool:
+        """Every baseline has converged (or no offset is unknown): the tests take no v_b."""
+        return not bool(self.base_var.any())
 
     def reset(self) -> None:
         n = self.n
         self.status = np.zeros(n, dtype=np.int64)
+        self.kept = np.zeros(n, dtype=bool)     # suspect because most would be excluded ('model')
         self.reason = [''] * n
         self.since = np.full(n, -1, dtype=np.int64)
         self.exclusions = np.zeros(n, dtype=np.int64)
@@ -83,6 +110,9 @@ class FaultDetector:
         self.rsum_m = np.zeros(n)
         self.base = np.zeros((n, 3))
         self.base_cnt = np.zeros(n)
+        self.base_var = self.prior_var.copy()     # v_b: 0 once converged
+        self.base_learnt = np.zeros(n, dtype=np.int64)   # its converging updates
+        self.t_screen = np.full(n, -1, dtype=np.int64)   # each sensor's latest screened stamp
         self.g_prev = np.full((n, 3), np.nan)
         self.rep = np.zeros(n, dtype=np.int64)
         self.sat_run = np.zeros(n, dtype=np.int64)
@@ -107,7 +137,7 @@ class FaultDetector:
     @property
     def unisolated(self) -> str:
         """'' or the test of a fault detected but not isolated (a 'suspect' sensor)."""
-        r = sorted({self.reason[i] for i in range(self.n) if self.status[i] == SUSPECT})
+        r = sorted({self.reason[i] for i in range(self.n) if self.status[i] == SUSPECT and not self.kept[i]})
         return ', '.join(r)
 
     def screen(self, sensor: np.ndarray, body: np.ndarray, raw: np.ndarray, z: np.ndarray,
@@ -121,16 +151,45 @@ class FaultDetector:
         infl = np.zeros((M, 3))
         if not self.cfg.enabled or M == 0:
             return acc, infl
-        if M == self.n and self._quiet_epoch(sensor, body, raw, z, bad):   # the live steady state
+        gaps = restart_rows(sensor, body, self.t_screen)
+        starts = np.array([epoch_start(body, int(r)) for r in gaps], dtype=np.int64)
+        np.maximum.at(self.t_screen, sensor, body)
+        if (not gaps.size and M == self.n
+                and self._quiet_epoch(sensor, body, raw, z, bad)):   # the live steady state
             return acc, infl
         k0 = 0
         while k0 < M:
+            for r in gaps[starts == k0]:      # a stream gap: the sensor learns its offset again
+                self.restart(int(sensor[r]), int(body[r]))
             k1 = self._chunk_end(sensor, body, k0, M)
+            later = starts[starts > k0]
+            k1 = min(k1, int(later.min())) if later.size else k1
             blk = stages.samples(self, sensor, body, raw, z, bad, k0, k1)
             B = k1 - k0
             one_each = B <= self.n and len(set(blk.s.tolist())) == B
             k0 = (self._epoch if one_each else self._block)(blk, acc[k0:k1], infl, k0)
         return acc, infl
+
+    def restart(self, i: int, stamp: int) -> None:
+        """Sensor i restarted (core/restarts.py): its baseline learns again from the offset prior,
+        and so do the others' (i's new offset enters their references with weight ≈ 1/(n−1))."""
+        if self.prior_var[i] <= 0:
+            return
+        others = np.arange(self.n) != i
+        share = self.sigma0[i] ** 2 / max(self.n - 1, 1) ** 2
+        self.base_var[others] = np.maximum(self.base_var[others], share)
+        self.base_learnt[others] = 0
+        self.base_var[i] = self.prior_var[i]
+        self.base_learnt[i] = 0
+        self.base_cnt[i] = 0
+        # the windows hold residuals of the old offsets: they start again
+        self.ring[:] = 0.0
+        self.ring_m[:] = 0.0
+        self.rlen[:] = 0
+        self.rhead[:] = 0
+        self.rsum[:] = 0.0
+        self.rsum_m[:] = 0.0
+        self._log(stamp, i, 'restarted (stream gap): learning its offset again')
 
     def _chunk_end(self, sensor: np.ndarray, body: np.ndarray, k0: int, M: int) -> int:
         """End of the next chunk: whole epochs. A short call (a live node's one or few epochs) is cut
@@ -171,9 +230,9 @@ class FaultDetector:
         res = stages.residuals(blk, gat)
         mo = stages.motion_allowance(self, res, blk.t, self.ref_last[s], self.tref_last[s])
         cov = stages.covariances(self, s, res, mo)
-        bprev = self.base[s]
-        spk = stages.spike_test(self, use, res, cov, bprev)
-        win = stages.window_epoch(self, blk, a, res, mo, cov, bprev, spk)
+        base = stages.baseline_epoch(self, s)
+        spk = stages.spike_test(self, use, res, cov, mo, base)
+        win = stages.window_epoch(self, blk, a, res, mo, cov, base, spk)
         st = self.status[s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win,
@@ -195,9 +254,9 @@ class FaultDetector:
         pref, ptim = stages.previous_ref_block(self, blk, res, idx)
         mo = stages.motion_allowance(self, res, blk.t, pref, ptim)
         cov = stages.covariances(self, blk.s, res, mo)
-        bprev = stages.baseline_block(self, blk, a, res, cov, idx)
-        spk = stages.spike_test(self, use, res, cov, bprev)
-        win = stages.window_block(self, blk, a, res, mo, cov, bprev, spk, idx)
+        base = stages.baseline_block(self, blk, a, res, cov, mo, idx)
+        spk = stages.spike_test(self, use, res, cov, mo, base)
+        win = stages.window_block(self, blk, a, res, mo, cov, base, spk, idx)
         st = self.status[blk.s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win, stages.good_runs_block(self, good, idx))
@@ -213,7 +272,7 @@ class FaultDetector:
         cfg = self.cfg
         n = self.n
         if (n < 3 or t[0] != t[-1] or bool(bad.any()) or bool(self.status.any())
-                or not bool(self.seen.all())):
+                or not bool(self.seen.all()) or not self.converged()):
             return False
         if cfg.gyro_range is not None and bool((np.abs(g) >= cfg.gyro_range).any()):
             return False
@@ -298,6 +357,7 @@ class FaultDetector:
         elif dec.kind == 'readmit':
             self._log(stamp, i, 'readmitted' if self.status[i] == EXCLUDED else 'consistent again')
             self.status[i] = OK
+            self.kept[i] = False
             self.reason[i] = ''
             self.since[i] = -1
             self.good_run[i] = 0
@@ -306,6 +366,16 @@ class FaultDetector:
             self._exclude(i, stamp, dec.kind)
 
     def _exclude(self, i: int, stamp: int, why: str) -> None:
+        if why in ('spikes', 'bias') and int(np.sum(self.status == EXCLUDED)) + 1 > (self.n - 1) // 2:
+            # most of the array would be out for a statistical test: the model is wrong, not the
+            # sensors. Kept as suspect (its covariance inflated), readmitted as a suspect is.
+            self.status[i] = SUSPECT
+            self.reason[i] = 'model'
+            self.kept[i] = True
+            self.since[i] = stamp
+            self.good_run[i] = 0
+            self._log(stamp, i, f'kept ({why}): most sensors would be excluded, the model does not fit')
+            return
         self.status[i] = EXCLUDED
         self.reason[i] = why
         self.since[i] = stamp
@@ -369,13 +439,15 @@ class FaultDetector:
         """Everything :meth:`screen` learned (status, counters, events, windows, baselines), copied:
         for :meth:`import_state` in another process (screen_ahead)."""
         return DetectorState(
-            status=self.status.copy(), reason=tuple(self.reason), since=self.since.copy(),
+            status=self.status.copy(), kept=self.kept.copy(), reason=tuple(self.reason),
+            since=self.since.copy(),
             exclusions=self.exclusions.copy(), rejected=self.rejected.copy(), saturated=self.saturated.copy(),
             z_last=self.z_last.copy(), t_last=self.t_last.copy(), seen=self.seen.copy(),
             ref_last=self.ref_last.copy(), tref_last=self.tref_last.copy(),
             ring=self.ring.copy(), ring_m=self.ring_m.copy(), rlen=self.rlen.copy(), rhead=self.rhead.copy(),
             rsum=self.rsum.copy(), rsum_m=self.rsum_m.copy(),
-            base=self.base.copy(), base_cnt=self.base_cnt.copy(),
+            base=self.base.copy(), base_cnt=self.base_cnt.copy(), base_var=self.base_var.copy(),
+            base_learnt=self.base_learnt.copy(), t_screen=self.t_screen.copy(),
             g_prev=self.g_prev.copy(), rep=self.rep.copy(), sat_run=self.sat_run.copy(),
             good_run=self.good_run.copy(), spike_hist=tuple(h.copy() for h in self.spike_hist),
             count=self.count.copy(), unisolated_alarms=int(self.unisolated_alarms),
@@ -384,6 +456,7 @@ class FaultDetector:
     def import_state(self, state: DetectorState) -> None:
         """Take over (a copy of) the state of :meth:`export_state` of a detector of the same configuration."""
         self.status = state.status.copy()
+        self.kept = state.kept.copy()
         self.reason = list(state.reason)
         self.since = state.since.copy()
         self.exclusions = state.exclusions.copy()
@@ -402,6 +475,9 @@ class FaultDetector:
         self.rsum_m = state.rsum_m.copy()
         self.base = state.base.copy()
         self.base_cnt = state.base_cnt.copy()
+        self.base_var = state.base_var.copy()
+        self.base_learnt = state.base_learnt.copy()
+        self.t_screen = state.t_screen.copy()
         self.g_prev = state.g_prev.copy()
         self.rep = state.rep.copy()
         self.sat_run = state.sat_run.copy()

@@ -44,8 +44,8 @@ from virtual_gyro.core.model import calibration_from_simulation  # noqa: E402
 from virtual_gyro.core.series import ImuSeries  # noqa: E402
 from virtual_gyro.core.simulator import SimulatedArray, SimulationConfig, simulate_array  # noqa: E402
 from virtual_gyro.core.units import from_si, to_si  # noqa: E402
-from virtual_gyro.tools.fuse_bag import interp_truth  # noqa: E402
 from virtual_gyro.tools.fusion_report import SeriesStats, series_stats  # noqa: E402
+from virtual_gyro.tools.report_rows import interp_truth  # noqa: E402
 
 DEG_H = float(to_si(1.0, 'deg_per_h'))
 REALDATA = ROOT.parent / 'shared' / 'realdata'

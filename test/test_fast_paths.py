@@ -21,7 +21,7 @@ from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.io.bag import read_imu_bag, read_vector3_bag, write_imu_bag
 from virtual_gyro.io.rosbag2.typeinfo import TYPE_INFO
-from virtual_gyro.tools.fuse_bag import interp_truth
+from virtual_gyro.tools.report_rows import interp_truth
 
 
 @pytest.fixture(scope='module')
@@ -154,7 +154,7 @@ def test_interp_truth_shortcut(sim) -> None:
 
 @pytest.mark.parametrize('fork', [True, False])
 def test_input_rows_in_a_child_are_the_same(sim, monkeypatch, fork) -> None:
-    from virtual_gyro.tools.fuse_bag import input_rows, start_input_rows
+    from virtual_gyro.tools.report_rows import input_rows, start_input_rows
     s, cal = sim
     if not fork:
         monkeypatch.setenv('VG_NO_FORK', '1')

@@ -43,7 +43,7 @@ from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionP
 from virtual_gyro.core.gain_residual import GainResidual, gain_noise
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
 from virtual_gyro.core.restarts import regrow_bias, restart_rows
-from virtual_gyro.core.sample_order import OrderState, Samples, order_check, screened_rows
+from virtual_gyro.core.sample_order import OrderState, Samples, order_check, rotate_samples, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
 
 
@@ -240,7 +240,7 @@ class FusionEngine(EngineOutputs):
         x, ref_t, infl = self._select(x, screener)
         self.samples_used += np.bincount(x.sensor, minlength=self.n)
         y = x.gyro - self.gyro_bias[x.sensor]
-        acc_body = _rotate(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
+        acc_body = rotate_samples(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
         ep = self._epochs(x)
         self._level_before = self.level
         levels = self._levels(x, y, ep)
@@ -367,7 +367,7 @@ class FusionEngine(EngineOutputs):
 
     def _screen_input(self, x: Samples, fin: np.ndarray) -> ScreenInput:
         """The detector's arguments: z = R_i (y − b_i) in the body frame; NaN/Inf rows flagged bad."""
-        z = _rotate(self.model.rot, x.sensor, x.gyro - self.gyro_bias[x.sensor])
+        z = rotate_samples(self.model.rot, x.sensor, x.gyro - self.gyro_bias[x.sensor])
         return ScreenInput(x.sensor, x.body, x.gyro, z, ~fin)
 
     def _count_drops(self, sensor: np.ndarray, keep: np.ndarray, fin: np.ndarray) -> None:
@@ -408,7 +408,7 @@ class FusionEngine(EngineOutputs):
         """The bandwidth level in force at each epoch (core/bandwidth.py), None when fixed."""
         if self.adapter is None:
             return None
-        return self.adapter.levels_at(x.sensor, x.body, _rotate(self.model.rot, x.sensor, y), ep.stamp)
+        return self.adapter.levels_at(x.sensor, x.body, rotate_samples(self.model.rot, x.sensor, y), ep.stamp)
 
     def _filter_epochs(self, ep: _Epochs, y: np.ndarray, levels: np.ndarray | None = None,
                        jitter_var: np.ndarray | None = None, moving: np.ndarray | None = None
@@ -580,23 +580,3 @@ class FusionEngine(EngineOutputs):
             ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
-
-
-_EYE3 = np.eye(3)
-
-
-
-def _rotate(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """rot[sensor[k]] @ v[k] for every sample: one einsum for a few samples (a live epoch), one
-    matrix product per sensor for many (an offline block)."""
-    n = rot.shape[0]
-    if sensor.size <= 4 * n:
-        return np.einsum('kab,kb->ka', rot[sensor], v)
-    ident = [bool((rot[i] == _EYE3).all()) for i in range(n)]
-    if all(ident):          # an array mounted alike (the usual board): nothing to turn
-        return v.copy()
-    out = np.empty_like(v)
-    for i in range(n):
-        sel = sensor == i
-        out[sel] = v[sel] if ident[i] else v[sel] @ rot[i].T
-    return out

@@ -69,3 +69,22 @@ def finite_rows(gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
     short last axis are several times slower)."""
     f = np.isfinite(gyro) & np.isfinite(accel)
     return f[:, 0] & f[:, 1] & f[:, 2]
+
+
+_EYE3 = np.eye(3)
+
+
+def rotate_samples(rot: np.ndarray, sensor: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rot[sensor[k]] @ v[k] for every sample: one einsum for a few samples (a live epoch), one
+    matrix product per sensor for many (an offline block)."""
+    n = rot.shape[0]
+    if sensor.size <= 4 * n:
+        return np.einsum('kab,kb->ka', rot[sensor], v)
+    ident = [bool((rot[i] == _EYE3).all()) for i in range(n)]
+    if all(ident):          # an array mounted alike (the usual board): nothing to turn
+        return v.copy()
+    out = np.empty_like(v)
+    for i in range(n):
+        sel = sensor == i
+        out[sel] = v[sel] if ident[i] else v[sel] @ rot[i].T
+    return out

@@ -53,6 +53,10 @@ def unhandled(args: argparse.Namespace) -> str | None:
     return None
 
 
+#: s of each sensor's samples carried into the next piece's still-run detection (its runs need ≥ 3 s)
+STILL_CARRY_S = 10.0
+
+
 def fuse_streamed(args: argparse.Namespace, cal: Calibration, params: FusionParams, timer) -> bool:
     """Fuse, write and report piece by piece; False (nothing written) where the whole path is needed."""
     from virtual_gyro.io.bag import list_imu_topics, streams
@@ -98,6 +102,7 @@ class _Run:
         #: without a truth: each sensor's still runs, piece by piece, and the body-stamp span (the
         #: table's basis, fusion_report.table_basis)
         self.still: list[list[tuple[int, int]]] = [[] for _ in cal.sensors]
+        self.still_tail = [(np.zeros(0, np.int64), np.zeros((0, 3))) for _ in cal.sensors]
         self.span: list[int] = []
         self.warn_at = 0
         self.buffer: list[EstimateBatch] = []
@@ -144,6 +149,21 @@ class _Run:
                                             self.estimates, self.elapsed, cover, basis))
         timer('report')
 
+    def _stillness(self, i: int, body: np.ndarray, yb: np.ndarray) -> None:
+        """Sensor i's still runs (core/stillness.py) on its last STILL_CARRY_S and this piece, joined
+        to the runs found so far: a run across a piece boundary is found whole."""
+        tb, ty = self.still_tail[i]
+        t, y = np.concatenate([tb, body]), np.concatenate([ty, yb])
+        for a, b in still_intervals(t, y):
+            runs = self.still[i]
+            if runs and a <= runs[-1][1]:
+                runs[-1] = (min(runs[-1][0], a), max(runs[-1][1], b))
+            else:
+                runs.append((a, b))
+        keep = t >= t[-1] - round(STILL_CARRY_S * 1e9)
+        self.still_tail[i] = (t[keep], y[keep])
+        self.span = [min(self.span[:1] + [int(t[0])]), max(self.span[1:] + [int(t[-1])])]
+
     def _basis(self) -> str:
         """What the table measured: the error against the truth, or a static recording's whole
         (fusion_report.table_basis); a recording with motion and no truth is read whole instead,
@@ -173,8 +193,7 @@ class _Run:
                 self.feeds[i].push(body, yb, self.truth)
             else:
                 self.rows[i].add(yb)
-                self.still[i] += still_intervals(body, yb)
-                self.span = [min(self.span[:1] + [int(body[0])]), max(self.span[1:] + [int(body[-1])])]
+                self._stillness(i, body, yb)
         self._estimates(self._filter(self.merger.push(pieces)))
         if self.truth is not None:
             floors = [f.oldest() for f in self.feeds]

@@ -101,7 +101,7 @@ class RowAccumulator:
 
 class TruthTrack:
     """The /truth/imu samples read so far (back to the oldest query still to come), linearly
-    interpolated as :func:`fuse_bag.interp_truth` does over the whole topic."""
+    interpolated as :func:`report_rows.interp_truth` does over the whole topic."""
 
     def __init__(self) -> None:
         self.t0: int | None = None

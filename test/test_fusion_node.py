@@ -538,8 +538,9 @@ def test_shipped_config_and_launch_file():
     params = yaml.safe_load(text)['/**']['ros__parameters']
     assert set(NODE_PARAMS) <= set(params)
     commented = set(re.findall(r'^\s*#\s*(\w+):', text, re.M))
-    for f in dataclasses.fields(FusionParams):
-        assert f.name in params or f.name in commented, f.name
+    keys = set(params) | commented
+    for f in dataclasses.fields(FusionParams):     # (or its key in datasheet units, e.g. *_deg_per_s)
+        assert f.name in keys or any(k.startswith(f.name + '_') for k in keys), f.name
     filt = {k: v for k, v in params.items() if k in {f.name for f in dataclasses.fields(FusionParams)}}
     assert FusionParams.from_dict(filt) == load_params(ROOT / 'config' / 'virtual_gyro.yaml')
     # every line that sets a key carries its comment

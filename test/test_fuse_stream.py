@@ -51,6 +51,19 @@ def _run(exe, bag, out, cal, *extra, piece: str | None = None) -> subprocess.Com
                           timeout=300, env=env)
 
 
+def _whole_then_streamed(exe, tmp_path: Path, bag: Path, sim, topics) -> subprocess.CompletedProcess:
+    """``topics`` written to ``bag`` in small chunks, fused whole (to tmp_path/whole) and streamed in
+    pieces of 500 messages (tmp_path/streamed) with the simulation's calibration; the streamed run."""
+    write_imu_bag(bag, topics, chunk_bytes=1 << 15)
+    cal = tmp_path / 'cal.yaml'
+    save_calibration(calibration_from_simulation(sim), cal)
+    r = _run(exe, bag, tmp_path / 'whole', cal)
+    assert r.returncode == 0, r.stderr
+    r = _run(exe, bag, tmp_path / 'streamed', cal, piece='500')
+    assert r.returncode == 0, r.stderr
+    return r
+
+
 def _report_lines(out: Path) -> list[str]:
     """The report without the output's name and the filter's wall time (the lines that differ)."""
     text = Path(str(out) + '.md').read_text().replace(str(out), 'OUT')
@@ -130,14 +143,7 @@ def test_backward_stamp_found_while_streaming_reads_whole(exe, tmp_path):
     s1 = sim.sensors[1]
     k = int(0.8 * len(s1))
     s1.stamp_ns[[k, k + 1]] = s1.stamp_ns[[k + 1, k]]        # two messages swapped
-    bag = tmp_path / 'swapped'
-    write_imu_bag(bag, [*sim.sensors, sim.truth], chunk_bytes=1 << 15)
-    cal = tmp_path / 'cal.yaml'
-    save_calibration(calibration_from_simulation(sim), cal)
-    r = _run(exe, bag, tmp_path / 'whole', cal)
-    assert r.returncode == 0, r.stderr
-    r = _run(exe, bag, tmp_path / 'streamed', cal, piece='500')
-    assert r.returncode == 0, r.stderr
+    r = _whole_then_streamed(exe, tmp_path, tmp_path / 'swapped', sim, [*sim.sensors, sim.truth])
     assert 'stamps step back (out-of-order or restarted): reading the whole recording' in r.stderr
     assert '1 out-of-order messages' in Path(str(tmp_path / 'streamed') + '.md').read_text()
     assert _report_lines(tmp_path / 'whole') == _report_lines(tmp_path / 'streamed')
@@ -151,14 +157,7 @@ def test_without_truth_the_table_basis_is_the_whole_paths(exe, tmp_path, profile
     says (fusion_report.table_basis); one with motion is read whole, for its still stretches."""
     cfg = SimulationConfig.from_dict({'duration_s': 20.0, 'sensor_count': 3, 'profile': profile})
     sim = simulate_array(cfg, seed=7)
-    bag = tmp_path / profile
-    write_imu_bag(bag, sim.sensors, chunk_bytes=1 << 15)
-    cal = tmp_path / 'cal.yaml'
-    save_calibration(calibration_from_simulation(sim), cal)
-    r = _run(exe, bag, tmp_path / 'whole', cal)
-    assert r.returncode == 0, r.stderr
-    r = _run(exe, bag, tmp_path / 'streamed', cal, piece='500')
-    assert r.returncode == 0, r.stderr
+    r = _whole_then_streamed(exe, tmp_path, tmp_path / profile, sim, sim.sensors)
     fell_back = 'motion and no truth' in r.stderr
     assert fell_back == (profile == 'dynamic'), r.stderr
     assert _report_lines(tmp_path / 'whole') == _report_lines(tmp_path / 'streamed')

@@ -178,6 +178,42 @@ def gain_rows(rec: Recording, cal: Calibrated, sp: Splits, part: str, sel: np.nd
     return rows
 
 
+ACCEL_BINS_DEG_S2 = (0.0, 1e3, 5e3, 2e4, math.inf)
+
+
+def independent_variances(resid: np.ndarray) -> np.ndarray:
+    """Each IMU's own error variance σ_i² (n, 3) from the variances of its residual against the mean
+    of the others, Var(r_i) = σ_i² + Σ_{j≠i} σ_j² / (n−1)², for independent errors (a linear solve)."""
+    n = len(resid)
+    a = np.full((n, n), 1.0 / (n - 1) ** 2)
+    np.fill_diagonal(a, 1.0)
+    return np.linalg.solve(a, np.var(resid, axis=1))
+
+
+def leftover(rec: Recording, cal: Calibrated, sel: np.ndarray) -> str:
+    """What the gains leave in motion (``sel``): each IMU against the mean of the other 7, by the
+    angular acceleration |ω̇| of the array mean; a per-IMU delay (least squares on ω̇); and the variance
+    of the plain mean over that of the inverse-variance weighting of the IMUs' own error variances,
+    the most any per-sensor weighting can gain over the mean for independent errors."""
+    body = body_rates(rec.gyro, cal, True)
+    n = len(body)
+    resid = np.stack([body[i] - (body.sum(0) - body[i]) / (n - 1) for i in range(n)])[:, sel]
+    accel = np.gradient(body.mean(0), 1.0 / rec.rate_hz, axis=0)[sel]
+    size = np.degrees(np.linalg.norm(accel, axis=1))
+    edges = list(zip(ACCEL_BINS_DEG_S2, ACCEL_BINS_DEG_S2[1:], strict=False))
+    rms = [math.degrees(float(np.sqrt(np.mean(resid[:, (size >= lo) & (size < hi)] ** 2))))
+           for lo, hi in edges]
+    delay = np.einsum('ita,ta->ia', resid, accel) / np.einsum('ta,ta->a', accel, accel)
+    var = independent_variances(resid)
+    mean_over_best = float(np.mean(var.sum(0) / n ** 2 * (1.0 / var).sum(0)))
+    sd = np.degrees(np.sqrt(var))
+    bins = ', '.join(f'{lo:g}-{hi:g}: {v:.2f}' for (lo, hi), v in zip(edges, rms, strict=True))
+    return (f'{rec.name}, motion after the gains: residual of each IMU against the other {n - 1}, rms °/s '
+            f'by |ω̇| (°/s²) {bins}; per-IMU delay on ω̇ at most {np.abs(delay).max() * 1e3:.3f} ms; '
+            f'own error sd {sd.min():.2f}-{sd.max():.2f} °/s; the plain mean\'s variance over the best '
+            f'per-sensor weighting\'s: {mean_over_best:.3f}')
+
+
 def pm(value: float, half: float, scale: float, digits: int) -> str:
     return f'{value * scale:+.{digits}f} ± {half * scale:.{digits}f}'
 
@@ -250,7 +286,7 @@ def run(args: argparse.Namespace, facts: dict[str, float]) -> int:
         print(f'skipped: no mimu4444_exp* in {args.realdata}')
         return 0
     recs = [load(p) for p in exps]
-    rows, full, ok = [], [], True
+    rows, full, leftovers, ok = [], [], [], True
     for rec in recs:
         idx = np.flatnonzero(rec.motion)
         cut = int(idx[len(idx) // 2])
@@ -261,6 +297,7 @@ def run(args: argparse.Namespace, facts: dict[str, float]) -> int:
         motion_rows = gain_rows(rec, half, sp, 'motion, 2nd half', second, False)
         still_rows = gain_rows(rec, half, sp, 'still', rec.still, True)
         rows += motion_rows + still_rows
+        leftovers.append(leftover(rec, half, second))
         _note(facts, motion_rows, 'motion')
         _note(facts, still_rows, 'still')
         ok &= _bars(motion_rows) & _still_bar(still_rows)
@@ -277,6 +314,7 @@ def run(args: argparse.Namespace, facts: dict[str, float]) -> int:
     print('\n### Split-array variance gain, plain mean and ours (IMUs 1-4 against 5-8)\n')
     print(R.md_table(['recording', 'calibration from', 'evaluated on', 'length', 'method', 'correction',
                       'gain x', 'gain y', 'gain z', 'mean', 'split σ (°/s)'], rows))
+    print('\n' + '\n\n'.join(leftovers))
     for cal in full:
         print(f'\n### Relative gains, {cal.source}: sensor frame, against the board layout '
               f'(95 % half-widths)\n')

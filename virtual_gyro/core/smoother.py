@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 
 from virtual_gyro.core.calibration import Calibration
-from virtual_gyro.core.engine import FusionEngine
+from virtual_gyro.core.engine import EpochRecord, FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.offline import fuse_all
@@ -31,10 +31,7 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     In the steady state P_k repeats per phase, so C_k is computed once per (phase, Δ). Output
     between epochs (rate mode) uses the same formula for the intermediate time.
     """
-    if params.rate_model == 'random_walk':
-        params = replace(params, omega_noise_density=params.smooth_omega_noise_density)
-    eng = FusionEngine(cal, replace(params, output_delay_s=0.0))   # the whole record: no fixed lag
-    eng.recorder = []
+    eng = smoothing_engine(cal, params)
     causal = fuse_all(eng, series)
     if not eng.recorder or len(causal) == 0:
         return causal
@@ -42,9 +39,25 @@ def smooth_all(cal: Calibration, params: FusionParams, series: Sequence) -> Esti
     levels = np.concatenate([r.level for r in eng.recorder])
     X = np.concatenate([r.x for r in eng.recorder])
     Ps = [P for r in eng.recorder for P in r.P]
-    Xs, Pss = backward_pass(eng, stamps, levels, X, Ps)
-    e = np.searchsorted(stamps, causal.stamp_ns, side='right') - 1
-    omega, cov = between_epochs(eng, causal.stamp_ns, e, stamps, levels, X, Ps, Xs, Pss)
+    return smoothed_batch(eng, causal, EpochRecord(stamps, levels, X, Ps))
+
+
+def smoothing_engine(cal: Calibration, params: FusionParams) -> FusionEngine:
+    """The engine of the smoother's forward pass, with a recorder: no fixed lag (the smoother
+    sees the whole record); with ``random_walk`` the smoother's ω noise density."""
+    if params.rate_model == 'random_walk':
+        params = replace(params, omega_noise_density=params.smooth_omega_noise_density)
+    eng = FusionEngine(cal, replace(params, output_delay_s=0.0))
+    eng.recorder = []
+    return eng
+
+
+def smoothed_batch(eng: FusionEngine, causal: EstimateBatch, ep: EpochRecord) -> EstimateBatch:
+    """The smoothed estimates at the output times of ``causal`` (the forward pass's) from the
+    backward pass over the epochs ``ep``, the last one's posterior taken as its smoothed state."""
+    Xs, Pss = backward_pass(eng, ep.stamp_ns, ep.level, ep.x, ep.P)
+    e = np.searchsorted(ep.stamp_ns, causal.stamp_ns, side='right') - 1
+    omega, cov = between_epochs(eng, causal.stamp_ns, e, ep.stamp_ns, ep.level, ep.x, ep.P, Xs, Pss)
     cov = cov + (eng.sigma_c ** 2) * np.eye(3)[None]
     biases = (Xs[e] @ eng.bias_full.reshape(3 * eng.n, -1).T).reshape(len(e), eng.n, 3) + eng.gyro_bias[None]
     return EstimateBatch(stamp_ns=causal.stamp_ns, omega=omega, omega_cov=cov, accel=causal.accel,

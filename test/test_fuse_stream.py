@@ -105,10 +105,10 @@ def test_unhandled_options_read_whole(exe, tmp_path):
     bag, sim = _mixed(tmp_path)
     cal = tmp_path / 'cal.yaml'
     save_calibration(calibration_from_simulation(sim), cal)
-    r = _run(exe, bag, tmp_path / 'out', cal, '--smooth', piece='3000')
+    r = _run(exe, bag, tmp_path / 'out', cal, '--order', 'receive', piece='3000')
     assert r.returncode == 0, r.stderr
-    assert 'fuse_bag: --smooth: reading the whole recording' in r.stderr
-    assert 'fused+smooth' in r.stdout
+    assert 'fuse_bag: --order receive: reading the whole recording' in r.stderr
+    assert 'receive (log-time) order through the live pipeline' in r.stdout
 
 
 def test_merger_releases_the_whole_merge():

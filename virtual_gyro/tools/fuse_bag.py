@@ -66,6 +66,7 @@ from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.live_pipeline import LIVE_KEYS, LiveSettings, fuse_receive_order
 from virtual_gyro.core.offline import fuse_all
 from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.core.smoother_blocks import DEFAULT_BLOCK_S
 from virtual_gyro.core.topic_match import SensorInput, match_inputs
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.report_rows import (
@@ -106,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--output-topic', default='/virtual_gyro/imu', help='fused Imu topic')
     ap.add_argument('--frame-id', default='base_link', help='frame_id of the fused Imu')
     ap.add_argument('--smooth', action='store_true', help='RTS smoother (offline, non-causal)')
+    ap.add_argument('--smooth-block', type=float, default=DEFAULT_BLOCK_S, metavar='S',
+                    help='--smooth on a long (streamed) bag: the backward pass over blocks of S s plus '
+                         'a lag M from the smoother gains\' decay (≈ 45 s on the Table 1 array); memory: '
+                         'the epochs of 1.25 S + M s, 8·(dim + 3) B each (+ 8·dim² off the fast path) '
+                         f'(default {DEFAULT_BLOCK_S:g})')
     ap.add_argument('--report', metavar='REPORT.md', help='write the table and health as Markdown')
     ap.add_argument('--plot', metavar='FUSED.png', help='write the Allan / time-series plot')
     ap.add_argument('--bias-rate', type=float, default=10.0, metavar='HZ',
@@ -300,6 +306,8 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if not (math.isfinite(args.bias_rate) and args.bias_rate >= 0):
         raise UserError(f'--bias-rate must be >= 0, got {args.bias_rate:g}')
+    if not (math.isfinite(args.smooth_block) and args.smooth_block > 0):
+        raise UserError(f'--smooth-block must be > 0 s, got {args.smooth_block:g}')
     return args
 
 
@@ -396,6 +404,7 @@ class ReportInput(NamedTuple):
     elapsed: float                 # s, filter (and smoother)
     coverage: dict[str, float]     # fused output -> share of |error| > 3σ (with a truth topic)
     basis: str                     # the line that says what the table measured
+    notes: tuple[str, ...] = ()    # further summary lines (the streamed --smooth's blocks)
 
 
 def _report(args: argparse.Namespace, ld: _Loaded, fu: _Fused, timer: _Timer) -> None:
@@ -461,7 +470,7 @@ def _summary_lines(args: argparse.Namespace, ri: ReportInput, health: EngineHeal
                      f'sensor_timeout_s {live.sensor_timeout_s:g} (of log time)')
     for name, c in ri.coverage.items():
         extra.append(f'{name}: |error| > 3σ in {100 * c:.2f}% of samples')
-    return extra
+    return extra + list(ri.notes)
 
 
 def _plot(args: argparse.Namespace, ld: _Loaded, fu: _Fused, rows: list, frows: list) -> None:

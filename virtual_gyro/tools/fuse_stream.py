@@ -10,8 +10,9 @@ rounding).
 - the table: :mod:`tools.report_stream` (no Allan curve: ``--plot`` reads the bag whole).
 
 Used when the bag holds at least :data:`STREAM_MIN_MESSAGES` messages (``VG_STREAM_PIECE=N`` forces
-it, with pieces of about N messages); ``--smooth``, ``--order receive``, ``--plot``, ``--storage
-sqlite3``, bags that are not indexed MCAP and inputs that need the whole-record screening (bad
+it, with pieces of about N messages). ``--smooth`` smooths in fixed-interval blocks with a lag
+(:class:`core.smoother_blocks.BlockSmoother`, ``--smooth-block``). ``--order receive``, ``--plot``,
+``--storage sqlite3``, bags that are not indexed MCAP and inputs that need the whole-record screening (bad
 stamps, out-of-order messages, restarts) take the whole-record path, with a one-line note.
 """
 
@@ -30,6 +31,8 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.series import ImuSeries, Vector3Series
+from virtual_gyro.core.smoother import smoothing_engine
+from virtual_gyro.core.smoother_blocks import LAG_TOLERANCE, BlockSmoother
 from virtual_gyro.core.stillness import majority, still_intervals
 from virtual_gyro.core.stream_merge import NeedsWholeRecord, Piece, StreamMerger
 from virtual_gyro.errors import UserError
@@ -46,8 +49,8 @@ FLUSH_ESTIMATES = 1 << 19
 
 def unhandled(args: argparse.Namespace) -> str | None:
     """Why the options need the whole-record path (None: they stream)."""
-    for on, why in ((args.smooth, '--smooth'), (args.order != 'stamp', '--order receive'),
-                    (args.plot, '--plot'), (args.storage != 'mcap', '--storage sqlite3')):
+    for on, why in ((args.order != 'stamp', '--order receive'), (args.plot, '--plot'),
+                    (args.storage != 'mcap', '--storage sqlite3')):
         if on:
             return why
     return None
@@ -97,7 +100,11 @@ class _Run:
         p = params
         dt = 1.0 / (p.output_rate_hz if p.output_mode == 'rate' else cal.sensors[p.reference_sensor].rate_hz)
         self.frow = RowAccumulator('fused', dt, err)
-        self.feeds = [ErrorFeed(r) for r in self.rows + [self.frow]] if err else []
+        #: --smooth: the smoother's forward pass and blocks, its row (the written estimates)
+        self.smoother = (BlockSmoother(smoothing_engine(cal, params), args.smooth_block)
+                         if args.smooth else None)
+        self.frows = [self.frow] + ([RowAccumulator('fused+smooth', dt, err)] if args.smooth else [])
+        self.feeds = [ErrorFeed(r) for r in self.rows + self.frows] if err else []
         self.frames: list[str | None] = [None] * len(cal.sensors)
         #: without a truth: each sensor's still runs, piece by piece, and the body-stamp span (the
         #: table's basis, fusion_report.table_basis)
@@ -129,12 +136,12 @@ class _Run:
                 self._piece([piece.get(t) for t in topics], truth)
                 done += sum(len(s) for s in piece.values())
                 self.progress(min(done, self.total - 1), self.total)
-            self._estimates(self._filter(self.merger.flush()))
+            self._fuse(self.merger.flush(), last=True)
             if self.truth is not None:
                 self.truth.done = True
                 for f in self.feeds:
                     f.push(np.zeros(0, np.int64), np.zeros((0, 3)), self.truth,
-                           np.zeros((0, 3)) if f.row is self.frow else None)
+                           np.zeros((0, 3)) if f.row in self.frows else None)
             if self.estimates == 0:
                 ref = self.cal.sensors[self.engine.params.reference_sensor].topic
                 raise UserError(f'{self.args.inp}: no fused estimate (no sample of the reference sensor '
@@ -144,9 +151,11 @@ class _Run:
         self.progress(self.total, self.total)
         timer('stream (read, filter, write)')
         self._rate_warnings()
-        cover = {'fused': self.feeds[-1].coverage()} if self.feeds else {}
-        write_report(self.args, ReportInput(self.engine, [r.stats() for r in self.rows], [self.frow.stats()],
-                                            self.estimates, self.elapsed, cover, basis))
+        ffeeds = self.feeds[len(self.rows):]
+        cover = {f.row.name: f.coverage() for f in ffeeds}
+        write_report(self.args, ReportInput(self.engine, [r.stats() for r in self.rows],
+                                            [r.stats() for r in self.frows], self.estimates, self.elapsed,
+                                            cover, basis, self._smooth_notes()))
         timer('report')
 
     def _stillness(self, i: int, body: np.ndarray, yb: np.ndarray) -> None:
@@ -194,7 +203,7 @@ class _Run:
             else:
                 self.rows[i].add(yb)
                 self._stillness(i, body, yb)
-        self._estimates(self._filter(self.merger.push(pieces)))
+        self._fuse(self.merger.push(pieces))
         if self.truth is not None:
             floors = [f.oldest() for f in self.feeds]
             if all(v is not None for v in floors):
@@ -211,6 +220,29 @@ class _Run:
                                      f'(key sensors[{i}].name = {cal.sensors[i].name!r}); fused as remapped')
                 self.warn_at = len(self.engine.warnings)
 
+    def _fuse(self, mg, last: bool = False) -> None:
+        """Filter the released samples; with --smooth also the smoother's forward pass, and the
+        blocks it completes (the rest at the ``last`` call)."""
+        self._estimates(self._filter(mg))
+        if self.smoother is None:
+            return
+        t0 = time.monotonic()
+        done = list(self.smoother.process(mg)) if mg.sensor.size else []
+        rest = self.smoother.flush() if last else None
+        self.elapsed += time.monotonic() - t0
+        for out in done + ([rest] if rest is not None else []):
+            self._final(out)
+
+    def _smooth_notes(self) -> tuple[str, ...]:
+        """The report's line on the blocks (--smooth)."""
+        sm = self.smoother
+        if sm is None:
+            return ()
+        lag = f'{sm.lag.seconds:g} s of lag (truncation ≤ {LAG_TOLERANCE:g} of the smoothed σ)' \
+            if sm.lag is not None else 'one block (the whole record)'
+        return (f'--smooth in blocks of {self.args.smooth_block:g} s, {lag}: {max(sm.blocks, 1)} blocks, '
+                f'at most {sm.most_epochs} epochs held',)
+
     def _filter(self, mg) -> EstimateBatch | None:
         if not mg.sensor.size:
             return None
@@ -220,14 +252,31 @@ class _Run:
         return out
 
     def _estimates(self, out: EstimateBatch | None) -> None:
+        """The causal filter's estimates: the fused row, and what is written (without --smooth)."""
         if out is None or not len(out):
             return
+        self._row(0, out)
+        if self.smoother is None:
+            self._write(out)
+
+    def _final(self, out: EstimateBatch) -> None:
+        """Smoothed estimates: their row and what is written."""
+        if len(out):
+            self._row(1, out)
+            self._write(out)
+
+    def _row(self, k: int, out: EstimateBatch) -> None:
+        """Fused row k (0: causal, 1: smoothed) gets ``out``, finite or a one-line error."""
         if not (np.isfinite(out.omega).all() and np.isfinite(out.omega_cov).all()):
             raise UserError(f'{self.args.inp}: the filter produced non-finite values; check the calibration')
         if self.truth is not None:
-            self.feeds[-1].push(out.stamp_ns, out.omega, self.truth, np.einsum('kaa->ka', out.omega_cov))
+            self.feeds[len(self.rows) + k].push(out.stamp_ns, out.omega, self.truth,
+                                                np.einsum('kaa->ka', out.omega_cov))
         else:
-            self.frow.add(out.omega)
+            self.frows[k].add(out.omega)
+
+    def _write(self, out: EstimateBatch) -> None:
+        """Estimates for the output bag (flushed as a file part every FLUSH_ESTIMATES)."""
         self.estimates += len(out)
         self.buffer.append(out)
         self.buffered += len(out)

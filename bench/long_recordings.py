@@ -5,13 +5,14 @@ The paper's Table 1 array (config/simulate_table1.yaml: 16 gyros × 100 Hz), sim
 with the installed ``simulate`` (``--dir``, reused when there). Every run is a child process: its wall
 time and CPU time (user + system: less sensitive to the other sessions on a shared machine) per
 sensor message and max RSS (``os.wait4``'s rusage of that child alone), the best of ``--repeat``
-runs interleaved across the configurations. With ``--ab
+runs interleaved across the configurations. ``fuse_bag --smooth`` is a row of its own (the RTS
+smoother in fixed-interval blocks, core/smoother_blocks.py). With ``--ab
 TREE`` (a checkout with its own ``install/``, e.g. the main branch) the same runs of that tree's
 executables on the 1-h bag follow in the same run, for the "no slower than before" ratio (and with
 ``--ab-4h`` on the 4-h bag too: 4-5 GB there). The load average is printed next to each row.
 
     python bench/long_recordings.py [--dir /tmp/vg_long] [--ab /work/main] [--ab-4h] [--repeat N]
-                                    [--tools calibration_node fuse_bag] [--out FILE]
+                                    [--tools calibration_node fuse_bag 'fuse_bag --smooth'] [--out FILE]
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import NamedTuple
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'simulate_table1.yaml'
 SENSORS = 16
+TOOLS = ('calibration_node', 'fuse_bag', 'fuse_bag --smooth')
 
 
 class Row(NamedTuple):
@@ -77,12 +79,14 @@ def bag(dirpath: Path, hours: float) -> Path:
 
 def command(tool: str, tree: Path, label: str, hours: float, path: Path, work: Path) -> list[str]:
     cal = work / f'cal_this_{hours:g}h.yaml'
+    smooth = ['--smooth'] if tool.endswith('--smooth') else []
+    tag = 'smooth_' if smooth else ''
     if tool == 'calibration_node':
         return [exe(tree, tool), str(path), '-o', str(work / f'cal_{label}_{hours:g}h.yaml'), '--quiet']
     if not cal.exists():
         child(ROOT, [exe(ROOT, 'calibration_node'), str(path), '-o', str(cal), '--quiet'])
-    return [exe(tree, tool), str(path), str(work / f'fused_{label}_{hours:g}h'), '--calibration', str(cal),
-            '--no-progress']
+    return [exe(tree, 'fuse_bag'), str(path), str(work / f'fused_{tag}{label}_{hours:g}h'), '--calibration',
+            str(cal), '--no-progress', *smooth]
 
 
 def table(rows: list[Row]) -> str:
@@ -98,7 +102,7 @@ def table(rows: list[Row]) -> str:
 def ratios(rows: list[Row]) -> list[str]:
     out = []
     by = {(r.tool, r.tree, r.hours): r for r in rows}
-    for tool in ('calibration_node', 'fuse_bag'):
+    for tool in TOOLS:
         a, b = by.get((tool, 'this', 1.0)), by.get((tool, 'this', 4.0))
         if a and b:
             out.append(f'{tool}: time per message 4 h / 1 h = {b.cpu_s / b.msgs / (a.cpu_s / a.msgs):.2f} '
@@ -116,7 +120,7 @@ def main() -> int:
     ap.add_argument('--dir', type=Path, default=Path('/tmp/vg_long'), help='where the bags are (made once)')
     ap.add_argument('--ab', type=Path, help='another checkout (with install/) to run on the 1-h bag')
     ap.add_argument('--ab-4h', action='store_true', help='run the A/B tree on the 4-h bag too')
-    ap.add_argument('--tools', nargs='+', default=['calibration_node', 'fuse_bag'])
+    ap.add_argument('--tools', nargs='+', default=list(TOOLS), choices=TOOLS)
     ap.add_argument('--repeat', type=int, default=1, help='runs per row, interleaved: the best time is kept')
     ap.add_argument('--out', type=Path, help='also write the table here')
     args = ap.parse_args()
@@ -124,7 +128,7 @@ def main() -> int:
     work = args.dir / 'out'
     work.mkdir(exist_ok=True)
     bags = {h: bag(args.dir, h) for h in (1.0, 4.0)}
-    configs = [(tool, tree, label, hours) for tool in ('calibration_node', 'fuse_bag') if tool in args.tools
+    configs = [(tool, tree, label, hours) for tool in TOOLS if tool in args.tools
                for hours in (1.0, 4.0)
                for tree, label in ((ROOT, 'this'), (args.ab, 'ab'))
                if tree is not None and (label == 'this' or hours == 1.0 or args.ab_4h)]

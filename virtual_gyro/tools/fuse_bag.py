@@ -22,8 +22,10 @@ node's live pipeline (core/live_pipeline.py: reorder buffer, publish ahead; ``ma
 the timeouts): the numbers the node published on those arrivals.
 
 With ``--smooth`` the fused topic carries the Rauch-Tung-Striebel smoothed estimates (offline
-only, non-causal) and the table shows both. The table: paper style, per input (body frame) and
-fused. ``predict`` prints the expected Allan deviation of the virtual gyro from the calibration.
+only, non-causal) and the table shows both; on a long (streamed) bag in fixed-interval blocks of
+``--smooth-block`` s plus a lag from the smoother gains' decay (core/smoother_blocks.py). The
+table: paper style, per input (body frame) and fused. ``predict`` prints the expected Allan
+deviation of the virtual gyro from the calibration.
 
 Faults and bad input (issue 6): the engine's fault detection (core/faults/) excludes and takes
 back sensors; the table marks them ("imu2 (excl. 1×)") and the printed/report lines give, per

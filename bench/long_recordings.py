@@ -12,7 +12,8 @@ executables on the 1-h bag follow in the same run, for the "no slower than befor
 ``--ab-4h`` on the 4-h bag too: 4-5 GB there). The load average is printed next to each row.
 
     python bench/long_recordings.py [--dir /tmp/vg_long] [--ab /work/main] [--ab-4h] [--repeat N]
-                                    [--tools calibration_node fuse_bag 'fuse_bag --smooth'] [--out FILE]
+                                    [--tools calibration_node fuse_bag 'fuse_bag --smooth'] [--hours 1 4]
+                                    [--out FILE]
 """
 
 from __future__ import annotations
@@ -121,15 +122,17 @@ def main() -> int:
     ap.add_argument('--ab', type=Path, help='another checkout (with install/) to run on the 1-h bag')
     ap.add_argument('--ab-4h', action='store_true', help='run the A/B tree on the 4-h bag too')
     ap.add_argument('--tools', nargs='+', default=list(TOOLS), choices=TOOLS)
+    ap.add_argument('--hours', nargs='+', type=float, default=[1.0, 4.0], choices=[1.0, 4.0],
+                    help='the bag lengths to run (default both)')
     ap.add_argument('--repeat', type=int, default=1, help='runs per row, interleaved: the best time is kept')
     ap.add_argument('--out', type=Path, help='also write the table here')
     args = ap.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
     work = args.dir / 'out'
     work.mkdir(exist_ok=True)
-    bags = {h: bag(args.dir, h) for h in (1.0, 4.0)}
+    bags = {h: bag(args.dir, h) for h in args.hours}
     configs = [(tool, tree, label, hours) for tool in TOOLS if tool in args.tools
-               for hours in (1.0, 4.0)
+               for hours in args.hours
                for tree, label in ((ROOT, 'this'), (args.ab, 'ab'))
                if tree is not None and (label == 'this' or hours == 1.0 or args.ab_4h)]
     runs: dict[tuple, list[Run]] = {c: [] for c in configs}

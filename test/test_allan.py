@@ -352,3 +352,18 @@ def test_chi2_quantile_matches_scipy():
         tol = 3e-6 if 0.02 < q < 0.98 else 5e-5
         np.testing.assert_allclose(ours[~exact], ref[~exact], rtol=tol, err_msg=f'q={q}')
     assert isinstance(chi2.chi2_upper_quantile(4.0, 0.5), float)
+
+
+def test_chi2_quantile_single_nu_memo():
+    # one ν (the consistency monitor's per-bin thresholds) is memoized: the value of the uncached
+    # path bit for bit (and of an array's to its ~1e-12: Newton runs on until every ν converged),
+    # the input's shape kept, and a repeat served from the cache
+    nu, q = 301.0, 1e-3
+    ref = chi2._quantiles(np.array([nu]), q)[0]
+    np.testing.assert_allclose(ref, chi2.chi2_upper_quantile(np.array([nu, 7.0]), q)[0], rtol=1e-12)
+    hits = chi2._one_quantile.cache_info().hits
+    for arg in (nu, np.array(nu), np.array([nu]), np.array([[nu]])):
+        got = chi2.chi2_upper_quantile(arg, q)
+        assert np.shape(got) == np.shape(arg), f'shape {np.shape(got)} for {np.shape(arg)}'
+        assert np.all(got == ref), f'{got} != {ref}'
+    assert chi2._one_quantile.cache_info().hits >= hits + 3, 'single ν not served from the cache'

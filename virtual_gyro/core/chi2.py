@@ -8,6 +8,7 @@ incomplete gamma tail); ``chi2_interval`` the χ² confidence interval of a vari
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -63,8 +64,23 @@ def _gamma_tails(a: np.ndarray, y: np.ndarray, lga: np.ndarray) -> tuple[np.ndar
 def chi2_upper_quantile(nu: np.ndarray, q: float) -> np.ndarray:
     """x with P(χ²_ν > x) = q (scipy's ``chdtri``): Wilson–Hilferty start, Newton on the exact
     incomplete gamma tail (relative accuracy ~1e-12; Wilson–Hilferty alone above ν = 1000, see
-    :data:`_WH_NU`). No scipy: the plot's bands need no scipy import (0.4 s of start-up)."""
-    nu = np.asarray(nu, dtype=float)
+    :data:`_WH_NU`). No scipy: the plot's bands need no scipy import (0.4 s of start-up).
+    A single ν is memoized: the consistency monitor asks for the same few (ν, q) every second
+    (the Newton loop cost fuse_bag ~45 µs a message)."""
+    arr = np.asarray(nu, dtype=float)
+    if arr.size == 1:
+        v = _one_quantile(float(arr.reshape(-1)[0]), float(q))
+        return np.float64(v) if arr.ndim == 0 else np.full(arr.shape, v)
+    return _quantiles(arr, q)
+
+
+@functools.lru_cache(maxsize=4096)
+def _one_quantile(nu: float, q: float) -> float:
+    return float(_quantiles(np.array([nu]), q)[0])
+
+
+def _quantiles(nu: np.ndarray, q: float) -> np.ndarray:
+    """:func:`chi2_upper_quantile` of an array of ν."""
     flat = np.atleast_1d(nu).ravel()
     z = _norm_upper_quantile(q)
     k = 2.0 / (9.0 * flat)

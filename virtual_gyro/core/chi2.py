@@ -66,7 +66,7 @@ def chi2_upper_quantile(nu: np.ndarray, q: float) -> np.ndarray:
     incomplete gamma tail (relative accuracy ~1e-12; Wilson–Hilferty alone above ν = 1000, see
     :data:`_WH_NU`). No scipy: the plot's bands need no scipy import (0.4 s of start-up).
     A single ν is memoized: the consistency monitor asks for the same few (ν, q) every second
-    (the Newton loop cost fuse_bag ~45 µs a message)."""
+    (uncached, ~1.4 ms a call: fuse_bag on 16 × 100 Hz took 116 s of CPU for 1 h instead of 14.5)."""
     arr = np.asarray(nu, dtype=float)
     if arr.size == 1:
         v = _one_quantile(float(arr.reshape(-1)[0]), float(q))

@@ -22,6 +22,7 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -45,6 +46,7 @@ from virtual_gyro.core.model import Model, build_model, default_common_mode_bias
 from virtual_gyro.core.restarts import regrow_bias, restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, rotate_samples, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
+from virtual_gyro.core.white_match import NoiseChange, WhiteNoiseMatch, noise_matrices
 
 
 class EpochRecord(NamedTuple):
@@ -138,6 +140,10 @@ class FusionEngine(EngineOutputs):
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
         self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
+        #: a calibration without drift terms (hand-written): its N matched to the data (core/white_match.py)
+        self.white_match = (WhiteNoiseMatch(np.array([s.gyro.noise_density for s in calibration.sensors]),
+                                            m.rot) if no_drift and n >= 3 else None)
+        self._R0 = m.R
         self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors], self.warn)
         self.resets = 0
         self.warnings: list[str] = []
@@ -188,6 +194,9 @@ class FusionEngine(EngineOutputs):
         self.inflation = np.zeros(3)
         self.faults.reset()
         self.consistency.reset()
+        if self.white_match is not None:
+            self.white_match.reset()
+            self._set_white(self._R0)
         if self.adapter is not None:
             self.adapter.reset()
         if self.lag is not None:
@@ -246,7 +255,9 @@ class FusionEngine(EngineOutputs):
         levels = self._levels(x, y, ep)
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
         mv = self.gain_residual.moving(x.sensor, y, ep.starts) if self.gain_residual is not None else None
-        Xr, Pr = self._filter_epochs(ep, y, levels, jv, mv)
+        wm = (self.white_match.push(x.sensor, x.body, rotate_samples(self.model.rot, x.sensor, y))
+              if self.white_match is not None else [])
+        Xr, Pr = self._filter_epochs(ep, y, levels, jv, mv, wm)
         if self.lag is not None:
             self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
                           Xr[1:], self._plist, x.sensor, x.body, acc_body)
@@ -411,11 +422,12 @@ class FusionEngine(EngineOutputs):
         return self.adapter.levels_at(x.sensor, x.body, rotate_samples(self.model.rot, x.sensor, y), ep.stamp)
 
     def _filter_epochs(self, ep: _Epochs, y: np.ndarray, levels: np.ndarray | None = None,
-                       jitter_var: np.ndarray | None = None, moving: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       jitter_var: np.ndarray | None = None, moving: np.ndarray | None = None,
+                       white: list[NoiseChange] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Predict and update through the epochs, on the frozen periodic gains where the pattern
-        repeats (not at the ``moving`` epochs, with a residual gain term). Returns the records: the
-        state and the out-block of P before the call (row 0) and after each epoch."""
+        repeats (not at the ``moving`` epochs, with a residual gain term), with the matched white
+        noise from each change's epoch on. Returns the records: the state and the out-block of P
+        before the call (row 0) and after each epoch."""
         E = ep.starts.size
         om = self.model.out
         no = om.stop - om.start
@@ -434,14 +446,19 @@ class FusionEngine(EngineOutputs):
         keep_p = self.recorder is not None or self.lag is not None
         lv = levels.tolist() if levels is not None else None
         self._white = np.full((E, self.n, 3), np.nan)      # whitened innovations (core/consistency.py)
+        changes = list(white or [])
+        at = np.searchsorted(ep.stamp, [c.stamp_ns for c in changes]).tolist() + [E]
         e = 0
         while e < E:
+            while e >= at[0]:
+                self._set_white(noise_matrices(changes.pop(0).noise_density, self.cal))
+                at.pop(0)
             if lv is not None and lv[e] != self.level:     # a new bandwidth: new gains
                 self.level = lv[e]
                 self.periodic = None
                 self.monitor.reset()
             if self.periodic is not None:
-                run = self._run_length(e, ep.dt, ep.mask, levels, exact)
+                run = min(self._run_length(e, ep.dt, ep.mask, levels, exact), at[0] - e)
                 if run:
                     self._periodic_run(e, run, ep.starts, y, Xr, Pr, Plist)
                     e += run
@@ -516,6 +533,14 @@ class FusionEngine(EngineOutputs):
             if per is not None:
                 self.periodic = per
                 self.phase = 0
+
+    def _set_white(self, R: np.ndarray) -> None:
+        """The measurement noise R in force from the next epoch: new gains (the caches, the fast path)."""
+        self.model = replace(self.model, R=R)
+        self._HR_all = None
+        self._H.clear()
+        self.periodic = None
+        self.monitor.reset()
 
     def jitter_noise(self, R: np.ndarray, sens: tuple[int, ...], var: np.ndarray, x: np.ndarray,
                      P: np.ndarray) -> np.ndarray:

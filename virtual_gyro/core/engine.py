@@ -142,7 +142,8 @@ class FusionEngine(EngineOutputs):
         self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
         #: a calibration without drift terms (hand-written): its N matched to the data (core/white_match.py)
         self.white_match = (WhiteNoiseMatch(np.array([s.gyro.noise_density for s in calibration.sensors]),
-                                            m.rot) if no_drift and n >= 3 else None)
+                                            m.rot, np.array([s.rate_hz for s in calibration.sensors]))
+                            if no_drift and n >= 3 else None)
         self._R0 = m.R
         self.consistency = ConsistencyMonitor([s.name for s in calibration.sensors], self.warn)
         self.resets = 0

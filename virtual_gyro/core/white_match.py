@@ -7,7 +7,7 @@ axes: quantization and other blue noise raise the per-sample std, flicker raises
 inverse-variance weights from it can fuse worse than the plain mean.
 
 Per :data:`BIN_S` bin of body time, each sensor's mean body rate against the array's plain mean,
-d_i; in still bins (every sensor present; the plain mean, and the sensors' rms spread about their
+d_i; in still bins (every sensor with :data:`FULL_BIN` of its samples; the plain mean, and the sensors' rms spread about their
 bin means, under :data:`MOTION_RAD_S`), the Allan
 variance at τ = BIN_S (IEEE Std 952) of each d_i, V_i = ½⟨(d_i,k − d_i,k−1)²⟩, exponentially
 weighted over :data:`TIME_CONSTANT_S`. The N-cornered hat (independent sensors) gives each sensor's
@@ -35,6 +35,8 @@ PRIOR_PAIRS = 10.0
 CHANGE_RATIO = 1.15
 #: rad/s: a bin whose plain mean exceeds this on any axis is a moving bin (not used)
 MOTION_RAD_S = 0.05
+#: a bin counts when every sensor has this share of its rate's samples in it
+FULL_BIN = 0.9
 #: the matched N never goes below this fraction of the calibration's
 FLOOR = 0.1
 
@@ -49,10 +51,12 @@ class NoiseChange(NamedTuple):
 class WhiteNoiseMatch:
     """The N-cornered hat of the 1-s Allan variances (see the module docstring)."""
 
-    def __init__(self, noise_density: np.ndarray, rot: np.ndarray) -> None:
+    def __init__(self, noise_density: np.ndarray, rot: np.ndarray, rate_hz: np.ndarray) -> None:
         """``noise_density`` (N, 3): the calibration's white noise (sensor frames); ``rot`` (N, 3, 3):
-        sensor → body."""
+        sensor → body; ``rate_hz`` (N,): the sensors' rates."""
         self.prior = np.asarray(noise_density, dtype=float)
+        #: samples a full bin holds per sensor (a partial bin, at a start or a gap, is not a τ-average)
+        self.full = FULL_BIN * np.asarray(rate_hz, dtype=float) * BIN_S
         self.rot2 = np.asarray(rot, dtype=float) ** 2     # variance body → sensor: (R²)ᵀ
         self.n = self.prior.shape[0]
         self.bin_ns = int(round(BIN_S * 1e9))
@@ -89,7 +93,7 @@ class WhiteNoiseMatch:
         """Close the open bin; True when the matched N moved past :data:`CHANGE_RATIO`."""
         acc = self._acc
         self._acc = np.zeros((self.n, 7))
-        if np.any(acc[:, 0] == 0):
+        if np.any(acc[:, 0] < self.full):
             self._last = None
             return False
         m = acc[:, 1:4] / acc[:, :1]

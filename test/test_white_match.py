@@ -60,10 +60,12 @@ def array_noise(n: int, seconds: float, seed: int):
 
 def test_the_matched_noise_converges_to_each_sensors_1_s_allan_deviation():
     """8 sensors, 600 s still, turn-on offsets; per-sample N_w 0.6–3.3× the 1-s truth. The estimate
-    holds ≈ 300·(1 − e⁻²) ≈ 260 weighted bin pairs (σ of a variance ≈ √(2/260) ≈ 9 %, of N ≈ 4.5 %;
-    the 8-cornered hat adds ~1/(n − 2) of the others' scatter; the prior's 10 pairs at N_w bias it
-    by ≤ 4 %): every sensor axis within 20 % (≈ 4σ over 24 values), where N_w is ≥ 40 % off on
-    half of them."""
+    holds ≈ 300·(1 − e⁻²) ≈ 260 weighted bin pairs, ≈ 450 effective under the exponential weights;
+    adjacent pairs share a bin, so the Allan variance is χ² with ≈ 2/3 of that, ≈ 300 degrees of
+    freedom: σ of a variance ≈ √(2/300) ≈ 8 %, of N ≈ 4 % (the 8-cornered hat adds ~1/(n − 2) of
+    the others' scatter; the prior's 10 pairs at N_w bias it by ≤ 4 %; over seeds 0–5: σ 4.9 %, mean
+    +2.6 %, worst 16 %). Every sensor axis within 20 % (≈ 3.5σ over 24 values), where N_w is ≥ 40 %
+    off on half of them."""
     n, seconds = 8, 600.0
     per_sample, truth, noise = array_noise(n, seconds, seed=3)
     assert np.mean(np.abs(per_sample / truth - 1.0) > 0.4) >= 0.5

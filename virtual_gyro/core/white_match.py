@@ -7,11 +7,11 @@ axes: quantization and other blue noise raise the per-sample std, flicker raises
 inverse-variance weights from it can fuse worse than the plain mean.
 
 Per :data:`BIN_S` bin of body time, each sensor's mean body rate against the array's plain mean,
-d_i; in still bins (every sensor with :data:`FULL_BIN` of its samples; the plain mean, and the sensors' rms spread about their
-bin means, under :data:`MOTION_RAD_S`), the Allan
-variance at τ = BIN_S (IEEE Std 952) of each d_i, V_i = ½⟨(d_i,k − d_i,k−1)²⟩, exponentially
-weighted over :data:`TIME_CONSTANT_S`. The N-cornered hat (independent sensors) gives each sensor's
-own Allan variance, σ_i² = (V_i − S/n²)/(1 − 2/n) with S = ΣV_i/(1 − 1/n), and its matched white
+d_i; in still bins (every sensor with :data:`FULL_BIN` of its rate's samples; the plain mean, and
+the sensors' rms spread about their bin means, under :data:`MOTION_RAD_S`), the Allan variance at
+τ = BIN_S (IEEE Std 952) of each d_i, V_i = ½⟨(d_i,k − d_i,k−1)²⟩, exponentially weighted over
+:data:`TIME_CONSTANT_S`. The N-cornered hat (independent sensors) gives each sensor's own Allan
+variance, σ_i² = (V_i − S/n²)/(1 − 2/n) with S = ΣV_i/(1 − 1/n), and its matched white
 noise N_i = σ_i·√τ, with the calibration's N as :data:`PRIOR_PAIRS` pseudo-observations (a
 conjugate update: it moves down as well as up). A new N is handed on when one sensor axis moved by
 more than :data:`CHANGE_RATIO` from the N in force (so the filter's gains stay frozen between).

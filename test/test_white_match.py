@@ -81,6 +81,24 @@ def test_the_matched_noise_converges_to_each_sensors_1_s_allan_deviation():
     assert np.all(np.diff([c.stamp_ns for c in changes]) > 0)
 
 
+def test_alike_sensors_keep_alike_matched_noise():
+    """12 sensors of one white noise, 200 s: the unpooled estimates would scatter by σ ≈ √(3/ν_eff)/2
+    ≈ 6 % in N (≈ 200 pairs, chi2 as above), enough to cost ≈ 1.5 % of fused 1-s noise over equal
+    weights (unpooled: 7.1 %); pooled toward the array's mean (empirical Bayes), under 3 %."""
+    n, seconds = 12, 200.0
+    rng = np.random.default_rng(7)
+    m = int(seconds * RATE)
+    nd = np.full((n, 3), 1e-3)
+    t = (np.arange(m) * 1e7).astype(np.int64) + 1_700_000_000_000_000_000
+    z = rng.normal(0.0, 1e-3 * math.sqrt(RATE), (m, n, 3)) + rng.normal(0.0, 0.05, (n, 3))
+    wm = WhiteNoiseMatch(nd, np.array([np.eye(3)] * n), np.full(n, RATE))
+    wm.push(np.tile(np.arange(n), m), np.repeat(t, n), z.reshape(-1, 3))
+    spread = float(np.log(wm.estimate()).std(axis=0).max())
+    unpooled = math.sqrt(3.0 * wm.pairs2 / wm.pairs ** 2) / 2
+    assert unpooled > 0.05, unpooled
+    assert spread < 0.03, f'spread of log N over alike sensors {spread:.3f} (unpooled σ {unpooled:.3f})'
+
+
 def _calibration(n: int, noise_density: np.ndarray, rate: float = RATE) -> Calibration:
     sensors = [SensorCalibration(name=f'g{i}', topic=f'/g{i}', rate_hz=rate,
                                  gyro=NoiseTerms(noise_density=noise_density[i])) for i in range(n)]

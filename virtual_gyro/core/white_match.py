@@ -70,6 +70,7 @@ class WhiteNoiseMatch:
         self._acc = np.zeros((self.n, 7))        # per sensor: count, Σz (3), Σz² (3)
         self._last: np.ndarray | None = None     # d of the previous still bin (N, 3)
         self.pairs = 0.0                          # weighted count of still bin pairs
+        self.pairs2 = 0.0                         # Σ of the squared weights (effective count)
         self._sum = np.zeros((self.n, 3))        # weighted Σ ½(Δd)²
 
     def push(self, sensor: np.ndarray, body_ns: np.ndarray, z: np.ndarray) -> list[NoiseChange]:
@@ -107,6 +108,7 @@ class WhiteNoiseMatch:
             return False
         self._sum = self.forget * self._sum + 0.5 * (d - last) ** 2
         self.pairs = self.forget * self.pairs + 1.0
+        self.pairs2 = self.forget ** 2 * self.pairs2 + 1.0
         est = self.estimate()
         if float(np.max(np.abs(np.log(est / self.applied)))) <= np.log(CHANGE_RATIO):
             return False
@@ -124,8 +126,21 @@ class WhiteNoiseMatch:
         own_s = np.einsum('iba,ib->ia', self.rot2, own)    # sensor axes: Σ_b R_ba² σ_b²
         tau = BIN_S
         prior_var = self.prior ** 2 / tau
+        ratio = np.maximum(own_s, FLOOR ** 2 * prior_var) / prior_var
+        own_s = prior_var * np.exp(self._pooled(np.log(ratio)))
         var = (PRIOR_PAIRS * prior_var + self.pairs * own_s) / (PRIOR_PAIRS + self.pairs)
         return np.maximum(np.sqrt(np.maximum(var, 0.0) * tau), FLOOR * self.prior)
+
+
+    def _pooled(self, log_ratio: np.ndarray) -> np.ndarray:
+        """Each sensor axis's log(σ²/prior) shrunk toward the array's mean (empirical Bayes, per
+        axis): the estimate's sampling variance 2/ν, ν ≈ ⅔ of the effective pair count (adjacent pairs
+        share a bin), against the spread between the sensors beyond it. Alike sensors keep alike
+        weights (the scatter of the estimates alone would cost), unlike ones their own."""
+        s2 = 3.0 * self.pairs2 / self.pairs ** 2
+        mean = log_ratio.mean(axis=0)
+        between = np.maximum(log_ratio.var(axis=0, ddof=1) - s2, 0.0)
+        return mean + between / (between + s2) * (log_ratio - mean)
 
 
 def noise_matrices(noise_density: np.ndarray, cal: Calibration) -> np.ndarray:

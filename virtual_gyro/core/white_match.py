@@ -11,10 +11,12 @@ d_i; in still bins (every sensor with :data:`FULL_BIN` of its rate's samples; th
 the sensors' rms spread about their bin means, under :data:`MOTION_RAD_S`), the Allan variance at
 τ = BIN_S (IEEE Std 952) of each d_i, V_i = ½⟨(d_i,k − d_i,k−1)²⟩, exponentially weighted over
 :data:`TIME_CONSTANT_S`. The N-cornered hat (independent sensors) gives each sensor's own Allan
-variance, σ_i² = (V_i − S/n²)/(1 − 2/n) with S = ΣV_i/(1 − 1/n), and its matched white
-noise N_i = σ_i·√τ, with the calibration's N as :data:`PRIOR_PAIRS` pseudo-observations (a
-conjugate update: it moves down as well as up). A new N is handed on when one sensor axis moved by
-more than :data:`CHANGE_RATIO` from the N in force (so the filter's gains stay frozen between).
+variance, σ_i² = (V_i − S/n²)/(1 − 2/n) with S = ΣV_i/(1 − 1/n), and its matched white noise
+N_i = σ_i·√τ (each axis's log(σ_i²/prior) pooled toward the array's mean by empirical Bayes, so
+alike sensors keep alike weights), with the calibration's N as :data:`PRIOR_PAIRS`
+pseudo-observations (a conjugate update: it moves down as well as up). A new N is handed on when
+one sensor axis moved by more than :data:`CHANGE_RATIO` from the N in force (so the filter's gains
+stay frozen between).
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
-from virtual_gyro.core.filter import predict_covariance, predict_state, update_with_inverse
+from virtual_gyro.core.filter import inverse_blocks, predict_covariance, predict_state, update_with_inverse
 from virtual_gyro.core.replay_memo import StepMemo
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
@@ -55,6 +55,7 @@ class Checkpoint(NamedTuple):
     level: int = 0            # the adaptive bandwidth's level in force (core/bandwidth.py)
     bandwidth: BandwidthTrack | None = None   # a fork of the adaptive bandwidth (None: fixed)
     jitter: JitterTrack | None = None         # a copy of the stamp-jitter estimates (None: none)
+    token: int | None = None                  # P's token in the step memo (None: not known)
 
     @staticmethod
     def of(engine: FusionEngine) -> Checkpoint:
@@ -64,7 +65,8 @@ class Checkpoint(NamedTuple):
                           engine.accel.last.copy(), engine.accel.seen.copy(), engine.next_grid,
                           int(engine.level),
                           BandwidthTrack(engine.adapter.fork()) if engine.adapter is not None else None,
-                          JitterTrack.of(engine.jitter) if engine.jitter is not None else None)
+                          JitterTrack.of(engine.jitter) if engine.jitter is not None else None,
+                          engine.p_token)
 
 
 def gate_threshold(engine: FusionEngine) -> float | None:
@@ -129,7 +131,8 @@ class AheadReplay:
         self.ckpt = ckpt
         self.gate = gate
         self.memo = memo
-        self._ck_token = memo.token_of(ckpt.P) if memo is not None else None
+        self._ck_token = (None if memo is None
+                          else ckpt.token if ckpt.token is not None else memo.token_of(ckpt.P))
         self.epochs: list[_Epoch] = []
 
     @property
@@ -335,10 +338,7 @@ def _exact_update(engine: FusionEngine, mask: int, yk: np.ndarray, x: np.ndarray
         om = engine.model.omega
         R = engine.gain_residual.add(R, sens, x[om], P[om, om])
     x1, P1, K, nu, S, Sinv = update_with_inverse(x, P, H, R, yk, inverse=sz == 1)
-    blocks = None
-    if gate is not None and sz > 1:
-        ar = np.arange(sz)
-        blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+    blocks = inverse_blocks(S, sz) if sz > 1 and (gate is not None or memo is not None) else None
     if memo is None:
         return _Update(x1, P1, nu, Sinv, blocks, None)
     step = memo[0].put(memo[1] + (mask,), H, K, P1, Sinv, blocks)

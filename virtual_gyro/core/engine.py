@@ -37,11 +37,19 @@ from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fault_setup import make_fault_detector
 from virtual_gyro.core.faults import EXCLUDED, SUSPECT
-from virtual_gyro.core.filter import ConvergenceMonitor, Periodic, predict, run_periodic, update_with_inverse
+from virtual_gyro.core.filter import (
+    ConvergenceMonitor,
+    Periodic,
+    inverse_blocks,
+    predict,
+    run_periodic,
+    update_with_inverse,
+)
 from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.gain_residual import GainResidual, gain_noise
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
+from virtual_gyro.core.replay_memo import StepMemo
 from virtual_gyro.core.restarts import regrow_bias, restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, rotate_samples, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
@@ -113,6 +121,8 @@ class FusionEngine(EngineOutputs):
         self.lag = (FixedLag(int(round(params.output_delay_s * 1e9)), calibration.n)
                     if params.output_delay_s > 0 else None)
         self._plist: list[np.ndarray] = []
+        #: the live filter's memo of covariance steps (core/replay_memo.py; None offline)
+        self.step_memo: StepMemo | None = None
         self._level_before = 0
         #: N_a (rad/s/√Hz): the array's white noise density, (Σ_i N_i⁻²)^(-1/2) averaged over the axes
         nd2 = np.einsum('naa->na', m.R) / np.array([s.rate_hz for s in calibration.sensors], float)[:, None]
@@ -172,6 +182,7 @@ class FusionEngine(EngineOutputs):
         n = self.n
         self.x = np.zeros(self.model.dim)
         self.P = self.model.P0.copy()
+        self.p_token: int | None = None       # P's token in the step memo (None: unknown)
         self.t_last: int | None = None        # body stamp of the last epoch
         self.first_stamp: int | None = None   # body stamp of the first epoch
         self.last_emitted: int | None = None
@@ -246,6 +257,8 @@ class FusionEngine(EngineOutputs):
         levels = self._levels(x, y, ep)
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
         mv = self.gain_residual.moving(x.sensor, y, ep.starts) if self.gain_residual is not None else None
+        if self.step_memo is not None and self.p_token is None:
+            self.p_token = self.step_memo.token_of(self.P)
         Xr, Pr = self._filter_epochs(ep, y, levels, jv, mv)
         if self.lag is not None:
             self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
@@ -326,6 +339,7 @@ class FusionEngine(EngineOutputs):
         """A sensor back after a stream gap (core/restarts.py): its bias prior again, at the call's start."""
         for i in sorted(set(x.sensor[restart_rows(x.sensor, x.body, self.last_stamp)].tolist())):
             self.P = regrow_bias(self.P, self.model.T, i, float(self.bias_prior[i]))
+            self.p_token = None
             self.periodic = None
             self.monitor.reset()
 
@@ -488,6 +502,7 @@ class FusionEngine(EngineOutputs):
         self.phase = (self.phase + run) % p
         self.x = X[-1].copy()
         self.P = per.P_post[(self.phase - 1) % p].copy()
+        self.p_token = None
         self.fast_epochs += run
 
     def _exact_epoch(self, mask: int, dt_ns: int, y: np.ndarray, sz: int, fast: bool,
@@ -495,20 +510,27 @@ class FusionEngine(EngineOutputs):
         """One epoch of the exact filter: predict over Δt, the stacked update with its ``sz``
         samples ``y`` (their stamp jitter σ_t² and, ``moving``, the residual gain error in the
         noise), the NIS, and the convergence check that enters the fast path (not with either
-        term: R then varies with the state)."""
+        term: R then varies with the state). Its covariance side from the step memo when a replay
+        computed it from the same P (core/replay_memo.py; live only)."""
         H, R, sens = self._hr(mask)
-        Phi = None
-        if dt_ns:
-            Phi, Qd = self.transition_ns(dt_ns)
-            self.x, self.P = predict(self.x, self.P, Phi, Qd, self.model.out)
-        if jitter_var is not None:
-            R = self.jitter_noise(R, sens, jitter_var, self.x, self.P)
-            fast = False
-        if moving:
-            om = self.model.omega
-            R, fast = self.gain_residual.add(R, sens, self.x[om], self.P[om, om]), False
-        self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
-        blocks = self._count_nis(sens, sz, nu, S, Sinv)
+        Phi, Qd = self.transition_ns(dt_ns) if dt_ns else (None, None)
+        if self.step_memo is not None and jitter_var is None and not moving and self.p_token is not None:
+            u = self.step_memo.update((self.p_token, dt_ns, self.level, mask), self.x, self.P, Phi, Qd, H, R,
+                                      y, self.model.out)
+            self.x, self.P, K, nu, blocks, self.p_token = u
+        else:
+            if dt_ns:
+                self.x, self.P = predict(self.x, self.P, Phi, Qd, self.model.out)
+            if jitter_var is not None:
+                R = self.jitter_noise(R, sens, jitter_var, self.x, self.P)
+                fast = False
+            if moving:
+                om = self.model.omega
+                R, fast = self.gain_residual.add(R, sens, self.x[om], self.P[om, om]), False
+            self.x, self.P, K, nu, S, Sinv = update_with_inverse(self.x, self.P, H, R, y, inverse=sz == 1)
+            blocks = Sinv[None] if sz == 1 else inverse_blocks(S, sz)
+            self.p_token = None
+        self._count_nis(sens, nu, blocks)
         self._white[e, list(sens)] = np.einsum('ka,kab->kb', nu.reshape(-1, 3), np.linalg.cholesky(blocks))
         self.exact_epochs += 1
         if fast:
@@ -531,22 +553,17 @@ class FusionEngine(EngineOutputs):
                 R[3 * p:3 * p + 3, 3 * p:3 * p + 3] += v * (r.T @ A @ r)
         return R
 
-    def _count_nis(self, sens: tuple[int, ...], sz: int, nu: np.ndarray, S: np.ndarray,
-                   Sinv: np.ndarray | None) -> np.ndarray:
-        """Add each sensor's NIS νᵢᵀ Sᵢᵢ⁻¹ νᵢ; returns the inverse S blocks (sz, 3, 3)."""
-        if sz == 1:
-            blocks = Sinv[None]
+    def _count_nis(self, sens: tuple[int, ...], nu: np.ndarray, blocks: np.ndarray) -> None:
+        """Add each sensor's NIS νᵢᵀ Sᵢᵢ⁻¹ νᵢ (``blocks``: the inverse S blocks (sz, 3, 3))."""
+        if len(sens) == 1:
             i0 = sens[0]
-            self.nis_sum[i0] += float(nu @ Sinv @ nu)
+            self.nis_sum[i0] += float(nu @ blocks[0] @ nu)
             self.nis_cnt[i0] += 1
-            return blocks
-        ar = np.arange(sz)
-        blocks = np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+            return
         v = nu.reshape(-1, 3)
         idx = list(sens)
         self.nis_sum[idx] += np.einsum('ka,kab,kb->k', v, blocks, v)
         self.nis_cnt[idx] += 1
-        return blocks
 
     def _hr(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
         """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""

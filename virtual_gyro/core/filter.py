@@ -97,6 +97,12 @@ def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarr
     return x, 0.5 * (P + P.T), K, innov, S, Sinv
 
 
+def inverse_blocks(S: np.ndarray, sz: int) -> np.ndarray:
+    """The inverses of the ``sz`` diagonal 3 × 3 blocks of a stacked update's S: (sz, 3, 3)."""
+    ar = np.arange(sz)
+    return np.linalg.inv(S.reshape(sz, 3, sz, 3)[ar, :, ar, :])
+
+
 @dataclass
 class Periodic:
     """Frozen gains of one period of p epochs (phase j: gain K_j, F_j = I - K_j H_j, P⁺_j, ...)."""

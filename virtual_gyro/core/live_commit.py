@@ -54,6 +54,7 @@ class Committer:
         self.on_work = on_work
         #: the publish-ahead replays' memoized covariance steps (core/replay_memo.py)
         self.memo = StepMemo()
+        engine.step_memo, engine.p_token = self.memo, None     # the committed pass's steps too
         #: the first engine error ('filter refused a batch (...)'), for the caller to reset on
         self.error: str | None = None
         self._cv = threading.Condition()

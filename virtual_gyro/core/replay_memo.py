@@ -1,21 +1,30 @@
-"""The covariance side of the publish-ahead replay's updates, kept for reuse. Pure numpy.
+"""The covariance side of the live filter's updates, kept for reuse by the publish-ahead replay and
+the committed pass. Pure numpy.
 
 In a Kalman update the gain K, the posterior P⁺ and the innovation covariance S depend on the prior
 P, the transition (Δt, bandwidth level) and the epoch's sensors (H, R), not on the samples, as long
-as R has no stamp-jitter term (which depends on α̂). At steady state every checkpoint the replay
-starts from carries the same P (the committed pass's frozen periodic P⁺, copied bit for bit), and
-the replay's epochs repeat the same few (Δt, sensors) steps: their P⁺, K and S⁻¹ blocks are computed
-once and then looked up, leaving the state side (x⁻ = Φx, x⁺ = x⁻ + K(y − Hx⁻)): the same numbers
-as computing them again. A covariance is identified by a token: a hash of its bytes for a
-checkpoint's, a serial number for one the memo made. Bounded: cleared when full.
+as R has no stamp-jitter or residual-gain term (which depend on the state). Each epoch is computed
+first by a replay (core/ahead.py), from a checkpoint of the committed pass, and later again by the
+committed pass and by the replays from newer checkpoints, from the same P (the same arithmetic on
+the same samples: the same bits) wherever the same samples were accepted. Its P⁺, K and S⁻¹ blocks
+are computed once and then looked up, leaving the state side (x⁻ = Φx, x⁺ = x⁻ + K(y − Hx⁻)): the
+same numbers as computing them again. At steady state every checkpoint carries the same P (the
+committed pass's frozen periodic P⁺), and the replay's epochs repeat the same few steps. A
+covariance is identified by a token: a hash of its bytes for one of unknown origin (a checkpoint's,
+the committed pass's at a call's start), a serial number for one the memo made (the committed pass
+and its checkpoints carry it on). Bounded: the oldest steps go first. Thread-safe (the committed
+pass may run in a thread of its own, core/live_commit.py).
 """
 
 from __future__ import annotations
 
+import threading
 from itertools import count
 from typing import NamedTuple
 
 import numpy as np
+
+from virtual_gyro.core.filter import inverse_blocks, predict, predict_state, update_with_inverse
 
 
 class CovStep(NamedTuple):
@@ -30,6 +39,18 @@ class CovStep(NamedTuple):
     blocks: np.ndarray | None    # (s, 3, 3), several
 
 
+class MemoUpdate(NamedTuple):
+    """:meth:`StepMemo.update`'s result: x⁺, P⁺, the gain, the innovation, the inverse S blocks
+    (s, 3, 3) and P⁺'s token."""
+
+    x: np.ndarray
+    P: np.ndarray
+    K: np.ndarray
+    nu: np.ndarray
+    blocks: np.ndarray
+    token: int
+
+
 class StepMemo:
     """(prior token, Δt ns, level, sensor mask) → :class:`CovStep`, at most ``entries`` of them."""
 
@@ -37,6 +58,7 @@ class StepMemo:
         self.entries = entries
         self.steps: dict[tuple[int, int, int, int], CovStep] = {}
         self._serial = count(1)
+        self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
 
@@ -55,7 +77,30 @@ class StepMemo:
 
     def put(self, key: tuple[int, int, int, int], H: np.ndarray, K: np.ndarray, P: np.ndarray,
             Sinv: np.ndarray | None, blocks: np.ndarray | None) -> CovStep:
-        if len(self.steps) >= self.entries:
-            self.steps.clear()
-        step = self.steps[key] = CovStep(H, K, P, next(self._serial), Sinv, blocks)
+        step = CovStep(H, K, P, next(self._serial), Sinv, blocks)
+        with self._lock:
+            steps = self.steps
+            while len(steps) >= self.entries:      # the oldest first (dicts keep insertion order)
+                del steps[next(iter(steps))]
+            steps[key] = step
         return step
+
+    def update(self, key: tuple[int, int, int, int], x: np.ndarray, P: np.ndarray, Phi: np.ndarray | None,
+               Qd: np.ndarray | None, H: np.ndarray, R: np.ndarray, y: np.ndarray, motion: slice
+               ) -> MemoUpdate:
+        """Predict (Φ, Q_d; None: the same stamp) and update (paper eqs. 9-11) from (x, P) whose
+        step ``key`` is (P's token, Δt, level, sensor mask): the covariance side from the memo, or
+        computed (the arithmetic of the exact filter) and kept."""
+        step = self.get(key)
+        if step is not None:
+            x = predict_state(x, Phi, motion)
+            nu = y - step.H @ x
+            blocks = step.Sinv[None] if step.blocks is None else step.blocks
+            return MemoUpdate(x + step.K @ nu, step.P, step.K, nu, blocks, step.token)
+        if Qd is not None:
+            x, P = predict(x, P, Phi, Qd, motion)
+        sz = y.size // 3
+        x, P, K, nu, S, Sinv = update_with_inverse(x, P, H, R, y, inverse=sz == 1)
+        blocks = None if sz == 1 else inverse_blocks(S, sz)
+        step = self.put(key, H, K, P, Sinv, blocks)
+        return MemoUpdate(x, P, K, nu, Sinv[None] if blocks is None else blocks, step.token)

@@ -14,7 +14,7 @@ keeps the estimator's running sums as Python numbers (an epoch copies them).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,12 +22,15 @@ from virtual_gyro.core.bandwidth import BandwidthSelector
 from virtual_gyro.core.stamp_jitter import MIN_COUNT, RESOLUTION_S, StampJitter
 
 
-class BandwidthTrack(NamedTuple):
+@dataclass(frozen=True, slots=True)
+class BandwidthTrack:
     """A fork of the selector, and the accepted samples (sensor, body stamp, body-frame rate) after
-    the ones it was fed."""
+    the ones it was fed; ``decided``: its :meth:`level_at` results by the last bin they close (a
+    replay cut back to an epoch takes up its track again: a bin is decided once per track)."""
 
     selector: BandwidthSelector
     queue: tuple = ()
+    decided: dict = field(default_factory=dict, repr=False, compare=False)
 
     def level_at(self, t_ns: int) -> tuple[int, BandwidthTrack]:
         """The level in force at an epoch stamped ``t_ns`` (every earlier accepted sample added),
@@ -37,13 +40,18 @@ class BandwidthTrack(NamedTuple):
         first = st.next_bin
         if first is None and self.queue:
             first = -(-int(self.queue[0][1]) // sel.step_ns)
-        if first is None or -(-int(t_ns) // sel.step_ns) - 1 < first:
+        last = -(-int(t_ns) // sel.step_ns) - 1
+        if first is None or last < first:
             return st.level, self                        # no bin to decide yet
+        hit = self.decided.get(last)
+        if hit is not None:
+            return hit
         twin = sel.fork()
         if self.queue:
             s, b, z = zip(*self.queue, strict=True)
             twin.feed(np.array(s, np.int64), np.array(b, np.int64), np.array(z, float))
-        return twin.level_before(t_ns), BandwidthTrack(twin)
+        out = self.decided[last] = (twin.level_before(t_ns), BandwidthTrack(twin))
+        return out
 
     def add(self, sensor: list[int], body: list[int], z: np.ndarray) -> BandwidthTrack:
         """The track with an epoch's accepted samples added (the bank sensors' only, once the

@@ -8,6 +8,11 @@ the committed P converges, the node's state during the 30-s bench).
 
     python bench/live_cpu.py                      # both scenarios, 10 s each
     python bench/live_cpu.py --scenario array16 --seconds 30 --profile /tmp/p.prof
+    python bench/live_cpu.py --ab 3               # same process: the committed pass without / with
+                                                  # the shared step memo, alternating, 3 rounds
+
+Against another source tree (e.g. main, ``git archive main virtual_gyro | tar -x -C /tmp/base``):
+alternate ``PYTHONPATH=/tmp/base:$PYTHONPATH python bench/live_cpu.py`` with this tree's runs.
 """
 
 from __future__ import annotations
@@ -98,6 +103,26 @@ def run(pipe: LivePipeline, load: Load, marks: list[int]) -> tuple[list[float], 
     return out, n_out
 
 
+def ab_rounds(scenario: str, seconds: float, rounds: int, tmp: Path, extra: dict) -> None:
+    """The committed pass computing its own covariance steps (engine.step_memo None: as before the
+    shared memo) against taking them from the replays' memo, alternating in this process; the
+    ratio of the median µs per message (the same load, the same machine state)."""
+    load = array16(seconds) if scenario == 'array16' else mixed(seconds)
+    M = load.sensor.size
+    cost: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(rounds):
+        for shared in (False, True):
+            pipe = pipeline(scenario, tmp, extra)
+            if not shared:
+                pipe.engine.step_memo = None
+            cpu, _ = run(pipe, load, [0])
+            cost[shared].append((cpu[-1] - cpu[0]) / M * 1e6)
+    off, on = (float(np.median(cost[k])) for k in (False, True))
+    print(f'{scenario}: us CPU/msg, committed pass on its own {off:.0f} '
+          f'({" ".join(f"{v:.0f}" for v in cost[False])}), with the shared step memo {on:.0f} '
+          f'({" ".join(f"{v:.0f}" for v in cost[True])}): ratio {on / off:.2f}')
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--scenario', choices=('both', 'array16', 'mixed'), default='both')
@@ -106,12 +131,17 @@ def main() -> int:
     ap.add_argument('--profile', default=None, metavar='FILE', help='cProfile into FILE.<scenario>')
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='a filter parameter (YAML value)')
+    ap.add_argument('--ab', type=int, default=0, metavar='ROUNDS',
+                    help='alternate the committed pass without / with the shared step memo')
     a = ap.parse_args()
     import yaml
     extra = {k: yaml.safe_load(v) for k, _, v in (kv.partition('=') for kv in a.set)}
     print(f'load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)')
     with tempfile.TemporaryDirectory(prefix='vg_cpu_') as d:
         for sc in ('array16', 'mixed') if a.scenario == 'both' else (a.scenario,):
+            if a.ab:
+                ab_rounds(sc, a.seconds, a.ab, Path(d), extra)
+                continue
             load = array16(a.seconds) if sc == 'array16' else mixed(a.seconds)
             pipe = pipeline(sc, Path(d), extra)
             M = load.sensor.size

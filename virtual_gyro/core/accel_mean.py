@@ -73,9 +73,12 @@ class AccelMean:
         """The weighted mean of the latest samples ``lat`` (K, N, 3) where ``have``, and its
         covariance C (1e6·I where no sensor has a sample yet)."""
         K, n = have.shape
+        if K and have.all():       # every sensor heard from (the usual case): one weight set
+            C, _, Wf = self._weights_of(np.ones(n, dtype=bool))
+            return lat.reshape(K, -1) @ Wf, np.repeat(C[None], K, axis=0)
         acc = np.zeros((K, 3))
         acov = np.zeros((K, 3, 3))
-        patterns = [np.ones(n, dtype=bool)] if have.all() else np.unique(have, axis=0)
+        patterns = np.unique(have, axis=0)
         for pattern in patterns:
             rows = np.flatnonzero((have == pattern).all(axis=1))
             if not pattern.any():

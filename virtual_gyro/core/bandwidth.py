@@ -63,6 +63,7 @@ class SensorBank:
     pred_z: np.ndarray        # (B, B, L, 3) c A^(k−1−j) K for j < k, else 0
     power: np.ndarray         # (B + 1, L, 3, d, d) A^m
     carry: np.ndarray         # (B + 1, B, L, 3, d) A^(m−1−j) K for j < m, else 0
+    log_S: np.ndarray         # (L, 3) ln S
 
 
 @dataclass
@@ -122,6 +123,8 @@ class BandwidthSelector:
         self.sensors = sorted(np.argsort(-info, kind='stable')[:BANK_SENSORS].tolist())
         n_levels = max(1, int(math.floor(math.log(q_max / q_min) / math.log(STEP) + 1e-9)) + 1)
         self.q = [q_min * STEP ** k for k in range(n_levels)]
+        #: the ladder as an array (the drive density of many levels at once)
+        self.q_array = np.array(self.q)
         self.order = order
         self.bank = {i: self._sensor_bank(i, 1.0 / float(rate_hz[i]), q_nu, body_var[i])
                      for i in self.sensors}
@@ -231,7 +234,7 @@ class BandwidthSelector:
             if sel.size:
                 e = self._innovations(self.bank[i], z[sel])               # (M, L, 3)
                 S = self.bank[i].S
-                lls.append(-0.5 * (e * e / S[None] + np.log(S)[None]).sum(axis=2))
+                lls.append(-0.5 * (e * e / S[None] + self.bank[i].log_S[None]).sum(axis=2))
                 ts.append(body[sel])
         if not ts:
             return np.zeros(0, np.int64), np.zeros((0, self.levels))
@@ -332,7 +335,7 @@ def _block_maps(i: int, Phi: np.ndarray, gain: np.ndarray, S: np.ndarray) -> Sen
             if k < BLOCK:
                 pred_z[k, j] = np.einsum('d,Lad->La', c, AK[k - 1 - j])
             carry[k, j] = AK[k - 1 - j]
-    return SensorBank(i, gain, S, pred_x, pred_z, power, carry)
+    return SensorBank(i, gain, S, pred_x, pred_z, power, carry, np.log(S))
 
 
 def _per_axis(Zb: np.ndarray, maps: np.ndarray) -> np.ndarray:

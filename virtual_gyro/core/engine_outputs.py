@@ -52,7 +52,7 @@ class EngineOutputs:
     def drive_at(self, levels: np.ndarray) -> np.ndarray:
         """The drive density at these bandwidth levels (the fixed one without adaptation)."""
         if self.adapter is not None:
-            return np.array(self.adapter.q)[levels]
+            return self.adapter.q_array[levels]
         return np.full(np.shape(levels), self.model.drive_density)
 
     def bandwidth_hz(self, levels: np.ndarray) -> np.ndarray:

@@ -127,7 +127,8 @@ def curve_misfit(ac, fits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t_max = CURVE_FRACTION * max(ac.seg_n) * ac.dt
     sel = ac.tau <= t_max
     a = basis(ac.tau[sel])
-    ratio = np.array([np.sqrt(a @ (f.value ** 2) / ac.avar[sel, c]) - 1 for c, f in enumerate(fits)])
+    ratio = np.array([np.sqrt((a @ (f.value ** 2) + f.tone_avar(ac.tau[sel])) / ac.avar[sel, c]) - 1
+                      for c, f in enumerate(fits)])
     se = np.array([1 / np.sqrt(2 * f.edf[sel]) for f in fits])
     fine = np.where(se <= RESOLVABLE_SE, np.abs(ratio), 0.0)
     return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio

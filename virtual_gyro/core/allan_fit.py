@@ -19,6 +19,7 @@ import numpy as np
 from virtual_gyro.core.allan import AllanCovariance, edf_oavar
 from virtual_gyro.core.chi2 import chi2_interval
 from virtual_gyro.core.ieee952 import TERM_KEYS, basis, parse_terms
+from virtual_gyro.core.tones import Tone, tones_avar
 
 #: power-law noise type of each term (the α of S_y ∝ f^α): white PM, white FM, flicker FM,
 #: random-walk FM; the rate ramp is treated like random-walk FM for EDF and correlation
@@ -92,7 +93,9 @@ class AllanFit:
     term is not resolved), ``supported`` (5,) bool: resolved, the interval excludes 0.
     ``edf`` and ``ci`` are the per-τ EDF and 95% χ² interval of σ². ``model_error`` ε: the relative
     misfit of the five-term model beyond the estimates' own scatter (0 when they explain it), added
-    to each σ²'s variance as (ε σ²)² in the weights and the intervals.
+    to each σ²'s variance as (ε σ²)² in the weights and the intervals. ``tones``: the channel's
+    sinusoidal terms (IEEE Std 952 Annex C, :mod:`virtual_gyro.core.tones`), part of the model
+    (``dt`` the sample period their Allan curve needs).
     """
 
     terms: tuple[str, ...]
@@ -106,6 +109,8 @@ class AllanFit:
     edf: np.ndarray
     model_error: float = 0.0
     weights_g: np.ndarray = field(repr=False, default=None)
+    tones: tuple[Tone, ...] = ()
+    dt: float = 0.0
 
     @property
     def ci(self) -> np.ndarray:
@@ -113,13 +118,17 @@ class AllanFit:
         return chi2_interval(self.avar, self.edf)
 
     def model(self, tau: np.ndarray) -> np.ndarray:
-        """Fitted σ²(τ)."""
-        return basis(tau) @ self.coef
+        """Fitted σ²(τ): the power-law terms and the tones."""
+        return basis(tau) @ self.coef + self.tone_avar(tau)
+
+    def tone_avar(self, tau: np.ndarray) -> np.ndarray:
+        """The tones' share of σ²(τ) (0 without tones)."""
+        return tones_avar(tau, self.dt, self.tones) if self.tones else np.zeros(np.shape(tau))
 
     def model_band(self, tau: np.ndarray, level: float = 0.95) -> np.ndarray:
         """(T, 2) pointwise interval of the fitted σ²(τ) from the coefficient covariance."""
         a = basis(tau)
-        mu = a @ self.coef
+        mu = a @ self.coef + self.tone_avar(tau)
         sd = np.sqrt(np.maximum(np.einsum('ti,ij,tj->t', a, self.coef_cov, a), 0.0))
         from scipy import special
 
@@ -181,7 +190,8 @@ def _sandwich(a: np.ndarray, w: np.ndarray, var: np.ndarray, corr: np.ndarray) -
 
 
 def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str | None = None,
-              iterations: int = 8, avar: np.ndarray | None = None) -> AllanFit:
+              iterations: int = 8, avar: np.ndarray | None = None,
+              tones: Sequence[Tone] = ()) -> AllanFit:
     """Joint weighted least-squares fit of the 5 IEEE Std 952 terms to one channel's σ²(τ).
 
     Weights are 1/Var(σ̂²) = EDF/(2σ⁴) with σ² and the EDF's noise mix from the current model
@@ -192,6 +202,11 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     resolved (``supported`` False): its interval is then [0, upper bound], and its value stays the
     best estimate, so that the model curve of the values is the fit (an upper bound as the value
     would lift the curve above the data wherever that term matters).
+
+    ``tones`` (:func:`virtual_gyro.core.tones.channel_tones`): sinusoidal terms whose Allan curve
+    enters the model with the amplitudes the periodogram measured (its estimate of a tone's power
+    is far tighter than the Allan variance's at the few τ the tone shapes); the power-law terms
+    are fitted with them in the model.
     """
     keys = parse_terms(terms)
     sel = np.array([k in keys for k in TERM_KEYS])
@@ -200,6 +215,7 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     ys = float(np.max(y_si)) if np.max(y_si) > 0 else 1.0
     y = y_si / ys  # fit in units of the largest σ² (no under/overflow in the weights)
     floor = 1e-12
+    fixed = tones_avar(tau, ac.dt, tones) / ys
     a_full = basis(tau)
     a = a_full[:, sel]
     edf_t = term_edf(ac)
@@ -208,10 +224,10 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     coef = np.zeros(5)
     eps2 = 0.0
     for _ in range(iterations):
-        x = _wnnls(a, y, w)
+        x = _wnnls(a, y - fixed, w)
         new = np.zeros(5)
         new[sel] = x
-        model = np.maximum(a_full @ new, floor)
+        model = np.maximum(a_full @ new + fixed, floor)
         edf, g = _mix(a_full * new, edf_t)
         eps2_new = _model_error(y - model, 2.0 * model**2 / edf, model, len(y) - np.count_nonzero(x))
         var = 2.0 * model**2 / edf + eps2_new * model**2
@@ -236,7 +252,7 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     interval[~sel] = 0.0
     return AllanFit(terms=keys, tau=tau, avar=y, coef=coef, coef_cov=cov, value=value,
                     interval=interval, supported=supported, edf=edf, model_error=math.sqrt(eps2),
-                    weights_g=g)
+                    weights_g=g, tones=tuple(tones), dt=float(ac.dt))
 
 
 def _model_error(r: np.ndarray, var: np.ndarray, model: np.ndarray, dof: int) -> float:

@@ -17,6 +17,11 @@ Version 2 adds, per sensor (``sensors[i]``), the gyro's gain relative to the arr
   κ²·|ω|² to the sample's measurement noise and derives the fault screening's motion allowance from
   it (core/model.py, :func:`gain_noise`). Absent: no such term, the fixed allowance.
 
+Optional per gyro (``sensors[i].gyro.tones``, any version): the sinusoidal noise the calibration
+found (IEEE Std 952 Annex C; :mod:`core.tones`), a list per axis [x, y, z] of
+``{frequency_hz, amplitude_deg_per_s}`` (the frequency the samples hold, the amplitude Ω₀ of
+Ω₀·sin(2πf₀t + φ) in °/s). Absent: no tones.
+
 A version-1 document reads as version 2 with identity gains and no intervals. A document whose
 gains are all the identity and have no interval is written as version 1, as before version 2.
 """
@@ -33,6 +38,8 @@ import yaml
 
 from virtual_gyro.atomic import write_text_atomic
 from virtual_gyro.core.ieee952 import TERM_NAMES
+from virtual_gyro.core.tones import Tone, tone_power
+from virtual_gyro.core.units import from_si, to_si
 from virtual_gyro.errors import UserError
 from virtual_gyro.yaml_io import read_yaml
 
@@ -52,7 +59,8 @@ class NoiseTerms:
     Each term's value is its best estimate. ``interval_95[term]`` is a (3, 2) array of [lo, hi];
     ``resolved[term]`` (3,) bool says where the data resolve the term (the interval excludes 0).
     Without ``resolved`` (documents written before it, hand-written ones) lo == 0 marks a term not
-    resolved, whose value was then written as the upper bound hi.
+    resolved, whose value was then written as the upper bound hi. ``tones``: per axis, the
+    sinusoidal terms (:class:`virtual_gyro.core.tones.Tone`, SI), empty lists when none.
     """
 
     bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -63,6 +71,11 @@ class NoiseTerms:
     rate_ramp: np.ndarray = field(default_factory=lambda: np.zeros(3))
     interval_95: dict[str, np.ndarray] = field(default_factory=dict)
     resolved: dict[str, np.ndarray] = field(default_factory=dict)
+    tones: list[list[Tone]] = field(default_factory=lambda: [[], [], []])
+
+    def tone_power(self) -> np.ndarray:
+        """(3,) the tones' variance Σ Ω₀²/2 per axis (rad²/s²)."""
+        return np.array([tone_power(t) for t in self.tones])
 
     def upper_bound(self, term: str) -> np.ndarray:
         """Boolean per axis: True where ``term`` is not resolved (known only up to a bound)."""
@@ -239,6 +252,29 @@ def _noise_terms(d: Any, key: str, path: str | Path | None) -> NoiseTerms:
             raise UserError(f'{_where(path, f"{key}.resolved.{term}")}: expected 3 booleans '
                             f'[x, y, z], got {flags!r}')
         out.resolved[term] = np.array(flags, dtype=bool)
+    if d.get('tones') is not None:
+        out.tones = _tones(d['tones'], f'{key}.tones', path)
+    return out
+
+
+def _tones(value: Any, key: str, path: str | Path | None) -> list[list[Tone]]:
+    """Per axis, a list of ``{frequency_hz, amplitude_deg_per_s}`` (both finite, ≥ 0)."""
+    if not (isinstance(value, list) and len(value) == 3 and all(isinstance(v, list) for v in value)):
+        raise UserError(f'{_where(path, key)}: expected 3 lists [x, y, z] of tones')
+    out: list[list[Tone]] = []
+    for a, axis in enumerate(value):
+        tones = []
+        for j, t in enumerate(axis):
+            k = f'{key}[{a}][{j}]'
+            if not (isinstance(t, dict) and set(t) == {'frequency_hz', 'amplitude_deg_per_s'}):
+                raise UserError(f'{_where(path, k)}: expected {{frequency_hz, amplitude_deg_per_s}}')
+            f, amp = (t['frequency_hz'], t['amplitude_deg_per_s'])
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                       for v in (f, amp)):
+                raise UserError(f'{_where(path, k)}: frequency_hz and amplitude_deg_per_s must be '
+                                'numbers >= 0')
+            tones.append(Tone(float(f), float(to_si(amp, 'deg_per_s'))))
+        out.append(tones)
     return out
 
 
@@ -338,6 +374,10 @@ def _terms_to_dict(t: NoiseTerms) -> dict[str, Any]:
         d['interval_95'] = {k: _list(v) for k, v in t.interval_95.items()}
     if t.resolved:
         d['resolved'] = {k: [bool(x) for x in v] for k, v in t.resolved.items()}
+    if any(t.tones):
+        d['tones'] = [[{'frequency_hz': float(x.frequency_hz),
+                        'amplitude_deg_per_s': float(from_si(x.amplitude, 'deg_per_s'))} for x in axis]
+                      for axis in t.tones]
     return d
 
 

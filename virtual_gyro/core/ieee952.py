@@ -5,6 +5,9 @@ Linear in the squared coefficients ``c = [Q², N², B², K², R²]``::
     σ²(τ) = 3Q²/τ² + N²/τ + (2 ln2/π) B² + K² τ/3 + R² τ²/2
 
 (quantization, angle random walk N, bias instability B, rate random walk K, rate ramp R).
+
+Sinusoidal noise (Annex C), a tone of amplitude Ω₀ at f₀, adds Ω₀²·(sin²(πf₀τ)/(πf₀τ))²; for
+samples every dt its exact form is :func:`sinusoid_avar`.
 """
 
 from __future__ import annotations
@@ -38,3 +41,14 @@ def parse_terms(spec: str | Sequence[str] | None) -> tuple[str, ...]:
     if bad or not items:
         raise ValueError(f'unknown Allan term(s) {bad or items}; choose from {",".join(TERM_KEYS)}')
     return tuple(k for k in TERM_KEYS if k in items)
+
+
+def sinusoid_avar(tau: np.ndarray, dt: float, frequency_hz: float, amplitude: float) -> np.ndarray:
+    """σ²(τ) of a sampled tone Ω₀·sin(2πf₀t + φ) (IEEE Std 952 Annex C sinusoidal noise), τ = m·dt:
+    Ω₀²·sin⁴(πf₀τ)/(m·sin(πf₀dt))², the Annex C form Ω₀²·(sin²(πf₀τ)/(πf₀τ))² as dt → 0 (the
+    mean of m samples of a tone is its value times sin(πf₀m·dt)/(m·sin(πf₀dt))). ``frequency_hz``
+    is the frequency the samples hold (aliased into [0, 1/(2dt)])."""
+    tau = np.asarray(tau, dtype=float)
+    m = tau / dt
+    x = math.pi * frequency_hz
+    return amplitude**2 * np.sin(x * tau) ** 4 / (m * math.sin(x * dt)) ** 2

@@ -160,6 +160,14 @@ def white_noise_density(N: np.ndarray, Q: np.ndarray, rate_hz: np.ndarray | floa
     return np.sqrt(np.asarray(N, float) ** 2 + 2.0 * np.asarray(Q, float) ** 2 * f)
 
 
+def with_tones(Nd: np.ndarray, cal: Calibration) -> np.ndarray:
+    """(N, 3) white density with each gyro's tones as white power: √(N_w² + Σ Ω₀²/(2f)). The
+    calibration's tones (0.25 Hz and up, :mod:`virtual_gyro.core.tones`) lie far above the bias
+    states' bandwidth (K/N), so to the filter they are sample-to-sample noise of variance Ω₀²/2."""
+    power = np.array([s.gyro.tone_power() / s.rate_hz for s in cal.sensors]).reshape(np.shape(Nd))
+    return np.sqrt(Nd**2 + power) if power.any() else Nd
+
+
 def block_diag(*blocks: np.ndarray) -> np.ndarray:
     """The block-diagonal matrix of 2-D ``blocks`` (as ``scipy.linalg.block_diag``, no scipy import)."""
     mats = [np.atleast_2d(np.asarray(b, dtype=float)) for b in blocks]
@@ -209,6 +217,7 @@ def build_model(cal: Calibration, omega_noise_density: float, *, mode: str = 're
     Nd = white_noise_density(np.array([s.gyro.noise_density for s in cal.sensors]),
                              np.array([s.gyro.quantization for s in cal.sensors]),
                              np.array([s.rate_hz for s in cal.sensors], float))   # (N, 3)
+    Nd = with_tones(Nd, cal)
     K = np.array([s.gyro.random_walk for s in cal.sensors])
     if fold_bias_instability:
         B = np.array([s.gyro.bias_instability for s in cal.sensors])

@@ -36,6 +36,7 @@ from virtual_gyro.core.calibration import (
 )
 from virtual_gyro.core.ieee952 import TERM_KEYS, parse_terms
 from virtual_gyro.core.series import ImuSeries
+from virtual_gyro.core.tones import Tone, channel_tones
 from virtual_gyro.core.units import from_si
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.calibration_gains import GainStep, fit_array_gains
@@ -131,7 +132,7 @@ def _clean(s: ImuSeries, warnings: list[str], echo: bool) -> ImuSeries | None:
 
 
 def _noise_terms(fits: list[AllanFit], bias: np.ndarray) -> NoiseTerms:
-    t = NoiseTerms(bias=np.asarray(bias, dtype=float))
+    t = NoiseTerms(bias=np.asarray(bias, dtype=float), tones=[list(f.tones) for f in fits])
     for k, name in enumerate(TERMS):
         setattr(t, name, np.array([f.value[k] for f in fits]))
         t.interval_95[name] = np.array([f.interval[k] for f in fits])
@@ -355,8 +356,16 @@ def _allan_shared(usable: list[Topic], keys: tuple[str, ...],
     if progress:
         progress('Allan variance (all sensors)')
     jac = allan.allan_covariance(joint, r0.dt_s, cross=range(3 * n))
-    jfits = [fit_allan(jac, c, keys) for c in range(6 * n)]
+    tones = channel_tones([np.hstack(seg[:n]) for seg in joint], r0.dt_s)
+    jfits = fit_channels(jac, keys, tones)
     return split_joint(jac, jfits, [[g for g, _a in segs] for segs in segs_all]), Cross(jac, jfits)
+
+
+def fit_channels(ac: allan.AllanCovariance, keys: tuple[str, ...],
+                 tones: Sequence[Sequence[Tone]]) -> list[AllanFit]:
+    """Every channel's fit, the first ``len(tones)`` (the gyros) with their tones."""
+    return [fit_allan(ac, c, keys, tones=tones[c] if c < len(tones) else ())
+            for c in range(ac.avar.shape[1])]
 
 
 def split_joint(jac: allan.AllanCovariance, jfits: list[AllanFit],
@@ -380,7 +389,7 @@ def _allan_each(usable: list[Topic], keys: tuple[str, ...],
         if progress:
             progress(f'Allan variance {s.topic}')
         ac = allan.allan_covariance(segs, rep.dt_s)
-        fits = [fit_allan(ac, c, keys) for c in range(6)]
+        fits = fit_channels(ac, keys, channel_tones([x[:, :3] for x in segs], rep.dt_s))
         per_sensor.append(SensorAllan(ac, fits, [x[:, :3] for x in segs]))
     return per_sensor
 
@@ -430,7 +439,10 @@ def array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
     for a in range(3):
         mean = np.mean([r.gyro_ac.avar[:, a] for r in results], axis=0)
         pooled = allan.AllanCovariance(ac0.tau, ac0.m, ac0.dt, mean[:, None], ac0.count, seg_n)
-        fit = fit_allan(pooled, 0, keys)
+        # the mean of the sensors' tone curves: each tone at amplitude Ω₀/√n
+        tones = [Tone(t.frequency_hz, t.amplitude / math.sqrt(len(results)))
+                 for r in results for t in r.gyro_fits[a].tones]
+        fit = fit_allan(pooled, 0, keys, tones=tones)
         for k, term in enumerate(TERMS):
             if not fit.supported[k] or term in PER_SENSOR_TERMS:
                 continue

@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from virtual_gyro.core import allan, timing
-from virtual_gyro.core.allan_fit import fit_allan
 from virtual_gyro.core.allan_stream import AllanAccumulator
 from virtual_gyro.core.ieee952 import parse_terms
 from virtual_gyro.core.series import ImuSeries
+from virtual_gyro.core.tones import WelchAccumulator, accumulated_tones
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.calibrate import (
     BS_WINDOWS_S,
@@ -45,6 +45,7 @@ from virtual_gyro.tools.calibrate import (
     SampleMeans,
     Topic,
     assemble_run,
+    fit_channels,
     mountings,
     sensor_result,
     shares_grid,
@@ -176,10 +177,33 @@ def _joint_rows(sums: list[_TopicSums]) -> np.ndarray | None:
     return np.hstack([r[:, :3] for r in rows] + [r[:, 3:] for r in rows])
 
 
+class _GyroSpectra:
+    """The gyros' Welch accumulator (:mod:`virtual_gyro.core.tones`), made at the first rows
+    with the first piece's sample period; its period is set to the fitted one at the end."""
+
+    def __init__(self, sums: list[_TopicSums]) -> None:
+        self.sums = sums
+        self.acc: WelchAccumulator | None = None
+
+    def add(self, rows: np.ndarray, inner: Callable[[np.ndarray], None]) -> None:
+        inner(rows)
+        if self.acc is None:
+            st = self.sums[0].stamps[:min(self.sums[0].n, 1 << 16)]
+            self.acc = WelchAccumulator(3 * len(self.sums), float(np.median(np.diff(st))) * 1e-9)
+        self.acc.add(rows[:, :3 * len(self.sums)])
+
+    def tones(self, dt: float) -> list:
+        if self.acc is None:
+            return []
+        self.acc.dt = dt
+        return accumulated_tones(self.acc)
+
+
 def _pass(pieces: Iterable[dict[str, ImuSeries]], sums: list[_TopicSums], acc: AllanAccumulator,
-          advance: Callable[[int], None] | None, overlap: bool) -> None:
-    """Every piece into the topics' sums and the joint Allan sums; with ``overlap`` the Allan
-    sums of one piece run in a thread while the next piece is read (numpy releases the GIL)."""
+          advance: Callable[[int], None] | None, overlap: bool, spectra: _GyroSpectra) -> None:
+    """Every piece into the topics' sums, the joint Allan sums and the gyros' spectra; with
+    ``overlap`` the Allan sums of one piece run in a thread while the next piece is read (numpy
+    releases the GIL)."""
     with ThreadPoolExecutor(1) as feeder:
         job = None
         for piece in pieces:
@@ -191,7 +215,8 @@ def _pass(pieces: Iterable[dict[str, ImuSeries]], sums: list[_TopicSums], acc: A
                 job.result()
                 job = None
             if rows is not None:
-                job = feeder.submit(acc.add, rows) if overlap else acc.add(rows)
+                job = (feeder.submit(spectra.add, rows, acc.add) if overlap
+                       else spectra.add(rows, acc.add))
             if advance is not None:
                 advance(sum(len(s) for s in piece.values()))
         if job is not None:
@@ -232,7 +257,8 @@ def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, i
     # for the sums as well oversubscribe them; see docs/results/speed.md)
     threads = threads if threads is not None else (1 if overlap else None)
     acc = AllanAccumulator(allan.cluster_sizes(counts[names[0]]), 6 * n, 3 * n if n > 1 else 0, threads)
-    _pass(pieces, sums, acc, advance, overlap)
+    spectra = _GyroSpectra(sums)
+    _pass(pieces, sums, acc, advance, overlap, spectra)
     if any(t.n_pending() for t in sums) or any(t.n != counts[t.topic] for t in sums):
         raise NeedsWholeRecording('the topics hold different message counts')
     warnings: list[str] = []
@@ -254,12 +280,12 @@ def calibrate_stream(pieces: Iterable[dict[str, ImuSeries]], counts: dict[str, i
         if not shares_grid(full, False):
             raise NeedsWholeRecording('the sensors are not on one clock')
         warn(f'{mounts[1].reason}; rotations set to identity and time offsets to 0', warnings, echo)
-    return _results(sums, full, reps, mounts, acc, keys, source, warnings)
+    return _results(sums, full, reps, mounts, acc, keys, source, warnings, spectra)
 
 
 def _results(sums: list[_TopicSums], full: list[Topic], reps: list[timing.TimingReport], mounts: list,
              acc: AllanAccumulator, keys: tuple[str, ...], source: dict | None,
-             warnings: list[str]) -> CalibrationRun:
+             warnings: list[str], spectra: _GyroSpectra) -> CalibrationRun:
     """The document from the pass's sums (the pipeline's last steps)."""
     n = len(sums)
     for t, rep in zip(sums, reps, strict=True):
@@ -269,7 +295,7 @@ def _results(sums: list[_TopicSums], full: list[Topic], reps: list[timing.Timing
     jac = acc.result(reps[0].dt_s)
     if not np.array_equal(jac.m, allan.cluster_sizes(sums[0].n)[:len(jac.m)]):
         raise NeedsWholeRecording('the τ grid changed')
-    jfits = [fit_allan(jac, c, keys) for c in range(6 * n)]
+    jfits = fit_channels(jac, keys, spectra.tones(reps[0].dt_s))
     per_sensor = split_joint(jac, jfits, [[] for _ in sums])
     results = []
     for i, (t, u) in enumerate(zip(sums, full, strict=True)):

@@ -4,8 +4,9 @@ the white floor, and their share of the Allan variance.
 Detection: Welch's averaged periodogram (Hann window of ``SEGMENT_S``, 50 % overlap, each frame's
 mean removed) of a channel's uniform stretches. Against a tone-free floor, a bin's estimate is
 P̂ = S·χ²_ν/ν with ν ≈ 2K/(1 + 2·0.167²) for K frames (the overlap's correlation, Welch 1967). The
-floor is the two white terms the samples hold, S(f) = a + b·sin²(πf·dt) (angle random walk N and
-quantization Q), fitted to the bins not flagged, iterated. A bin is flagged where P̂/S exceeds the
+floor is the power-law terms the samples hold, S(f) = a + b·sin²(πf·dt) + c/f + d/f² (angle
+random walk N, quantization Q, bias instability B, rate random walk K), fitted to the bins not
+flagged, iterated. A bin is flagged where P̂/S exceeds the
 χ²_ν quantile of ``false_alarm``/(bins tested): a tone-free channel shows a tone with probability
 ``false_alarm`` (Bonferroni). A run of flagged bins no wider than the window's main lobe
 (``MAIN_LOBE_BINS``) is one tone, at its power-weighted mean frequency; a wider run is a band,
@@ -81,14 +82,24 @@ class WelchAccumulator:
         return f, self.sum * scale
 
 
-def _floor(f: np.ndarray, p: np.ndarray, keep: np.ndarray, dt: float) -> np.ndarray:
-    """The white floor a + b·sin²(πf·dt) (a, b ≥ 0) least-squares fitted to the bins ``keep``."""
-    s2 = np.sin(math.pi * f * dt) ** 2
-    a = np.stack([np.ones_like(f), s2], axis=1)[keep]
-    c = np.linalg.lstsq(a, p[keep], rcond=None)[0]
-    if c[1] < 0 or c[0] <= 0:
-        c = np.array([float(np.mean(p[keep])), 0.0])
-    return c[0] + c[1] * s2
+def _floor(f: np.ndarray, p: np.ndarray, keep: np.ndarray, dt: float, terms: int = 4) -> np.ndarray:
+    """The power-law floor a + b·sin²(πf·dt) + c/f + d/f² (white rate N, quantization Q, flicker
+    B, random walk K as the samples show them; all ≥ 0), fitted to the bins ``keep`` by
+    non-negative least squares on the relative misfit (a bin's sd is proportional to its level).
+    ``terms`` 2: the white terms only."""
+    from scipy.optimize import nnls
+
+    fk = np.where(f > 0, f, np.inf)
+    cols = np.stack([np.ones_like(f), np.sin(math.pi * f * dt) ** 2, 1.0 / fk, 1.0 / fk**2], axis=1)
+    cols = cols[:, :terms]
+    level = np.full(len(f), float(np.median(p[keep])))
+    for _ in range(3):
+        a = cols[keep] / level[keep, None]
+        scale = np.linalg.norm(a, axis=0)
+        scale[scale == 0] = 1.0
+        c = nnls(a / scale, p[keep] / level[keep])[0] / scale
+        level = np.maximum(cols @ c, 1e-300)
+    return level
 
 
 def detect_tones(f: np.ndarray, p: np.ndarray, frames: int, dt: float,
@@ -102,8 +113,8 @@ def detect_tones(f: np.ndarray, p: np.ndarray, frames: int, dt: float,
     tested[2:-1] = True
     thr = float(chi2_upper_quantile(np.array(nu), false_alarm / tested.sum())) / nu
     flag = np.zeros(len(f), dtype=bool)
-    for _ in range(20):
-        floor = _floor(f, p, tested & ~flag, dt)
+    for it in range(20):  # the first floor white only: the low tones must not lift its 1/f terms
+        floor = _floor(f, p, tested & ~flag, dt, 2 if it == 0 else 4)
         new = tested & (p > thr * floor)
         if np.array_equal(new, flag):
             break

@@ -41,10 +41,11 @@ TURN_ON_DEG_S = 3.0
 
 def white_only(cal: Calibration) -> Calibration:
     """Only the white noise per sensor and axis, as a quick still test measures it (the per-sample
-    std / √rate: N_w = √(N² + 2Q²f), angle random walk and quantization together): biases 0, no
-    other term, no intervals."""
-    sensors = [replace(s, gyro=NoiseTerms(noise_density=white_noise_density(
-        s.gyro.noise_density, s.gyro.quantization, s.rate_hz))) for s in cal.sensors]
+    std / √rate: N_w = √(N² + 2Q²f + Σ Ω₀²/(2f)), angle random walk, quantization and tones
+    together): biases 0, no other term, no intervals."""
+    sensors = [replace(s, gyro=NoiseTerms(noise_density=np.sqrt(white_noise_density(
+        s.gyro.noise_density, s.gyro.quantization, s.rate_hz) ** 2 + s.gyro.tone_power() / s.rate_hz)))
+        for s in cal.sensors]
     return replace(cal, sensors=sensors, gyro_random_walk_correlation=Calibration.identity_correlation(cal.n))
 
 

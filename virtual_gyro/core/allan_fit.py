@@ -19,6 +19,7 @@ import numpy as np
 from virtual_gyro.core.allan import AllanCovariance, edf_oavar
 from virtual_gyro.core.chi2 import chi2_interval
 from virtual_gyro.core.ieee952 import TERM_KEYS, basis, parse_terms
+from virtual_gyro.core.nnls import nnls_small
 from virtual_gyro.core.tones import Tone, tones_avar
 
 #: power-law noise type of each term (the α of S_y ∝ f^α): white PM, white FM, flicker FM,
@@ -139,43 +140,13 @@ class AllanFit:
         return {k: float(v) for k, v in zip(TERM_KEYS, self.value, strict=True)}
 
 
-_SUBSETS: dict[int, list[np.ndarray]] = {}
-
-
-def _nnls(a: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Non-negative least squares for a handful of columns: the best feasible solution over
-    every subset of active columns (exact; 2^p − 1 small normal-equation solves, p ≤ 5)."""
-    p = a.shape[1]
-    if p not in _SUBSETS:
-        _SUBSETS[p] = [np.array([k for k in range(p) if mask >> k & 1]) for mask in range(1, 1 << p)]
-    g = a.T @ a
-    b = a.T @ y
-    yy = float(y @ y)
-    best, best_r = np.zeros(p), yy
-    for cols in _SUBSETS[p]:
-        gs = g[cols[:, None], cols]
-        bs = b[cols]
-        try:
-            x = np.linalg.solve(gs, bs)
-        except np.linalg.LinAlgError:
-            continue
-        if x.min() < 0:
-            continue
-        rr = yy - float(x @ bs)  # at the LS solution of the subset, xᵀG x = xᵀb
-        if rr < best_r:
-            best = np.zeros(p)
-            best[cols] = x
-            best_r = rr
-    return best
-
-
 def _wnnls(a: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted NNLS, columns scaled for conditioning."""
     sw = np.sqrt(w)
     aw = a * sw[:, None]
     scale = np.linalg.norm(aw, axis=0)
     scale[scale == 0] = 1.0
-    return _nnls(aw / scale, y * sw) / scale
+    return nnls_small(aw / scale, y * sw) / scale
 
 
 def _sandwich(a: np.ndarray, w: np.ndarray, var: np.ndarray, corr: np.ndarray) -> np.ndarray:

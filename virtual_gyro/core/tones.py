@@ -5,8 +5,8 @@ Detection: Welch's averaged periodogram (Hann window of ``SEGMENT_S``, 50 % over
 mean removed) of a channel's uniform stretches. Against a tone-free floor, a bin's estimate is
 P̂ = S·χ²_ν/ν with ν ≈ 2K/(1 + 2·0.167²) for K frames (the overlap's correlation, Welch 1967). The
 floor is the power-law terms the samples hold, S(f) = a + b·sin²(πf·dt) + c/f + d/f² (angle
-random walk N, quantization Q, bias instability B, rate random walk K), fitted to the bins not
-flagged, iterated. A bin is flagged where P̂/S exceeds the
+random walk N, quantization Q, bias instability B, rate random walk K) as the windowed,
+mean-removed frames see them, fitted to the bins not flagged, iterated. A bin is flagged where P̂/S exceeds the
 χ²_ν quantile of ``false_alarm``/(bins tested): a tone-free channel shows a tone with probability
 ``false_alarm`` (Bonferroni). A run of flagged bins no wider than the window's main lobe
 (``MAIN_LOBE_BINS``) is one tone, at its power-weighted mean frequency; a wider run is a band,
@@ -16,6 +16,7 @@ width. Frequencies are those the samples hold (an aliased tone at its alias).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -24,10 +25,13 @@ import numpy as np
 
 from virtual_gyro.core.chi2 import chi2_upper_quantile
 from virtual_gyro.core.ieee952 import sinusoid_avar
+from virtual_gyro.core.nnls import nnls_small
 
-#: Welch segment (s): a power of two of samples nearest to this; resolution ≈ 0.25 Hz, so that a
-#: tone's phase at the τ ≤ 2-3 s a short still stretch resolves is known
-SEGMENT_S = 4.0
+#: Welch segment (s): a power of two of samples nearest to this (resolution ≈ 0.12 Hz: a tone's
+#: frequency, hence its phase sin(πf₀τ) at the τ ≤ 2-3 s that still stretches of ≤ 25 s resolve,
+#: known well enough). Chosen on the MIMU4444 exp1 recording among 2, 4, 8, 16 s (channels whose
+#: curve is within 10 %: 12, 15, 20, 19 of 24), checked on exp2 (docs/RESULTS.md)
+SEGMENT_S = 8.0
 #: a Hann window's main lobe: a line spreads its power over at most this many bins
 MAIN_LOBE_BINS = 4
 #: probability that a tone-free channel shows a tone
@@ -56,7 +60,7 @@ class WelchAccumulator:
     def __init__(self, channels: int, dt: float, length: int | None = None) -> None:
         self.dt = float(dt)
         self.length = segment_length(dt) if length is None else int(length)
-        self.window = np.hanning(self.length + 2)[1:-1]      # no zero end points
+        self.window = _window(self.length)
         self.sum = np.zeros((self.length // 2 + 1, channels))
         self.frames = 0
         self._tail = np.zeros((0, channels))
@@ -82,24 +86,53 @@ class WelchAccumulator:
         return f, self.sum * scale
 
 
-def _floor(f: np.ndarray, p: np.ndarray, keep: np.ndarray, dt: float, terms: int = 4) -> np.ndarray:
-    """The power-law floor a + b·sin²(πf·dt) + c/f + d/f² (white rate N, quantization Q, flicker
-    B, random walk K as the samples show them; all ≥ 0), fitted to the bins ``keep`` by
-    non-negative least squares on the relative misfit (a bin's sd is proportional to its level).
-    ``terms`` 2: the white terms only."""
-    from scipy.optimize import nnls
+@functools.lru_cache(maxsize=16)
+def _floor_columns(length: int, dt: float, oversample: int = 16) -> np.ndarray:
+    """(F, 4) the Welch estimate's expectation of white rate noise, quantization, flicker and rate
+    random walk (S(f) ∝ 1, sin²(πf·dt), 1/f, 1/f², up to scale): each spectrum seen through the
+    frame's mean removal and window, E|X_k|² = ∫ S(f)·|W(f_k − f) − c_k·D(f)|² df (W the window's
+    transform, D the frame's, c_k = W(f_k)/L), on a grid ``oversample`` times finer than the bins.
+    (The red terms leak into the lowest bins: 1/f² alone would misplace them.)"""
+    m = length * oversample
+    w = _window(length)
+    wf = np.fft.fft(w, m)
+    df = np.fft.fft(np.ones(length), m)
+    af = np.abs(np.fft.fftfreq(m, dt))
+    inv = np.divide(1.0, af, out=np.zeros(m), where=af > 0)
+    shapes = np.stack([np.ones(m), np.sin(math.pi * af * dt) ** 2, inv, inv**2], axis=1)
+    out = np.empty((length // 2 + 1, 4))
+    j = np.arange(m)
+    for k in range(len(out)):
+        b = wf[(k * oversample - j) % m] - (wf[k * oversample % m] / length) * np.conj(df)
+        out[k] = (np.abs(b) ** 2) @ shapes
+    return out / out[len(out) // 2]
 
-    fk = np.where(f > 0, f, np.inf)
-    cols = np.stack([np.ones_like(f), np.sin(math.pi * f * dt) ** 2, 1.0 / fk, 1.0 / fk**2], axis=1)
-    cols = cols[:, :terms]
-    level = np.full(len(f), float(np.median(p[keep])))
+
+def _window(length: int) -> np.ndarray:
+    """The Hann window of the frames (no zero end points)."""
+    return np.hanning(length + 2)[1:-1]
+
+
+def _floor(p: np.ndarray, keep: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The power-law floor Σ c_t·cols[:, t] (c ≥ 0; :func:`_floor_columns`: N, Q, B, K as the
+    estimate sees them) fitted to the bins ``keep`` by non-negative least squares on the relative
+    misfit (a bin's sd is proportional to its level)."""
+    level = np.full(len(p), float(np.median(p[keep])))
     for _ in range(3):
         a = cols[keep] / level[keep, None]
         scale = np.linalg.norm(a, axis=0)
         scale[scale == 0] = 1.0
-        c = nnls(a / scale, p[keep] / level[keep])[0] / scale
+        c = nnls_small(a / scale, p[keep] / level[keep]) / scale
         level = np.maximum(cols @ c, 1e-300)
     return level
+
+
+@functools.lru_cache(maxsize=64)
+def _threshold(frames: int, bins: int, false_alarm: float) -> float:
+    """The level over the floor that a tone-free bin of K = ``frames`` exceeds with probability
+    ``false_alarm``/``bins``: the χ²_ν/ν quantile, ν = 2K/(1 + 2ρ²)."""
+    nu = 2.0 * frames / (1.0 + 2.0 * _OVERLAP_RHO**2)
+    return float(chi2_upper_quantile(np.array(nu), false_alarm / bins)) / nu
 
 
 def detect_tones(f: np.ndarray, p: np.ndarray, frames: int, dt: float,
@@ -108,13 +141,13 @@ def detect_tones(f: np.ndarray, p: np.ndarray, frames: int, dt: float,
     mean and its leakage) and the Nyquist bin are not tested."""
     if frames < 1 or len(f) < 8:
         return []
-    nu = 2.0 * frames / (1.0 + 2.0 * _OVERLAP_RHO**2)
     tested = np.zeros(len(f), dtype=bool)
     tested[2:-1] = True
-    thr = float(chi2_upper_quantile(np.array(nu), false_alarm / tested.sum())) / nu
+    thr = _threshold(frames, int(tested.sum()), false_alarm)
     flag = np.zeros(len(f), dtype=bool)
-    for it in range(20):  # the first floor white only: the low tones must not lift its 1/f terms
-        floor = _floor(f, p, tested & ~flag, dt, 2 if it == 0 else 4)
+    cols = _floor_columns(2 * (len(f) - 1), dt)
+    for _ in range(20):
+        floor = _floor(p, tested & ~flag, cols)
         new = tested & (p > thr * floor)
         if np.array_equal(new, flag):
             break

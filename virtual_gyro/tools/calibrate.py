@@ -526,8 +526,8 @@ def _notes(rho: AxisCorrelations, results: list[SensorResult], keys: tuple[str, 
         eps = max(f.model_error for f in r.gyro_fits)
         if eps > MODEL_ERROR_NOTE:
             notes.append(f'{r.series.topic}: the IEEE Std 952 terms miss its gyro Allan deviation by '
-                         f'~{eps:.0%} beyond the scatter (tones or filtering the five terms do not hold): '
-                         'values are the best fit, intervals widened (fit.model_error)')
+                         f'~{eps:.0%} beyond the scatter (noise neither the five terms nor the tones found '
+                         'hold): values are the best fit, intervals widened (fit.model_error)')
     for k in TERM_KEYS:
         if k not in keys:
             notes.append(f'term {k} not fitted (--terms {",".join(keys)}): reported as 0')

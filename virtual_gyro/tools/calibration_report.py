@@ -127,7 +127,8 @@ def _gain_lines(cr: CalibrationRun) -> list[str]:
 
 def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
     """One Kalibr imu.yaml per sensor (the largest axis value, Kalibr's SI units; a term the data do
-    not resolve at its 95 % bound, as a filter should take it)."""
+    not resolve at its 95 % bound, as a filter should take it; the gyro's tones as white noise,
+    √(N² + Σ Ω₀²/(2·rate)), Kalibr having no term for them)."""
     d = Path(directory)
     out = []
     for r in cr.sensors:
@@ -138,7 +139,8 @@ def write_kalibr(cr: CalibrationRun, directory: str | Path) -> list[Path]:
             'update_rate': float(round(sc.rate_hz, 6)),
             'accelerometer_noise_density': float(np.max(accel.noise_density)),
             'accelerometer_random_walk': float(np.max(accel.random_walk)),
-            'gyroscope_noise_density': float(np.max(gyro.noise_density)),
+            'gyroscope_noise_density': float(np.max(np.sqrt(gyro.noise_density**2
+                                                            + gyro.tone_power() / sc.rate_hz))),
             'gyroscope_random_walk': float(np.max(gyro.random_walk)),
         }
         p = d / f'imu_{sc.name}.yaml'

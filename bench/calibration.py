@@ -235,9 +235,11 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
             f'predicted/achieved over the seeds: 16 gyros {ratio[16].mean():.3f} '
             f'({ratio[16].min():.3f}..{ratio[16].max():.3f}), 4 gyros {ratio[4].mean():.3f} '
             f'({ratio[4].min():.3f}..{ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
-            'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.05-0.3 °/s at 1-27 Hz, '
-            'different per sensor axis (aliased MEMS drive tones), that no IEEE Std 952 power-law term '
-            'holds; the fit then reports its model error ε (`model_error`). No ADIS16405 recording is here.')
+            'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.01-0.3 °/s at 0.3-30 Hz, '
+            'different per sensor axis (aliased MEMS drive tones); the calibration finds them (IEEE Std 952 '
+            'Annex C, `gyro.tones`) and the curve holds their Allan variance. The misses over 10 % lie at '
+            'τ ≥ 1 s, where one channel\'s measured σ has a relative sd of 3.4-6.4 % over these few '
+            'stretches. No ADIS16405 recording is here.')
     load = os.getloadavg()[0]
     return ('### Calibration values against the measured Allan deviation, and `fuse_bag predict`\n\n'
             + '\n'.join(lines) + f'\n\n{note}\n\n<sub>`{command}`, on {platform.machine()}, '

@@ -828,10 +828,16 @@ DOC = [
      '(main at 0861d64: each unresolved value written as its 95 % bound, the flicker of B at its Allan floor '
      'in the prediction), the curve of the values missed the measured one by a median 68 % (max 126 %) on '
      'seed 0, '
-     'and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). The real MIMU4444 still '
-     'stretches are not met: their tones lie outside the five terms (the fit\'s model error ε, a '
-     'random-effects term, keeps the worst miss on exp1 at 142 % where it was 347 %, and the notes of '
-     'the calibration say so); on the simulations ε stays 0 on 44 of 48 channels and below 2 % on the rest.',
+     'and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). On the real MIMU4444 '
+     'still stretches the calibration finds the gyros\' tones (IEEE Std 952 Annex C, `gyro.tones`, '
+     '[docs/calibration_file.md](calibration_file.md#tones-gyrotones-optional)) and fits the five terms '
+     'with their Allan curve in the model: 20 of 24 channels within 10 % at every τ ≤ T/10 on each '
+     'recording (median miss 5.4 % on exp1, 5.6 % on exp2; worst 16 % and 31 %, at τ ≥ 1 s where the '
+     'measured σ has a relative sd of 3.4-6.4 %), all 24 within 10 % where the measured σ resolves it; '
+     'without the tones (main at d133cf8) 4 and 3 of 24, worst 142 % and 167 %. The tones\' Welch segment '
+     '(8 s) was chosen on exp1 and checked on exp2. The bar (every channel, every τ ≤ T/10) is not met on '
+     'the real recordings. On the simulations (no tones, none found) the fit\'s model error ε stays 0 on 44 '
+     'of 48 channels and below 2 % on the rest.',
      ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '

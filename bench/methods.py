@@ -3,10 +3,12 @@
 Every method takes a calibration (the same one for all) and the N sensors' ``ImuSeries`` and
 returns a :class:`MethodOutput` in the body frame (calibrated turn-on bias removed, mounting undone):
 
-- ``best single``: the sensor with the lowest calibrated white noise N, at its own samples;
+- ``best single``: the sensor with the lowest per-sample variance (white noise N and tones), at
+  its own samples;
 - ``plain mean``: the mean of the latest sample of each sensor, at the reference sensor's samples
   (what most users do live; with synchronous sensors, the per-epoch mean);
-- ``inverse-variance mean``: the same, weighted by the per-sample information R_i N_i⁻² R_iᵀ;
+- ``inverse-variance mean``: the same, weighted by the per-sample information R_i σ_i⁻² R_iᵀ
+  (N²f and the tones);
 - ``robot_localization-style``: a Kalman filter whose state is ω alone; each IMU is an independent
   measurement of ω, no per-sensor bias states. It is our filter core (``FusionEngine``) with every
   drift term of the calibration set to 0 and the bias prior pinned to 1e-9 rad/s, so the bias
@@ -87,12 +89,18 @@ def body_rates(cal: Calibration, series: Sequence[ImuSeries]) -> list[tuple[np.n
     return out
 
 
+def sample_variance(c) -> np.ndarray:
+    """(3,) a sensor's per-sample gyro variance: the white noise N² f and the tones' power Σ Ω₀²/2."""
+    return c.gyro.noise_density ** 2 * c.rate_hz + c.gyro.tone_power()
+
+
 def sample_information(cal: Calibration) -> np.ndarray:
-    """(N, 3, 3) information of one sample in the body frame: R_i diag(1/(N_i² f_i)) R_iᵀ."""
+    """(N, 3, 3) information of one sample in the body frame: R_i diag(1/σ_i²) R_iᵀ
+    (:func:`sample_variance`)."""
     info = []
     for c in cal.sensors:
         rot = rotation_matrix(c.rotation)
-        info.append(rot @ np.diag(1.0 / (c.gyro.noise_density ** 2 * c.rate_hz)) @ rot.T)
+        info.append(rot @ np.diag(1.0 / sample_variance(c)) @ rot.T)
     return np.array(info)
 
 
@@ -121,8 +129,8 @@ def _reference_stamps(cal: Calibration, series: Sequence[ImuSeries], ref: int = 
 
 
 def best_single(cal: Calibration, series: Sequence[ImuSeries]) -> MethodOutput:
-    """The sensor with the lowest mean calibrated N, at its own samples."""
-    k = int(np.argmin([np.mean(c.gyro.noise_density) for c in cal.sensors]))
+    """The sensor with the lowest mean per-sample variance (:func:`sample_variance`), at its own samples."""
+    k = int(np.argmin([np.mean(sample_variance(c)) for c in cal.sensors]))
     body, yb = body_rates(cal, series)[k]
     return MethodOutput('best single', body, yb, cal.sensors[k].rate_hz, f'sensor {cal.sensors[k].name}')
 

@@ -127,7 +127,8 @@ def curve_misfit(ac, fits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t_max = CURVE_FRACTION * max(ac.seg_n) * ac.dt
     sel = ac.tau <= t_max
     a = basis(ac.tau[sel])
-    ratio = np.array([np.sqrt(a @ (f.value ** 2) / ac.avar[sel, c]) - 1 for c, f in enumerate(fits)])
+    ratio = np.array([np.sqrt((a @ (f.value ** 2) + f.tone_avar(ac.tau[sel])) / ac.avar[sel, c]) - 1
+                      for c, f in enumerate(fits)])
     se = np.array([1 / np.sqrt(2 * f.edf[sel]) for f in fits])
     fine = np.where(se <= RESOLVABLE_SE, np.abs(ratio), 0.0)
     return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio
@@ -234,9 +235,11 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
             f'predicted/achieved over the seeds: 16 gyros {ratio[16].mean():.3f} '
             f'({ratio[16].min():.3f}..{ratio[16].max():.3f}), 4 gyros {ratio[4].mean():.3f} '
             f'({ratio[4].min():.3f}..{ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
-            'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.05-0.3 °/s at 1-27 Hz, '
-            'different per sensor axis (aliased MEMS drive tones), that no IEEE Std 952 power-law term '
-            'holds; the fit then reports its model error ε (`model_error`). No ADIS16405 recording is here.')
+            'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.01-0.3 °/s at 0.3-30 Hz, '
+            'different per sensor axis (aliased MEMS drive tones); the calibration finds them (IEEE Std 952 '
+            'Annex C, `gyro.tones`) and the curve holds their Allan variance. The misses over 10 % lie at '
+            'τ ≥ 1 s, where one channel\'s measured σ has a relative sd of 3.4-6.4 % over these few '
+            'stretches. No ADIS16405 recording is here.')
     load = os.getloadavg()[0]
     return ('### Calibration values against the measured Allan deviation, and `fuse_bag predict`\n\n'
             + '\n'.join(lines) + f'\n\n{note}\n\n<sub>`{command}`, on {platform.machine()}, '

@@ -19,7 +19,7 @@ from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.white_match import WhiteNoiseMatch
 
 RATE = 100.0
-REALDATA = Path(__file__).resolve().parents[3] / 'shared' / 'realdata'
+REALDATA = Path(__file__).resolve().parents[2] / 'shared' / 'realdata'
 EXP2 = REALDATA / 'mimu4444_exp2'
 
 

@@ -894,7 +894,12 @@ DOC = [
      'without). The whole calibration of one recording used on the other: ours '
      '{gains_mimu4444_exp2_transfer_ours_after} on exp2 and {gains_mimu4444_exp1_transfer_ours_after} on '
      'exp1 (the plain mean {gains_mimu4444_exp2_transfer_plain mean_after} and '
-     '{gains_mimu4444_exp1_transfer_plain mean_after}; `bench/real_gains.py`). On simulation, against '
+     '{gains_mimu4444_exp1_transfer_plain mean_after}; `bench/real_gains.py`). What the gains leave in '
+     'motion grows with the angular acceleration (about 1 °/s rms below 1000 °/s², 11 °/s above 5000 °/s², '
+     'where most hand-held motion lies), is independent between IMUs and nearly equal in size: no '
+     'per-sensor weighting gains more than 0.4 % of variance over the gain-corrected plain mean there '
+     '(the lines under the gain table), so ours ≈ that mean in motion is the limit of any weighting, and '
+     'the gain over the uncorrected mean comes from the gains. On simulation, against '
      'the truth, the gain fit meets the issue\'s bars on every seed (`bench/sim_gains.py`).',
      ['real_noise', 'real_split', 'real_mounting', 'real_gains', 'sim_gains']),
 ]

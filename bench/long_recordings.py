@@ -19,6 +19,7 @@ executables on the 1-h bag follow in the same run, for the "no slower than befor
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import subprocess
 import sys
@@ -26,10 +27,13 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'simulate_table1.yaml'
 SENSORS = 16
 TOOLS = ('calibration_node', 'fuse_bag', 'fuse_bag --smooth')
+K_TRUTH_DEG_H_SQRT_H = 27.0      # the config's rate random walk K (parameter_spread 0: every sensor)
 
 
 class Row(NamedTuple):
@@ -116,6 +120,21 @@ def ratios(rows: list[Row]) -> list[str]:
     return out
 
 
+def random_walk_check(work: Path) -> list[str]:
+    """Issue 18: the 4-h calibration resolves K, its median within 15 % of the truth."""
+    from virtual_gyro.core.calibration import load_calibration
+
+    path = work / 'cal_this_4h.yaml'
+    if not path.is_file():
+        return []
+    cal = load_calibration(path)
+    k = np.array([s.gyro.random_walk for s in cal.sensors]) * math.degrees(1.0) * 3600.0 * 60.0
+    resolved = np.array([s.gyro.resolved['random_walk'] for s in cal.sensors])
+    med = float(np.median(k)) / K_TRUTH_DEG_H_SQRT_H
+    return [f'calibration_node 4 h: median K / truth = {med:.3f} (bar within 15 %), '
+            f'{int(resolved.sum())}/{resolved.size} sensor axes resolved']
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--dir', type=Path, default=Path('/tmp/vg_long'), help='where the bags are (made once)')
@@ -145,7 +164,7 @@ def main() -> int:
             print(f'{tool} {label} {hours:g} h: {runs[c][-1]} load {loads[c][-1]:.1f}', flush=True)
     rows = [Row(c[0], c[2], c[3], min(r.wall_s for r in runs[c]), min(r.cpu_s for r in runs[c]),
                 max(r.rss_gb for r in runs[c]), sum(loads[c]) / len(loads[c])) for c in configs]
-    text = table(rows) + '\n\n' + '\n'.join(ratios(rows)) + '\n'
+    text = table(rows) + '\n\n' + '\n'.join(ratios(rows) + random_walk_check(work)) + '\n'
     print(text)
     if args.out:
         args.out.write_text(text)

@@ -9,6 +9,9 @@ import yaml
 
 from virtual_gyro.errors import UserError
 
+#: libyaml's parser where PyYAML has it (the same safe constructors; a 130-kB calibration in 0.1 s, not 1 s)
+SAFE_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
 
 def read_yaml(path: str | Path, what: str) -> Any:
     """Parse the YAML file ``path``; ``what`` names it in errors (e.g. ``'calibration file'``)."""
@@ -23,7 +26,7 @@ def read_yaml(path: str | Path, what: str) -> Any:
         reason = getattr(exc, 'strerror', None) or 'not UTF-8 text'
         raise UserError(f'{p}: cannot read {what} ({reason})') from None
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=SAFE_LOADER)
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark else ''

@@ -11,13 +11,19 @@ the samples the filter presents. At the end the child's detector state (events, 
 :meth:`~virtual_gyro.core.detector_protocol.Detector.export_state`) replaces this side's, so the
 engine ends exactly as a one-process run would.
 
+The streamed fuse_bag (tools/fuse_stream.py) does the same piece by piece: its child
+(:func:`start_pieces`) reads the bag a second time and screens each merged piece while this
+process filters the one before, and no samples cross the pipe.
+
 Anything unexpected (no fork, a child error, a fingerprint mismatch) raises
-:class:`ScreenAheadFailed`; the caller then goes on in one process.
+:class:`ScreenAheadFailed`; the caller then goes on in one process (the streamed fuse_bag: by the
+whole-record path, with a one-line note).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -26,6 +32,15 @@ from virtual_gyro.forked import start_child, stop_child
 if TYPE_CHECKING:
     from virtual_gyro.core.engine import FusionEngine
     from virtual_gyro.core.faults import DetectorState
+
+
+class Chunk(NamedTuple):
+    """Merged samples to screen (a slice of :class:`~virtual_gyro.core.offline.Merged`)."""
+
+    sensor: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    body: np.ndarray
 
 
 class ScreenAheadFailed(RuntimeError):
@@ -93,10 +108,34 @@ def start(engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.ndarray, bod
 
 def _child(conn: Any, engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.ndarray, body: np.ndarray,
            bounds: np.ndarray) -> None:
+    chunks = (Chunk(s[i:j], g[i:j], a[i:j], body[i:j])
+              for i, j in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True))
+    _screen_chunks(conn, engine, chunks)
+
+
+def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine], Iterable[Any]]) -> Remote:
+    """Fork the child that screens the merged pieces (``sensor``, ``gyro``, ``accel``, ``body``;
+    sorted, cut between epochs) that ``pieces(its copy of engine)`` yields: the streamed fuse_bag
+    reads the bag a second time there, so no samples cross the pipe. Empty pieces are skipped,
+    as the filter skips them."""
+    try:
+        recv, child = start_child(_pieces_child, engine, pieces)
+    except (ValueError, OSError) as e:
+        raise ScreenAheadFailed(f'no fork: {e}') from None
+    return Remote(recv, child)
+
+
+def _pieces_child(conn: Any, engine: FusionEngine, pieces: Callable[[FusionEngine], Iterable[Any]]) -> None:
+    _screen_chunks(conn, engine, (p for p in pieces(engine) if p.sensor.size))
+
+
+def _screen_chunks(conn: Any, engine: FusionEngine, chunks: Iterable[Any]) -> None:
+    """Screen each chunk with ``engine``'s detector as the filter at the run's start would see it,
+    send the decisions, then the detector's end state (or the error)."""
     det, since = engine.faults, engine.order_state()   # the filter stays where the run started
     try:
-        for i, j in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
-            inp = engine.screen_input(s[i:j], body[i:j], g[i:j], a[i:j], since)
+        for c in chunks:
+            inp = engine.screen_input(c.sensor, c.body, c.gyro, c.accel, since)
             ok, inf = det.screen(*inp)
             rows = np.flatnonzero(inf.any(axis=1))
             fp = _fingerprint(inp.sensor, inp.body, inp.bad)

@@ -11,7 +11,7 @@ whole-record screening cuts restarts, sorts out-of-order messages and drops bad 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -36,6 +36,13 @@ class Piece(NamedTuple):
 
 def _empty() -> Piece:
     return Piece(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def as_piece(series: Any) -> Piece:
+    """A series' (``stamp_ns``, ``gyro``, ``accel``) as a piece; None or empty: an empty piece."""
+    if series is None or not len(series):
+        return _empty()
+    return Piece(series.stamp_ns, series.gyro, series.accel)
 
 
 class StreamMerger:

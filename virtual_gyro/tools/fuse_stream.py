@@ -5,6 +5,8 @@ rounding).
 
 - reading: :func:`io.bag.stream_imu_bag` (a group of chunks at a time);
 - merging: :class:`core.stream_merge.StreamMerger` (a carry-over bounded by the stamp skew);
+- screening: one piece ahead in a forked child that reads the bag again (core/screen_ahead.py,
+  where two cores and ``VG_NO_FORK`` unset), its decisions the filter's;
 - writing: :class:`io.rosbag2.split_writer.SplitBagWriter` (one MCAP file per flushed part, the
   bag renamed into place at the end);
 - the table: :mod:`tools.report_stream` (no Allan curve: ``--plot`` reads the bag whole).
@@ -19,10 +21,11 @@ stamps, out-of-order messages, restarts) take the whole-record path, with a one-
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -30,13 +33,16 @@ from virtual_gyro.core.calibration import Calibration
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fusion_params import FusionParams
+from virtual_gyro.core.offline import Merged
+from virtual_gyro.core.screen_ahead import Remote, ScreenAheadFailed, start_pieces
 from virtual_gyro.core.series import ImuSeries, Vector3Series
 from virtual_gyro.core.smoother import smoothing_engine
 from virtual_gyro.core.smoother_blocks import LAG_TOLERANCE, BlockSmoother
 from virtual_gyro.core.stillness import majority, still_intervals
-from virtual_gyro.core.stream_merge import NeedsWholeRecord, Piece, StreamMerger
+from virtual_gyro.core.stream_merge import NeedsWholeRecord, StreamMerger, as_piece
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.fusion_report import STATIC_FRACTION, TableBasis
+from virtual_gyro.tools.report_rows import may_fork
 from virtual_gyro.tools.report_stream import ErrorFeed, RowAccumulator, TruthTrack
 
 #: the fewest messages (inputs and truth) for which fuse_bag streams (about 10 min of 16 × 100 Hz)
@@ -79,7 +85,7 @@ def fuse_streamed(args: argparse.Namespace, cal: Calibration, params: FusionPara
             _Run(args, cal, params, inputs, [bag_topics[t] for t in topics], truth, total).go(
                 int(forced) if forced else PIECE_MESSAGES, timer)
             return True
-        except NeedsWholeRecord as exc:
+        except (NeedsWholeRecord, ScreenAheadFailed) as exc:
             why = str(exc)
     print(f'fuse_bag: {why}: reading the whole recording', file=sys.stderr)
     return False
@@ -93,7 +99,10 @@ class _Run:
         from virtual_gyro.tools.fuse_bag import Progress
         self.args, self.cal, self.inputs, self.truth_topic, self.total = args, cal, inputs, truth, total
         self.engine = FusionEngine(cal, params)
+        self.counts = counts
         self.merger = StreamMerger(self.engine, counts)
+        #: the fault screening one piece ahead in a forked child (core/screen_ahead.py), or None
+        self.remote: Remote | None = None
         self.truth = TruthTrack() if truth else None
         err = truth is not None
         self.rows = [RowAccumulator(s.name, 1.0 / s.rate_hz, err) for s in cal.sensors]
@@ -129,14 +138,20 @@ class _Run:
         topics = [s.topic for s in self.inputs]
         want = topics + ([self.truth_topic] if self.truth_topic else [])
         done = 0
-        with SplitBagWriter(self.args.out, WriteOptions(1 << 21, 'zstd')) as self.writer:
-            for piece in stream_imu_bag(self.args.inp, want, fields=('stamp', 'gyro', 'accel'),
-                                        group_messages=piece_messages):
+
+        def read() -> Iterator[dict[str, ImuSeries]]:
+            return stream_imu_bag(self.args.inp, want, fields=('stamp', 'gyro', 'accel'),
+                                  group_messages=piece_messages)
+
+        with SplitBagWriter(self.args.out, WriteOptions(1 << 21, 'zstd')) as self.writer, self._ahead(read):
+            for piece in read():
                 truth = piece.get(self.truth_topic) if self.truth_topic else None
                 self._piece([piece.get(t) for t in topics], truth)
                 done += sum(len(s) for s in piece.values())
                 self.progress(min(done, self.total - 1), self.total)
             self._fuse(self.merger.flush(), last=True)
+            if self.remote is not None:
+                self.engine.faults.import_state(self.remote.final_state())
             if self.truth is not None:
                 self.truth.done = True
                 for f in self.feeds:
@@ -185,17 +200,36 @@ class _Run:
             raise NeedsWholeRecord('motion and no truth: the table takes the still stretches')
         return TableBasis('whole').note()
 
+    @contextlib.contextmanager
+    def _ahead(self, read: Callable[[], Iterable[dict[str, ImuSeries]]]) -> Iterator[None]:
+        """The fault screening one piece ahead: a forked child reads the bag again and screens the
+        merged pieces while this process filters (both cores); its decisions drive the filter."""
+        topics = [s.topic for s in self.inputs]
+        counts = self.counts
+
+        def pieces(engine: FusionEngine) -> Iterator[Merged]:
+            merger = StreamMerger(engine, counts)
+            for piece in read():
+                yield merger.push([as_piece(piece.get(t)) for t in topics])
+            yield merger.flush()
+
+        if may_fork() and self.engine.faults.cfg.enabled:
+            self.remote = start_pieces(self.engine, pieces)
+        try:
+            yield
+        finally:
+            if self.remote is not None:
+                self.remote.close()
+
     def _piece(self, series: list[ImuSeries | None], truth: ImuSeries | None) -> None:
         self._note_frames(series)
         if truth is not None and not self.truth.extend(truth.stamp_ns, truth.gyro):
             raise NeedsWholeRecord(f'{self.truth_topic}: stamps step back')
         eng = self.engine
-        pieces = []
+        pieces = [as_piece(s) for s in series]
         for i, s in enumerate(series):
             if s is None or not len(s):
-                pieces.append(Piece(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))))
                 continue
-            pieces.append(Piece(s.stamp_ns, s.gyro, s.accel))
             yb = (s.gyro - eng.gyro_bias[i]) @ eng.model.rot[i].T
             body = np.asarray(s.stamp_ns, np.int64) + eng.offsets_ns[i]
             if self.truth is not None:
@@ -247,7 +281,7 @@ class _Run:
         if not mg.sensor.size:
             return None
         t0 = time.monotonic()
-        out = self.engine.process(mg.sensor, mg.stamp_ns, mg.gyro, mg.accel)
+        out = self.engine.process(mg.sensor, mg.stamp_ns, mg.gyro, mg.accel, screener=self.remote)
         self.elapsed += time.monotonic() - t0
         return out
 

@@ -11,8 +11,8 @@ from virtual_gyro.errors import UserError
 from virtual_gyro.io.rosbag2.outgoing import Out
 from virtual_gyro.io.rosbag2.protocols import MCAP_MAGIC, SQLITE_MAGIC, ZSTD_MAGIC, Bag
 from virtual_gyro.io.rosbag2.typeinfo import type_info
+from virtual_gyro.yaml_io import SAFE_LOADER as YAML_LOADER
 
-YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)  # libyaml when present: 10x faster
 YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 #: storage identifier -> storage file extension
 EXTENSIONS = {'mcap': 'mcap', 'sqlite3': 'db3'}

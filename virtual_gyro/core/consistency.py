@@ -121,11 +121,10 @@ class ConsistencyMonitor:
         self._recent.append(acc)
         del self._recent[:-MEAN_BINS]
         span = np.sum(self._recent, axis=0)
-        hit = [i for i in range(self.n) if acc[i, 0] > 0 and self._judge(self.sensors[i], acc[i], span[i])]
-        tot = acc.sum(axis=0)
-        if tot[0] > 0:
-            self._judge(self.array, tot, span.sum(axis=0))
-        hit = [i for i in hit if self.sensors[i].kind in WARN_KINDS]
+        tests = self._tests(np.vstack([acc, acc.sum(axis=0)]), np.vstack([span, span.sum(axis=0)]))
+        states = [*self.sensors, self.array]          # the sensors, then the array
+        hit = [i for i, t in enumerate(tests) if t is not None and self._judge(states[i], *t)]
+        hit = [i for i in hit if i < self.n and self.sensors[i].kind in WARN_KINDS]
         if not hit or self.warned:
             return []
         kind = self.sensors[hit[0]].kind
@@ -142,18 +141,31 @@ class ConsistencyMonitor:
             self.on_warning(line)
         return [line]
 
-    def _judge(self, st: SensorConsistency, acc: np.ndarray, span: np.ndarray) -> bool:
-        """Test one closed bin (the NIS) and the last :data:`MEAN_BINS` (the mean test); True when
-        the misfit has just become sustained."""
-        m = acc[0]
-        dof = 3.0 * m
-        st.nis = float(acc[4] / dof)
-        st.mean_stat = float(span[1:4] @ span[1:4] / span[0])
-        hi = float(chi2_upper_quantile(np.array([dof]), BAND_PROBABILITY)[0]) / dof
-        lo = float(chi2_upper_quantile(np.array([dof]), 1.0 - BAND_PROBABILITY)[0]) / dof
-        # the mean test at the white level seen (a larger white noise inflates it too)
-        kind = ('drift' if st.mean_stat / max(st.nis, 1.0) > self.thr_mean else 'white' if st.nis > hi
-                else 'low' if st.nis < lo else '')
+    def _tests(self, acc: np.ndarray, span: np.ndarray) -> list[tuple[float, float, str] | None]:
+        """Per row of closed-bin sums ``acc`` (and of the last :data:`MEAN_BINS` bins, ``span``): the
+        NIS per axis, the mean test and the misfit it shows ('' none); None where the bin is empty."""
+        m = acc[:, 0]
+        dof = 3.0 * np.maximum(m, 1.0)
+        nis = acc[:, 4] / dof
+        mean = np.einsum('ka,ka->k', span[:, 1:4], span[:, 1:4]) / np.maximum(span[:, 0], 1.0)
+        band = {d: (float(chi2_upper_quantile(np.array([d]), BAND_PROBABILITY)[0]) / d,
+                    float(chi2_upper_quantile(np.array([d]), 1.0 - BAND_PROBABILITY)[0]) / d)
+                for d in set(dof[m > 0].tolist())}
+        out: list[tuple[float, float, str] | None] = []
+        for k in range(m.size):
+            if m[k] <= 0:
+                out.append(None)
+                continue
+            hi, lo = band[float(dof[k])]
+            # the mean test at the white level seen (a larger white noise inflates it too)
+            kind = ('drift' if mean[k] / max(nis[k], 1.0) > self.thr_mean else 'white' if nis[k] > hi
+                    else 'low' if nis[k] < lo else '')
+            out.append((float(nis[k]), float(mean[k]), kind))
+        return out
+
+    def _judge(self, st: SensorConsistency, nis: float, mean_stat: float, kind: str) -> bool:
+        """One closed bin's test results into ``st``: True when the misfit has just become sustained."""
+        st.nis, st.mean_stat = nis, mean_stat
         st.run = st.run + 1 if kind else 0
         if not kind:
             st.kind = ''

@@ -22,6 +22,7 @@ whole-record path, with a one-line note).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -142,6 +143,7 @@ def _screen_chunks(conn: Any, engine: FusionEngine, chunks: Iterable[Any]) -> No
             conn.send(('chunk', fp, np.packbits(ok), rows, inf[rows]))
         conn.send(('done', det.export_state()))
     except BaseException as e:     # reported; the parent fuses in one process
-        conn.send(('error', f'{type(e).__name__}: {e}'))
+        with contextlib.suppress(OSError):      # a parent that stopped reading (its run ended early)
+            conn.send(('error', f'{type(e).__name__}: {e}'))
     finally:
         conn.close()

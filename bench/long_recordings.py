@@ -120,6 +120,13 @@ def ratios(rows: list[Row]) -> list[str]:
     return out
 
 
+def tree_commit(tree: Path) -> str:
+    """The A/B tree's commit (short), as its rows' label in the Results."""
+    r = subprocess.run(['git', '-C', str(tree), 'rev-parse', '--short', 'HEAD'], capture_output=True,
+                       text=True)
+    return r.stdout.strip() or 'unknown commit'
+
+
 def random_walk_check(work: Path) -> list[str]:
     """Issue 18: the 4-h calibration resolves K, its median within 15 % of the truth."""
     from virtual_gyro.core.calibration import load_calibration
@@ -154,6 +161,8 @@ def main() -> int:
                for hours in args.hours
                for tree, label in ((ROOT, 'this'), (args.ab, 'ab'))
                if tree is not None and (label == 'this' or hours == 1.0 or args.ab_4h)]
+    if args.ab is not None:
+        print(f'ab tree: {args.ab} at {tree_commit(args.ab)}', flush=True)
     runs: dict[tuple, list[Run]] = {c: [] for c in configs}
     loads: dict[tuple, list[float]] = {c: [] for c in configs}
     for _ in range(args.repeat):       # interleaved: a change of load hits every configuration

@@ -626,10 +626,10 @@ def _long_recordings(ctx: Ctx) -> str:
     ratios = [ln for ln in txt.splitlines()
               if ': time per message' in ln or '/ A-B tree' in ln or 'median K / truth' in ln]
     loads = re.findall(r'# load average at start: (\S+)', txt)     # one per run appended to the file
+    ab = sorted(set(re.findall(r'^ab tree: .* at (\S+)$', txt, re.M))) or ['another tree']
     return ('\n\nLong recordings, 16 gyros × 100 Hz (config/simulate_table1.yaml), 1 h (5.76 M sensor '
             'messages) against 4 h (23.04 M), each run a child process (max RSS from its rusage); "ab" '
-            'is another tree\'s executables in the same run (55255aa, the issue\'s "today"; '
-            'bench/long_recordings.py, load average '
+            f'is {", ".join(ab)}\'s executables in the same run (bench/long_recordings.py, load average '
             f'{", ".join(loads) or "-"} at start{" of each run" if len(loads) > 1 else ""}):\n\n'
             + '\n'.join(head + body)
             + ('\n\n' + '; '.join(ratios) + '.' if ratios else ''))

@@ -155,6 +155,25 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     assert_same(got, plain, f'{array}: memoized against computed steps')
 
 
+def test_committed_pass_takes_the_replays_steps_before_the_fast_path():
+    """Sensors sharing stamps (the 16 x 400 Hz bench's case), on the exact path: each epoch's full
+    update is computed once, by the replay that publishes the next output ahead, and the committed
+    pass looks its covariance side up (the same key: core/replay_memo.step_key) instead of computing it
+    again; the numbers are those of the computed steps."""
+    cfg = SimulationConfig.from_dict({'duration_s': 2.0, 'sensor_count': 4, 'profile': 'static',
+                                      'sensors': [{'rate_hz': 200.0}] * 4})
+    sim = simulate_array(cfg, seed=3)
+    cal = calibration_from_simulation(sim)
+    params = FusionParams.from_dict({'output_mode': 'rate', 'output_rate_hz': 200.0})
+    pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
+    eng, memo = pipe.engine, pipe._committer.memo
+    assert eng.fast_epochs == 0 and eng.exact_epochs > 300, (eng.fast_epochs, eng.exact_epochs)
+    # the replay misses each epoch's one-sample and full steps once; the committed pass hits the full one
+    assert memo.hits >= 0.9 * eng.exact_epochs, (memo.hits, memo.misses, eng.exact_epochs)
+    _, plain, _ = run(cal, params, sim.sensors, in_order(0), memo=False)
+    assert_same(got, plain, 'memoized against computed steps')
+
+
 def test_a_late_slow_sensor_sample_is_counted_and_enters_later_outputs(dyn):
     """imu2 arrives 25 ms after its stamps (< max_latency_s), the others within 1 ms: outputs go out
     without waiting for it; its samples are not dropped but counted (samples_used) by the committed

@@ -37,7 +37,7 @@ from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
 from virtual_gyro.core.filter import inverse_blocks, predict_covariance, predict_state, update_with_inverse
-from virtual_gyro.core.replay_memo import StepMemo
+from virtual_gyro.core.replay_memo import StepKey, StepMemo, step_key
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
 
@@ -288,10 +288,12 @@ def _gated_update(engine: FusionEngine, smp: _Rows, rows: list[int], x: np.ndarr
         sz = len(rows)
         yk = smp.y[rows].reshape(-1)
         moving = smp.moving is not None and any(smp.moving[k] for k in rows)
-        step = memo[0].get(memo[1] + (mask,)) if memo is not None and not moving else None
+        rt = engine.r_token
+        key = (memo[0], step_key(*memo[1], mask, rt)) if memo is not None and not moving and rt else None
+        step = key[0].get(key[1]) if key is not None else None
         if step is None:
             u = _exact_update(engine, mask, yk, x, prior, gate, [var[k] for k in rows] if var else None,
-                              None if moving else memo, moving)
+                              key, moving)
             x1, P1, nu, Sinv, blocks, token = u
         else:
             nu = yk - step.H @ x
@@ -324,11 +326,11 @@ class _Update(NamedTuple):
 
 
 def _exact_update(engine: FusionEngine, mask: int, yk: np.ndarray, x: np.ndarray, prior: _Prior,
-                  gate: float | None, var: list[float] | None, memo: tuple[StepMemo, tuple] | None,
+                  gate: float | None, var: list[float] | None, memo: tuple[StepMemo, StepKey] | None,
                   moving: bool = False) -> _Update:
     """The update of paper eqs. 9-11 with the sensors of ``mask`` (σ_t² ``var`` per sample and,
     ``moving``, the residual gain error in the noise, as in the committed pass), its covariance side
-    kept in the memo when the step is memoized."""
+    kept in the memo under ``memo``'s key when the step is memoized (and R is still the key's)."""
     H, R, sens = engine.measurement(mask)
     sz = len(sens)
     P = prior.P
@@ -339,7 +341,7 @@ def _exact_update(engine: FusionEngine, mask: int, yk: np.ndarray, x: np.ndarray
         R = engine.gain_residual.add(R, sens, x[om], P[om, om])
     x1, P1, K, nu, S, Sinv = update_with_inverse(x, P, H, R, yk, inverse=sz == 1)
     blocks = inverse_blocks(S, sz) if sz > 1 and (gate is not None or memo is not None) else None
-    if memo is None:
+    if memo is None or engine.r_token != memo[1][-1]:     # (R changed meanwhile: not kept)
         return _Update(x1, P1, nu, Sinv, blocks, None)
-    step = memo[0].put(memo[1] + (mask,), H, K, P1, Sinv, blocks)
+    step = memo[0].put(memo[1], H, K, P1, Sinv, blocks)
     return _Update(x1, P1, nu, Sinv, blocks, step.token)

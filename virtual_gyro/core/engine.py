@@ -50,7 +50,7 @@ from virtual_gyro.core.fixed_lag import FixedLag
 from virtual_gyro.core.fusion_params import DEFAULT_ACCEL_NOISE_DENSITY, FusionParams
 from virtual_gyro.core.gain_residual import GainResidual, gain_noise
 from virtual_gyro.core.model import Model, build_model, default_common_mode_bias_stddev, epoch_noise
-from virtual_gyro.core.replay_memo import StepMemo
+from virtual_gyro.core.replay_memo import StepMemo, step_key
 from virtual_gyro.core.restarts import regrow_bias, restart_rows
 from virtual_gyro.core.sample_order import OrderState, Samples, order_check, rotate_samples, screened_rows
 from virtual_gyro.core.stamp_jitter import StampJitter
@@ -125,7 +125,8 @@ class FusionEngine(EngineOutputs):
         self._plist: list[np.ndarray] = []
         #: the live filter's memo of covariance steps (core/replay_memo.py; None offline)
         self.step_memo: StepMemo | None = None
-        self.r_token = hash(m.R.tobytes())       # R's identity in the memo's keys (R changes: white_match)
+        #: R's identity in the memo's keys (R changes: white_match)
+        self.r_token: int | None = hash(m.R.tobytes())
         self._level_before = 0
         #: N_a (rad/s/√Hz): the array's white noise density, (Σ_i N_i⁻²)^(-1/2) averaged over the axes
         nd2 = np.einsum('naa->na', m.R) / np.array([s.rate_hz for s in calibration.sensors], float)[:, None]
@@ -534,7 +535,7 @@ class FusionEngine(EngineOutputs):
         H, R, sens = self._hr(mask)
         Phi, Qd = self.transition_ns(dt_ns) if dt_ns else (None, None)
         if self.step_memo is not None and jitter_var is None and not moving and self.p_token is not None:
-            key = (self.p_token, dt_ns, self.level, mask, self.r_token)
+            key = step_key(self.p_token, dt_ns, self.level, mask, self.r_token)
             u = self.step_memo.update(key, self.x, self.P, Phi, Qd, H, R, y, self.model.out)
             self.x, self.P, K, nu, blocks, self.p_token = u
         else:
@@ -560,10 +561,13 @@ class FusionEngine(EngineOutputs):
 
     def _set_white(self, R: np.ndarray) -> None:
         """The measurement noise R in force from the next epoch: new gains (the caches, the fast path)."""
-        self.model = replace(self.model, R=R)
-        self.r_token = hash(R.tobytes())     # the step memo's steps hold for one R
+        # the step memo's steps hold for one R: None while it changes (a replay in another thread
+        # reading R around it does not keep its step, core/ahead.py), then the new R's token
+        self.r_token = None
         self._HR_all = None
         self._H.clear()
+        self.model = replace(self.model, R=R)
+        self.r_token = hash(R.tobytes())
         self.periodic = None
         self.monitor.reset()
 

@@ -30,6 +30,11 @@ from virtual_gyro.core.filter import inverse_blocks, predict, predict_state, upd
 StepKey = tuple[int, int, int, int, int]
 
 
+def step_key(p_token: int, dt_ns: int, level: int, mask: int, r_token: int) -> StepKey:
+    """The :data:`StepKey` of one update: the replay and the committed pass must build it alike."""
+    return (p_token, dt_ns, level, mask, r_token)
+
+
 class CovStep(NamedTuple):
     """One update's covariance side: H of its sensors, the gain, P⁺ (and its token), the innovation
     covariance's inverse S⁻¹ (one sample) or the inverses of its per-sample 3 × 3 blocks."""

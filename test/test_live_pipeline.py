@@ -322,3 +322,31 @@ def test_ahead_in_motion_with_a_residual_gain_term_equals_the_committed():
     pipe, got, _ = run(cal, params, sensors, in_order(0))
     assert pipe.published_ahead > 0.9 * len(got)
     assert_same(got, off, 'in motion, residual gain term')
+
+
+def test_committed_thread_stands_aside_while_a_message_is_handled(dyn):
+    """The committed pass's thread waits at the engine's pause points while the caller is in
+    ``foreground()`` (a message being handled: it then does not share the GIL with the worker), and
+    the caller's own wait for a result inside it lets the worker go on (no deadlock)."""
+    import time
+
+    from virtual_gyro.core.align import Batch
+    from virtual_gyro.core.live_commit import Committer
+    sim, cal = dyn
+    eng = FusionEngine(cal, FusionParams())
+    s, st, g, a, _ = merge_samples(eng, sim.sensors)
+    half = s.size // 2
+    batches = [Batch(s[k], st[k], g[k], a[k], int(st[k][-1])) for k in (slice(0, half), slice(half, None))]
+    com = Committer(eng, threaded=True)
+    try:
+        with com.foreground():
+            seq = com.submit(batches[0], None, None)
+            time.sleep(0.3)                       # (the batch takes ~50 ms when the worker runs)
+            assert seq not in com._done, 'the worker ran while the caller was in the foreground'
+            assert eng.t_last is None, 'the engine advanced in the foreground'
+            res = com.result(seq)                 # waits for the worker: it must let it run
+        assert res.estimates is not None and len(res.estimates) > 0
+        com.result(com.submit(batches[1], None, None))    # outside: the worker runs at once
+    finally:
+        com.close()
+    assert eng.t_last == int(eng.body_stamp(s[-1:], st[-1:])[0])

@@ -22,6 +22,7 @@ the rest, so keep the array's orientation or take that into account.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from typing import NamedTuple
 
@@ -125,6 +126,7 @@ class FusionEngine(EngineOutputs):
         self._plist: list[np.ndarray] = []
         #: the live filter's memo of covariance steps (core/replay_memo.py; None offline)
         self.step_memo: StepMemo | None = None
+        self._pause: Callable[[], None] | None = None
         #: R's identity in the memo's keys (R changes: white_match)
         self.r_token: int | None = hash(m.R.tobytes())
         self._level_before = 0
@@ -260,24 +262,43 @@ class FusionEngine(EngineOutputs):
         self._reset_on_time_jump(x.body)
         self._restart_biases(x)
         t_prev = self.t_last
+        pause = self.pause or _no_pause
+        pause()
         x, ref_t, infl = self._select(x, screener)
+        pause()
         self.samples_used += np.bincount(x.sensor, minlength=self.n)
         y = x.gyro - self.gyro_bias[x.sensor]
         acc_body = rotate_samples(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
         ep = self._epochs(x)
         self._level_before = self.level
         levels = self._levels(x, y, ep)
+        pause()
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
         mv = self.gain_residual.moving(x.sensor, y, ep.starts) if self.gain_residual is not None else None
         wm = (self.white_match.push(x.sensor, x.body, rotate_samples(self.model.rot, x.sensor, y))
               if self.white_match is not None else [])
         if self.step_memo is not None and self.p_token is None:
             self.p_token = self.step_memo.token_of(self.P)
+        pause()
         Xr, Pr = self._filter_epochs(ep, y, levels, jv, mv, wm)
+        pause()
         if self.lag is not None:
             self.lag.push(ep.stamp, levels if levels is not None else np.zeros(ep.stamp.size, np.int64),
                           Xr[1:], self._plist, x.sensor, x.body, acc_body)
         return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl, levels)
+
+    @property
+    def pause(self) -> Callable[[], None] | None:
+        """Called between the steps of :meth:`process` (every epoch, every stage, the fault
+        screening's stages): the live committed pass's thread waits there while the node handles a
+        message (core/live_commit.py; None: never)."""
+        return self._pause
+
+    @pause.setter
+    def pause(self, fn: Callable[[], None] | None) -> None:
+        self._pause = fn
+        if hasattr(self.faults, 'pause'):
+            self.faults.pause = fn or _no_pause
 
     @property
     def drive_density(self) -> float:
@@ -465,8 +486,10 @@ class FusionEngine(EngineOutputs):
         self._white = np.full((E, self.n, 3), np.nan)      # whitened innovations (core/consistency.py)
         changes = list(white or [])
         at = np.searchsorted(ep.stamp, [c.stamp_ns for c in changes]).tolist() + [E]
+        pause = self.pause or _no_pause
         e = 0
         while e < E:
+            pause()
             while e >= at[0]:
                 self._set_white(noise_matrices(changes.pop(0).noise_density, self.cal))
                 at.pop(0)
@@ -629,3 +652,7 @@ class FusionEngine(EngineOutputs):
             ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
+
+
+def _no_pause() -> None:
+    """The :attr:`FusionEngine.pause` of an engine without a live committed thread."""

@@ -6,7 +6,10 @@ With publish ahead the outputs do not wait for the committed pass, only for the 
 background thread its engine calls (several milliseconds for a batch of 50 ms of a 4-sensor array on
 a loaded 2-core machine) no longer hold up the messages that arrive meanwhile: the caller's thread
 takes the GIL between the worker's steps (fusion_node shortens the interpreter's switch interval to
-0.5 ms for that). Which checkpoint the publish-ahead step starts from is decided by the caller from
+0.5 ms for that). The worker also stands aside while the caller handles a message
+(:meth:`Committer.foreground`): it waits at the engine's pause points (:attr:`FusionEngine.pause`:
+every epoch and stage), so the message's publish-ahead step does not share the GIL with it; it
+runs between the messages. Which checkpoint the publish-ahead step starts from is decided by the caller from
 the order of events alone (core/live_pipeline.py), never from the worker's progress, so a background
 and an in-thread committer give the same numbers; the caller waits only for a checkpoint it needs
 that is not ready yet.
@@ -17,7 +20,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import NamedTuple
 
 from virtual_gyro.core.ahead import AheadReplay, Checkpoint
@@ -63,9 +67,42 @@ class Committer:
         self._next = 0
         self._stop = False
         self._thread: threading.Thread | None = None
+        #: set while the caller is not in :meth:`foreground`: the worker's pause points wait for it
+        self._idle = threading.Event()
+        self._idle.set()
+        self._fg = False
         if threaded:
             self._thread = threading.Thread(target=self._work, name='vg-commit', daemon=True)
             self._thread.start()
+        self._thread_ident = self._thread.ident if self._thread is not None else None
+        engine.pause = self._pause if threaded else None
+
+    @contextmanager
+    def foreground(self) -> Iterator[None]:
+        """The caller handles a message: the worker waits at its next pause point until it is done
+        (the caller's own waits for the worker let it go on)."""
+        self._fg = True
+        self._idle.clear()
+        try:
+            yield
+        finally:
+            self._fg = False
+            self._idle.set()
+
+    def _pause(self) -> None:
+        """The engine's pause point: in the worker, wait while the caller is in the foreground."""
+        if not self._idle.is_set() and threading.get_ident() == self._thread_ident:
+            self._idle.wait()
+
+    @contextmanager
+    def _waiting(self) -> Iterator[None]:
+        """The caller waits for the worker: let it run meanwhile."""
+        self._idle.set()
+        try:
+            yield
+        finally:
+            if self._fg:
+                self._idle.clear()
 
     @property
     def native_id(self) -> int | None:
@@ -89,15 +126,17 @@ class Committer:
     def result(self, seq: int) -> JobResult:
         """The result of job ``seq``, once it is done; the results before it are dropped."""
         with self._cv:
-            while seq not in self._done:
-                self._cv.wait()
+            if seq not in self._done:
+                with self._waiting():
+                    while seq not in self._done:
+                        self._cv.wait()
             for k in [k for k in self._done if k < seq]:
                 del self._done[k]
             return self._done[seq]
 
     def wait_idle(self) -> None:
         """Wait until every queued job is done."""
-        with self._cv:
+        with self._cv, self._waiting():
             while self._queue:
                 self._cv.wait()
 

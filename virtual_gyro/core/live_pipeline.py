@@ -38,6 +38,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -234,6 +235,11 @@ class LivePipeline:
     def close(self) -> None:
         """Finish the committed pass and stop its thread."""
         self._committer.close()
+
+    def foreground(self) -> AbstractContextManager[None]:
+        """Around the handling of one message (push and publish): the committed pass's thread stands
+        aside meanwhile (core/live_commit.py)."""
+        return self._committer.foreground()
 
     def thread_ids(self) -> list[int]:
         """Native id of the committed pass's thread (none without one)."""

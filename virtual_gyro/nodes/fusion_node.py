@@ -259,9 +259,10 @@ class FusionNode(Node):
         if self.frames[i] is None:
             self.frames[i] = frame or self.names[i]
         # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
-        est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
-        if est is not None:
-            self._publish(est)
+        with self.pipe.foreground():         # the committed pass's thread waits meanwhile
+            est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
+            if est is not None:
+                self._publish(est)
         self._publish(self.pipe.settle())    # the committed pass, once the outputs are out
 
     def _check_overrun(self) -> None:

@@ -5,6 +5,7 @@ package docstring for the tests). Each path is the same sequence of named stages
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -46,6 +47,9 @@ class FaultDetector:
         bias_prior (N,) rad/s: the 1σ of each sensor's offset not in the calibration (the turn-on
         bias prior; None = 0, every offset calibrated)."""
         self.cfg = cfg
+        #: called between the screening's chunks and stages (the live committed thread's pause
+        #: point, core/live_commit.py)
+        self.pause: Callable[[], None] = _no_pause
         n = self.n = rot.shape[0]
         self.rot = rot
         cov = np.array([rot[i] @ np.diag(noise_density[i] ** 2 * rate_hz[i]) @ rot[i].T for i in range(n)])
@@ -159,6 +163,7 @@ class FaultDetector:
             return acc, infl
         k0 = 0
         while k0 < M:
+            self.pause()
             for r in gaps[starts == k0]:      # a stream gap: the sensor learns its offset again
                 self.restart(int(sensor[r]), int(body[r]))
             k1 = self._chunk_end(sensor, body, k0, M)
@@ -251,12 +256,15 @@ class FaultDetector:
         else:
             gat = stages.gather_block(self, blk, use, idx)
         res = stages.residuals(blk, gat)
+        self.pause()
         pref, ptim = stages.previous_ref_block(self, blk, res, idx)
         mo = stages.motion_allowance(self, res, blk.t, pref, ptim)
         cov = stages.covariances(self, blk.s, res, mo)
         base = stages.baseline_block(self, blk, a, res, cov, mo, idx)
+        self.pause()
         spk = stages.spike_test(self, use, res, cov, mo, base)
         win = stages.window_block(self, blk, a, res, mo, cov, base, spk, idx)
+        self.pause()
         st = self.status[blk.s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win, stages.good_runs_block(self, good, idx))
@@ -488,3 +496,7 @@ class FaultDetector:
         self.quiet_epochs = state.quiet_epochs
         self.inflation = state.inflation.copy()
         self.events = list(state.events)
+
+
+def _no_pause() -> None:
+    """The default :attr:`FaultDetector.pause`: none."""

@@ -271,9 +271,11 @@ class FusionEngine(EngineOutputs):
         acc_body = rotate_samples(self.model.rot, x.sensor, x.accel - self.accel_bias[x.sensor])
         ep = self._epochs(x)
         self._level_before = self.level
+        pause()
         levels = self._levels(x, y, ep)
         pause()
         jv = self.jitter.variance(x.sensor, x.body) if self.jitter is not None else None
+        pause()
         mv = self.gain_residual.moving(x.sensor, y, ep.starts) if self.gain_residual is not None else None
         wm = (self.white_match.push(x.sensor, x.body, rotate_samples(self.model.rot, x.sensor, y))
               if self.white_match is not None else [])

@@ -248,26 +248,31 @@ class FaultDetector:
     def _block(self, blk: Samples, a: np.ndarray, infl: np.ndarray, k0: int) -> int:
         """Screen any block (offline: up to :attr:`BLOCK` samples) with the current state, one
         pass per sensor; as :meth:`_epoch` otherwise."""
+        pause = self.pause
         runs, idx = stages.runs_block(self, blk)
         use = stages.usable(self, blk, a)
         width = self._sync_width(blk.s, blk.t, use)
+        pause()
         if width:
             gat = stages.gather_sync(self, blk, width)
         else:
             gat = stages.gather_block(self, blk, use, idx)
         res = stages.residuals(blk, gat)
-        self.pause()
+        pause()
         pref, ptim = stages.previous_ref_block(self, blk, res, idx)
         mo = stages.motion_allowance(self, res, blk.t, pref, ptim)
         cov = stages.covariances(self, blk.s, res, mo)
+        pause()
         base = stages.baseline_block(self, blk, a, res, cov, mo, idx)
-        self.pause()
+        pause()
         spk = stages.spike_test(self, use, res, cov, mo, base)
+        pause()
         win = stages.window_block(self, blk, a, res, mo, cov, base, spk, idx)
-        self.pause()
+        pause()
         st = self.status[blk.s]
         good = stages.consistent(self, st, blk, runs, res, spk, win)
         dec = stages.decide(self, st, blk, runs, use, res, spk, win, stages.good_runs_block(self, good, idx))
+        pause()
         commit.commit_block(self, stages.commit_record(blk, runs, use, res, mo, cov, win, dec), idx)
         return self._finish(blk, a, infl, k0, use, runs, spk, win, dec)
 

@@ -350,3 +350,29 @@ def test_committed_thread_stands_aside_while_a_message_is_handled(dyn):
     finally:
         com.close()
     assert eng.t_last == int(eng.body_stamp(s[-1:], st[-1:])[0])
+
+
+def test_a_sample_that_defines_no_output_is_replayed_on_arrival(dyn):
+    """Asynchronous sensors: a non-reference sample is replayed when it arrives (no other sensor's
+    sample is due at its stamp), so the reference sample's step has only its own epoch left; with
+    shared stamps (a synchronous pair) the epoch waits for its last sample. The outputs stay those of
+    the committed pass (the tests above)."""
+    sim, cal = dyn
+    pipe = LivePipeline(FusionEngine(cal, FusionParams()), NO_TIMEOUT)
+    s, st, g, a, body = merge_samples(pipe.engine, sim.sensors)
+    order = np.lexsort((s, in_order(0)(s, body)))
+    closed = replayed = 0
+    for j in order.tolist():
+        pipe.push(int(s[j]), int(st[j]), g[j], a[j], int(body[j]))
+        pipe.settle()
+        rep = pipe._replay
+        if rep is None or s[j] == 0:
+            continue
+        if not pipe.aligner.sibling_expected(int(s[j]), int(body[j])):
+            closed += 1
+            replayed += rep.end_ns >= int(body[j])
+    assert closed > 0.5 * (s != 0).sum(), closed
+    assert replayed >= 0.95 * closed, (replayed, closed)
+    al = pipe.aligner          # a sensor with a sample due at the same stamp: not closed
+    last = al.newest(1)
+    assert al.sibling_expected(0, last + al.periods_ns[1])

@@ -263,6 +263,19 @@ class Aligner:
         b = self._max_body if sensor is None else self._last_body[sensor]
         return None if b == _NEG else b
 
+    def sibling_expected(self, sensor: int, body_ns: int) -> bool:
+        """Another active sensor's next sample (its latest body stamp + its period) is due within a
+        sixteenth of its period of ``body_ns`` and has not come: a sensor that may share ``sensor``'s
+        stamps (an epoch of both)."""
+        periods = self.periods_ns
+        if periods is None:
+            return True
+        for j, (st, last) in enumerate(zip(self.stats, self._last_body, strict=True)):
+            if j != sensor and st.active and last != _NEG and last < body_ns \
+                    and abs(last + periods[j] - body_ns) <= periods[j] // 16:
+                return True
+        return False
+
     def pending_stamps(self, sensor: int) -> list[int]:
         """Body stamps of the buffered samples of ``sensor``, ascending."""
         return sorted(self._pending_of[sensor])

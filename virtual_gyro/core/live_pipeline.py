@@ -19,6 +19,9 @@ the engine's committed pass (:mod:`~virtual_gyro.core.live_commit`) and the publ
   filter on the same samples; it differs only where the χ² gate and the fault detector decide a
   sample differently). Until the committed pass has a state (the start, after a reset) the outputs
   come from it.
+- A sample that defines no output is replayed when it arrives, unless another sensor's sample is due
+  at its stamp (:meth:`~virtual_gyro.core.align.Aligner.sibling_expected`: an epoch of both): the next
+  output's step then has only its own epoch left (the same epochs, computed earlier).
 - The committed pass then gets the samples in batches of :data:`COMMIT_EVERY_S` (fewer, cheaper engine
   calls), in a background thread in the node; the checkpoint the publish-ahead step starts from is
   that of the newest batch released :data:`AHEAD_LAG` steps (or :data:`AHEAD_LAG_S`) before, a rule
@@ -179,6 +182,8 @@ class LivePipeline:
             if self.publish_ahead and self._replay is not None:
                 self._touch()
                 out = self._ahead()
+                if out is None:
+                    self._extend_closed(sensor)
                 # the committed pass right after an output: it has the most time before the next
                 self._due = out is not None or self.aligner.pending() > self.max_pending // 2
                 return out
@@ -353,6 +358,20 @@ class LivePipeline:
         self.published_ahead += len(times)
         self.work_ns.append(time.perf_counter_ns() - t0)
         return est
+
+    def _extend_closed(self, sensor: int) -> None:
+        """A sample that defines no output: replay the epochs up to its stamp now, when no other
+        sensor's sample is due at that stamp (:meth:`Aligner.sibling_expected`), so that the next
+        output's step has only its own epoch left (the same epochs, computed earlier)."""
+        al, rep, eng = self.aligner, self._replay, self.engine
+        body = al.newest(sensor)
+        end = rep.end_ns
+        if body is None or body <= end or al.sibling_expected(sensor, body):
+            return
+        b = _concat([*(j.batch for j in self._jobs), al.peek(end)], end, eng)
+        keep = eng.body_stamp(b.sensor, b.stamp_ns) <= body
+        if keep.any():
+            rep.extend(Batch(b.sensor[keep], b.stamp_ns[keep], b.gyro[keep], b.accel[keep], b.watermark_ns))
 
     def _fresh(self, est: EstimateBatch) -> EstimateBatch | None:
         """The committed estimates after the newest published time (the others were published)."""

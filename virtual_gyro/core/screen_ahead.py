@@ -12,8 +12,10 @@ the samples the filter presents. At the end the child's detector state (events, 
 engine ends exactly as a one-process run would.
 
 The streamed fuse_bag (tools/fuse_stream.py) does the same piece by piece: its child
-(:func:`start_pieces`) reads the bag a second time and screens each merged piece while this
-process filters the one before, and no samples cross the pipe.
+(:func:`start_pieces`) reads the bag, sends each piece it read to this process (which then does
+not read the bag: one decode, not two) and screens the merged piece while this process filters
+the one before. A thread of the child sends, so the child runs up to :data:`AHEAD` messages ahead
+of this process's reading.
 
 Anything unexpected (no fork, a child error, a fingerprint mismatch) raises
 :class:`ScreenAheadFailed`; the caller then goes on in one process (the streamed fuse_bag: by the
@@ -23,7 +25,10 @@ whole-record path, with a one-line note).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterable
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from multiprocessing.reduction import ForkingPickler
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -58,6 +63,10 @@ def _fingerprint(sensor: np.ndarray, body: np.ndarray, bad: np.ndarray | None) -
         int(np.count_nonzero(bad)) if bad is not None else -1
 
 
+#: messages the child's sending thread holds before the child waits (a piece and its decisions)
+AHEAD = 4
+
+
 class Remote:
     """This side's screener during a screened-ahead run: takes the child's decisions in order."""
 
@@ -84,6 +93,16 @@ class Remote:
         inf = np.zeros((M, 3))
         inf[msg[3]] = msg[4]
         return ok, inf
+
+    def payloads(self) -> Iterator[Any]:
+        """What the child's ``send`` passed (:func:`start_pieces`), in order, up to ``send(None)``."""
+        while True:
+            msg = self._recv()
+            if msg[0] != 'piece':
+                raise ScreenAheadFailed('screening child sent decisions where a piece was due')
+            if msg[1] is None:
+                return
+            yield msg[1]
 
     def final_state(self) -> DetectorState:
         """The child's detector state after the last chunk (for ``Detector.import_state``)."""
@@ -114,11 +133,13 @@ def _child(conn: Any, engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.
     _screen_chunks(conn, engine, chunks)
 
 
-def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine], Iterable[Any]]) -> Remote:
+def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine, Callable[[Any], None]], Iterable[Any]]
+                 ) -> Remote:
     """Fork the child that screens the merged pieces (``sensor``, ``gyro``, ``accel``, ``body``;
-    sorted, cut between epochs) that ``pieces(its copy of engine)`` yields: the streamed fuse_bag
-    reads the bag a second time there, so no samples cross the pipe. Empty pieces are skipped,
-    as the filter skips them."""
+    sorted, cut between epochs) that ``pieces(its copy of engine, send)`` yields: the streamed
+    fuse_bag reads the bag there and ``send``\ s each piece read (:meth:`Remote.payloads`; ``None``
+    after the last) before the merged piece made of it. Empty pieces are skipped, as the filter
+    skips them."""
     try:
         recv, child = start_child(_pieces_child, engine, pieces)
     except (ValueError, OSError) as e:
@@ -126,8 +147,42 @@ def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine], Iterable
     return Remote(recv, child)
 
 
-def _pieces_child(conn: Any, engine: FusionEngine, pieces: Callable[[FusionEngine], Iterable[Any]]) -> None:
-    _screen_chunks(conn, engine, (p for p in pieces(engine) if p.sensor.size))
+def _pieces_child(conn: Any, engine: FusionEngine, pieces: Callable[..., Iterable[Any]]) -> None:
+    out = _Sender(conn)
+    _screen_chunks(out, engine, (p for p in pieces(engine, out.piece) if p.sensor.size))
+
+
+class _Sender:
+    """The child's end of the pipe: messages pickled in order, written by a thread (a pipe holds
+    64 KB: the child reads and screens on while this side has not read the last piece)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self.todo: queue.Queue[Any] = queue.Queue(AHEAD)
+        self.failed: OSError | None = None
+        self.thread = threading.Thread(target=self._write, daemon=True)
+        self.thread.start()
+
+    def _write(self) -> None:
+        while (buf := self.todo.get()) is not None:
+            if self.failed is None:
+                try:
+                    self.conn.send_bytes(buf)
+                except OSError as e:        # the parent stopped reading
+                    self.failed = e
+
+    def send(self, msg: tuple) -> None:
+        if self.failed is not None:
+            raise self.failed
+        self.todo.put(ForkingPickler.dumps(msg))
+
+    def piece(self, payload: Any) -> None:
+        self.send(('piece', payload))
+
+    def close(self) -> None:
+        self.todo.put(None)
+        self.thread.join()
+        self.conn.close()
 
 
 def _screen_chunks(conn: Any, engine: FusionEngine, chunks: Iterable[Any]) -> None:

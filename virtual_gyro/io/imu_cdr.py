@@ -352,20 +352,24 @@ _IMU_DEFAULTS = {'orientation': (0.0, 0.0, 0.0, 1.0), 'orientation_cov': (-1.0,)
 
 
 def decoded_to_imu(d: Decoded, topic: str, recv_ns: np.ndarray | None = None) -> ImuSeries:
-    """An :class:`ImuSeries` from decoded Imu fields.
-
-    Orientation and covariance fields that were not decoded are read-only broadcast views of
-    :data:`_IMU_DEFAULTS` (no memory per message); gyro and accel must be present."""
+    """An :class:`ImuSeries` from decoded Imu fields (see :func:`imu_from_values`)."""
     counts = np.bincount(d.frame_index, minlength=len(d.frame_ids)) if len(d) else np.ones(1, int)
     frame_id = d.frame_ids[int(np.argmax(counts))]
     frame_ids = None
     if len(d) and (counts > 0).sum() > 1:
         frame_ids = [d.frame_ids[i] for i in d.frame_index.tolist()]
-    v = dict(d.values)
+    return imu_from_values(topic, frame_id, d.stamp_ns, recv_ns, d.values, frame_ids)
+
+
+def imu_from_values(topic: str, frame_id: str, stamp_ns: np.ndarray, recv_ns: np.ndarray | None,
+                    values: dict[str, np.ndarray], frame_ids: list[str] | None = None) -> ImuSeries:
+    """An :class:`ImuSeries` of these decoded fields: the ones not given are read-only broadcast
+    views of :data:`_IMU_DEFAULTS` (no memory per message); gyro and accel must be present."""
+    v = dict(values)
     for name, default in _IMU_DEFAULTS.items():
         if name not in v:
-            v[name] = np.broadcast_to(np.array(default), (len(d), len(default)))
-    s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=d.stamp_ns, gyro=v['gyro'], accel=v['accel'],
+            v[name] = np.broadcast_to(np.array(default), (len(stamp_ns), len(default)))
+    s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=stamp_ns, gyro=v['gyro'], accel=v['accel'],
                   recv_ns=recv_ns, orientation=v['orientation'], orientation_cov=v['orientation_cov'],
                   gyro_cov=v['gyro_cov'], accel_cov=v['accel_cov'])
     s.frame_ids = frame_ids

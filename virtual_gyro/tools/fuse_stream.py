@@ -5,8 +5,9 @@ rounding).
 
 - reading: :func:`io.bag.stream_imu_bag` (a group of chunks at a time);
 - merging: :class:`core.stream_merge.StreamMerger` (a carry-over bounded by the stamp skew);
-- screening: one piece ahead in a forked child that reads the bag again (core/screen_ahead.py,
-  where two cores and ``VG_NO_FORK`` unset), its decisions the filter's;
+- screening: one piece ahead in a forked child that reads the bag and sends this process the
+  pieces (core/screen_ahead.py, where two cores and ``VG_NO_FORK`` unset), its decisions the
+  filter's;
 - writing: :class:`io.rosbag2.split_writer.SplitBagWriter` (one MCAP file per flushed part, the
   bag renamed into place at the end);
 - the table: :mod:`tools.report_stream` (no Allan curve: ``--plot`` reads the bag whole).
@@ -91,6 +92,18 @@ def fuse_streamed(args: argparse.Namespace, cal: Calibration, params: FusionPara
     return False
 
 
+def _pack(piece: dict[str, ImuSeries]) -> dict[str, tuple]:
+    """A piece read (topic → series) as the screening child sends it: the fields read, no more."""
+    return {t: (s.frame_id, s.frame_ids, s.stamp_ns, s.recv_ns, {'gyro': s.gyro, 'accel': s.accel})
+            for t, s in piece.items()}
+
+
+def _unpack(payload: dict[str, tuple]) -> dict[str, ImuSeries]:
+    """:func:`_pack`'s piece back as series (the fields not read as the reader leaves them)."""
+    from virtual_gyro.io.imu_cdr import imu_from_values
+    return {t: imu_from_values(t, f, st, recv, v, ids) for t, (f, ids, st, recv, v) in payload.items()}
+
+
 class _Run:
     """One streamed run's state: the engine, the merge, the table's accumulators, the output."""
 
@@ -144,7 +157,7 @@ class _Run:
                                   group_messages=piece_messages)
 
         with SplitBagWriter(self.args.out, WriteOptions(1 << 21, 'zstd')) as self.writer, self._ahead(read):
-            for piece in read():
+            for piece in (_unpack(p) for p in self.remote.payloads()) if self.remote else read():
                 truth = piece.get(self.truth_topic) if self.truth_topic else None
                 self._piece([piece.get(t) for t in topics], truth)
                 done += sum(len(s) for s in piece.values())
@@ -202,15 +215,18 @@ class _Run:
 
     @contextlib.contextmanager
     def _ahead(self, read: Callable[[], Iterable[dict[str, ImuSeries]]]) -> Iterator[None]:
-        """The fault screening one piece ahead: a forked child reads the bag again and screens the
-        merged pieces while this process filters (both cores); its decisions drive the filter."""
+        """The fault screening one piece ahead: a forked child reads the bag, sends each piece here
+        and screens the merged pieces while this process filters (both cores); its decisions drive
+        the filter."""
         topics = [s.topic for s in self.inputs]
         counts = self.counts
 
-        def pieces(engine: FusionEngine) -> Iterator[Merged]:
+        def pieces(engine: FusionEngine, send: Callable[[dict | None], None]) -> Iterator[Merged]:
             merger = StreamMerger(engine, counts)
             for piece in read():
+                send(_pack(piece))
                 yield merger.push([as_piece(piece.get(t)) for t in topics])
+            send(None)
             yield merger.flush()
 
         if may_fork() and self.engine.faults.cfg.enabled:

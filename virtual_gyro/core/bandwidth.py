@@ -45,6 +45,8 @@ BANK_SENSORS = 2
 #: samples per block of the bank's vectorized recursion, bins per block of the score window
 BLOCK = 32
 WINDOW_BLOCK = 64
+#: blocks scored at a time (their arrays in cache)
+SCORE_GROUP = 16
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,7 @@ class SensorBank:
     power: np.ndarray         # (B + 1, L, 3, d, d) A^m
     carry: np.ndarray         # (B + 1, B, L, 3, d) A^(m−1−j) K for j < m, else 0
     log_S: np.ndarray         # (L, 3) ln S
+    z_map: np.ndarray         # (3, B, B·L) pred_z per axis as a matrix: [a, j, k·L + l]
 
 
 @dataclass
@@ -218,9 +221,13 @@ class BandwidthSelector:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         bins = np.arange(st.next_bin, last_closed + 1, dtype=np.int64)
         b_of = -(-ll_t // self.step_ns)
-        per_bin = np.zeros((bins.size, L))
         closed = b_of <= last_closed
-        np.add.at(per_bin, np.maximum(b_of[closed] - st.next_bin, 0), ll[closed])
+        at, llc = np.maximum(b_of[closed] - st.next_bin, 0), ll[closed]
+        if at.size > 8 * L:     # per level, the sums per bin in the samples' order (np.add.at's sums)
+            per_bin = np.stack([np.bincount(at, llc[:, lv], bins.size) for lv in range(L)], axis=1)
+        else:
+            per_bin = np.zeros((bins.size, L))
+            np.add.at(per_bin, at, llc)
         per_bin[0] += st.pending
         st.pending = ll[~closed].sum(axis=0)
         st.next_bin = last_closed + 1
@@ -232,24 +239,23 @@ class BandwidthSelector:
         for i in self.sensors:
             sel = np.flatnonzero(sensor == i)
             if sel.size:
-                e = self._innovations(self.bank[i], z[sel])               # (M, L, 3)
-                S = self.bank[i].S
-                lls.append(-0.5 * (e * e / S[None] + self.bank[i].log_S[None]).sum(axis=2))
+                lls.append(self._scores(self.bank[i], z[sel]))
                 ts.append(body[sel])
         if not ts:
             return np.zeros(0, np.int64), np.zeros((0, self.levels))
         return np.concatenate(ts), np.concatenate(lls)
 
-    def _innovations(self, bank: SensorBank, z: np.ndarray) -> np.ndarray:
-        """The level filters' one-step innovations e = z − ẑ on a sensor's samples, in order,
-        BLOCK samples at a time (SensorBank); the state carries over to the next call."""
+    def _scores(self, bank: SensorBank, z: np.ndarray) -> np.ndarray:
+        """The level filters' scores ℓ = −½ Σ_axes (e²/S + ln S) (M, L) of their one-step innovations
+        e = z − ẑ on a sensor's samples, in order, BLOCK samples at a time (SensorBank); the state
+        carries over to the next call."""
         st = self.state
         x = st.x.get(bank.sensor)
         if x is None:                       # start every level at the first sample, at rest
             x = np.zeros(bank.gain.shape)
             x[..., 0] = z[0]
         M = z.shape[0]
-        out = np.empty((M,) + bank.S.shape)
+        out = np.empty((M, bank.S.shape[0]))
         full = M // BLOCK
         if full:
             Zb = z[:full * BLOCK].reshape(full, BLOCK, 3)
@@ -259,14 +265,17 @@ class BandwidthSelector:
             for b in range(full):           # the block-start states, one block after the other
                 X0[b] = x
                 x = np.einsum('Lade,Lae->Lad', AB, x) + U[b]
-            pred = np.einsum('kLad,bLad->bkLa', bank.pred_x, X0) + _per_axis(Zb, bank.pred_z)
-            out[:full * BLOCK] = (Zb[:, :, None, :] - pred).reshape(full * BLOCK, *bank.S.shape)
+            for g in range(0, full, SCORE_GROUP):
+                h = min(g + SCORE_GROUP, full)
+                out[g * BLOCK:h * BLOCK] = _block_scores(bank, Zb[g:h], X0[g:h])
         m = M - full * BLOCK
         if m:
             zr = z[full * BLOCK:]
             pred = (np.einsum('kLad,Lad->kLa', bank.pred_x[:m], x)
                     + np.einsum('kjLa,ja->kLa', bank.pred_z[:m, :m], zr))
-            out[full * BLOCK:] = zr[:, None, :] - pred
+            e = zr[:, None, :] - pred
+            t = e * e / bank.S[None] + bank.log_S[None]
+            out[full * BLOCK:] = -0.5 * (t[..., 0] + t[..., 1] + t[..., 2])
             x = (np.einsum('Lade,Lae->Lad', bank.power[m], x)
                  + np.einsum('jLad,ja->Lad', bank.carry[m, :m], zr))
         st.x[bank.sensor] = x
@@ -335,7 +344,25 @@ def _block_maps(i: int, Phi: np.ndarray, gain: np.ndarray, S: np.ndarray) -> Sen
             if k < BLOCK:
                 pred_z[k, j] = np.einsum('d,Lad->La', c, AK[k - 1 - j])
             carry[k, j] = AK[k - 1 - j]
-    return SensorBank(i, gain, S, pred_x, pred_z, power, carry, np.log(S))
+    z_map = np.ascontiguousarray(pred_z.transpose(3, 1, 0, 2)).reshape(3, BLOCK, BLOCK * L)
+    return SensorBank(i, gain, S, pred_x, pred_z, power, carry, np.log(S), z_map)
+
+
+def _block_scores(bank: SensorBank, Zb: np.ndarray, X0: np.ndarray) -> np.ndarray:
+    """The scores of full blocks Zb (nb, B, 3) from their start states X0 (nb, L, 3, d): per axis
+    the predictions c A^k x + Σ_j c A^(k−1−j) K z_j (nb, B, L), e²/S + ln S summed over the axes
+    in order (the arithmetic of the sample-by-sample recursion, axis by axis: a few blocks' arrays
+    stay in cache)."""
+    nb, B, _ = Zb.shape
+    L = bank.S.shape[0]
+    acc = None
+    for a in range(3):
+        pred = np.einsum('bLd,kLd->bkL', X0[:, :, a, :], bank.pred_x[:, :, a, :])
+        pred += (Zb[:, :, a] @ bank.z_map[a]).reshape(nb, B, L)
+        np.subtract(Zb[:, :, a, None], pred, out=pred)                   # e
+        t = pred * pred / bank.S[:, a] + bank.log_S[:, a]
+        acc = t if acc is None else acc + t
+    return (-0.5 * acc).reshape(nb * B, L)
 
 
 def _per_axis(Zb: np.ndarray, maps: np.ndarray) -> np.ndarray:

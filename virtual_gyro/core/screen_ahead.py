@@ -137,7 +137,7 @@ def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine, Callable[
                  ) -> Remote:
     """Fork the child that screens the merged pieces (``sensor``, ``gyro``, ``accel``, ``body``;
     sorted, cut between epochs) that ``pieces(its copy of engine, send)`` yields: the streamed
-    fuse_bag reads the bag there and ``send``\ s each piece read (:meth:`Remote.payloads`; ``None``
+    fuse_bag reads the bag there and each piece read goes to ``send`` (:meth:`Remote.payloads`; ``None``
     after the last) before the merged piece made of it. Empty pieces are skipped, as the filter
     skips them."""
     try:

@@ -20,6 +20,12 @@ from virtual_gyro.core.units import from_si
 from virtual_gyro.tools.fusion_report import ADEV_TAUS, BIAS_WINDOWS, SeriesStats
 
 
+def _col_sums(y: np.ndarray) -> np.ndarray:
+    """Sums over the rows of (n, 3) or the middle axis of (m, n, 3): einsum's loop, a fourth of the
+    time of numpy's reduction of a short last axis (the same sums to rounding)."""
+    return np.einsum('ij->j', y) if y.ndim == 2 else np.einsum('ijk->ik', y)
+
+
 class _WindowMeans:
     """The std (ddof 1) of the means of consecutive windows of ``k`` rows, as
     :func:`allan.bias_stability` computes it for one segment."""
@@ -38,9 +44,10 @@ class _WindowMeans:
         self.rest = y[nw * self.k:].copy()
         if not nw:
             return
-        w = y[:nw] if self.k == 1 else y[:nw * self.k].reshape(nw, self.k, 3).mean(axis=1)
-        mb = w.mean(axis=0)
-        m2b = ((w - mb) ** 2).sum(axis=0)
+        w = y[:nw] if self.k == 1 else _col_sums(y[:nw * self.k].reshape(nw, self.k, 3)) / self.k
+        mb = _col_sums(w) / nw
+        d = w - mb
+        m2b = np.einsum('ij,ij->j', d, d)
         n = self.n + nw
         delta = mb - self.mean
         self.m2 = self.m2 + m2b + delta ** 2 * (self.n * nw / n)
@@ -75,7 +82,7 @@ class RowAccumulator:
         for acc in self.windows.values():
             acc.add(y)
         if self.error:
-            self.sq += (y ** 2).sum(axis=0)
+            self.sq += np.einsum('ij,ij->j', y, y)
             self.max_abs = max(self.max_abs, float(np.abs(y).max()))
 
     def stats(self) -> SeriesStats:

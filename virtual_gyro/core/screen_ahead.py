@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from virtual_gyro.forked import start_child, stop_child
+from virtual_gyro.forked import SharedSlots, start_child, stop_child
 
 if TYPE_CHECKING:
     from virtual_gyro.core.engine import FusionEngine
@@ -65,13 +65,15 @@ def _fingerprint(sensor: np.ndarray, body: np.ndarray, bad: np.ndarray | None) -
 
 #: messages the child's sending thread holds before the child waits (a piece and its decisions)
 AHEAD = 4
+#: shared-memory slots for the pieces (core/forked.SharedSlots): the child is at most this many ahead
+SLOTS = 3
 
 
 class Remote:
     """This side's screener during a screened-ahead run: takes the child's decisions in order."""
 
-    def __init__(self, conn: Any, child: Any) -> None:
-        self.conn, self.child = conn, child
+    def __init__(self, conn: Any, child: Any, slots: SharedSlots | None = None) -> None:
+        self.conn, self.child, self.slots = conn, child, slots
 
     def _recv(self) -> tuple:
         try:
@@ -98,6 +100,9 @@ class Remote:
         """What the child's ``send`` passed (:func:`start_pieces`), in order, up to ``send(None)``."""
         while True:
             msg = self._recv()
+            if msg[0] == 'shared' and self.slots is not None:
+                yield self.slots.loads(*msg[1:])
+                continue
             if msg[0] != 'piece':
                 raise ScreenAheadFailed('screening child sent decisions where a piece was due')
             if msg[1] is None:
@@ -112,6 +117,8 @@ class Remote:
         return msg[1]
 
     def close(self) -> None:
+        if self.slots is not None:
+            self.slots.stop()
         stop_child(self.conn, self.child)
 
 
@@ -133,22 +140,25 @@ def _child(conn: Any, engine: FusionEngine, s: np.ndarray, g: np.ndarray, a: np.
     _screen_chunks(conn, engine, chunks)
 
 
-def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine, Callable[[Any], None]], Iterable[Any]]
-                 ) -> Remote:
+def start_pieces(engine: FusionEngine, pieces: Callable[[FusionEngine, Callable[[Any], None]], Iterable[Any]],
+                 slot_bytes: int = 0) -> Remote:
     """Fork the child that screens the merged pieces (``sensor``, ``gyro``, ``accel``, ``body``;
     sorted, cut between epochs) that ``pieces(its copy of engine, send)`` yields: the streamed
     fuse_bag reads the bag there and each piece read goes to ``send`` (:meth:`Remote.payloads`; ``None``
-    after the last) before the merged piece made of it. Empty pieces are skipped, as the filter
-    skips them."""
+    after the last) before the merged piece made of it; its arrays through :data:`SLOTS` slots of
+    shared memory of ``slot_bytes`` (0: the pipe; a larger piece: the pipe). Empty pieces are
+    skipped, as the filter skips them."""
+    slots = SharedSlots(SLOTS, slot_bytes) if slot_bytes > 0 else None
     try:
-        recv, child = start_child(_pieces_child, engine, pieces)
+        recv, child = start_child(_pieces_child, engine, pieces, slots)
     except (ValueError, OSError) as e:
         raise ScreenAheadFailed(f'no fork: {e}') from None
-    return Remote(recv, child)
+    return Remote(recv, child, slots)
 
 
-def _pieces_child(conn: Any, engine: FusionEngine, pieces: Callable[..., Iterable[Any]]) -> None:
-    out = _Sender(conn)
+def _pieces_child(conn: Any, engine: FusionEngine, pieces: Callable[..., Iterable[Any]],
+                  slots: SharedSlots | None) -> None:
+    out = _Sender(conn, slots)
     _screen_chunks(out, engine, (p for p in pieces(engine, out.piece) if p.sensor.size))
 
 
@@ -156,8 +166,8 @@ class _Sender:
     """The child's end of the pipe: messages pickled in order, written by a thread (a pipe holds
     64 KB: the child reads and screens on while this side has not read the last piece)."""
 
-    def __init__(self, conn: Any) -> None:
-        self.conn = conn
+    def __init__(self, conn: Any, slots: SharedSlots | None = None) -> None:
+        self.conn, self.slots = conn, slots
         self.todo: queue.Queue[Any] = queue.Queue(AHEAD)
         self.failed: OSError | None = None
         self.thread = threading.Thread(target=self._write, daemon=True)
@@ -177,7 +187,8 @@ class _Sender:
         self.todo.put(ForkingPickler.dumps(msg))
 
     def piece(self, payload: Any) -> None:
-        self.send(('piece', payload))
+        shared = self.slots.dumps(payload) if self.slots is not None and payload is not None else None
+        self.send(('shared', *shared) if shared is not None else ('piece', payload))
 
     def close(self) -> None:
         self.todo.put(None)

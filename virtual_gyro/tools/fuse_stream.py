@@ -50,6 +50,9 @@ from virtual_gyro.tools.report_stream import ErrorFeed, RowAccumulator, TruthTra
 STREAM_MIN_MESSAGES = 1_000_000
 #: messages per piece read
 PIECE_MESSAGES = 1 << 18
+#: shared memory per message of a piece sent by the screening child (stamps, receive stamps, gyro,
+#: accel: 64 B; room for a piece of a few more messages than asked)
+SHARED_BYTES_PER_MESSAGE = 80
 #: estimates per output file part (at most one piece's messages)
 FLUSH_ESTIMATES = 1 << 19
 
@@ -148,6 +151,7 @@ class _Run:
         from virtual_gyro.tools.fuse_bag import ReportInput, write_report
 
         self.flush_at = min(FLUSH_ESTIMATES, piece_messages)
+        self.piece_messages = piece_messages
         topics = [s.topic for s in self.inputs]
         want = topics + ([self.truth_topic] if self.truth_topic else [])
         done = 0
@@ -230,7 +234,8 @@ class _Run:
             yield merger.flush()
 
         if may_fork() and self.engine.faults.cfg.enabled:
-            self.remote = start_pieces(self.engine, pieces)
+            slot = self.piece_messages * SHARED_BYTES_PER_MESSAGE
+            self.remote = start_pieces(self.engine, pieces, slot)
         try:
             yield
         finally:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from dataclasses import fields, replace
 
 import numpy as np
@@ -159,3 +160,69 @@ def test_the_detector_and_the_remote_follow_the_protocols(faulty_array) -> None:
     cal, _ = faulty_array
     assert isinstance(FusionEngine(cal, FusionParams()).faults, Detector)
     assert isinstance(sa.Remote(None, None), Screener)
+
+
+def _chunks(eng: FusionEngine, ser, every: int) -> tuple[list[sa.Chunk], tuple]:
+    s, _st, g, a, body, starts = _merge(eng, [p[0] for p in screen_inputs(eng, ser)])
+    bounds = np.r_[0, starts[every::every], s.size]
+    cuts = zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)
+    return [sa.Chunk(s[i:j], g[i:j], a[i:j], body[i:j]) for i, j in cuts], (s, g, a, body, bounds)
+
+
+@pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')
+@pytest.mark.parametrize('slot_bytes', [0, 1 << 20])
+def test_pieces_reach_this_side_whole_and_in_order(faulty_array, slot_bytes) -> None:
+    """start_pieces: each payload arrives whole, in order, before its chunk's decisions (shared
+    slots, the pipe, and a payload larger than a slot), the decisions those of start()."""
+    cal, ser = faulty_array
+    eng = FusionEngine(cal, FusionParams())
+    chunks, whole = _chunks(eng, ser, 3000)
+    big = np.arange(200_000.0)                       # 1.6 MB: more than a slot, by the pipe
+
+    def pieces(engine, send):
+        for k, c in enumerate(chunks):
+            send({'k': k, 'gyro': c.gyro, 'big': big if k == 1 else None})
+            yield c
+        send(None)
+
+    remote = sa.start_pieces(eng, pieces, slot_bytes)
+    ref = sa.start(FusionEngine(cal, FusionParams()), *whole)
+    mine = FusionEngine(cal, FusionParams())
+    since = mine.order_state()
+    got = remote.payloads()
+    for k, c in enumerate(chunks):
+        p = next(got)
+        assert p['k'] == k and (p['big'] is None) == (k != 1)
+        np.testing.assert_array_equal(p['gyro'], c.gyro)
+        if k == 1:
+            np.testing.assert_array_equal(p['big'], big)
+        inp = mine.screen_input(c.sensor, c.body, c.gyro, c.accel, since)
+        ok, inf = remote.screen(*inp)
+        ok_ref, inf_ref = ref.screen(*inp)
+        np.testing.assert_array_equal(ok, ok_ref)
+        np.testing.assert_array_equal(inf, inf_ref)
+    assert next(got, 'ended') == 'ended'
+    _assert_same_state(remote.final_state(), ref.final_state())
+    remote.close()
+    ref.close()
+    assert remote.child.exitcode == 0
+
+
+@pytest.mark.skipif(not hasattr(os, 'fork'), reason='no fork on this platform')
+def test_a_child_ahead_ends_when_this_side_stops(faulty_array) -> None:
+    """The child waits for a free slot; when this side stops reading it ends at once."""
+    cal, ser = faulty_array
+    eng = FusionEngine(cal, FusionParams())
+    chunks, _ = _chunks(eng, ser, 1000)
+
+    def pieces(engine, send):
+        for c in chunks:
+            send({'gyro': c.gyro})
+            yield c
+        send(None)
+
+    remote = sa.start_pieces(eng, pieces, 1 << 20)
+    next(remote.payloads())
+    t0 = time.monotonic()
+    remote.close()
+    assert time.monotonic() - t0 < 2.0 and remote.child.exitcode == 0

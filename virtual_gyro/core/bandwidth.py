@@ -67,6 +67,7 @@ class SensorBank:
     carry: np.ndarray         # (B + 1, B, L, 3, d) A^(m−1−j) K for j < m, else 0
     log_S: np.ndarray         # (L, 3) ln S
     z_map: np.ndarray         # (3, B, B·L) pred_z per axis as a matrix: [a, j, k·L + l]
+    x_map: np.ndarray         # (3, L, d, B) pred_x per axis and level as a matrix: [a, l, :, k]
 
 
 @dataclass
@@ -345,20 +346,20 @@ def _block_maps(i: int, Phi: np.ndarray, gain: np.ndarray, S: np.ndarray) -> Sen
                 pred_z[k, j] = np.einsum('d,Lad->La', c, AK[k - 1 - j])
             carry[k, j] = AK[k - 1 - j]
     z_map = np.ascontiguousarray(pred_z.transpose(3, 1, 0, 2)).reshape(3, BLOCK, BLOCK * L)
-    return SensorBank(i, gain, S, pred_x, pred_z, power, carry, np.log(S), z_map)
+    x_map = np.ascontiguousarray(pred_x.transpose(2, 1, 3, 0))
+    return SensorBank(i, gain, S, pred_x, pred_z, power, carry, np.log(S), z_map, x_map)
 
 
 def _block_scores(bank: SensorBank, Zb: np.ndarray, X0: np.ndarray) -> np.ndarray:
     """The scores of full blocks Zb (nb, B, 3) from their start states X0 (nb, L, 3, d): per axis
-    the predictions c A^k x + Σ_j c A^(k−1−j) K z_j (nb, B, L), e²/S + ln S summed over the axes
-    in order (the arithmetic of the sample-by-sample recursion, axis by axis: a few blocks' arrays
-    stay in cache)."""
+    the predictions Σ_j c A^(k−1−j) K z_j + c A^k x (nb, B, L) as matrix products, e²/S + ln S
+    summed over the axes in order (axis by axis: a few blocks' arrays stay in cache)."""
     nb, B, _ = Zb.shape
     L = bank.S.shape[0]
     acc = None
     for a in range(3):
-        pred = np.einsum('bLd,kLd->bkL', X0[:, :, a, :], bank.pred_x[:, :, a, :])
-        pred += (Zb[:, :, a] @ bank.z_map[a]).reshape(nb, B, L)
+        pred = (Zb[:, :, a] @ bank.z_map[a]).reshape(nb, B, L)
+        pred += np.matmul(X0[:, :, a, :].transpose(1, 0, 2), bank.x_map[a]).transpose(1, 2, 0)
         np.subtract(Zb[:, :, a, None], pred, out=pred)                   # e
         t = pred * pred / bank.S[:, a] + bank.log_S[:, a]
         acc = t if acc is None else acc + t

@@ -71,6 +71,7 @@ class ConsistencyMonitor:
         self.bin_ns = int(round(BIN_S * 1e9))
         self.thr_mean = float(chi2_upper_quantile(np.array([3.0]), MEAN_PROBABILITY)[0])
         self.warned: list[str] = []
+        self._bands: dict[float, tuple[float, float]] = {}
         self.sensors = [SensorConsistency() for _ in range(self.n)]
         self.array = SensorConsistency()
         self.reset()
@@ -120,7 +121,7 @@ class ConsistencyMonitor:
             return []
         self._recent.append(acc)
         del self._recent[:-MEAN_BINS]
-        span = np.sum(self._recent, axis=0)
+        span = sum(self._recent[1:], self._recent[0])     # in order, as np.sum over the list
         tests = self._tests(np.vstack([acc, acc.sum(axis=0)]), np.vstack([span, span.sum(axis=0)]))
         states = [*self.sensors, self.array]          # the sensors, then the array
         hit = [i for i, t in enumerate(tests) if t is not None and self._judge(states[i], *t)]
@@ -148,20 +149,26 @@ class ConsistencyMonitor:
         dof = 3.0 * np.maximum(m, 1.0)
         nis = acc[:, 4] / dof
         mean = np.einsum('ka,ka->k', span[:, 1:4], span[:, 1:4]) / np.maximum(span[:, 0], 1.0)
-        band = {d: (float(chi2_upper_quantile(np.array([d]), BAND_PROBABILITY)[0]) / d,
-                    float(chi2_upper_quantile(np.array([d]), 1.0 - BAND_PROBABILITY)[0]) / d)
-                for d in set(dof[m > 0].tolist())}
         out: list[tuple[float, float, str] | None] = []
-        for k in range(m.size):
-            if m[k] <= 0:
+        for mk, dk, nk, ek in zip(m.tolist(), dof.tolist(), nis.tolist(), mean.tolist(), strict=True):
+            if mk <= 0:
                 out.append(None)
                 continue
-            hi, lo = band[float(dof[k])]
+            hi, lo = self._band(dk)
             # the mean test at the white level seen (a larger white noise inflates it too)
-            kind = ('drift' if mean[k] / max(nis[k], 1.0) > self.thr_mean else 'white' if nis[k] > hi
-                    else 'low' if nis[k] < lo else '')
-            out.append((float(nis[k]), float(mean[k]), kind))
+            kind = ('drift' if ek / max(nk, 1.0) > self.thr_mean else 'white' if nk > hi
+                    else 'low' if nk < lo else '')
+            out.append((nk, ek, kind))
         return out
+
+    def _band(self, dof: float) -> tuple[float, float]:
+        """The NIS band per axis (upper, lower) for ``dof`` degrees of freedom, kept per dof."""
+        band = self._bands.get(dof)
+        if band is None:
+            band = self._bands[dof] = (
+                float(chi2_upper_quantile(np.array([dof]), BAND_PROBABILITY)[0]) / dof,
+                float(chi2_upper_quantile(np.array([dof]), 1.0 - BAND_PROBABILITY)[0]) / dof)
+        return band
 
     def _judge(self, st: SensorConsistency, nis: float, mean_stat: float, kind: str) -> bool:
         """One closed bin's test results into ``st``: True when the misfit has just become sustained."""

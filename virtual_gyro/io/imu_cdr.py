@@ -213,6 +213,13 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
 
 
 @lru_cache(maxsize=256)
+def _raw_dtype(dt_le: np.dtype, names: tuple[str, ...]) -> np.dtype:
+    """The float fields ``names`` of ``dt_le`` items as raw bytes (void items of their size)."""
+    return np.dtype({'names': list(names), 'formats': [f'V{dt_le.fields[n][0].itemsize}' for n in names],
+                     'offsets': [dt_le.fields[n][1] for n in names], 'itemsize': dt_le.itemsize})
+
+
+@lru_cache(maxsize=256)
 def _probe_dtype(dt_le: np.dtype, words: int) -> np.dtype | None:
     """The encapsulation id (u16) and the first ``words`` u64 of the frame_id region of ``dt_le``
     items (None if they would not fit in an item)."""
@@ -248,8 +255,12 @@ def _decode_uniform(view_le: np.ndarray, out: Decoded, body: int) -> tuple[Decod
     stamp = out.stamp_ns
     np.multiply(view_le['sec'], np.int64(1_000_000_000), out=stamp)
     stamp += view_le['nanosec']
+    raw = view_le.view(_raw_dtype(view_le.dtype, tuple(out.values)))
     for name, v in out.values.items():
-        v[...] = view_le[name]
+        if v.flags.c_contiguous:        # the bytes as they are (a float copy of unaligned rows is slower)
+            v.view(raw.dtype[name]).reshape(v.shape[0])[...] = raw[name]
+        else:
+            v[...] = view_le[name]
     out.frame_index[:] = 0
     name = first.astype('<u8').tobytes()[:s0 - 1].decode('utf-8', errors='replace')
     return Decoded(stamp, [name], out.frame_index, out.values), np.ones(view_le.shape[0], dtype=bool)

@@ -51,8 +51,10 @@ class AccelMean:
             self.last[:] = acc_body
             self.seen[:] = True
         elif sensor.size:   # each sensor's last sample
-            u, first_rev = np.unique(sensor[::-1], return_index=True)
-            self.last[u] = acc_body[sensor.size - 1 - first_rev]
+            at = np.full(n, -1)
+            np.maximum.at(at, sensor, np.arange(sensor.size))
+            u = np.flatnonzero(at >= 0)
+            self.last[u] = acc_body[at[u]]
             self.seen[u] = True
         if not K or sync:
             return lat, have

@@ -408,3 +408,36 @@ def test_reads_mcap_from_the_mcap_library(tmp_path, compression, chunking) -> No
     got = read_imu_bag(f)
     for s in series:
         assert_same(got[s.topic], s)
+
+
+@pytest.mark.parametrize('varies', [False, True])
+def test_a_chunk_of_alike_topics_decodes_in_one_pass(tmp_path, monkeypatch, varies) -> None:
+    """Topics of one record size in one chunk decode in one pass (storage_mcap_reader._decode_chunk,
+    imu_cdr.decode_groups), to the values topic by topic gives; a frame_id that varies within a
+    topic (same length) sends the chunk topic by topic."""
+    from virtual_gyro.io.bag import stream_imu_bag
+    from virtual_gyro.io.rosbag2 import storage_mcap_reader as smr
+    rng = np.random.default_rng(5)
+    imu = [make_series(rng, f'/imu{i}/data', f'imu{i}', 60) for i in (0, 1, 2, 10)]   # 4 and 5 characters
+    bag = tmp_path / 'alike'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = [w.add_connection(s.topic, IMU, typestore=TS) for s in imu]
+        for i in range(60):
+            for k, (c, s) in enumerate(zip(conns, imu, strict=True)):
+                fr = ('imuA', 'imuB')[i % 2] if varies and k == 1 else None
+                w.write(c, int(s.stamp_ns[i]) + k, TS.serialize_cdr(to_msg(s, i, fr), IMU))
+    one_pass = []
+    chunk = smr._decode_chunk
+    monkeypatch.setattr(smr, '_decode_chunk', lambda *a: one_pass.append(chunk(*a)) or one_pass[-1])
+    got = read_imu_bag(bag)
+    streamed = next(iter(stream_imu_bag(bag)))
+    assert one_pass and all(ok != varies for ok in one_pass)
+    monkeypatch.setattr(smr, '_decode_chunk', lambda *a: False)
+    want = read_imu_bag(bag)
+    msgs = rosbags_messages(bag)
+    for s in imu:
+        for g in (got[s.topic], streamed[s.topic]):
+            assert_same(g, want[s.topic])
+            assert g.frame_ids == want[s.topic].frame_ids
+        assert_matches_msgs(want[s.topic], msgs[s.topic])
+    assert (want['/imu1/data'].frame_ids is not None) == varies

@@ -266,6 +266,50 @@ def _decode_uniform(view_le: np.ndarray, out: Decoded, body: int) -> tuple[Decod
     return Decoded(stamp, [name], out.frame_index, out.values), np.ones(view_le.shape[0], dtype=bool)
 
 
+def decode_groups(view_le: np.ndarray, group: np.ndarray, first: np.ndarray, fields: Fields,
+                  keep: Sequence[str]) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]] | None:
+    """:func:`_decode_uniform` for the rows of several topics at once (a chunk of an MCAP bag):
+    ``group`` (K,) each row's topic, ``first`` a row of each. Stamps (K,), the ``keep`` float fields
+    (K, count) and each topic's frame_id, where every row is little-endian with the fixed layout
+    and each topic has one frame_id of at most 31 bytes; None otherwise (decode topic by topic)."""
+    off, size, body = _layout_of(view_le.dtype, fields)
+    strlen = view_le['strlen'].astype(np.int64)
+    if not ((strlen >= 1) & (strlen <= 32) & ((((12 + strlen + 7) & ~7) + 4) == body)).all():
+        return None
+    words = (int(strlen.max()) + 7) // 8
+    pdt = _probe_dtype(view_le.dtype, words)
+    if pdt is None:
+        return None
+    probe = view_le.view(pdt)
+    masked = probe['head'] & _byte_masks(words)[strlen]            # each row's characters and NUL
+    ref = first[group]
+    same = (strlen == strlen[ref]).all() and (masked == masked[ref]).all()
+    if not ((probe['id'] == _ID_LE).all() and same):
+        return None
+    stamp = np.empty(strlen.size, np.int64)
+    np.multiply(view_le['sec'], np.int64(1_000_000_000), out=stamp)
+    stamp += view_le['nanosec']
+    raw = view_le.view(_raw_dtype(view_le.dtype, tuple(keep)))
+    vals = {}
+    for name in keep:
+        v = vals[name] = np.empty((strlen.size, view_le.dtype.fields[name][0].shape[0]))
+        v.view(raw.dtype[name]).reshape(strlen.size)[...] = raw[name]
+    names = [masked[r].astype('<u8').tobytes()[:int(strlen[r]) - 1].decode('utf-8', errors='replace')
+             for r in first.tolist()]
+    return stamp, vals, names
+
+
+@lru_cache(maxsize=8)
+def _byte_masks(words: int) -> np.ndarray:
+    """(33, words) uint64: for a string region of s ≤ 32 bytes, the mask of its first s bytes."""
+    out = np.zeros((33, words), dtype=np.uint64)
+    for s_ in range(33):
+        for w in range(words):
+            nb = min(max(s_ - 8 * w, 0), 8)
+            out[s_, w] = np.uint64((1 << (8 * nb)) - 1)
+    return out
+
+
 def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS,
                 keep: Sequence[str] | None = None) -> tuple[Decoded, np.ndarray]:
     """Decode a (k, size) uint8 array holding one payload per row; see :func:`decode_view`."""

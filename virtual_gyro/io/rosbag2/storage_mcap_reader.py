@@ -303,11 +303,58 @@ def _decode_file(plan: _FilePlan, dests: dict[str, Dest], scratch: tuple[Scratch
 def decode_task(t: Task, buf: np.ndarray, m: Mcap, dests: dict[str, Dest],
                  message_compressed: bool) -> None:
     """Decode the wanted runs of one chunk into their topics' arrays."""
+    if not message_compressed and len(t.runs) > 1 and _decode_chunk(t, buf, m, dests):
+        return
     for c, ent in t.runs:
         dest = dests[m.channels[c].topic]
         a, z, out = dest.take(ent.shape[0])
         dest.recv[a:z] = ent[:, 0]
         _decode_run(buf, ent[:, 1].astype(np.int64), dest, out, message_compressed)
+
+
+def _decode_chunk(t: Task, buf: np.ndarray, m: Mcap, dests: dict[str, Dest]) -> bool:
+    """The usual chunk in one pass (:func:`imu_cdr.decode_groups`): its wanted messages evenly
+    spaced, of one record length and one layout, one frame_id per topic. False (nothing written)
+    otherwise: then run by run. The same values as run by run, without its per-run overhead."""
+    ds = [dests[m.channels[c].topic] for c, _ in t.runs]
+    if any(d.fields != ds[0].fields or d.keep != ds[0].keep or d.dec is None for d in ds):
+        return False
+    offs = np.concatenate([ent[:, 1] for _, ent in t.runs]).astype(np.int64)
+    k = offs.size
+    o0 = int(offs.min())
+    span = int(offs.max()) - o0
+    if span % (k - 1):
+        return False
+    step = span // (k - 1)
+    pos = offs - o0
+    if step < 9 or (pos % step).any():
+        return False
+    pos //= step
+    if np.bincount(pos, minlength=k).max() != 1:          # each slot of the grid once: nothing between
+        return False
+    _lens, l0, _st = _record_lengths(buf, o0 + step * np.arange(k, dtype=np.int64))
+    dt = imu_cdr.fixed_dtype(l0 - _MSG_FIXED, ds[0].fields) if l0 else None
+    if dt is None:
+        return False
+    sizes = np.array([ent.shape[0] for _, ent in t.runs])
+    cuts = np.r_[0, np.cumsum(sizes)]
+    group = np.empty(k, np.int64)
+    group[pos] = np.repeat(np.arange(sizes.size), sizes)
+    view = np.ndarray((k,), dtype=dt, buffer=buf, offset=o0 + _PAYLOAD, strides=(step,))
+    got = imu_cdr.decode_groups(view, group, pos[cuts[:-1]], ds[0].fields, list(ds[0].dec.values))
+    if got is None:
+        return False
+    stamp, vals, names = got
+    for g, ((_c, ent), dest) in enumerate(zip(t.runs, ds, strict=True)):
+        a, z, out = dest.take(ent.shape[0])
+        dest.recv[a:z] = ent[:, 0]
+        rows = pos[cuts[g]:cuts[g + 1]]
+        out.stamp_ns[:] = stamp[rows]
+        for n, v in out.values.items():
+            v[:] = vals[n][rows]
+        out.frame_index[:] = 0
+        dest.add_names([names[g]], out.frame_index)
+    return True
 
 
 class McapReader:

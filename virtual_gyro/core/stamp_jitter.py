@@ -59,7 +59,7 @@ class StampJitter:
         if self.fixed is not None:
             out[:] = self._fixed_variance()
             return out
-        for i in np.unique(sensor):
+        for i in np.flatnonzero(np.bincount(sensor)):       # the sensors present (np.unique's, no sort)
             sel = np.flatnonzero(sensor == i)
             out[sel] = self._sensor(int(i), body[sel])
         return out

@@ -319,7 +319,7 @@ def _decode_chunk(t: Task, buf: np.ndarray, m: Mcap, dests: dict[str, Dest]) -> 
     ds = [dests[m.channels[c].topic] for c, _ in t.runs]
     if any(d.fields != ds[0].fields or d.keep != ds[0].keep or d.dec is None for d in ds):
         return False
-    offs = np.concatenate([ent[:, 1] for _, ent in t.runs]).astype(np.int64)
+    offs = np.concatenate([ent[:, 1] for _, ent in t.runs], dtype=np.int64, casting='unsafe')
     k = offs.size
     o0 = int(offs.min())
     span = int(offs.max()) - o0
@@ -349,9 +349,9 @@ def _decode_chunk(t: Task, buf: np.ndarray, m: Mcap, dests: dict[str, Dest]) -> 
         a, z, out = dest.take(ent.shape[0])
         dest.recv[a:z] = ent[:, 0]
         rows = pos[cuts[g]:cuts[g + 1]]
-        out.stamp_ns[:] = stamp[rows]
+        np.take(stamp, rows, out=out.stamp_ns)
         for n, v in out.values.items():
-            v[:] = vals[n][rows]
+            np.take(vals[n], rows, axis=0, out=v)
         out.frame_index[:] = 0
         dest.add_names([names[g]], out.frame_index)
     return True

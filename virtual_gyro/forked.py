@@ -1,4 +1,5 @@
-"""Work in a forked child that sends its result through a pipe (fuse_bag's second core)."""
+"""Work in a forked child that sends its result through a pipe, large arrays through shared memory
+(fuse_bag's second core)."""
 
 from __future__ import annotations
 

@@ -87,7 +87,7 @@ def test_the_state_record_holds_everything_screen_changes(faulty_array) -> None:
     eng = FusionEngine(cal, FusionParams())
     det = eng.faults
     config = {'cfg', 'n', 'rot', 'cov', 'info', 'rate', 'drift_var', 'thr', 'thr_readmit', 'nb', 'stuck_k',
-              '_cache', 'sigma0', 'prior_var', 'lam', 'n_conv', 'v_conv'}
+              '_cache', 'sigma0', 'prior_var', 'lam', 'n_conv', 'v_conv', 'pause'}
     assert set(vars(det)) - config == {f.name for f in fields(DetectorState)}
     s, _st, g, a, body, starts = _merge(eng, [p[0] for p in screen_inputs(eng, ser)])
     since = eng.order_state()

@@ -213,6 +213,13 @@ def decode_view(view_le: np.ndarray, fields: Fields = IMU_FIELDS, out: Decoded |
 
 
 @lru_cache(maxsize=256)
+def _raw_dtype(dt_le: np.dtype, names: tuple[str, ...]) -> np.dtype:
+    """The float fields ``names`` of ``dt_le`` items as raw bytes (void items of their size)."""
+    return np.dtype({'names': list(names), 'formats': [f'V{dt_le.fields[n][0].itemsize}' for n in names],
+                     'offsets': [dt_le.fields[n][1] for n in names], 'itemsize': dt_le.itemsize})
+
+
+@lru_cache(maxsize=256)
 def _probe_dtype(dt_le: np.dtype, words: int) -> np.dtype | None:
     """The encapsulation id (u16) and the first ``words`` u64 of the frame_id region of ``dt_le``
     items (None if they would not fit in an item)."""
@@ -248,11 +255,59 @@ def _decode_uniform(view_le: np.ndarray, out: Decoded, body: int) -> tuple[Decod
     stamp = out.stamp_ns
     np.multiply(view_le['sec'], np.int64(1_000_000_000), out=stamp)
     stamp += view_le['nanosec']
+    raw = view_le.view(_raw_dtype(view_le.dtype, tuple(out.values)))
     for name, v in out.values.items():
-        v[...] = view_le[name]
+        if v.flags.c_contiguous:        # the bytes as they are (a float copy of unaligned rows is slower)
+            v.view(raw.dtype[name]).reshape(v.shape[0])[...] = raw[name]
+        else:
+            v[...] = view_le[name]
     out.frame_index[:] = 0
     name = first.astype('<u8').tobytes()[:s0 - 1].decode('utf-8', errors='replace')
     return Decoded(stamp, [name], out.frame_index, out.values), np.ones(view_le.shape[0], dtype=bool)
+
+
+def decode_groups(view_le: np.ndarray, group: np.ndarray, first: np.ndarray, fields: Fields,
+                  keep: Sequence[str]) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]] | None:
+    """:func:`_decode_uniform` for the rows of several topics at once (a chunk of an MCAP bag):
+    ``group`` (K,) each row's topic, ``first`` a row of each. Stamps (K,), the ``keep`` float fields
+    (K, count) and each topic's frame_id, where every row is little-endian with the fixed layout
+    and each topic has one frame_id of at most 31 bytes; None otherwise (decode topic by topic)."""
+    off, size, body = _layout_of(view_le.dtype, fields)
+    strlen = view_le['strlen'].astype(np.int64)
+    if not ((strlen >= 1) & (strlen <= 32) & ((((12 + strlen + 7) & ~7) + 4) == body)).all():
+        return None
+    words = (int(strlen.max()) + 7) // 8
+    pdt = _probe_dtype(view_le.dtype, words)
+    if pdt is None:
+        return None
+    probe = view_le.view(pdt)
+    masked = probe['head'] & _byte_masks(words)[strlen]            # each row's characters and NUL
+    ref = first[group]
+    same = (strlen == strlen[ref]).all() and (masked == masked[ref]).all()
+    if not ((probe['id'] == _ID_LE).all() and same):
+        return None
+    stamp = np.empty(strlen.size, np.int64)
+    np.multiply(view_le['sec'], np.int64(1_000_000_000), out=stamp)
+    stamp += view_le['nanosec']
+    raw = view_le.view(_raw_dtype(view_le.dtype, tuple(keep)))
+    vals = {}
+    for name in keep:
+        v = vals[name] = np.empty((strlen.size, view_le.dtype.fields[name][0].shape[0]))
+        v.view(raw.dtype[name]).reshape(strlen.size)[...] = raw[name]
+    names = [masked[r].astype('<u8').tobytes()[:int(strlen[r]) - 1].decode('utf-8', errors='replace')
+             for r in first.tolist()]
+    return stamp, vals, names
+
+
+@lru_cache(maxsize=8)
+def _byte_masks(words: int) -> np.ndarray:
+    """(33, words) uint64: for a string region of s ≤ 32 bytes, the mask of its first s bytes."""
+    out = np.zeros((33, words), dtype=np.uint64)
+    for s_ in range(33):
+        for w in range(words):
+            nb = min(max(s_ - 8 * w, 0), 8)
+            out[s_, w] = np.uint64((1 << (8 * nb)) - 1)
+    return out
 
 
 def decode_rows(rows: np.ndarray, fields: Fields = IMU_FIELDS,
@@ -352,20 +407,24 @@ _IMU_DEFAULTS = {'orientation': (0.0, 0.0, 0.0, 1.0), 'orientation_cov': (-1.0,)
 
 
 def decoded_to_imu(d: Decoded, topic: str, recv_ns: np.ndarray | None = None) -> ImuSeries:
-    """An :class:`ImuSeries` from decoded Imu fields.
-
-    Orientation and covariance fields that were not decoded are read-only broadcast views of
-    :data:`_IMU_DEFAULTS` (no memory per message); gyro and accel must be present."""
+    """An :class:`ImuSeries` from decoded Imu fields (see :func:`imu_from_values`)."""
     counts = np.bincount(d.frame_index, minlength=len(d.frame_ids)) if len(d) else np.ones(1, int)
     frame_id = d.frame_ids[int(np.argmax(counts))]
     frame_ids = None
     if len(d) and (counts > 0).sum() > 1:
         frame_ids = [d.frame_ids[i] for i in d.frame_index.tolist()]
-    v = dict(d.values)
+    return imu_from_values(topic, frame_id, d.stamp_ns, recv_ns, d.values, frame_ids)
+
+
+def imu_from_values(topic: str, frame_id: str, stamp_ns: np.ndarray, recv_ns: np.ndarray | None,
+                    values: dict[str, np.ndarray], frame_ids: list[str] | None = None) -> ImuSeries:
+    """An :class:`ImuSeries` of these decoded fields: the ones not given are read-only broadcast
+    views of :data:`_IMU_DEFAULTS` (no memory per message); gyro and accel must be present."""
+    v = dict(values)
     for name, default in _IMU_DEFAULTS.items():
         if name not in v:
-            v[name] = np.broadcast_to(np.array(default), (len(d), len(default)))
-    s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=d.stamp_ns, gyro=v['gyro'], accel=v['accel'],
+            v[name] = np.broadcast_to(np.array(default), (len(stamp_ns), len(default)))
+    s = ImuSeries(topic=topic, frame_id=frame_id, stamp_ns=stamp_ns, gyro=v['gyro'], accel=v['accel'],
                   recv_ns=recv_ns, orientation=v['orientation'], orientation_cov=v['orientation_cov'],
                   gyro_cov=v['gyro_cov'], accel_cov=v['accel_cov'])
     s.frame_ids = frame_ids

@@ -81,13 +81,13 @@ def _assert_same_state(got: DetectorState, want: DetectorState) -> None:
 
 def test_the_state_record_holds_everything_screen_changes(faulty_array) -> None:
     """Every attribute of the detector is either its configuration (set once by ``__init__``) or
-    a field of DetectorState; an imported state is a copy, and screening on from it repeats the
-    original's decisions."""
+    a field of DetectorState (or the block path's working size, which decides no sample); an imported
+    state is a copy, and screening on from it repeats the original's decisions."""
     cal, ser = faulty_array
     eng = FusionEngine(cal, FusionParams())
     det = eng.faults
     config = {'cfg', 'n', 'rot', 'cov', 'info', 'rate', 'drift_var', 'thr', 'thr_readmit', 'nb', 'stuck_k',
-              '_cache', 'sigma0', 'prior_var', 'lam', 'n_conv', 'v_conv', 'pause'}
+              '_cache', 'sigma0', 'prior_var', 'lam', 'n_conv', 'v_conv', 'pause', '_block_size'}
     assert set(vars(det)) - config == {f.name for f in fields(DetectorState)}
     s, _st, g, a, body, starts = _merge(eng, [p[0] for p in screen_inputs(eng, ser)])
     since = eng.order_state()

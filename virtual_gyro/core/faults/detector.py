@@ -32,7 +32,13 @@ from virtual_gyro.core.restarts import epoch_start, restart_rows
 class FaultDetector:
     """Per-sensor state machine over the leave-one-out residuals (see the package docstring)."""
 
+    #: samples per block of the offline (block) path after an event; each block without one doubles
+    #: it, up to BLOCK_MAX: fewer calls on a quiet recording, little screening repeated after an event
+    #: (the rest of a block an event cuts short is screened again). Measured on fuse_bag: the 1-h
+    #: 16 x 100 Hz Table-1 bag 10.2 -> 8.6 s wall with 32768-sample blocks, where the MIMU4444 exp1
+    #: recording (motion, 8 IMUs) went 8.8 -> 12.1 s with them fixed
     BLOCK = 8192
+    BLOCK_MAX = 32768
 
     #: the baseline counts as converged after this many windows of samples: its variance is then
     #: ≤ 10 % of the window mean's (C/W + m̄²), and is left out (the steady state's C/(2·n_b) stays)
@@ -47,6 +53,7 @@ class FaultDetector:
         bias_prior (N,) rad/s: the 1σ of each sensor's offset not in the calibration (the turn-on
         bias prior; None = 0, every offset calibrated)."""
         self.cfg = cfg
+        self._block_size = self.BLOCK
         #: called between the screening's chunks and stages (the live committed thread's pause
         #: point, core/live_commit.py)
         self.pause: Callable[[], None] = _no_pause
@@ -173,6 +180,8 @@ class FaultDetector:
             B = k1 - k0
             one_each = B <= self.n and len(set(blk.s.tolist())) == B
             k0 = (self._epoch if one_each else self._block)(blk, acc[k0:k1], infl, k0)
+            if B > 4 * self.n:          # (the block path's size: after an event back to BLOCK)
+                self._block_size = min(2 * self._block_size, self.BLOCK_MAX) if k0 >= k1 else self.BLOCK
         return acc, infl
 
     def restart(self, i: int, stamp: int) -> None:
@@ -213,7 +222,7 @@ class FaultDetector:
                 seen |= bit
                 k += 1
             return M
-        k1 = min(M, k0 + self.BLOCK)
+        k1 = min(M, k0 + self._block_size)
         if k1 < M:   # cut between epochs
             while k1 > k0 + 1 and body[k1] == body[k1 - 1]:
                 k1 -= 1

@@ -176,8 +176,7 @@ class AheadReplay:
         pause = eng.pause
         a = 0
         while a < M:
-            if pause is not None:
-                pause()
+            pause()
             te = body_l[a]
             b = a + 1
             if batch:

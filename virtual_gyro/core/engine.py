@@ -39,6 +39,7 @@ from virtual_gyro.core.engine_outputs import EngineOutputs
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.fault_setup import make_fault_detector
 from virtual_gyro.core.faults import EXCLUDED, SUSPECT
+from virtual_gyro.core.faults.detector import no_pause
 from virtual_gyro.core.filter import (
     ConvergenceMonitor,
     Periodic,
@@ -126,7 +127,7 @@ class FusionEngine(EngineOutputs):
         self._plist: list[np.ndarray] = []
         #: the live filter's memo of covariance steps (core/replay_memo.py; None offline)
         self.step_memo: StepMemo | None = None
-        self._pause: Callable[[], None] | None = None
+        self._pause: Callable[[], None] = no_pause
         #: R's identity in the memo's keys (R changes: white_match)
         self.r_token: int | None = hash(m.R.tobytes())
         self._level_before = 0
@@ -262,7 +263,7 @@ class FusionEngine(EngineOutputs):
         self._reset_on_time_jump(x.body)
         self._restart_biases(x)
         t_prev = self.t_last
-        pause = self.pause or _no_pause
+        pause = self.pause
         pause()
         x, ref_t, infl = self._select(x, screener)
         pause()
@@ -290,17 +291,17 @@ class FusionEngine(EngineOutputs):
         return self._emit(watermark_ns, t_prev, x.sensor, ep, Xr, Pr, acc_body, ref_t, infl, levels)
 
     @property
-    def pause(self) -> Callable[[], None] | None:
+    def pause(self) -> Callable[[], None]:
         """Called between the steps of :meth:`process` (every epoch, every stage, the fault
         screening's stages): the live committed pass's thread waits there while the node handles a
-        message (core/live_commit.py; None: never)."""
+        message (core/live_commit.py; default :func:`~virtual_gyro.core.faults.detector.no_pause`)."""
         return self._pause
 
     @pause.setter
-    def pause(self, fn: Callable[[], None] | None) -> None:
+    def pause(self, fn: Callable[[], None]) -> None:
         self._pause = fn
         if hasattr(self.faults, 'pause'):
-            self.faults.pause = fn or _no_pause
+            self.faults.pause = fn
 
     @property
     def drive_density(self) -> float:
@@ -488,7 +489,7 @@ class FusionEngine(EngineOutputs):
         self._white = np.full((E, self.n, 3), np.nan)      # whitened innovations (core/consistency.py)
         changes = list(white or [])
         at = np.searchsorted(ep.stamp, [c.stamp_ns for c in changes]).tolist() + [E]
-        pause = self.pause or _no_pause
+        pause = self.pause
         e = 0
         while e < E:
             pause()
@@ -654,7 +655,3 @@ class FusionEngine(EngineOutputs):
             ok &= ~jit[e:]
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if bad.size else int(ok.size)
-
-
-def _no_pause() -> None:
-    """The :attr:`FusionEngine.pause` of an engine without a live committed thread."""

@@ -28,6 +28,7 @@ from virtual_gyro.core.ahead import AheadReplay, Checkpoint
 from virtual_gyro.core.align import Batch
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
+from virtual_gyro.core.faults.detector import no_pause
 from virtual_gyro.core.replay_memo import StepMemo
 
 
@@ -75,7 +76,7 @@ class Committer:
             self._thread = threading.Thread(target=self._work, name='vg-commit', daemon=True)
             self._thread.start()
         self._thread_ident = self._thread.ident if self._thread is not None else None
-        engine.pause = self._pause if threaded else None
+        engine.pause = self._pause if threaded else no_pause
 
     @contextmanager
     def foreground(self) -> Iterator[None]:

@@ -56,7 +56,7 @@ class FaultDetector:
         self._block_size = self.BLOCK
         #: called between the screening's chunks and stages (the live committed thread's pause
         #: point, core/live_commit.py)
-        self.pause: Callable[[], None] = _no_pause
+        self.pause: Callable[[], None] = no_pause
         n = self.n = rot.shape[0]
         self.rot = rot
         cov = np.array([rot[i] @ np.diag(noise_density[i] ** 2 * rate_hz[i]) @ rot[i].T for i in range(n)])
@@ -512,5 +512,6 @@ class FaultDetector:
         self.events = list(state.events)
 
 
-def _no_pause() -> None:
-    """The default :attr:`FaultDetector.pause`: none."""
+def no_pause() -> None:
+    """No pause point: the default :attr:`FaultDetector.pause` and ``FusionEngine.pause`` (no live
+    committed thread)."""

@@ -368,10 +368,9 @@ class LivePipeline:
         end = rep.end_ns
         if body is None or body <= end or al.sibling_expected(sensor, body):
             return
-        b = _concat([*(j.batch for j in self._jobs), al.peek(end)], end, eng)
-        keep = eng.body_stamp(b.sensor, b.stamp_ns) <= body
-        if keep.any():
-            rep.extend(Batch(b.sensor[keep], b.stamp_ns[keep], b.gyro[keep], b.accel[keep], b.watermark_ns))
+        b = _concat([*(j.batch for j in self._jobs), al.peek(end)], end, eng, until_ns=body)
+        if len(b):
+            rep.extend(b)
 
     def _fresh(self, est: EstimateBatch) -> EstimateBatch | None:
         """The committed estimates after the newest published time (the others were published)."""
@@ -412,16 +411,19 @@ def _bodies(engine: FusionEngine, b: Batch, sensor: int) -> list[int]:
     return engine.body_stamp(b.sensor[sel], b.stamp_ns[sel]).tolist()
 
 
-def _concat(batches: list[Batch], after_ns: int, engine: FusionEngine) -> Batch:
-    """The batches' samples with body stamp > ``after_ns``, in order, as one batch (the last one is
-    the aligner's, already > ``after_ns``)."""
+def _concat(batches: list[Batch], after_ns: int, engine: FusionEngine, until_ns: int | None = None) -> Batch:
+    """The batches' samples with body stamp > ``after_ns`` (and ≤ ``until_ns``), in order, as one
+    batch (the last one is the aligner's, already > ``after_ns``)."""
     parts = [b for b in batches[:-1] if len(b)]
-    if not parts:
+    if not parts and until_ns is None:
         return batches[-1]
     parts.append(batches[-1])
     sensor = np.concatenate([b.sensor for b in parts])
     stamp = np.concatenate([b.stamp_ns for b in parts])
-    keep = engine.body_stamp(sensor, stamp) > after_ns
+    body = engine.body_stamp(sensor, stamp)
+    keep = body > after_ns
+    if until_ns is not None:
+        keep &= body <= until_ns
     return Batch(sensor[keep], stamp[keep], np.concatenate([b.gyro for b in parts])[keep],
                  np.concatenate([b.accel for b in parts])[keep], batches[-1].watermark_ns)
 

@@ -340,13 +340,13 @@ def test_committed_thread_stands_aside_while_a_message_is_handled(dyn):
     com = Committer(eng, threaded=True)
     try:
         with com.foreground():
-            seq = com.submit(batches[0], None, None)
+            seq = com.submit(batches[0])
             time.sleep(0.3)                       # (the batch takes ~50 ms when the worker runs)
             assert seq not in com._done, 'the worker ran while the caller was in the foreground'
             assert eng.t_last is None, 'the engine advanced in the foreground'
             res = com.result(seq)                 # waits for the worker: it must let it run
         assert res.estimates is not None and len(res.estimates) > 0
-        com.result(com.submit(batches[1], None, None))    # outside: the worker runs at once
+        com.result(com.submit(batches[1]))    # outside: the worker runs at once
     finally:
         com.close()
     assert eng.t_last == int(eng.body_stamp(s[-1:], st[-1:])[0])
@@ -376,3 +376,37 @@ def test_a_sample_that_defines_no_output_is_replayed_on_arrival(dyn):
     al = pipe.aligner          # a sensor with a sample due at the same stamp: not closed
     last = al.newest(1)
     assert al.sibling_expected(0, last + al.periods_ns[1])
+
+
+@pytest.mark.parametrize('case', ['healthy', 'saturated imu3'])
+def test_taking_up_a_checkpoint_keeps_the_replays_epochs_bit_for_bit(dyn, monkeypatch, case):
+    """A newer checkpoint of the committed pass is taken up with the replay's own epochs after it
+    (``AheadReplay.rebase``) where its epoch there holds the checkpoint's state: at almost every
+    take-up on healthy input, not at every one where the detector excludes a sensor. The outputs
+    are the same bits as with a replay run again from every checkpoint, the accelerometer mean to
+    rounding (imu2 arrives 8 ms late, so the replays hold epochs past each checkpoint)."""
+    from virtual_gyro.core.ahead import AheadReplay
+    sim, cal = dyn
+    params = FusionParams.from_dict({'gyro_range_rad_s': 2.0})
+    data = [x.slice(slice(None)) for x in sim.sensors]
+    if case != 'healthy':
+        data[3].gyro = inject_fault(data[3].gyro, data[3].stamp_ns, 'saturation', 1.0, 9.0, 1e-3,
+                                    gyro_range=2.0)
+
+    def late2(s, body):
+        return body + np.where(s == 2, 8 * MS, 0)
+    pipe, got, _ = run(cal, params, data, late2)
+    jobs = pipe._committer._next
+    monkeypatch.setattr(AheadReplay, 'rebase', lambda self, ckpt: None)
+    again, want, _ = run(cal, params, data, late2)
+    assert again.rebased == 0 and pipe.published_ahead == again.published_ahead > 0.9 * len(got)
+    if case == 'healthy':
+        assert pipe.rebased >= 0.9 * (jobs - 1), (pipe.rebased, jobs)
+    else:
+        assert pipe.engine.faults.exclusions[3] >= 1 and pipe.rebased < jobs - 1, (pipe.rebased, jobs)
+    for f in ('stamp_ns', 'omega', 'omega_cov', 'biases', 'accel'):
+        a, b = getattr(got, f), getattr(want, f)
+        # (the accelerometer mean to rounding: the kept epochs carry the replay's body-frame samples)
+        tol = 1e-12 * np.abs(b) if f == 'accel' else 0
+        bad = np.flatnonzero((np.abs(a - b) > tol).reshape(len(a), -1).any(axis=1))
+        assert not bad.size, f'{case}: {f} differs at {bad.size} outputs, first at t = {got.stamp_ns[bad[0]]}'

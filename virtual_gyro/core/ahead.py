@@ -27,6 +27,7 @@ screened, as in the committed pass.
 
 from __future__ import annotations
 
+import bisect
 from typing import NamedTuple
 
 import numpy as np
@@ -117,6 +118,7 @@ class _Epoch(NamedTuple):
     bandwidth: BandwidthTrack | None
     jitter: JitterTrack | None
     ptok: int | None         # the token of P in the step memo (None: not memoized)
+    r_token: int | None      # the token of the R it updated with (None: R was changing)
 
 
 class AheadReplay:
@@ -134,6 +136,9 @@ class AheadReplay:
         self._ck_token = (None if memo is None
                           else ckpt.token if ckpt.token is not None else memo.token_of(ckpt.P))
         self.epochs: list[_Epoch] = []
+        #: the last epoch's prior (its state's P, Δt, level, the prior): a cut and replayed epoch (the
+        #: reference sample's alone, then with the others) predicts from the same state again
+        self._prior: tuple[np.ndarray, int, int, _Prior] | None = None
 
     @property
     def end_ns(self) -> int:
@@ -168,7 +173,7 @@ class AheadReplay:
         last = self.epochs[-1] if self.epochs else None
         if last is None:
             st = _Epoch(ck.t_last, ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen, ck.level,
-                        ck.bandwidth, ck.jitter, self._ck_token)
+                        ck.bandwidth, ck.jitter, self._ck_token, eng.r_token)
         else:
             st = last
         batch = eng.params.batch_synchronous
@@ -189,12 +194,13 @@ class AheadReplay:
     def _epoch(self, st: _Epoch, te: int, rows: list[int], smp: _Rows) -> _Epoch:
         """One epoch at ``te`` with the samples ``rows`` of ``smp`` from the replay's state ``st``."""
         eng = self.engine
+        rt = eng.r_token                 # (read before the update's R)
         sensor, sensor_l, body_l = smp.sensor, smp.sensor_l, smp.body_l
         level, bw = st.bandwidth.level_at(te) if st.bandwidth is not None else (st.level, None)
         dt = te - st.t_state
         Phi, Qd = eng.transition_ns(dt, level) if dt else (None, None)
         x = predict_state(st.x, Phi, eng.model.out) if dt else st.x
-        prior = _Prior(st.P, Phi, Qd, eng.model.out)
+        prior = self._prior_of(st.P, dt, level, Phi, Qd)
         jit = st.jitter.fork() if st.jitter is not None else None
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
         memo = (self.memo, (st.ptok, dt, level)) if (
@@ -211,7 +217,35 @@ class AheadReplay:
         seen[sensor[kept]] = True
         if bw is not None:
             bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], smp.z[kept])
-        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token)
+        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token, rt)
+
+    def rebase(self, ckpt: Checkpoint) -> AheadReplay | None:
+        """This replay's epochs after ``ckpt`` (a newer checkpoint of the committed pass) as a replay
+        from it, when its epoch at ckpt's t_last holds ckpt's state: the committed pass took the same
+        samples there (the same arithmetic: x and P the same bits; the latest accelerometer samples
+        to rounding, as the committed pass turns a large batch to the body frame with one matrix
+        product per sensor), with the same exclusions and inflation, and every later epoch was
+        computed with the R in force now. Else None (replay from ``ckpt``)."""
+        eps = self.epochs
+        k = bisect.bisect_right(eps, ckpt.t_last, key=_stamp_of) - 1
+        rt = self.engine.r_token
+        if (k < 0 or rt is None or any(f.r_token != rt for f in eps[k + 1:])
+                or not _holds(eps[k], ckpt) or not _same(self.ckpt.excluded, ckpt.excluded)
+                or not _same(self.ckpt.inflation, ckpt.inflation)):
+            return None
+        rep = AheadReplay(self.engine, ckpt, self.gate, self.memo)
+        rep.epochs = eps[k + 1:]
+        return rep
+
+    def _prior_of(self, P: np.ndarray, dt: int, level: int, Phi: np.ndarray | None,
+                  Qd: np.ndarray | None) -> _Prior:
+        """The prior from ``P`` over ``dt`` at ``level``: the last one again when it is from the same P."""
+        last = self._prior
+        if last is not None and last[0] is P and last[1] == dt and last[2] == level:
+            return last[3]
+        prior = _Prior(P, Phi, Qd, self.engine.model.out)
+        self._prior = (P, dt, level, prior)
+        return prior
 
     def estimate(self, out_t: np.ndarray) -> EstimateBatch:
         """The estimates at ``out_t`` (sorted, ≥ the checkpoint's t_last): the state after the last
@@ -221,8 +255,8 @@ class AheadReplay:
         eng, ck = self.engine, self.ckpt
         n = eng.n
         eps = self.epochs
-        r = np.searchsorted(np.array([e.stamp for e in eps], dtype=np.int64), out_t, side='right') - 1
-        st = [eps[k] if k >= 0 else None for k in r.tolist()]
+        r = [bisect.bisect_right(eps, t, key=_stamp_of) - 1 for t in out_t.tolist()]
+        st = [eps[k] if k >= 0 else None for k in r]
         om = eng.model.out
         X = np.array([e.x if e is not None else ck.x for e in st])
         Pout = np.array([(e.P if e is not None else ck.P)[om, om] for e in st])
@@ -241,6 +275,24 @@ class AheadReplay:
         return EstimateBatch(stamp_ns=np.asarray(out_t, np.int64), omega=omega.copy(), omega_cov=cov,
                              accel=acc, accel_cov=acov, biases=biases,
                              bandwidth_hz=eng.bandwidth_hz(levels))
+
+
+def _stamp_of(e: _Epoch) -> int:
+    return e.stamp
+
+
+def _holds(e: _Epoch, ck: Checkpoint) -> bool:
+    """Whether a replay's epoch is the checkpoint's state (:meth:`AheadReplay.rebase`)."""
+    return (e.stamp == e.t_state == ck.t_last and e.level == ck.level
+            and (e.bandwidth is None) == (ck.bandwidth is None) and (e.jitter is None) == (ck.jitter is None)
+            and _same(e.x, ck.x) and (e.ptok is not None and e.ptok == ck.token or _same(e.P, ck.P))
+            and _same(e.seen, ck.accel_seen)
+            and np.allclose(e.acc, ck.accel_last, rtol=1e-12, atol=0.0, equal_nan=True))
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit for bit (NaN included: the same state)."""
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
 def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:

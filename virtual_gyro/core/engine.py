@@ -150,8 +150,9 @@ class FusionEngine(EngineOutputs):
         self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
                         else default_common_mode_bias_stddev(calibration, m))
         self.bias_full = m.bias_map.reshape(n, 3, m.dim)
-        self._H: dict[int, tuple] = {}
-        self._HR_all: tuple[np.ndarray, np.ndarray] | None = None
+        #: the model and its stacked H, R per sensor mask (key -1: every sensor), swapped as one
+        #: (R changes in the committed pass's thread while a replay reads them, core/ahead.py)
+        self._hr_cache: tuple[Model, dict[int, tuple]] = (self.model, {})
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
         self.faults: Detector = make_fault_detector(calibration, params, m, self.bias_prior, no_drift)
@@ -590,9 +591,8 @@ class FusionEngine(EngineOutputs):
         # the step memo's steps hold for one R: None while it changes (a replay in another thread
         # reading R around it does not keep its step, core/ahead.py), then the new R's token
         self.r_token = None
-        self._HR_all = None
-        self._H.clear()
         self.model = replace(self.model, R=R)
+        self._hr_cache = (self.model, {})
         self.r_token = hash(R.tobytes())
         self.periodic = None
         self.monitor.reset()
@@ -625,18 +625,20 @@ class FusionEngine(EngineOutputs):
 
     def _hr(self, mask: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
         """Stacked H, block-diagonal R and the sensors (ascending) of an epoch's sensor mask."""
-        hr = self._H.get(mask)
+        m, cache = self._hr_cache
+        hr = cache.get(mask)
         if hr is None:
-            if self._HR_all is None:     # every sensor; an epoch's matrices are its rows
-                m = self.model
+            every = cache.get(-1)
+            if every is None:     # every sensor; an epoch's matrices are its rows
                 R_all = epoch_noise(m, self.cal, tuple(range(self.n)), self.params.use_white_correlation)
-                self._HR_all = (m.H.reshape(3 * self.n, -1), R_all)
-            H_all, R_all = self._HR_all
+                every = (m.H.reshape(3 * self.n, -1), R_all)
+            H_all, R_all = every
             sensors = tuple(i for i in range(self.n) if (mask >> i) & 1)
             rows = (3 * np.array(sensors)[:, None] + np.arange(3)).reshape(-1)
-            if len(self._H) > self.CACHE_ENTRIES:      # lossy links: many patterns
-                self._H.clear()
-            hr = self._H[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
+            if len(cache) > self.CACHE_ENTRIES:      # lossy links: many patterns
+                cache.clear()
+            cache[-1] = every
+            hr = cache[mask] = (H_all[rows], R_all[np.ix_(rows, rows)], sensors)
         return hr
 
     def _run_length(self, e: int, ep_dt: np.ndarray, ep_mask: np.ndarray,

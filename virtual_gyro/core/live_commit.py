@@ -1,6 +1,6 @@
 """The live pipeline's committed pass: engine calls on the released batches, in order, in the caller's
-thread or in a background one; after each, the filter's checkpoint and the publish-ahead replay from
-it over the samples then buffered. Pure numpy and threading.
+thread or in a background one; after each, the filter's checkpoint (the publish-ahead replay goes on
+from it, core/ahead.py). Pure numpy and threading.
 
 With publish ahead the outputs do not wait for the committed pass, only for the state it leaves. In a
 background thread its engine calls (several milliseconds for a batch of 50 ms of a 4-sensor array on
@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import NamedTuple
 
-from virtual_gyro.core.ahead import AheadReplay, Checkpoint
+from virtual_gyro.core.ahead import Checkpoint
 from virtual_gyro.core.align import Batch
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
@@ -33,20 +33,17 @@ from virtual_gyro.core.replay_memo import StepMemo
 
 
 class Job(NamedTuple):
-    """An engine call on ``batch``; then the replay from its checkpoint over ``pending``."""
+    """An engine call on ``batch``."""
 
     seq: int
     batch: Batch
-    pending: Batch | None       # the samples still buffered at the release (None: no replay)
-    gate: float | None
 
 
 class JobResult(NamedTuple):
-    """One engine call's estimates, the checkpoint after it (None: no state yet) and its replay."""
+    """One engine call's estimates and the checkpoint after it (None: no state yet)."""
 
     estimates: EstimateBatch | None
     checkpoint: Checkpoint | None
-    replay: AheadReplay | None
 
 
 class Committer:
@@ -110,10 +107,10 @@ class Committer:
         """The worker thread's native id (None: no thread)."""
         return self._thread.native_id if self._thread is not None else None
 
-    def submit(self, batch: Batch, pending: Batch | None, gate: float | None, wait: bool = False) -> int:
+    def submit(self, batch: Batch, wait: bool = False) -> int:
         """Queue a job (run now without a thread, or with ``wait``, after the queued ones); returns
         its sequence number."""
-        job = Job(self._next, batch, pending, gate)
+        job = Job(self._next, batch)
         self._next += 1
         if self._thread is None or wait:
             self.wait_idle()
@@ -168,15 +165,10 @@ class Committer:
         eng = self.engine
         b = job.batch
         t0 = time.perf_counter_ns()
-        res = JobResult(None, None, None)
+        res = JobResult(None, None)
         try:
             est = eng.process(b.sensor, b.stamp_ns, b.gyro, b.accel, watermark_ns=b.watermark_ns)
-            ckpt = Checkpoint.of(eng) if eng.t_last is not None else None
-            replay = None
-            if ckpt is not None and job.pending is not None:
-                replay = AheadReplay(eng, ckpt, job.gate, self.memo)
-                replay.extend(job.pending)
-            res = JobResult(est, ckpt, replay)
+            res = JobResult(est, Checkpoint.of(eng) if eng.t_last is not None else None)
         except ValueError as exc:        # never expected (the aligner sorts); the caller resets
             if self.error is None:
                 self.error = f'filter refused a batch ({exc})'

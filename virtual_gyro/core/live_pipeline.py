@@ -25,7 +25,10 @@ the engine's committed pass (:mod:`~virtual_gyro.core.live_commit`) and the publ
 - The committed pass then gets the samples in batches of :data:`COMMIT_EVERY_S` (fewer, cheaper engine
   calls), in a background thread in the node; the checkpoint the publish-ahead step starts from is
   that of the newest batch released :data:`AHEAD_LAG` steps (or :data:`AHEAD_LAG_S`) before, a rule
-  on the order of events alone, so the numbers do not depend on the thread's progress.
+  on the order of events alone, so the numbers do not depend on the thread's progress. Taking it up
+  keeps the replay's epochs after it where its epoch there holds the checkpoint's state, bit for bit
+  (:meth:`~virtual_gyro.core.ahead.AheadReplay.rebase`: the committed pass took the same samples);
+  only where it did not (an exclusion, a rejected sample, a new R) is the replay run again from it.
 - Off: each output waits for the committed pass: the numbers of the offline stamp order.
 - Each output time is published once, in increasing order: the committed pass's estimate at a time
   already published is not published again (nor one at or before the newest published time). A
@@ -47,7 +50,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from virtual_gyro.core.ahead import AheadReplay, gate_threshold
+from virtual_gyro.core.ahead import AheadReplay, Checkpoint, gate_threshold
 from virtual_gyro.core.align import ACCEPTED, JUMP, Aligner, Batch
 from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
@@ -96,22 +99,22 @@ COMMIT_EVERY_S = 0.05
 #: the publish-ahead step starts from the checkpoint of the newest committed batch released at
 #: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time before (the
 #: newest stamp then against the one now; slow output rates): the committed pass has that long to
-#: finish it in its thread (its 50 ms batches took 10 ms, 18 ms at p99, on the loaded VM), and the
-#: checkpoint in use depends on the order of events only
-AHEAD_LAG = 4
-AHEAD_LAG_S = 0.02
+#: finish it in its thread, about a commit interval (its 50 ms batches take 10-18 ms of CPU, and its
+#: thread runs between the messages: with 4 steps, 10 ms at 16 x 400 Hz, the caller waited for it at
+#: almost every take-up), and the checkpoint in use depends on the order of events only. A longer
+#: lag costs nothing where the replay's epochs are kept (:meth:`LivePipeline._take_up`)
+AHEAD_LAG = 16
+AHEAD_LAG_S = COMMIT_EVERY_S
 
 
 class _Job(NamedTuple):
     """A batch handed to the committed pass, the publish-ahead steps done and the newest stamp
-    received before, and the earliest stamp accepted since (``touched[0]``; its replay is cut there
-    when it is taken up)."""
+    received before."""
 
     seq: int
     released_at: int
     released_ns: int
     batch: Batch
-    touched: list
 
 
 class LivePipeline:
@@ -144,6 +147,8 @@ class LivePipeline:
         self.resets = 0
         #: outputs published ahead of the committed pass
         self.published_ahead = 0
+        #: checkpoints taken up with the replay's own epochs after them (:meth:`_take_up`)
+        self.rebased = 0
         #: durations of the engine calls and publish-ahead steps (ns)
         self.work_ns: deque[int] = deque(maxlen=4000)
         self._commit_every_ns = round(COMMIT_EVERY_S * 1e9)
@@ -257,9 +262,7 @@ class LivePipeline:
         """Release what the watermark allows to the committed pass: with publish ahead, once it has
         moved :data:`COMMIT_EVERY_S`, not waiting for it (its estimates were published ahead); else
         (and until the first checkpoint), in reference mode once the next reference sample can be
-        emitted (earlier releases only cost engine calls), waiting for its estimates. With publish
-        ahead it also replays the samples still buffered from its checkpoint (the next output then
-        adds only its own)."""
+        emitted (earlier releases only cost engine calls), waiting for its estimates."""
         al = self.aligner
         p = self.engine.params
         ahead = self.publish_ahead
@@ -276,35 +279,38 @@ class LivePipeline:
             b = al.release()
         if b is None:
             return None
-        pend = al.peek() if ahead else None
-        al.take_touched()            # (the replay of the checkpoint to come starts from these)
+        self._touch()
         if behind:
-            self._jobs.append(_Job(self._committer.submit(b, pend, self._gate), self._steps, al.newest(), b,
-                                   [None]))
+            self._jobs.append(_Job(self._committer.submit(b), self._steps, al.newest(), b))
             return None
-        res = self._committer.result(self._committer.submit(b, pend, self._gate, wait=True))
+        res = self._committer.result(self._committer.submit(b, wait=True))
         if self._committer.error is not None:
             self._reset(None, self._committer.error)
             return None
         self._jobs.clear()
-        if ahead and res.replay is not None:
-            self._replay = res.replay
+        if ahead:
+            self._take_up(res.checkpoint)
         return self._fresh(res.estimates) if res.estimates is not None else None
 
     def _touch(self) -> None:
-        """Samples accepted with an earlier stamp than replayed: cut the replays there."""
+        """Samples accepted with an earlier stamp than replayed: cut the replay there."""
         lo = self.aligner.take_touched()
-        if lo is None:
+        if lo is not None and self._replay is not None:
+            self._replay.cut(lo)
+
+    def _take_up(self, ckpt: Checkpoint | None) -> None:
+        """Go on from a newer checkpoint of the committed pass: with the replay's epochs after it
+        where they start from its state (:meth:`AheadReplay.rebase`: the usual case, nothing is
+        computed again), else with a replay from it (the next step replays the samples since)."""
+        if ckpt is None:
             return
-        self._replay.cut(lo)
-        for j in self._jobs:
-            if j.touched[0] is None or lo < j.touched[0]:
-                j.touched[0] = lo
+        rep = self._replay.rebase(ckpt) if self._replay is not None else None
+        self._replay = rep or AheadReplay(self.engine, ckpt, self._gate, self._committer.memo)
+        self.rebased += rep is not None
 
     def _checkpoint(self, now_ns: int) -> list[Batch]:
-        """Take up the replay of the checkpoint for a publish-ahead step up to stamp ``now_ns``
-        (:data:`AHEAD_LAG`); the batches released to the committed pass after it (their samples
-        are not in it)."""
+        """Take up the checkpoint for a publish-ahead step up to stamp ``now_ns`` (:data:`AHEAD_LAG`);
+        the batches released to the committed pass after it (their samples are not in it)."""
         jobs = self._jobs
         old = now_ns - self._lag_ns
         k = 0
@@ -313,11 +319,7 @@ class LivePipeline:
             k += 1
         if k:
             job = jobs[k - 1]
-            res = self._committer.result(job.seq)     # (waits only if it is not done yet)
-            if res.replay is not None:
-                self._replay = res.replay
-                if job.touched[0] is not None:
-                    self._replay.cut(job.touched[0])
+            self._take_up(self._committer.result(job.seq).checkpoint)   # (waits only if not done yet)
             del jobs[:k]
         return [j.batch for j in jobs]
 
@@ -414,7 +416,7 @@ def _bodies(engine: FusionEngine, b: Batch, sensor: int) -> list[int]:
 def _concat(batches: list[Batch], after_ns: int, engine: FusionEngine, until_ns: int | None = None) -> Batch:
     """The batches' samples with body stamp > ``after_ns`` (and ≤ ``until_ns``), in order, as one
     batch (the last one is the aligner's, already > ``after_ns``)."""
-    parts = [b for b in batches[:-1] if len(b)]
+    parts = [b for b in batches[:-1] if len(b) and b.watermark_ns > after_ns]   # (body stamps ≤ it)
     if not parts and until_ns is None:
         return batches[-1]
     parts.append(batches[-1])

@@ -324,10 +324,10 @@ def test_ahead_in_motion_with_a_residual_gain_term_equals_the_committed():
     assert_same(got, off, 'in motion, residual gain term')
 
 
-def test_committed_thread_stands_aside_while_a_message_is_handled(dyn):
-    """The committed pass's thread waits at the engine's pause points while the caller is in
-    ``foreground()`` (a message being handled: it then does not share the GIL with the worker), and
-    the caller's own wait for a result inside it lets the worker go on (no deadlock)."""
+def test_committed_thread_runs_only_in_the_turns_lent_to_it(dyn):
+    """The committed pass's thread runs only while the caller lends it the turn (it then never
+    contends with the caller for the GIL): not at all between the lends, a slice per ``lend`` (given
+    back at a pause point), and until the job is done when the caller needs its result."""
     import time
 
     from virtual_gyro.core.align import Batch
@@ -339,14 +339,16 @@ def test_committed_thread_stands_aside_while_a_message_is_handled(dyn):
     batches = [Batch(s[k], st[k], g[k], a[k], int(st[k][-1])) for k in (slice(0, half), slice(half, None))]
     com = Committer(eng, threaded=True)
     try:
-        with com.foreground():
-            seq = com.submit(batches[0])
-            time.sleep(0.3)                       # (the batch takes ~50 ms when the worker runs)
-            assert seq not in com._done, 'the worker ran while the caller was in the foreground'
-            assert eng.t_last is None, 'the engine advanced in the foreground'
-            res = com.result(seq)                 # waits for the worker: it must let it run
-        assert res.estimates is not None and len(res.estimates) > 0
-        com.result(com.submit(batches[1]))    # outside: the worker runs at once
+        seq = com.submit(batches[0])
+        time.sleep(0.3)                       # (the batch takes ~50 ms when the worker runs)
+        assert seq not in com._done and eng.t_last is None, 'the worker ran without the turn'
+        t0 = time.perf_counter()
+        com.lend(1e-3)
+        took = time.perf_counter() - t0
+        assert seq not in com._done and com.pending, f'one slice of 1 ms finished the batch ({took:.3f} s)'
+        res = com.result(seq)                 # the turn until it is done
+        assert res.estimates is not None and len(res.estimates) > 0 and not com.pending
+        com.result(com.submit(batches[1]))
     finally:
         com.close()
     assert eng.t_last == int(eng.body_stamp(s[-1:], st[-1:])[0])

@@ -2,26 +2,27 @@
 thread or in a background one; after each, the filter's checkpoint (the publish-ahead replay goes on
 from it, core/ahead.py). Pure numpy and threading.
 
-With publish ahead the outputs do not wait for the committed pass, only for the state it leaves. In a
-background thread its engine calls (several milliseconds for a batch of 50 ms of a 4-sensor array on
-a loaded 2-core machine) no longer hold up the messages that arrive meanwhile: the caller's thread
-takes the GIL between the worker's steps (fusion_node shortens the interpreter's switch interval to
-0.5 ms for that). The worker also stands aside while the caller handles a message
-(:meth:`Committer.foreground`): it waits at the engine's pause points (:attr:`FusionEngine.pause`:
-every epoch and stage), so the message's publish-ahead step does not share the GIL with it; it
-runs between the messages. Which checkpoint the publish-ahead step starts from is decided by the caller from
-the order of events alone (core/live_pipeline.py), never from the worker's progress, so a background
-and an in-thread committer give the same numbers; the caller waits only for a checkpoint it needs
-that is not ready yet.
+With publish ahead the outputs do not wait for the committed pass, only for the state it leaves. Its
+engine calls take several milliseconds (10-18 ms of CPU for a 50-ms batch of 16 sensors at 400 Hz), so
+in the node they run in a thread of their own, as a coroutine: the worker runs only while the caller
+lends it the turn (:meth:`Committer.lend`, between two messages, for a slice of time; or until a
+result the caller needs is done) and gives it back at the engine's next pause point
+(:attr:`FusionEngine.pause`: every epoch and stage) once the slice is over. The two threads never run
+at once, so they never contend for the GIL: run side by side (the worker standing aside only while
+a message was handled), the node took about 1.5 times the CPU of the same work in one thread, most
+of it in the handovers of the GIL between the worker, the data path and rclpy's executor. Which
+checkpoint the publish-ahead step starts from is decided by the caller from the order of events alone
+(core/live_pipeline.py), never from the worker's progress, so a background and an in-thread committer
+give the same numbers.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import NamedTuple
 
 from virtual_gyro.core.ahead import Checkpoint
@@ -65,42 +66,50 @@ class Committer:
         self._next = 0
         self._stop = False
         self._thread: threading.Thread | None = None
-        #: set while the caller is not in :meth:`foreground`: the worker's pause points wait for it
-        self._idle = threading.Event()
-        self._idle.set()
-        self._fg = False
+        #: whose turn it is to run: the caller's, or the worker's until ``_until`` (perf_counter s)
+        #: or until job ``_until_seq`` is done
+        self._worker_turn = False
+        self._until = 0.0
+        self._until_seq: int | None = None
         if threaded:
             self._thread = threading.Thread(target=self._work, name='vg-commit', daemon=True)
             self._thread.start()
         self._thread_ident = self._thread.ident if self._thread is not None else None
         engine.pause = self._pause if threaded else no_pause
 
-    @contextmanager
-    def foreground(self) -> Iterator[None]:
-        """The caller handles a message: the worker waits at its next pause point until it is done
-        (the caller's own waits for the worker let it go on)."""
-        self._fg = True
-        self._idle.clear()
-        try:
-            yield
-        finally:
-            self._fg = False
-            self._idle.set()
+    @property
+    def pending(self) -> bool:
+        """Whether jobs are queued (a thread's: the caller should lend it time)."""
+        return bool(self._queue)
+
+    def lend(self, until: float) -> None:
+        """Give the worker the turn until ``until`` (time.perf_counter() s; to its first pause point
+        after it, or until the queue is empty), and wait until it gives it back."""
+        if self._thread is not None and self._queue and time.perf_counter() < until:
+            self._run_worker(until, None)
+
+    def _run_worker(self, until: float, until_seq: int | None) -> None:
+        with self._cv:
+            self._until, self._until_seq = until, until_seq
+            self._worker_turn = True
+            self._cv.notify_all()
+            while self._worker_turn:
+                self._cv.wait()
+
+    def _give_back(self) -> None:
+        """In the worker, holding the lock: the turn to the caller."""
+        self._worker_turn = False
+        self._cv.notify_all()
 
     def _pause(self) -> None:
-        """The engine's pause point: in the worker, wait while the caller is in the foreground."""
-        if not self._idle.is_set() and threading.get_ident() == self._thread_ident:
-            self._idle.wait()
-
-    @contextmanager
-    def _waiting(self) -> Iterator[None]:
-        """The caller waits for the worker: let it run meanwhile."""
-        self._idle.set()
-        try:
-            yield
-        finally:
-            if self._fg:
-                self._idle.clear()
+        """The engine's pause point: in the worker, once its slice is over, the turn to the caller
+        until it lends it again."""
+        if time.perf_counter() < self._until or threading.get_ident() != self._thread_ident:
+            return
+        with self._cv:
+            self._give_back()
+            while not self._worker_turn and not self._stop:
+                self._cv.wait()
 
     @property
     def native_id(self) -> int | None:
@@ -118,25 +127,22 @@ class Committer:
         else:
             with self._cv:
                 self._queue.append(job)
-                self._cv.notify_all()
         return job.seq
 
     def result(self, seq: int) -> JobResult:
-        """The result of job ``seq``, once it is done; the results before it are dropped."""
+        """The result of job ``seq`` (lending the worker the turn until it is done); the results
+        before it are dropped."""
+        if seq not in self._done and self._thread is not None:
+            self._run_worker(math.inf, seq)
         with self._cv:
-            if seq not in self._done:
-                with self._waiting():
-                    while seq not in self._done:
-                        self._cv.wait()
             for k in [k for k in self._done if k < seq]:
                 del self._done[k]
             return self._done[seq]
 
     def wait_idle(self) -> None:
-        """Wait until every queued job is done."""
-        with self._cv, self._waiting():
-            while self._queue:
-                self._cv.wait()
+        """Lend the worker the turn until every queued job is done."""
+        if self._thread is not None and self._queue:
+            self._run_worker(math.inf, None)
 
     def close(self) -> None:
         """Finish the queued jobs and stop the thread."""
@@ -151,7 +157,9 @@ class Committer:
     def _work(self) -> None:
         while True:
             with self._cv:
-                while not self._queue and not self._stop:
+                while not (self._worker_turn and self._queue) and not self._stop:
+                    if self._worker_turn:          # nothing (left) to do: the turn back
+                        self._give_back()
                     self._cv.wait()
                 if self._stop:
                     return
@@ -159,7 +167,8 @@ class Committer:
             self._run(job)
             with self._cv:
                 self._queue.popleft()
-                self._cv.notify_all()
+                if job.seq == self._until_seq or time.perf_counter() >= self._until:
+                    self._give_back()
 
     def _run(self, job: Job) -> None:
         eng = self.engine

@@ -44,7 +44,6 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from contextlib import AbstractContextManager
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -99,12 +98,18 @@ COMMIT_EVERY_S = 0.05
 #: the publish-ahead step starts from the checkpoint of the newest committed batch released at
 #: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time before (the
 #: newest stamp then against the one now; slow output rates): the committed pass has that long to
-#: finish it in its thread, about a commit interval (its 50 ms batches take 10-18 ms of CPU, and its
-#: thread runs between the messages: with 4 steps, 10 ms at 16 x 400 Hz, the caller waited for it at
-#: almost every take-up), and the checkpoint in use depends on the order of events only. A longer
-#: lag costs nothing where the replay's epochs are kept (:meth:`LivePipeline._take_up`)
-AHEAD_LAG = 16
-AHEAD_LAG_S = COMMIT_EVERY_S
+#: finish it in its thread, which runs in the gaps between the messages (:data:`LEND_SHARE`), about
+#: two commit intervals; the checkpoint in use depends on the order of events only. A long lag costs
+#: nothing where the replay's epochs are kept (:meth:`LivePipeline._take_up`), while a short one
+#: makes the caller wait for the pass (with 4 steps, 10 ms at 16 x 400 Hz: at almost every take-up)
+AHEAD_LAG = 32
+AHEAD_LAG_S = 2 * COMMIT_EVERY_S
+#: the committed pass's thread runs between the messages up to this share of the output period
+#: after each output published ahead (:meth:`LivePipeline.lend`; to its next pause point after it,
+#: 0.35 ms later at p99 on the 2-core VM, up to 1 ms when it is slow): the rest is the data path's,
+#: for the messages up to the next output (0.3-0.5 of the period at 16 x 400 Hz there; the pass
+#: takes 0.15-0.3 of it, spread over the lag)
+LEND_SHARE = 0.3
 
 
 class _Job(NamedTuple):
@@ -168,6 +173,11 @@ class LivePipeline:
         self._committer = Committer(engine, self._threaded, self.work_ns.append)
         self.aligner.time_jump_ns = round(engine.params.reset_on_backwards_s * 1e9)
         self._gate = gate_threshold(engine)
+        p = engine.params
+        rate = (engine.cal.sensors[p.reference_sensor].rate_hz if p.output_mode == 'reference'
+                else p.output_rate_hz)
+        self._lend_s = LEND_SHARE / rate
+        self._lend_until = 0.0                    # perf_counter s: see lend()
         self._replay: AheadReplay | None = None   # the replay from the checkpoint in use (core/ahead.py)
         self._jobs: list[_Job] = []               # batches released to the committed pass after it
         self._steps = 0                           # publish-ahead steps
@@ -246,10 +256,11 @@ class LivePipeline:
         """Finish the committed pass and stop its thread."""
         self._committer.close()
 
-    def foreground(self) -> AbstractContextManager[None]:
-        """Around the handling of one message (push and publish): the committed pass's thread stands
-        aside meanwhile (core/live_commit.py)."""
-        return self._committer.foreground()
+    def lend(self, tick: bool = False) -> None:
+        """Let the committed pass's thread run (core/live_commit.py), when it has batches waiting: after
+        a message, up to :data:`LEND_SHARE` of the output period after the last output published
+        ahead; on the clock's ``tick``, for that long from now. Nothing without a thread."""
+        self._committer.lend(time.perf_counter() + self._lend_s if tick else self._lend_until)
 
     def thread_ids(self) -> list[int]:
         """Native id of the committed pass's thread (none without one)."""
@@ -355,6 +366,7 @@ class LivePipeline:
         end = rep.end_ns
         rep.extend(_concat([*released, al.peek(end)], end, eng))
         est = rep.estimate(times)
+        self._lend_until = time.perf_counter() + self._lend_s
         self._steps += 1
         self.published_ns = T
         self.published_ahead += len(times)

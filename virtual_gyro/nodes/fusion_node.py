@@ -115,9 +115,7 @@ class FusionNode(Node):
         #: each input's frame_id (from its first message): the frame of its bias topic
         self.frames: list[str | None] = [None] * self.cal.n
         n = self.cal.n
-        # the committed pass in a background thread (core/live_commit.py): the data path takes the
-        # GIL from it within 0.5 ms (the interpreter's default switch interval is 5 ms)
-        sys.setswitchinterval(5e-4)
+        # the committed pass in a thread of its own, run between the messages (core/live_commit.py)
         self.pipe = LivePipeline(FusionEngine(self.cal, self.params), self.settings.live(), self._on_reset,
                                  threaded=True)
         self._now_ns = self.get_clock().now().nanoseconds
@@ -259,11 +257,11 @@ class FusionNode(Node):
         if self.frames[i] is None:
             self.frames[i] = frame or self.names[i]
         # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
-        with self.pipe.foreground():         # the committed pass's thread waits meanwhile
-            est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
-            if est is not None:
-                self._publish(est)
+        est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
+        if est is not None:
+            self._publish(est)
         self._publish(self.pipe.settle())    # the committed pass, once the outputs are out
+        self.pipe.lend()                     # its thread's turn, for a share of the output period
 
     def _check_overrun(self) -> None:
         """One tick of the input-overrun watch (nodes/executor.py), at most once per second of wall
@@ -291,6 +289,7 @@ class FusionNode(Node):
         est = self.pipe.tick(self._now_ns)
         self._log_events()
         self._publish(est)
+        self.pipe.lend(tick=True)
 
     def _publish(self, est: EstimateBatch | None) -> None:
         if est is None or not len(est):

@@ -456,23 +456,27 @@ _ONE = {e: struct.Struct(e + 'iII') for e in '<>'}
 _GYRO_ACCEL = {e: struct.Struct(e + f'{8 * 13}x3d{8 * 9}x3d') for e in '<>'}
 
 
-def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, np.ndarray, np.ndarray]:
+#: bytes of the Imu's float64 fields (after the header and its padding)
+_IMU_VALUES = 8 * sum(c for _, c in IMU_FIELDS)
+
+
+def decode_imu_one(raw: bytes | memoryview) -> tuple[int, str, tuple[float, ...], tuple[float, ...]]:
     """Decode one sensor_msgs/Imu CDR payload: ``(stamp_ns, frame_id, gyro(3), accel(3))``.
 
-    For single messages (the live node's raw subscriptions). Raises ValueError if the payload is
-    not plain CDR or does not match the Imu layout.
+    For single messages (the live node's raw subscriptions: plain tuples, the cheapest to hand
+    on). Raises ValueError if the payload is not plain CDR or does not match the Imu layout.
     """
     size = len(raw)
     if size < _HEAD + 296 or raw[0] != 0 or raw[1] > 1:
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
     e = '>' if raw[1] == 0 else '<'
     sec, nsec, strlen = _ONE[e].unpack_from(raw, 4)
-    fixed = payload_size(strlen)
-    if not 0 <= size - fixed <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
+    start = _body_start(strlen)
+    if not 0 <= size - start - _IMU_VALUES <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
-    v = _GYRO_ACCEL[e].unpack_from(raw, _body_start(strlen))
+    v = _GYRO_ACCEL[e].unpack_from(raw, start)
     frame = bytes(raw[16:16 + max(strlen - 1, 0)]).decode('utf-8', errors='replace')
-    return sec * 1_000_000_000 + nsec, frame, np.array(v[:3]), np.array(v[3:])
+    return sec * 1_000_000_000 + nsec, frame, v[:3], v[3:]
 
 
 # ----------------------------------------------------------------------------------------- encoding

@@ -20,7 +20,6 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
@@ -104,8 +103,10 @@ def spin(node: Node, setting: str, watch: ExecutorWatch) -> None:
         executor = EventsExecutor()
         executor.add_node(node)
         fallback = setting == 'auto'
+        down: list[bool] = []              # (rclpy.ok() per message cost 3 % of the node's CPU)
+        node.context.on_shutdown(lambda: down.append(True))
         # (this EventsExecutor's spin() never runs timers here; spin_once does)
-        while rclpy.ok():
+        while not down:
             executor.spin_once(timeout_sec=0.1)
             if watch.overrun and fallback:
                 node.get_logger().warning(

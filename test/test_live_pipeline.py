@@ -412,3 +412,23 @@ def test_taking_up_a_checkpoint_keeps_the_replays_epochs_bit_for_bit(dyn, monkey
         tol = 1e-12 * np.abs(b) if f == 'accel' else 0
         bad = np.flatnonzero((np.abs(a - b) > tol).reshape(len(a), -1).any(axis=1))
         assert not bad.size, f'{case}: {f} differs at {bad.size} outputs, first at t = {got.stamp_ns[bad[0]]}'
+
+
+def test_committed_thread_keeps_up_while_no_output_is_published(dyn):
+    """The reference sensor falls silent: no output is published, so no output period bounds the
+    committed pass's turns; its thread still gets them after the messages once more than two batches
+    wait, so the batches of the other sensors do not pile up."""
+    sim, cal = dyn
+    pipe = LivePipeline(FusionEngine(cal, FusionParams()), NO_TIMEOUT, threaded=True)
+    try:
+        s, st, g, a, body = merge_samples(pipe.engine, sim.sensors)
+        t_quiet = body[0] + int(1e9)
+        most = 0
+        for j in np.flatnonzero((s != 0) | (body < t_quiet)).tolist():
+            pipe.push(int(s[j]), int(st[j]), g[j], a[j], int(body[j]))
+            pipe.settle()
+            pipe.lend()
+            most = max(most, pipe._committer.pending)
+        assert pipe.published_ahead > 0 and most <= 3, f'{most} batches waited for the committed pass'
+    finally:
+        pipe.close()

@@ -78,9 +78,9 @@ class Committer:
         engine.pause = self._pause if threaded else no_pause
 
     @property
-    def pending(self) -> bool:
-        """Whether jobs are queued (a thread's: the caller should lend it time)."""
-        return bool(self._queue)
+    def pending(self) -> int:
+        """How many jobs are queued (a thread's: the caller should lend it time)."""
+        return len(self._queue)
 
     def lend(self, until: float) -> None:
         """Give the worker the turn until ``until`` (time.perf_counter() s; to its first pause point

@@ -259,8 +259,11 @@ class LivePipeline:
     def lend(self, tick: bool = False) -> None:
         """Let the committed pass's thread run (core/live_commit.py), when it has batches waiting: after
         a message, up to :data:`LEND_SHARE` of the output period after the last output published
-        ahead; on the clock's ``tick``, for that long from now. Nothing without a thread."""
-        self._committer.lend(time.perf_counter() + self._lend_s if tick else self._lend_until)
+        ahead; on the clock's ``tick``, or when more than two batches wait (no output for a while:
+        the reference sensor silent), for that long from now. Nothing without a thread."""
+        com = self._committer
+        now = tick or com.pending > 2
+        com.lend(time.perf_counter() + self._lend_s if now else self._lend_until)
 
     def thread_ids(self) -> list[int]:
         """Native id of the committed pass's thread (none without one)."""

@@ -150,8 +150,8 @@ class FusionEngine(EngineOutputs):
         self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
                         else default_common_mode_bias_stddev(calibration, m))
         self.bias_full = m.bias_map.reshape(n, 3, m.dim)
-        #: the model and its stacked H, R per sensor mask (key -1: every sensor), swapped as one
-        #: (R changes in the committed pass's thread while a replay reads them, core/ahead.py)
+        #: the model and its stacked H, R per sensor mask (key -1: every sensor), swapped as one when
+        #: R changes (white_match), so that no reader pairs one R's matrices with another's token
         self._hr_cache: tuple[Model, dict[int, tuple]] = (self.model, {})
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None

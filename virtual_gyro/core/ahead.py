@@ -178,10 +178,8 @@ class AheadReplay:
             st = last
         batch = eng.params.batch_synchronous
         body_l = smp.body_l
-        pause = eng.pause
         a = 0
         while a < M:
-            pause()
             te = body_l[a]
             b = a + 1
             if batch:

@@ -150,8 +150,8 @@ class FusionEngine(EngineOutputs):
         self.sigma_c = (params.common_mode_bias_stddev if params.common_mode_bias_stddev is not None
                         else default_common_mode_bias_stddev(calibration, m))
         self.bias_full = m.bias_map.reshape(n, 3, m.dim)
-        #: the model and its stacked H, R per sensor mask (key -1: every sensor), swapped as one when
-        #: R changes (white_match), so that no reader pairs one R's matrices with another's token
+        #: the model and its stacked H, R per sensor mask (key -1: every sensor), replaced as one
+        #: when R changes (white_match)
         self._hr_cache: tuple[Model, dict[int, tuple]] = (self.model, {})
         #: offline smoothing: when a list, process() appends an EpochRecord per call
         self.recorder: list[EpochRecord] | None = None
@@ -294,8 +294,9 @@ class FusionEngine(EngineOutputs):
     @property
     def pause(self) -> Callable[[], None]:
         """Called between the steps of :meth:`process` (every epoch, every stage, the fault
-        screening's stages): the live committed pass's thread waits there while the node handles a
-        message (core/live_commit.py; default :func:`~virtual_gyro.core.faults.detector.no_pause`)."""
+        screening's stages): the live committed pass's thread gives the caller the turn back there
+        once its slice is over (core/live_commit.py; default
+        :func:`~virtual_gyro.core.faults.detector.no_pause`)."""
         return self._pause
 
     @pause.setter
@@ -588,8 +589,8 @@ class FusionEngine(EngineOutputs):
 
     def _set_white(self, R: np.ndarray) -> None:
         """The measurement noise R in force from the next epoch: new gains (the caches, the fast path)."""
-        # the step memo's steps hold for one R: None while it changes (a replay in another thread
-        # reading R around it does not keep its step, core/ahead.py), then the new R's token
+        # the step memo's steps and a replay's epochs hold for one R (core/ahead.py): the token is
+        # None while it changes, then the new R's
         self.r_token = None
         self.model = replace(self.model, R=R)
         self._hr_cache = (self.model, {})

@@ -333,7 +333,7 @@ class LivePipeline:
             k += 1
         if k:
             job = jobs[k - 1]
-            self._take_up(self._committer.result(job.seq).checkpoint)   # (waits only if not done yet)
+            self._take_up(self._committer.result(job.seq).checkpoint)   # (if not done: runs it now)
             del jobs[:k]
         return [j.batch for j in jobs]
 

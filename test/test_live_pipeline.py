@@ -398,14 +398,14 @@ def test_taking_up_a_checkpoint_keeps_the_replays_epochs_bit_for_bit(dyn, monkey
     def late2(s, body):
         return body + np.where(s == 2, 8 * MS, 0)
     pipe, got, _ = run(cal, params, data, late2)
-    jobs = pipe._committer._next
+    ups = pipe.taken_up                     # (the first one has no replay to keep)
     monkeypatch.setattr(AheadReplay, 'rebase', lambda self, ckpt: None)
     again, want, _ = run(cal, params, data, late2)
     assert again.rebased == 0 and pipe.published_ahead == again.published_ahead > 0.9 * len(got)
     if case == 'healthy':
-        assert pipe.rebased >= 0.9 * (jobs - 1), (pipe.rebased, jobs)
+        assert pipe.rebased >= 0.9 * (ups - 1), (pipe.rebased, ups)
     else:
-        assert pipe.engine.faults.exclusions[3] >= 1 and pipe.rebased < jobs - 1, (pipe.rebased, jobs)
+        assert pipe.engine.faults.exclusions[3] >= 1 and pipe.rebased < ups - 1, (pipe.rebased, ups)
     for f in ('stamp_ns', 'omega', 'omega_cov', 'biases', 'accel'):
         a, b = getattr(got, f), getattr(want, f)
         # (the accelerometer mean to rounding: the kept epochs carry the replay's body-frame samples)

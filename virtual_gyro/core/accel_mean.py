@@ -20,6 +20,7 @@ class AccelMean:
         n = self.n = cal.n
         self.info = np.empty((n, 3, 3))
         self._weights: dict[bytes, tuple] = {}
+        self._all: tuple | None = None      # the weights of every sensor (the usual case)
         for i, s in enumerate(cal.sensors):
             nd = np.where(s.accel.noise_density > 0, s.accel.noise_density, default_density)
             cov = rot[i] @ np.diag(nd ** 2 * s.rate_hz) @ rot[i].T
@@ -76,7 +77,9 @@ class AccelMean:
         covariance C (1e6·I where no sensor has a sample yet)."""
         K, n = have.shape
         if K and have.all():       # every sensor heard from (the usual case): one weight set
-            C, _, Wf = self._weights_of(np.ones(n, dtype=bool))
+            if self._all is None:
+                self._all = self._weights_of(np.ones(n, dtype=bool))
+            C, _, Wf = self._all
             return lat.reshape(K, -1) @ Wf, np.repeat(C[None], K, axis=0)
         acc = np.zeros((K, 3))
         acov = np.zeros((K, 3, 3))

@@ -41,6 +41,8 @@ from virtual_gyro.core.filter import inverse_blocks, predict_covariance, predict
 from virtual_gyro.core.replay_memo import StepKey, StepMemo, step_key
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
+_EYE3 = np.eye(3)
+
 
 class Checkpoint(NamedTuple):
     """What the publish-ahead step reads of the committed filter, taken after an engine call."""
@@ -262,9 +264,9 @@ class AheadReplay:
         levels = np.array([e.level if e is not None else ck.level for e in st], dtype=np.int64)
         omega, cov = eng.extrapolate(X, Pout, (out_t - t0) * 1e-9, eng.drive_at(levels))
         if eng.sigma_c:
-            cov += (eng.sigma_c ** 2) * np.eye(3)
+            cov += (eng.sigma_c ** 2) * _EYE3
         if ck.inflation.any():      # an unisolated fault: the detector's inflation in force
-            cov += ck.inflation[:, None] * np.eye(3)
+            cov += ck.inflation[:, None] * _EYE3
         K = out_t.size
         biases = (X @ eng.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + eng.gyro_bias[None]
         lat = np.array([e.acc if e is not None else ck.accel_last for e in st])

@@ -136,6 +136,8 @@ class EngineOutputs:
         first row of the Taylor block, ν + dt·α (+ dt²/2·j) (core/motion.py)."""
         m = self.model
         om = m.omega
+        if not dt.any():      # at the records' own stamps (an output at its epoch): ν and P_νν as they are
+            return X[:, om], Pout[:, :3, :3].copy()
         q = m.Qc[om, om]
         if not m.accel_state:
             cov = Pout.copy()

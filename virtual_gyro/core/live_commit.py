@@ -3,7 +3,7 @@ thread or in a background one; after each, the filter's checkpoint (the publish-
 from it, core/ahead.py). Pure numpy and threading.
 
 With publish ahead the outputs do not wait for the committed pass, only for the state it leaves. Its
-engine calls take several milliseconds (10-18 ms of CPU for a 50-ms batch of 16 sensors at 400 Hz), so
+engine calls take several milliseconds (about 12 ms of CPU for a 200-ms batch of 16 sensors at 400 Hz), so
 in the node they run in a thread of their own, as a coroutine: the worker runs only while the caller
 lends it the turn (:meth:`Committer.lend`, between two messages, for a slice of time; or until a
 result the caller needs is done) and gives it back at the engine's next pause point

@@ -91,18 +91,22 @@ LIVE_KEYS = tuple(f.name for f in fields(LiveSettings))
 
 #: with publish ahead, the committed pass gets the samples right after an output was published, once
 #: the watermark has moved this far (s of stamp time) since their last release (or when more than
-#: ``max_pending`` samples wait): fewer, larger engine calls cost less (measured on the 4-sensor
-#: 50-200 Hz array of bench/live_latency.py, a loaded 2-core VM: 1.6 ms of CPU for 1 sample, 6.5 ms
-#: for 22, 15 ms for 90; one call per reference sample overran the node)
-COMMIT_EVERY_S = 0.05
+#: ``max_pending`` samples wait): fewer, larger engine calls cost less (the fault screening, the
+#: stamp jitter and the bandwidth bank work per call and sensor; measured on the 4-sensor 50-200 Hz
+#: array of bench/live_latency.py, a loaded 2-core VM: 1.6 ms of CPU for 1 sample, 6.5 ms for 22,
+#: 15 ms for 90; one call per reference sample overran the node. At 16 x 400 Hz, in the node's
+#: coroutine thread: 0.31 ms per epoch for 50-ms batches, 0.15 ms for 200-ms ones, when the step
+#: memo keeps every step the pass has still to take: core/replay_memo.py)
+COMMIT_EVERY_S = 0.2
 #: the publish-ahead step starts from the checkpoint of the newest committed batch released at
 #: least this many publish-ahead steps before, or :data:`AHEAD_LAG_S` of stamp time before (the
 #: newest stamp then against the one now; slow output rates): the committed pass has that long to
 #: finish it in its thread, which runs in the gaps between the messages (:data:`LEND_SHARE`), about
 #: two commit intervals; the checkpoint in use depends on the order of events only. A long lag costs
 #: nothing where the replay's epochs are kept (:meth:`LivePipeline._take_up`), while a short one
-#: makes the caller wait for the pass (with 4 steps, 10 ms at 16 x 400 Hz: at almost every take-up)
-AHEAD_LAG = 32
+#: makes the caller wait for the pass (with 4 steps, 10 ms at 16 x 400 Hz: at almost every take-up;
+#: a 200-ms batch there takes the pass about 16 steps of turns, 12 ms of CPU)
+AHEAD_LAG = 64
 AHEAD_LAG_S = 2 * COMMIT_EVERY_S
 #: the committed pass's thread runs between the messages up to this share of the output period
 #: after each output published ahead (:meth:`LivePipeline.lend`; to its next pause point after it,
@@ -154,6 +158,8 @@ class LivePipeline:
         self.published_ahead = 0
         #: checkpoints taken up with the replay's own epochs after them (:meth:`_take_up`)
         self.rebased = 0
+        #: checkpoints taken up (:meth:`_take_up`)
+        self.taken_up = 0
         #: durations of the engine calls and publish-ahead steps (ns)
         self.work_ns: deque[int] = deque(maxlen=4000)
         self._commit_every_ns = round(COMMIT_EVERY_S * 1e9)
@@ -321,6 +327,7 @@ class LivePipeline:
         rep = self._replay.rebase(ckpt) if self._replay is not None else None
         self._replay = rep or AheadReplay(self.engine, ckpt, self._gate, self._committer.memo)
         self.rebased += rep is not None
+        self.taken_up += 1
 
     def _checkpoint(self, now_ns: int) -> list[Batch]:
         """Take up the checkpoint for a publish-ahead step up to stamp ``now_ns`` (:data:`AHEAD_LAG`);

@@ -12,8 +12,13 @@ same numbers as computing them again. At steady state every checkpoint carries t
 committed pass's frozen periodic P⁺), and the replay's epochs repeat the same few steps. A
 covariance is identified by a token: a hash of its bytes for one of unknown origin (a checkpoint's,
 the committed pass's at a call's start), a serial number for one the memo made (the committed pass
-and its checkpoints carry it on). Bounded: the oldest steps go first. Thread-safe (the committed
-pass may run in a thread of its own, core/live_commit.py).
+and its checkpoints carry it on). Thread-safe (the committed pass may run in a thread of its own,
+core/live_commit.py).
+
+Bounded in bytes (:data:`MEMO_BYTES`), the least recently used steps go first: the memo must hold
+every step from the checkpoint in use to the newest epoch replayed, which the committed pass has still
+to take (at 16 x 400 Hz with 200-ms batches, about 300 steps of 25-45 kB: 11 MB), and at steady state
+the chains of steps the replays from each phase's checkpoint walk again.
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ from typing import NamedTuple
 import numpy as np
 
 from virtual_gyro.core.filter import inverse_blocks, predict, predict_state, update_with_inverse
+
+#: the memo's size bound (its steps' K, P⁺ and S⁻¹ arrays)
+MEMO_BYTES = 32 << 20
 
 #: (P's token, Δt ns, bandwidth level, sensor mask, R's token): one step's covariance side
 StepKey = tuple[int, int, int, int, int]
@@ -60,10 +68,12 @@ class MemoUpdate(NamedTuple):
 
 
 class StepMemo:
-    """(prior token, Δt ns, level, sensor mask, R token) → :class:`CovStep`, at most ``entries`` of them."""
+    """(prior token, Δt ns, level, sensor mask, R token) → :class:`CovStep`, at most ``max_bytes`` of
+    them, in the order of their last use (the least recent first)."""
 
-    def __init__(self, entries: int = 128) -> None:
-        self.entries = entries
+    def __init__(self, max_bytes: int = MEMO_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
         self.steps: dict[StepKey, CovStep] = {}
         self._serial = count(1)
         self._lock = threading.Lock()
@@ -76,11 +86,14 @@ class StepMemo:
         return -abs(hash(P.tobytes())) - 1
 
     def get(self, key: StepKey) -> CovStep | None:
-        step = self.steps.get(key)
-        if step is None:
-            self.misses += 1
-        else:
+        """The step of ``key`` (None: not kept), now the most recently used."""
+        with self._lock:
+            step = self.steps.pop(key, None)
+            if step is None:
+                self.misses += 1
+                return None
             self.hits += 1
+            self.steps[key] = step          # (dicts keep insertion order: to the end)
         return step
 
     def put(self, key: StepKey, H: np.ndarray, K: np.ndarray, P: np.ndarray,
@@ -88,9 +101,13 @@ class StepMemo:
         step = CovStep(H, K, P, next(self._serial), Sinv, blocks)
         with self._lock:
             steps = self.steps
-            while len(steps) >= self.entries:      # the oldest first (dicts keep insertion order)
-                del steps[next(iter(steps))]
+            old = steps.pop(key, None)
+            if old is not None:
+                self.bytes -= _size(old)
             steps[key] = step
+            self.bytes += _size(step)
+            while self.bytes > self.max_bytes and len(steps) > 1:     # the least recently used first
+                self.bytes -= _size(steps.pop(next(iter(steps))))
         return step
 
     def update(self, key: StepKey, x: np.ndarray, P: np.ndarray, Phi: np.ndarray | None,
@@ -112,3 +129,9 @@ class StepMemo:
         blocks = None if sz == 1 else inverse_blocks(S, sz)
         step = self.put(key, H, K, P, Sinv, blocks)
         return MemoUpdate(x, P, K, nu, Sinv[None] if blocks is None else blocks, step.token)
+
+
+def _size(step: CovStep) -> int:
+    """The bytes a step holds of its own (H is the engine's cached matrix)."""
+    return (step.K.nbytes + step.P.nbytes + (step.Sinv.nbytes if step.Sinv is not None else 0)
+            + (step.blocks.nbytes if step.blocks is not None else 0))

@@ -47,6 +47,8 @@ import yaml
 N_SENSORS = 16
 RATE_HZ = 400.0
 WARMUP_S = 3.0
+#: the node's CPU is also printed per window of this many seconds of the measured time
+CPU_WINDOW_S = 10.0
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 
 
@@ -387,9 +389,12 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     while not _publishing(pub, Path(str(pub_out) + '.started')):
         time.sleep(0.05)
     time.sleep(WARMUP_S)
-    c0, w0 = cpu_seconds(subj.pid), time.monotonic()
-    time.sleep(a.duration - 0.5)
-    c1, w1 = cpu_seconds(subj.pid), time.monotonic()
+    marks = [(time.monotonic(), cpu_seconds(subj.pid))]     # (wall, CPU s) every CPU_WINDOW_S
+    end = marks[0][0] + a.duration - 0.5
+    while (now := time.monotonic()) < end:
+        time.sleep(min(CPU_WINDOW_S, end - now))
+        marks.append((time.monotonic(), cpu_seconds(subj.pid)))
+    (w0, c0), (w1, c1) = marks[0], marks[-1]
     if pub.wait() != 0:
         raise SystemExit(f'{subject}: the publisher failed')
     time.sleep(0.5)
@@ -401,7 +406,9 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
         rc = subj.wait(timeout=10)
     else:
         rc = subj.wait()
-    res = {'cpu': (c1 - c0) / (w1 - w0), 'rc': rc}
+    windows = zip(marks, marks[1:], strict=False)
+    res = {'cpu': (c1 - c0) / (w1 - w0), 'rc': rc,
+           'cpu_windows': [(cb - ca) / (wb - wa) for (wa, ca), (wb, cb) in windows]}
     timeline = None
     if subject.startswith('bare'):
         timeline = json.loads((tmp / f'{subject}.json').read_text())['timeline']
@@ -529,6 +536,13 @@ def run_array16(a: argparse.Namespace, tmp: Path) -> bool:
           f'{before.get("p50", 0):.3f} p99 {before.get("p99", 0):.3f} max {before.get("max", 0):.3f} ms, '
           f'dropped epochs {before["dropped"]}/{before["epochs"]}; CPU now / before '
           f'{node["cpu"] / max(before["cpu"], 1e-9):.2f}x')
+    if bare['cpu'] > 0 and len(node['cpu_windows']) > 1:
+        windows = ' '.join(f'{c / bare["cpu"]:.2f}' for c in node['cpu_windows'])
+        fast = [st['values'].get('filter_fast_epochs', st['values'].get('fast_epochs', '?'))
+                for name, st in node.get('diagnostics', {}).items() if name.endswith('filter')]
+        print(f'  CPU per {CPU_WINDOW_S:g} s of the measured time, x bare subscriber: {windows} (the exact '
+              'filter converges from its prior first, then runs on its frozen periodic gains: '
+              f'{fast[0] if fast else "?"} fast-path epochs at the end)')
     ratio_ev = node['cpu'] / bare_ev['cpu'] if bare_ev['cpu'] > 0 else float('inf')
     print(f'  against the bare subscriber on the node\'s executor (EventsExecutor): {ratio_ev:.2f}x')
     if 'cpu_us_per_msg' in node and 'cpu_us_per_msg' in bare:

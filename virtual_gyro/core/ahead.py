@@ -138,6 +138,10 @@ class AheadReplay:
         self._ck_token = (None if memo is None
                           else ckpt.token if ckpt.token is not None else memo.token_of(ckpt.P))
         self.epochs: list[_Epoch] = []
+        #: the checkpoint's constants the steps read (the same for every epoch of this replay)
+        self._screen = _Screen.of(engine, ckpt)
+        self._out = engine.model.out
+        self._bias_map = engine.bias_full.reshape(3 * engine.n, -1).T
         #: the last epoch's prior (its state's P, Δt, level, the prior): a cut and replayed epoch (the
         #: reference sample's alone, then with the others) predicts from the same state again
         self._prior: tuple[np.ndarray, int, int, _Prior] | None = None
@@ -159,15 +163,18 @@ class AheadReplay:
         in force, predict, the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and
         transition), the accepted samples into the level and jitter tracks."""
         eng, ck = self.engine, self.ckpt
-        use = _usable(eng, ck, pend.sensor, pend.gyro)
-        sensor = pend.sensor[use]
+        use = self._screen.usable(eng, pend.sensor, pend.gyro)
+        if use is not None:
+            pend = Batch(pend.sensor[use], pend.stamp_ns[use], pend.gyro[use], pend.accel[use],
+                         pend.watermark_ns)
+        sensor = pend.sensor
         M = sensor.size
         if not M:
             return
-        body = eng.body_stamp(sensor, pend.stamp_ns[use])
-        y = eng.gain_corrected(sensor, pend.gyro[use]) - eng.gyro_bias[sensor]
+        body = eng.body_stamp(sensor, pend.stamp_ns)
+        y = eng.gain_corrected(sensor, pend.gyro) - eng.gyro_bias[sensor]
         rot = eng.model.rot[sensor]
-        acc_body = np.einsum('kab,kb->ka', rot, pend.accel[use] - eng.accel_bias[sensor])
+        acc_body = np.einsum('kab,kb->ka', rot, pend.accel - eng.accel_bias[sensor])
         z = np.einsum('kab,kb->ka', rot, y)
         gr = eng.gain_residual
         moving = (np.einsum('ka,ka->k', y, y) >= gr.onset[sensor]).tolist() if gr is not None else None
@@ -253,11 +260,10 @@ class AheadReplay:
         epochs, + σ_c²·I and the detector's inflation in force; the biases and the accelerometer
         mean of that state."""
         eng, ck = self.engine, self.ckpt
-        n = eng.n
         eps = self.epochs
         r = [bisect.bisect_right(eps, t, key=_stamp_of) - 1 for t in out_t.tolist()]
         st = [eps[k] if k >= 0 else None for k in r]
-        om = eng.model.out
+        om = self._out
         X = np.array([e.x if e is not None else ck.x for e in st])
         Pout = np.array([(e.P if e is not None else ck.P)[om, om] for e in st])
         t0 = np.array([e.t_state if e is not None else ck.t_last for e in st], dtype=np.int64)
@@ -265,10 +271,9 @@ class AheadReplay:
         omega, cov = eng.extrapolate(X, Pout, (out_t - t0) * 1e-9, eng.drive_at(levels))
         if eng.sigma_c:
             cov += (eng.sigma_c ** 2) * _EYE3
-        if ck.inflation.any():      # an unisolated fault: the detector's inflation in force
+        if self._screen.inflated:      # an unisolated fault: the detector's inflation in force
             cov += ck.inflation[:, None] * _EYE3
-        K = out_t.size
-        biases = (X @ eng.bias_full.reshape(3 * n, -1).T).reshape(K, n, 3) + eng.gyro_bias[None]
+        biases = (X @ self._bias_map).reshape(out_t.size, eng.n, 3) + eng.gyro_bias[None]
         lat = np.array([e.acc if e is not None else ck.accel_last for e in st])
         have = np.array([e.seen if e is not None else ck.accel_seen for e in st])
         acc, acov = eng.accel.mean(lat, have)
@@ -295,15 +300,30 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
-def _usable(engine: FusionEngine, ckpt: Checkpoint, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray:
-    """Samples that may enter: not of a sensor the detector excluded, not saturated."""
-    keep = np.ones(sensor.size, dtype=bool)
-    if engine.faults.cfg.enabled and sensor.size:
-        keep &= ~ckpt.excluded[sensor]
-        rng = engine.params.gyro_range_rad_s
-        if rng:
-            keep &= (np.abs(engine.gain_corrected(sensor, gyro)) < rng).all(axis=1)
-    return keep
+class _Screen(NamedTuple):
+    """What a replay's screening reads of its checkpoint: the sensors the detector excluded (None:
+    none, or no fault detection), the saturation limit (None: none), whether an inflation is in force."""
+
+    excluded: np.ndarray | None
+    gyro_range: float | None
+    inflated: bool
+
+    @staticmethod
+    def of(engine: FusionEngine, ckpt: Checkpoint) -> _Screen:
+        on = engine.faults.cfg.enabled
+        return _Screen(ckpt.excluded if on and ckpt.excluded.any() else None,
+                       engine.params.gyro_range_rad_s if on else None, bool(ckpt.inflation.any()))
+
+    def usable(self, engine: FusionEngine, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray | None:
+        """The samples that may enter (None: all): not of a sensor the detector excluded, not
+        saturated (with fault detection)."""
+        keep = None
+        if self.excluded is not None:
+            keep = ~self.excluded[sensor]
+        if self.gyro_range:
+            ok = (np.abs(engine.gain_corrected(sensor, gyro)) < self.gyro_range).all(axis=1)
+            keep = ok if keep is None else keep & ok
+        return None if keep is None or keep.all() else keep
 
 
 class _Prior:

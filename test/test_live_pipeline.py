@@ -47,11 +47,13 @@ def offline(cal, params, series) -> tuple[FusionEngine, EstimateBatch]:
     return eng, eng.process(s, st, g, a)
 
 
-def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None, memo=True):
+def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None, memo=True, threaded=False):
     """The pipeline fed in the order of ``arrival_of(sensor, body)`` (arrival ns; ties by sensor);
     returns the pipeline, the published estimates and, per estimate, how many messages had arrived.
-    ``memo`` False: the publish-ahead replay computes every covariance step (core/replay_memo.py)."""
-    pipe = LivePipeline(FusionEngine(cal, params), settings)
+    ``memo`` False: the publish-ahead replay computes every covariance step (core/replay_memo.py).
+    ``threaded``: the committed pass in its thread, never lent a turn (it runs only when the caller
+    takes up its checkpoint: the longest lag behind the replays)."""
+    pipe = LivePipeline(FusionEngine(cal, params), settings, threaded=threaded)
     if max_pending is not None:
         pipe.max_pending = max_pending
     if not memo:
@@ -68,6 +70,7 @@ def run(cal, params, series, arrival_of, settings=NO_TIMEOUT, max_pending=None, 
     if (o := pipe.flush()) is not None:
         outs.append(o)
         arrived += [len(order)] * len(o)
+    pipe.close()
     return pipe, EstimateBatch.concat(outs), (s, st, g, a, body, arr, order, np.array(arrived))
 
 
@@ -155,17 +158,20 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     assert_same(got, plain, f'{array}: memoized against computed steps')
 
 
-def test_committed_pass_takes_the_replays_steps_before_the_fast_path():
+@pytest.mark.parametrize('threaded', [False, True])
+def test_committed_pass_takes_the_replays_steps_before_the_fast_path(threaded):
     """Sensors sharing stamps (the 16 x 400 Hz bench's case), on the exact path: each epoch's full
     update is computed once, by the replay that publishes the next output ahead, and the committed
     pass looks its covariance side up (the same key: core/replay_memo.step_key) instead of computing it
-    again; the numbers are those of the computed steps."""
+    again; the numbers are those of the computed steps. Also where the committed pass lags the
+    replays by a batch and the checkpoint lag (in its thread, run only when its checkpoint is taken
+    up: 2 x (40 + 64) steps to keep; a memo of 128 steps missed most of them)."""
     cfg = SimulationConfig.from_dict({'duration_s': 2.0, 'sensor_count': 4, 'profile': 'static',
                                       'sensors': [{'rate_hz': 200.0}] * 4})
     sim = simulate_array(cfg, seed=3)
     cal = calibration_from_simulation(sim)
     params = FusionParams.from_dict({'output_mode': 'rate', 'output_rate_hz': 200.0})
-    pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
+    pipe, got, _ = run(cal, params, sim.sensors, in_order(0), threaded=threaded)
     eng, memo = pipe.engine, pipe._committer.memo
     assert eng.fast_epochs == 0 and eng.exact_epochs > 300, (eng.fast_epochs, eng.exact_epochs)
     # the replay misses each epoch's one-sample and full steps once; the committed pass hits the full one

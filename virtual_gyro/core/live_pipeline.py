@@ -362,9 +362,9 @@ class LivePipeline:
         released = self._checkpoint(newest)
         rep = self._replay
         ckpt = rep.ckpt
-        if ref is not None:
-            times = np.array([t for b in released for t in _bodies(eng, b, ref)] + al.pending_stamps(ref),
-                             dtype=np.int64)
+        if ref is not None:       # (a batch released up to a watermark ≤ pub has no time after pub)
+            times = np.array([t for b in released if pub is None or b.watermark_ns > pub
+                              for t in _bodies(eng, b, ref)] + al.pending_stamps(ref), dtype=np.int64)
             if pub is not None:
                 times = times[times > pub]
         else:
@@ -439,9 +439,11 @@ def _concat(batches: list[Batch], after_ns: int, engine: FusionEngine, until_ns:
     """The batches' samples with body stamp > ``after_ns`` (and ≤ ``until_ns``), in order, as one
     batch (the last one is the aligner's, already > ``after_ns``)."""
     parts = [b for b in batches[:-1] if len(b) and b.watermark_ns > after_ns]   # (body stamps ≤ it)
-    if not parts and until_ns is None:
-        return batches[-1]
-    parts.append(batches[-1])
+    last = batches[-1]
+    if not parts and (until_ns is None or not len(last)
+                      or int(engine.body_stamp(last.sensor[-1:], last.stamp_ns[-1:])[0]) <= until_ns):
+        return last               # (in (body stamp, sensor) order: the last sample has the largest)
+    parts.append(last)
     sensor = np.concatenate([b.sensor for b in parts])
     stamp = np.concatenate([b.stamp_ns for b in parts])
     body = engine.body_stamp(sensor, stamp)

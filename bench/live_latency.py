@@ -430,7 +430,15 @@ def measure(a: argparse.Namespace, tmp: Path, subject: str) -> dict:
     res.update(epochs=len(sent), received=len(lat), dropped=len(sent) - len(lat))
     if len(lat):
         res.update(p50=float(np.percentile(lat, 50)), p99=float(np.percentile(lat, 99)), max=float(lat.max()))
+        if len(lat) == len(sent):          # (per window only without drops: the rows then align)
+            res['p99_windows'] = window_p99(sent[:, 0], lat)
     return res
+
+
+def window_p99(stamp_ns: np.ndarray, lat: np.ndarray) -> list[float]:
+    """The latency p99 (ms) per CPU_WINDOW_S of stamp time, from the first stamp."""
+    k = ((stamp_ns - stamp_ns[0]) // round(CPU_WINDOW_S * 1e9)).astype(np.int64)
+    return [float(np.percentile(lat[k == w], 99)) for w in range(int(k.max()) + 1) if (k == w).any()]
 
 
 def measure_mixed(a: argparse.Namespace, tmp: Path, ahead: bool | None) -> dict:
@@ -543,6 +551,8 @@ def run_array16(a: argparse.Namespace, tmp: Path) -> bool:
         print(f'  CPU per {CPU_WINDOW_S:g} s of the measured time, x bare subscriber: {windows} (the exact '
               'filter converges from its prior first, then runs on its frozen periodic gains: '
               f'{fast[0] if fast else "?"} fast-path epochs at the end)')
+    if node.get('p99_windows'):
+        print(f'  latency p99 per {CPU_WINDOW_S:g} s, ms: {" ".join(f"{v:.2f}" for v in node["p99_windows"])}')
     ratio_ev = node['cpu'] / bare_ev['cpu'] if bare_ev['cpu'] > 0 else float('inf')
     print(f'  against the bare subscriber on the node\'s executor (EventsExecutor): {ratio_ev:.2f}x')
     if 'cpu_us_per_msg' in node and 'cpu_us_per_msg' in bare:

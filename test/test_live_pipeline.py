@@ -133,12 +133,12 @@ FAST_PATH_ARRAYS = {   # strong drift: P converges in seconds and the fast path 
 @pytest.mark.parametrize('array', list(FAST_PATH_ARRAYS))
 def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     """Arrays whose committed pass runs on the frozen periodic gains: the publish-ahead step from
-    those checkpoints (the exact update; the pair's samples in one stacked update) gives the committed
-    estimates, to the fast path's own accuracy: its gains are those of a P within fast_path_tol =
-    1e-5 (relative) of the fixed point, so an exact replay over the ≤ 50 ms of epochs since the
-    checkpoint departs from them by ~1e-12 rad/s on ν and ~1e-9 relative on P (measured), ~1e-10
-    on the biases (core/filter.py); the fast path is tested against the exact filter to 1e-9
-    (test_filter.py)."""
+    those checkpoints (on the same gains where the epochs follow their pattern, else the exact
+    update; the pair's samples in one stacked update) gives the committed estimates, to the fast
+    path's own accuracy: its gains are those of a P within fast_path_tol = 1e-5 (relative) of the
+    fixed point, so an exact replay over the epochs since the checkpoint departs from them by
+    ~1e-12 rad/s on ν and ~1e-9 relative on P (measured), ~1e-10 on the biases (core/filter.py);
+    the fast path is tested against the exact filter to 1e-9 (test_filter.py)."""
     sim = simulate_array(SimulationConfig.from_dict(FAST_PATH_ARRAYS[array]), seed=2)
     cal = calibration_from_simulation(sim)
     params = FusionParams()
@@ -151,11 +151,31 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
     np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)    # (< fast_path_tol)
     np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
-    # from the frozen P of those checkpoints the replay looks its covariance steps up: the same numbers
-    memo = pipe._committer.memo
-    assert memo.hits > 0.5 * (memo.hits + memo.misses), (memo.hits, memo.misses)
     _, plain, _ = run(cal, params, sim.sensors, in_order(0), memo=False)
     assert_same(got, plain, f'{array}: memoized against computed steps')
+
+
+def test_take_ups_of_fast_path_checkpoints_keep_the_replays_epochs():
+    """Four gyros stamped alike, as one board's drivers publish them: once the committed pass runs
+    on its frozen periodic gains (after ~3 s with this drift), the replays run on the same gains,
+    so at a take-up the replay's epoch there is the same phase with P the same bits and x within
+    fast_path_tol·σ of the checkpoint's (the committed pass's affine scan rounds otherwise), and
+    its epochs are kept. Before, each take-up on the fast path replayed the 0.4-s lag again (21 of
+    63 kept: a burst of 160 epochs at once, p99 latency 5 ms in the 16 x 400 Hz node). The outputs
+    equal the committed estimates as in the test above."""
+    sensors = [{'rate_hz': 400.0, 'gyro': STRONG} for _ in range(4)]
+    sim = simulate_array(SimulationConfig.from_dict(
+        {'duration_s': 10.0, 'sensor_count': 4, 'profile': 'dynamic', 'sensors': sensors}), seed=2)
+    cal = calibration_from_simulation(sim)
+    params = FusionParams()
+    eng, off = offline(cal, params, sim.sensors)
+    assert eng.fast_epochs > 0.5 * (eng.fast_epochs + eng.exact_epochs), 'the fast path is in use'
+    pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
+    assert pipe.rebased >= 0.9 * (pipe.taken_up - 1), (pipe.rebased, pipe.taken_up)
+    assert np.array_equal(got.stamp_ns, off.stamp_ns) and pipe.published_ahead >= 0.95 * len(off)
+    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)
+    np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize('threaded', [False, True])

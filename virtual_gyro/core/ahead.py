@@ -37,7 +37,13 @@ from virtual_gyro.core.engine import FusionEngine
 from virtual_gyro.core.estimates import EstimateBatch
 from virtual_gyro.core.faults import EXCLUDED
 from virtual_gyro.core.faults.numerics import chi2_3
-from virtual_gyro.core.filter import inverse_blocks, predict_covariance, predict_state, update_with_inverse
+from virtual_gyro.core.filter import (
+    Periodic,
+    inverse_blocks,
+    predict_covariance,
+    predict_state,
+    update_with_inverse,
+)
 from virtual_gyro.core.replay_memo import StepKey, StepMemo, step_key
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
@@ -59,6 +65,8 @@ class Checkpoint(NamedTuple):
     bandwidth: BandwidthTrack | None = None   # a fork of the adaptive bandwidth (None: fixed)
     jitter: JitterTrack | None = None         # a copy of the stamp-jitter estimates (None: none)
     token: int | None = None                  # P's token in the step memo (None: not known)
+    periodic: Periodic | None = None          # the frozen periodic gains it runs on (None: exact)
+    phase: int = 0                            # their phase at its next epoch
 
     @staticmethod
     def of(engine: FusionEngine) -> Checkpoint:
@@ -69,7 +77,7 @@ class Checkpoint(NamedTuple):
                           int(engine.level),
                           BandwidthTrack(engine.adapter.fork()) if engine.adapter is not None else None,
                           JitterTrack.of(engine.jitter) if engine.jitter is not None else None,
-                          engine.p_token)
+                          engine.p_token, engine.periodic, int(engine.phase) if engine.periodic else 0)
 
 
 def gate_threshold(engine: FusionEngine) -> float | None:
@@ -121,6 +129,7 @@ class _Epoch(NamedTuple):
     jitter: JitterTrack | None
     ptok: int | None         # the token of P in the step memo (None: not memoized)
     r_token: int | None      # the token of the R it updated with (None: R was changing)
+    phase: int | None        # the checkpoint's periodic phase at the next epoch (None: off the pattern)
 
 
 class AheadReplay:
@@ -182,7 +191,8 @@ class AheadReplay:
         last = self.epochs[-1] if self.epochs else None
         if last is None:
             st = _Epoch(ck.t_last, ck.t_last, ck.x, ck.P, ck.accel_last, ck.accel_seen, ck.level,
-                        ck.bandwidth, ck.jitter, self._ck_token, eng.r_token)
+                        ck.bandwidth, ck.jitter, self._ck_token, eng.r_token,
+                        ck.phase if ck.periodic is not None else None)
         else:
             st = last
         batch = eng.params.batch_synchronous
@@ -207,14 +217,20 @@ class AheadReplay:
         dt = te - st.t_state
         Phi, Qd = eng.transition_ns(dt, level) if dt else (None, None)
         x = predict_state(st.x, Phi, eng.model.out) if dt else st.x
-        prior = self._prior_of(st.P, dt, level, Phi, Qd)
         jit = st.jitter.fork() if st.jitter is not None else None
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
-        memo = (self.memo, (st.ptok, dt, level)) if (
-            self.memo is not None and st.ptok is not None and not (var and any(var))) else None
-        done = _gated_update(eng, smp, rows, x, prior, self.gate, var, memo)
+        phase = self._frozen_phase(st, dt, level, rows, smp, var)
+        done = self._frozen_update(x, phase, rows, smp) if phase is not None else None
+        if done is not None:
+            phase = (phase + 1) % self.ckpt.periodic.p
+        else:
+            phase = None
+            prior = self._prior_of(st.P, dt, level, Phi, Qd)
+            memo = (self.memo, (st.ptok, dt, level)) if (
+                self.memo is not None and st.ptok is not None and not (var and any(var))) else None
+            done = _gated_update(eng, smp, rows, x, prior, self.gate, var, memo)
         if done is None:
-            return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter)
+            return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter, phase=None)
         kept, x, P, token = done
         if jit is not None:
             for k in set(rows) - set(kept):        # taken back: not counted (as in the committed pass)
@@ -224,20 +240,50 @@ class AheadReplay:
         seen[sensor[kept]] = True
         if bw is not None:
             bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], smp.z[kept])
-        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token, rt)
+        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token, rt, phase)
+
+    def _frozen_phase(self, st: _Epoch, dt: int, level: int, rows: list[int], smp: _Rows,
+                      var: list[float] | None) -> int | None:
+        """The periodic phase this epoch takes on the checkpoint's frozen gains, where the committed
+        pass takes them (engine._run_length: its Δt and sensors those of the phase, at the level in
+        force, with no stamp-jitter or residual-gain term); None: the exact update."""
+        per, j = self.ckpt.periodic, st.phase
+        if per is None or j is None or level != self.ckpt.level or (var and any(var)):
+            return None
+        mask = 0
+        for k in rows:
+            mask |= 1 << smp.sensor_l[k]
+        if per.keys[j] != (dt, mask) or (smp.moving is not None and any(smp.moving[k] for k in rows)):
+            return None
+        return j
+
+    def _frozen_update(self, x: np.ndarray, j: int, rows: list[int], smp: _Rows
+                       ) -> tuple[list[int], np.ndarray, np.ndarray, None] | None:
+        """Phase ``j``'s update on the frozen gains (core/filter.py run_periodic): x⁺ = x⁻ + K_j(y −
+        H_j x⁻), P⁺ = P⁺_j; None when a sample fails the χ² gate with S_j's blocks (then the exact,
+        gated update)."""
+        per = self.ckpt.periodic
+        nu = smp.y[rows].reshape(-1) - per.H[j] @ x
+        if self.gate is not None:
+            v = nu.reshape(-1, 3)
+            if not (np.einsum('ka,kab,kb->k', v, per.S_inv_blocks[j], v) <= self.gate).all():
+                return None
+        return rows, x + per.K[j] @ nu, per.P_post[j], None
 
     def rebase(self, ckpt: Checkpoint) -> AheadReplay | None:
         """This replay's epochs after ``ckpt`` (a newer checkpoint of the committed pass) as a replay
         from it, when its epoch at ckpt's t_last holds ckpt's state: the committed pass took the same
         samples there (the same arithmetic: x and P the same bits; the latest accelerometer samples
         to rounding, as the committed pass turns a large batch to the body frame with one matrix
-        product per sensor), with the same exclusions and inflation, and every later epoch was
+        product per sensor; on the frozen periodic gains, within the fast path's tolerance, see
+        :func:`_holds`), with the same exclusions and inflation, and every later epoch was
         computed with the R in force now. Else None (replay from ``ckpt``)."""
         eps = self.epochs
         k = bisect.bisect_right(eps, ckpt.t_last, key=_stamp_of) - 1
         rt = self.engine.r_token
         if (k < 0 or rt is None or any(f.r_token != rt for f in eps[k + 1:])
-                or not _holds(eps[k], ckpt) or not _same(self.ckpt.excluded, ckpt.excluded)
+                or not _holds(eps[k], ckpt, self.engine.params.fast_path_tol)
+                or not _same(self.ckpt.excluded, ckpt.excluded)
                 or not _same(self.ckpt.inflation, ckpt.inflation)):
             return None
         rep = AheadReplay(self.engine, ckpt, self.gate, self.memo)
@@ -286,13 +332,20 @@ def _stamp_of(e: _Epoch) -> int:
     return e.stamp
 
 
-def _holds(e: _Epoch, ck: Checkpoint) -> bool:
-    """Whether a replay's epoch is the checkpoint's state (:meth:`AheadReplay.rebase`)."""
-    return (e.stamp == e.t_state == ck.t_last and e.level == ck.level
+def _holds(e: _Epoch, ck: Checkpoint, tol: float) -> bool:
+    """Whether a replay's epoch is the checkpoint's state (:meth:`AheadReplay.rebase`): x and P the
+    same bits; or, with the committed pass on its frozen periodic gains (an affine scan over each
+    batch, never the replay's bits of x), the same phase of them, P the same bits and x within
+    ``tol`` (``fast_path_tol``: that path's own accuracy) of it, |Δx_i| ≤ tol·σ_i."""
+    if not (e.stamp == e.t_state == ck.t_last and e.level == ck.level
             and (e.bandwidth is None) == (ck.bandwidth is None) and (e.jitter is None) == (ck.jitter is None)
-            and _same(e.x, ck.x) and (e.ptok is not None and e.ptok == ck.token or _same(e.P, ck.P))
             and _same(e.seen, ck.accel_seen)
-            and np.allclose(e.acc, ck.accel_last, rtol=1e-12, atol=0.0, equal_nan=True))
+            and np.allclose(e.acc, ck.accel_last, rtol=1e-12, atol=0.0, equal_nan=True)):
+        return False
+    if ck.periodic is not None:
+        return (e.phase == ck.phase and _same(e.P, ck.P)
+                and bool((np.abs(e.x - ck.x) <= tol * np.sqrt(np.diag(ck.P))).all()))
+    return _same(e.x, ck.x) and (e.ptok is not None and e.ptok == ck.token or _same(e.P, ck.P))
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:

@@ -266,12 +266,17 @@ class Aligner:
     def sibling_expected(self, sensor: int, body_ns: int) -> bool:
         """Another active sensor's next sample (its latest body stamp + its period) is due within a
         sixteenth of its period of ``body_ns`` and has not come: a sensor that may share ``sensor``'s
-        stamps (an epoch of both)."""
+        stamps (an epoch of both). Scanned from the next sensor on: drivers of one board publish in
+        sensor order, so the one due is usually the next."""
         periods = self.periods_ns
         if periods is None:
             return True
-        for j, (st, last) in enumerate(zip(self.stats, self._last_body, strict=True)):
-            if j != sensor and st.active and last != _NEG and last < body_ns \
+        stats, lasts = self.stats, self._last_body
+        n = len(stats)
+        for k in range(1, n):
+            j = (sensor + k) % n
+            last = lasts[j]
+            if last < body_ns and last != _NEG and stats[j].active \
                     and abs(last + periods[j] - body_ns) <= periods[j] // 16:
                 return True
         return False

@@ -552,7 +552,8 @@ def run_array16(a: argparse.Namespace, tmp: Path) -> bool:
               'filter converges from its prior first, then runs on its frozen periodic gains: '
               f'{fast[0] if fast else "?"} fast-path epochs at the end)')
     if node.get('p99_windows'):
-        print(f'  latency p99 per {CPU_WINDOW_S:g} s, ms: {" ".join(f"{v:.2f}" for v in node["p99_windows"])}')
+        p99s = ' '.join(f'{v:.2f}' for v in node['p99_windows'])
+        print(f'  latency p99 per {CPU_WINDOW_S:g} s, ms: {p99s}')
     ratio_ev = node['cpu'] / bare_ev['cpu'] if bare_ev['cpu'] > 0 else float('inf')
     print(f'  against the bare subscriber on the node\'s executor (EventsExecutor): {ratio_ev:.2f}x')
     if 'cpu_us_per_msg' in node and 'cpu_us_per_msg' in bare:

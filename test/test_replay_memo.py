@@ -8,14 +8,14 @@ from virtual_gyro.core.replay_memo import StepMemo, step_key
 
 
 def _put(memo: StepMemo, k: int, d: int = 18) -> None:
-    """A step of a d-state filter with one sample (K d×3, P d×d, S⁻¹ 3×3) under key k."""
+    """A step of a d-state filter with one sample (H 3×d, K d×3, P d×d, S⁻¹ 3×3) under key k."""
     memo.put(step_key(k, 5_000_000, 0, 1, 7), np.zeros((3, d)), np.zeros((d, 3)), np.eye(d), np.eye(3), None)
 
 
 def test_memo_drops_the_least_recently_used_steps_beyond_its_bytes():
     """Four steps where three fit: the one not looked up since it was kept goes; a lookup keeps a step."""
     d = 18
-    size = (d * 3 + d * d + 9) * 8
+    size = (2 * d * 3 + d * d + 9) * 8
     memo = StepMemo(max_bytes=3 * size)
     for k in (1, 2, 3):
         _put(memo, k, d)

@@ -4,7 +4,8 @@ committed, without changing the filter. Pure numpy.
 The live pipeline (:mod:`virtual_gyro.core.live_pipeline`) commits samples in stamp order only once
 every active sensor has passed them (the watermark). An output is published before that, when the
 sample that defines it arrives. From a copy of the committed state (x, P at the filter's last epoch
-t_last) the exact filter runs over the buffered samples with body stamp ≤ t, in stamp order:
+t_last) the exact filter runs over the buffered samples with body stamp ≤ t, in stamp order (on the
+committed pass's frozen periodic gains where it runs on them and the epochs follow their pattern):
 predict x = Φx, P = ΦPΦᵀ + Q_d (Φ = I: P + Qc·Δt), update with the filter's own H and R (stacked
 per body stamp when ``batch_synchronous``; with the stamp-jitter and residual-gain terms where the
 committed pass has them), the same gain correction and bias subtraction, at the bandwidth level the
@@ -67,6 +68,7 @@ class Checkpoint(NamedTuple):
     token: int | None = None                  # P's token in the step memo (None: not known)
     periodic: Periodic | None = None          # the frozen periodic gains it runs on (None: exact)
     phase: int = 0                            # their phase at its next epoch
+    r_token: int | None = None                # the token of the R they are for
 
     @staticmethod
     def of(engine: FusionEngine) -> Checkpoint:
@@ -77,7 +79,8 @@ class Checkpoint(NamedTuple):
                           int(engine.level),
                           BandwidthTrack(engine.adapter.fork()) if engine.adapter is not None else None,
                           JitterTrack.of(engine.jitter) if engine.jitter is not None else None,
-                          engine.p_token, engine.periodic, int(engine.phase) if engine.periodic else 0)
+                          engine.p_token, engine.periodic, int(engine.phase) if engine.periodic else 0,
+                          engine.r_token)
 
 
 def gate_threshold(engine: FusionEngine) -> float | None:
@@ -136,7 +139,8 @@ class AheadReplay:
     """The exact filter from a checkpoint over the pending samples, kept epoch by epoch: a sample
     that arrives later with an earlier stamp (a slower sensor) cuts it there (:meth:`cut`), and
     :meth:`extend` replays from the last epoch kept. The same arithmetic in the same order as one
-    replay of all the samples from the checkpoint, so the same numbers."""
+    replay of all the samples from the checkpoint, so the same numbers (after :meth:`rebase` on the
+    frozen gains: within their tolerance)."""
 
     def __init__(self, engine: FusionEngine, ckpt: Checkpoint, gate: float | None,
                  memo: StepMemo | None = None) -> None:
@@ -247,8 +251,10 @@ class AheadReplay:
         """The periodic phase this epoch takes on the checkpoint's frozen gains, where the committed
         pass takes them (engine._run_length: its Δt and sensors those of the phase, at the level in
         force, with no stamp-jitter or residual-gain term); None: the exact update."""
-        per, j = self.ckpt.periodic, st.phase
-        if per is None or j is None or level != self.ckpt.level or (var and any(var)):
+        ck = self.ckpt
+        per, j = ck.periodic, st.phase
+        if (per is None or j is None or level != ck.level or (var and any(var))
+                or self.engine.r_token != ck.r_token):        # (a new R: new gains)
             return None
         mask = 0
         for k in rows:
@@ -282,6 +288,7 @@ class AheadReplay:
         k = bisect.bisect_right(eps, ckpt.t_last, key=_stamp_of) - 1
         rt = self.engine.r_token
         if (k < 0 or rt is None or any(f.r_token != rt for f in eps[k + 1:])
+                or ckpt.periodic is not None and ckpt.periodic is not self.ckpt.periodic
                 or not _holds(eps[k], ckpt, self.engine.params.fast_path_tol)
                 or not _same(self.ckpt.excluded, ckpt.excluded)
                 or not _same(self.ckpt.inflation, ckpt.inflation)):

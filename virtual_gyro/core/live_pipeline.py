@@ -27,8 +27,10 @@ the engine's committed pass (:mod:`~virtual_gyro.core.live_commit`) and the publ
   that of the newest batch released :data:`AHEAD_LAG` steps (or :data:`AHEAD_LAG_S`) before, a rule
   on the order of events alone, so the numbers do not depend on the thread's progress. Taking it up
   keeps the replay's epochs after it where its epoch there holds the checkpoint's state, bit for bit
-  (:meth:`~virtual_gyro.core.ahead.AheadReplay.rebase`: the committed pass took the same samples);
-  only where it did not (an exclusion, a rejected sample, a new R) is the replay run again from it.
+  (:meth:`~virtual_gyro.core.ahead.AheadReplay.rebase`: the committed pass took the same samples; on
+  its frozen periodic gains, the same phase and P with x within ``fast_path_tol``·σ); only where it
+  did not (an exclusion, a rejected sample, a new R, the fast path entered or left) is the replay run
+  again from it.
 - Off: each output waits for the committed pass: the numbers of the offline stamp order.
 - Each output time is published once, in increasing order: the committed pass's estimate at a time
   already published is not published again (nor one at or before the newest published time). A

@@ -8,8 +8,7 @@ first by a replay (core/ahead.py), from a checkpoint of the committed pass, and 
 committed pass and by the replays from newer checkpoints, from the same P (the same arithmetic on
 the same samples: the same bits) wherever the same samples were accepted. Its P⁺, K and S⁻¹ blocks
 are computed once and then looked up, leaving the state side (x⁻ = Φx, x⁺ = x⁻ + K(y − Hx⁻)): the
-same numbers as computing them again. At steady state every checkpoint carries the same P (the
-committed pass's frozen periodic P⁺), and the replay's epochs repeat the same few steps. A
+same numbers as computing them again. A
 covariance is identified by a token: a hash of its bytes for one of unknown origin (a checkpoint's,
 the committed pass's at a call's start), a serial number for one the memo made (the committed pass
 and its checkpoints carry it on). Thread-safe (the committed pass may run in a thread of its own,
@@ -17,8 +16,8 @@ core/live_commit.py).
 
 Bounded in bytes (:data:`MEMO_BYTES`), the least recently used steps go first: the memo must hold
 every step from the checkpoint in use to the newest epoch replayed, which the committed pass has still
-to take (at 16 x 400 Hz with 200-ms batches, about 300 steps of 25-45 kB: 11 MB), and at steady state
-the chains of steps the replays from each phase's checkpoint walk again.
+to take (at 16 x 400 Hz with 200-ms batches, about 300 steps of 29-71 kB: 15 MB); on the fast path
+the replays take the committed pass's frozen gains and need none.
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ import numpy as np
 
 from virtual_gyro.core.filter import inverse_blocks, predict, predict_state, update_with_inverse
 
-#: the memo's size bound (its steps' K, P⁺ and S⁻¹ arrays)
+#: the memo's size bound (its steps' H, K, P⁺ and S⁻¹ arrays)
 MEMO_BYTES = 32 << 20
 
 #: (P's token, Δt ns, bandwidth level, sensor mask, R's token): one step's covariance side
@@ -132,6 +131,6 @@ class StepMemo:
 
 
 def _size(step: CovStep) -> int:
-    """The bytes a step holds of its own (H is the engine's cached matrix)."""
-    return (step.K.nbytes + step.P.nbytes + (step.Sinv.nbytes if step.Sinv is not None else 0)
+    """The bytes a step holds (H counted too: the engine's cache of it is dropped with a new R)."""
+    return (step.H.nbytes + step.K.nbytes + step.P.nbytes + (step.Sinv.nbytes if step.Sinv is not None else 0)
             + (step.blocks.nbytes if step.blocks is not None else 0))

@@ -8,11 +8,10 @@ first by a replay (core/ahead.py), from a checkpoint of the committed pass, and 
 committed pass and by the replays from newer checkpoints, from the same P (the same arithmetic on
 the same samples: the same bits) wherever the same samples were accepted. Its P⁺, K and S⁻¹ blocks
 are computed once and then looked up, leaving the state side (x⁻ = Φx, x⁺ = x⁻ + K(y − Hx⁻)): the
-same numbers as computing them again. A
-covariance is identified by a token: a hash of its bytes for one of unknown origin (a checkpoint's,
-the committed pass's at a call's start), a serial number for one the memo made (the committed pass
-and its checkpoints carry it on). Thread-safe (the committed pass may run in a thread of its own,
-core/live_commit.py).
+same numbers as computing them again. A covariance is identified by a token: a hash of its bytes for
+one of unknown origin (a checkpoint's, the committed pass's at a call's start), a serial number for
+one the memo made (the committed pass and its checkpoints carry it on). Thread-safe (the committed
+pass may run in a thread of its own, core/live_commit.py).
 
 Bounded in bytes (:data:`MEMO_BYTES`), the least recently used steps go first: the memo must hold
 every step from the checkpoint in use to the newest epoch replayed, which the committed pass has still

@@ -82,6 +82,15 @@ def assert_same(got: EstimateBatch, want: EstimateBatch, where: str) -> None:
     np.testing.assert_allclose(got.accel, want.accel, rtol=0, atol=1e-12, err_msg=where)
 
 
+def assert_near_fast_path(got: EstimateBatch, want: EstimateBatch) -> None:
+    """The same output times and the committed estimates to the fast path's accuracy (see
+    test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate)."""
+    assert np.array_equal(got.stamp_ns, want.stamp_ns)
+    np.testing.assert_allclose(got.omega, want.omega, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(got.omega_cov, want.omega_cov, rtol=1e-7, atol=0)    # (< fast_path_tol)
+    np.testing.assert_allclose(got.biases, want.biases, rtol=0, atol=1e-9)
+
+
 def in_order(ref: int):
     """Arrival in body-stamp order, the reference sensor last among equal stamps."""
     def arrival_of(s, body):
@@ -147,10 +156,7 @@ def test_ahead_from_fast_path_checkpoints_equals_the_committed_estimate(array):
     pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
     assert pipe.engine.fast_epochs == eng.fast_epochs
     assert pipe.published_ahead >= 0.95 * len(off)
-    assert np.array_equal(got.stamp_ns, off.stamp_ns)
-    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)    # (< fast_path_tol)
-    np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
+    assert_near_fast_path(got, off)
     _, plain, _ = run(cal, params, sim.sensors, in_order(0), memo=False)
     assert_same(got, plain, f'{array}: memoized against computed steps')
 
@@ -172,10 +178,8 @@ def test_take_ups_of_fast_path_checkpoints_keep_the_replays_epochs():
     assert eng.fast_epochs > 0.5 * (eng.fast_epochs + eng.exact_epochs), 'the fast path is in use'
     pipe, got, _ = run(cal, params, sim.sensors, in_order(0))
     assert pipe.rebased >= 0.9 * (pipe.taken_up - 1), (pipe.rebased, pipe.taken_up)
-    assert np.array_equal(got.stamp_ns, off.stamp_ns) and pipe.published_ahead >= 0.95 * len(off)
-    np.testing.assert_allclose(got.omega, off.omega, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.omega_cov, off.omega_cov, rtol=1e-7, atol=0)
-    np.testing.assert_allclose(got.biases, off.biases, rtol=0, atol=1e-9)
+    assert pipe.published_ahead >= 0.95 * len(off)
+    assert_near_fast_path(got, off)
 
 
 @pytest.mark.parametrize('threaded', [False, True])

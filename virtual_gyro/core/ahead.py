@@ -256,10 +256,8 @@ class AheadReplay:
         if (per is None or j is None or level != ck.level or (var and any(var))
                 or self.engine.r_token != ck.r_token):        # (a new R: new gains)
             return None
-        mask = 0
-        for k in rows:
-            mask |= 1 << smp.sensor_l[k]
-        if per.keys[j] != (dt, mask) or (smp.moving is not None and any(smp.moving[k] for k in rows)):
+        if per.keys[j] != (dt, _mask(smp, rows)) or (
+                smp.moving is not None and any(smp.moving[k] for k in rows)):
             return None
         return j
 
@@ -339,6 +337,14 @@ def _stamp_of(e: _Epoch) -> int:
     return e.stamp
 
 
+def _mask(smp: _Rows, rows: list[int]) -> int:
+    """The sensor mask (bit i: sensor i) of the samples ``rows``."""
+    mask = 0
+    for k in rows:
+        mask |= 1 << smp.sensor_l[k]
+    return mask
+
+
 def _holds(e: _Epoch, ck: Checkpoint, tol: float) -> bool:
     """Whether a replay's epoch is the checkpoint's state (:meth:`AheadReplay.rebase`): x and P the
     same bits; or, with the committed pass on its frozen periodic gains (an affine scan over each
@@ -416,9 +422,7 @@ def _gated_update(engine: FusionEngine, smp: _Rows, rows: list[int], x: np.ndarr
     (core/replay_memo.py); not for a moving epoch (its R depends on ν̂)."""
     var = dict(zip(rows, jitter_var, strict=True)) if jitter_var is not None else None
     while rows:
-        mask = 0
-        for k in rows:
-            mask |= 1 << smp.sensor_l[k]
+        mask = _mask(smp, rows)
         sz = len(rows)
         yk = smp.y[rows].reshape(-1)
         moving = smp.moving is not None and any(smp.moving[k] for k in rows)

@@ -112,7 +112,8 @@ AHEAD_LAG = 64
 AHEAD_LAG_S = 2 * COMMIT_EVERY_S
 #: the committed pass's thread runs between the messages up to this share of the output period
 #: after each output published ahead (:meth:`LivePipeline.lend`; to its next pause point after it,
-#: 0.35 ms later at p99 on the 2-core VM, up to 1 ms when it is slow): the rest is the data path's,
+#: 0.20 ms later at p99 on the 4-sensor array, 0.52 ms at 16 x 400 Hz, timed in process on the 2-core
+#: VM with 200-ms batches): the rest is the data path's,
 #: for the messages up to the next output (0.3-0.5 of the period at 16 x 400 Hz there; the pass
 #: takes 0.15-0.3 of it, spread over the lag)
 LEND_SHARE = 0.3

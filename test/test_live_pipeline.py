@@ -21,6 +21,7 @@ from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.live_pipeline import LivePipeline, LiveSettings, fuse_receive_order
 from virtual_gyro.core.model import calibration_from_simulation
 from virtual_gyro.core.offline import merge_samples
+from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.simulator import SimulationConfig, simulate_array
 from virtual_gyro.tools.simulate import load_config_file
 
@@ -201,6 +202,43 @@ def test_committed_pass_takes_the_replays_steps_before_the_fast_path(threaded):
     # the replay misses each epoch's one-sample and full steps once; the committed pass hits the full one
     assert memo.hits >= 0.9 * eng.exact_epochs, (memo.hits, memo.misses, eng.exact_epochs)
     _, plain, _ = run(cal, params, sim.sensors, in_order(0), memo=False)
+    assert_same(got, plain, 'memoized against computed steps')
+
+
+def ref_first(ref: int):
+    """Arrival in body-stamp order, the reference sensor first among equal stamps (the 16 x 400 Hz
+    bench's order: its output is published before its siblings arrive)."""
+    def arrival_of(s, body):
+        return (body - body.min()) * 64 + np.where(s == ref, 0, s + 1)
+    return arrival_of
+
+
+@pytest.mark.parametrize('dropped', [False, True])
+def test_the_reference_samples_epoch_alone_is_not_memoized_until_it_is_kept(dropped):
+    """Sensors sharing stamps, the reference's sample first: its epoch alone is published, then cut
+    when its siblings come, so its covariance step is not copied into the memo (LaterPut): one step
+    per epoch is kept there, not two. Where every sibling at that stamp is lost (``dropped``: every
+    10th), the epoch stays; the next replay step puts its step into the memo then, and the memo's
+    chain of tokens goes on (without it, every later step would miss: the committed pass would
+    compute them all again). The numbers are those of the computed steps either way."""
+    cfg = SimulationConfig.from_dict({'duration_s': 2.0, 'sensor_count': 4, 'profile': 'static',
+                                      'sensors': [{'rate_hz': 200.0}] * 4})
+    sim = simulate_array(cfg, seed=4)
+    cal = calibration_from_simulation(sim)
+    series = sim.sensors
+    if dropped:
+        keep = np.arange(len(series[1])) % 10 != 5
+        series = [series[0]] + [ImuSeries(topic=s.topic, frame_id=s.frame_id, stamp_ns=s.stamp_ns[keep],
+                                          gyro=s.gyro[keep], accel=s.accel[keep]) for s in series[1:]]
+    params = FusionParams()
+    pipe, got, _ = run(cal, params, series, ref_first(0))
+    eng, memo = pipe.engine, pipe._committer.memo
+    assert eng.fast_epochs == 0 and pipe.published_ahead >= 0.95 * len(got), (eng.fast_epochs, len(got))
+    kept = len(memo.steps)
+    if not dropped:        # (a lost stamp costs a few more: the next reference epoch is not provisional)
+        assert kept <= 1.15 * eng.exact_epochs, (kept, eng.exact_epochs)
+    assert memo.hits >= 0.85 * eng.exact_epochs, (memo.hits, memo.misses, eng.exact_epochs)
+    _, plain, _ = run(cal, params, series, ref_first(0), memo=False)
     assert_same(got, plain, 'memoized against computed steps')
 
 

@@ -45,7 +45,7 @@ from virtual_gyro.core.filter import (
     predict_state,
     update_with_inverse,
 )
-from virtual_gyro.core.replay_memo import StepKey, StepMemo, step_key
+from virtual_gyro.core.replay_memo import LaterPut, StepKey, StepMemo, step_key
 from virtual_gyro.core.replay_tracks import BandwidthTrack, JitterTrack
 
 _EYE3 = np.eye(3)
@@ -133,6 +133,7 @@ class _Epoch(NamedTuple):
     ptok: int | None         # the token of P in the step memo (None: not memoized)
     r_token: int | None      # the token of the R it updated with (None: R was changing)
     phase: int | None        # the checkpoint's periodic phase at the next epoch (None: off the pattern)
+    later: LaterPut | None = None   # its covariance step, not yet in the memo (a provisional epoch)
 
 
 class AheadReplay:
@@ -170,11 +171,13 @@ class AheadReplay:
         while eps and eps[-1].stamp >= lo_ns:
             eps.pop()
 
-    def extend(self, pend: Batch) -> None:
+    def extend(self, pend: Batch, provisional_ns: int | None = None) -> None:
         """Replay the samples ``pend`` ((body stamp, sensor) order, all after :attr:`end_ns`), epoch by
         epoch (runs of equal body stamp when ``batch_synchronous``, else single samples): the level
         in force, predict, the χ² gate, the update (paper eqs. 9-11 with the filter's own H, R and
-        transition), the accepted samples into the level and jitter tracks."""
+        transition), the accepted samples into the level and jitter tracks. The epoch at
+        ``provisional_ns`` (other sensors' samples are due there: a :meth:`cut` will take it back)
+        puts its covariance step into the memo only when the next call finds it kept."""
         eng, ck = self.engine, self.ckpt
         use = self._screen.usable(eng, pend.sensor, pend.gyro)
         if use is not None:
@@ -203,17 +206,21 @@ class AheadReplay:
         body_l = smp.body_l
         a = 0
         while a < M:
+            if st.later is not None:     # a provisional epoch kept (not cut): into the memo now
+                st = self.epochs[-1] = st._replace(ptok=st.later.commit(st.r_token), later=None)
             te = body_l[a]
             b = a + 1
             if batch:
                 while b < M and body_l[b] == te:
                     b += 1
-            st = self._epoch(st, te, list(range(a, b)), smp)
+            st = self._epoch(st, te, list(range(a, b)), smp, te != provisional_ns)
             self.epochs.append(st)
             a = b
 
-    def _epoch(self, st: _Epoch, te: int, rows: list[int], smp: _Rows) -> _Epoch:
-        """One epoch at ``te`` with the samples ``rows`` of ``smp`` from the replay's state ``st``."""
+    def _epoch(self, st: _Epoch, te: int, rows: list[int], smp: _Rows, memoize: bool = True) -> _Epoch:
+        """One epoch at ``te`` with the samples ``rows`` of ``smp`` from the replay's state ``st``
+        (its covariance step put into the memo at once, or where not ``memoize``, once it is kept:
+        :class:`~virtual_gyro.core.replay_memo.LaterPut`)."""
         eng = self.engine
         rt = eng.r_token                 # (read before the update's R)
         sensor, sensor_l, body_l = smp.sensor, smp.sensor_l, smp.body_l
@@ -224,14 +231,16 @@ class AheadReplay:
         jit = st.jitter.fork() if st.jitter is not None else None
         var = [jit.push(sensor_l[k], body_l[k]) for k in rows] if jit is not None else None
         phase = self._frozen_phase(st, dt, level, rows, smp, var)
+        store = None
         done = self._frozen_update(x, phase, rows, smp) if phase is not None else None
         if done is not None:
             phase = (phase + 1) % self.ckpt.periodic.p
         else:
             phase = None
             prior = self._prior_of(st.P, dt, level, Phi, Qd)
-            memo = (self.memo, (st.ptok, dt, level)) if (
-                self.memo is not None and st.ptok is not None and not (var and any(var))) else None
+            store = self.memo if memoize or self.memo is None else LaterPut(self.memo)
+            memo = (store, (st.ptok, dt, level)) if (
+                store is not None and st.ptok is not None and not (var and any(var))) else None
             done = _gated_update(eng, smp, rows, x, prior, self.gate, var, memo)
         if done is None:
             return st._replace(stamp=te, bandwidth=bw, jitter=st.jitter, phase=None)
@@ -244,7 +253,8 @@ class AheadReplay:
         seen[sensor[kept]] = True
         if bw is not None:
             bw = bw.add([sensor_l[k] for k in kept], [body_l[k] for k in kept], smp.z[kept])
-        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token, rt, phase)
+        later = store if isinstance(store, LaterPut) and store.args is not None else None
+        return _Epoch(te, te, x, P, acc, seen, level, bw, jit, token, rt, phase, later)
 
     def _frozen_phase(self, st: _Epoch, dt: int, level: int, rows: list[int], smp: _Rows,
                       var: list[float] | None) -> int | None:

@@ -306,9 +306,11 @@ class Aligner:
         """
         if not self._dirty:
             return None
+        hold = until_ns is not None and (max_pending is None or len(self._buf) <= max_pending)
+        if hold and (until_ns < 0 or max(self._max_body, self._released) < until_ns):
+            return None                  # (the watermark is at most that: no need to compute it)
         w = self.watermark()
-        if until_ns is not None and (w < until_ns or until_ns < 0) and (
-                max_pending is None or len(self._buf) <= max_pending):
+        if hold and w < until_ns:
             return None                  # still dirty: re-examined at the next call
         self._dirty = False
         if w <= self._released:

@@ -27,8 +27,6 @@ seconds of start-up.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -169,8 +167,11 @@ class BandwidthSelector:
     def fork(self) -> BandwidthSelector:
         """A copy that goes on alone (the banks shared, the state copied): the publish-ahead
         replay's, from a checkpoint (core/ahead.py)."""
-        twin = copy.copy(self)
-        twin.state = dataclasses.replace(self.state, x=dict(self.state.x))
+        twin = object.__new__(BandwidthSelector)
+        twin.__dict__.update(self.__dict__)
+        st = self.state
+        twin.state = SelectorState(st.level, dict(st.x), st.next_bin, st.pending, st.score, st.filled,
+                                   st.changes)
         return twin
 
     def feed(self, sensor: np.ndarray, body: np.ndarray, z: np.ndarray) -> None:
@@ -289,6 +290,8 @@ class BandwidthSelector:
         st = self.state
         n = per_bin.shape[0]
         score0 = np.zeros(self.levels) if st.score is None else st.score
+        if n == 1:
+            return self._decide_one(score0, per_bin[0])
         S = self._window(score0, per_bin)
         filled = 1.0 - (1.0 - st.filled) * self.decay ** np.arange(1, n + 1)
         best = np.argmax(S, axis=1)
@@ -311,6 +314,20 @@ class BandwidthSelector:
             p = k + 1
         st.score, st.level, st.filled = S[-1].copy(), level, float(filled[-1])
         return out
+
+    def _decide_one(self, score0: np.ndarray, ll: np.ndarray) -> np.ndarray:
+        """:meth:`_decide` of one bin (the replay's, core/replay_tracks.py), in scalars: the same
+        arithmetic (s = λ s₀ + (1 − λ) ℓ as the first row of :meth:`_window`)."""
+        st = self.state
+        s = self.decay * score0 + (1.0 - self.decay) * ll
+        filled = 1.0 - (1.0 - st.filled) * self.decay
+        level = st.level
+        best = int(np.argmax(s))
+        if best != level and filled > 0.63 and s[best] - s[level] > math.log(SWITCH_RATIO) / self.n_eff:
+            level = best
+            st.changes += 1
+        st.score, st.level, st.filled = s, level, filled
+        return np.array([level], np.int64)
 
     def _window(self, s0: np.ndarray, per_bin: np.ndarray) -> np.ndarray:
         """s_b = λ s_{b-1} + (1 − λ) ℓ_b for every bin, WINDOW_BLOCK bins at a time."""

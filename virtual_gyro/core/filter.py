@@ -290,12 +290,12 @@ class ConvergenceMonitor:
         p = self.p
         if self.streak < 4 * p + 8 or self.streak % p:
             return None
-        scale = np.sqrt(np.outer(np.diag(P), np.diag(P))) + 1e-300
         if self.snap is None or self.streak - self.snap_streak < self.interval:
             if self.snap is None:
                 self.snap, self.snap_streak = P.copy(), self.streak
                 self.interval = self._interval()
             return None
+        scale = np.sqrt(np.outer(np.diag(P), np.diag(P))) + 1e-300
         delta = float(np.max(np.abs(P - self.snap) / scale))
         lam = self._radius()
         rho = lam ** (2 * (self.streak - self.snap_streak) // p)

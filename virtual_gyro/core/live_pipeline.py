@@ -140,7 +140,7 @@ class LivePipeline:
     def publish_ahead(self) -> bool:
         """Publish ahead of the committed pass: the setting, except with ``output_delay_s`` (the
         fixed-lag estimate at t − delay needs every sample up to t: it comes from the committed pass)."""
-        return self.settings.publish_ahead and self.engine.params.output_delay_s == 0
+        return self._ahead_on
 
     def __init__(self, engine: FusionEngine, settings: LiveSettings,
                  on_reset: Callable[[int | None, str], None] | None = None, threaded: bool = False) -> None:
@@ -181,6 +181,7 @@ class LivePipeline:
             self._committer.close()
         self._committer = Committer(engine, self._threaded, self.work_ns.append)
         self.aligner.time_jump_ns = round(engine.params.reset_on_backwards_s * 1e9)
+        self._ahead_on = self.settings.publish_ahead and engine.params.output_delay_s == 0
         self._gate = gate_threshold(engine)
         p = engine.params
         rate = (engine.cal.sensors[p.reference_sensor].rate_hz if p.output_mode == 'reference'
@@ -203,7 +204,7 @@ class LivePipeline:
             self._reset(None, self._committer.error)
         r = self.aligner.push(sensor, stamp_ns, gyro, accel, arrival_ns)
         if r is ACCEPTED:
-            if self.publish_ahead and self._replay is not None:
+            if self._ahead_on and self._replay is not None:
                 self._touch()
                 out = self._ahead()
                 if out is None:
@@ -212,7 +213,7 @@ class LivePipeline:
                 self._due = out is not None or self.aligner.pending() > self.max_pending // 2
                 return out
             out = self._commit()         # outputs from the committed pass (ahead from its first run)
-            return _join(out, self._ahead()) if self.publish_ahead else out
+            return _join(out, self._ahead()) if self._ahead_on else out
         if r is JUMP:
             return self._jump(sensor, stamp_ns, gyro, accel, arrival_ns)
         return None
@@ -251,6 +252,7 @@ class LivePipeline:
     def apply(self, settings: LiveSettings) -> None:
         """New limits at run time (the aligner's timeline and buffer stay)."""
         self.settings = settings
+        self._ahead_on = settings.publish_ahead and self.engine.params.output_delay_s == 0
         al = self.aligner
         al.max_latency_ns = round(settings.max_latency_s * 1e9)
         al.sensor_timeout_ns = round(settings.sensor_timeout_s * 1e9)
@@ -287,15 +289,16 @@ class LivePipeline:
         (and until the first checkpoint), in reference mode once the next reference sample can be
         emitted (earlier releases only cost engine calls), waiting for its estimates."""
         al = self.aligner
-        p = self.engine.params
-        ahead = self.publish_ahead
+        ahead = self._ahead_on
         behind = ahead and self._replay is not None and not flush
-        if flush:
-            b = al.flush()
-        elif behind:
+        if behind:
             r = al.released_ns
             b = al.release(None if r is None else r + self._commit_every_ns, self.max_pending)
-        elif p.output_mode == 'reference':
+            if b is None:
+                return None
+        elif flush:
+            b = al.flush()
+        elif (p := self.engine.params).output_mode == 'reference':
             t = al.first_pending(p.reference_sensor)
             b = al.release(-1 if t is None else t, self.max_pending)
         else:
@@ -377,7 +380,9 @@ class LivePipeline:
             return None
         T = int(times[-1])
         end = rep.end_ns
-        rep.extend(_concat([*released, al.peek(end)], end, eng))
+        # the reference sample's epoch alone, its siblings due: cut when they come, not memoized
+        prov = T if ref is not None and al.sibling_expected(ref, T) else None
+        rep.extend(_concat([*released, al.peek(end)], end, eng), prov)
         est = rep.estimate(times)
         self._lend_until = time.perf_counter() + self._lend_s
         self._steps += 1

@@ -129,6 +129,31 @@ class StepMemo:
         return MemoUpdate(x, P, K, nu, Sinv[None] if blocks is None else blocks, step.token)
 
 
+class LaterPut:
+    """A step memo's stand-in for an epoch that a cut is expected to take back (the reference
+    sample's epoch alone, its siblings due: core/ahead.py): it looks steps up in ``memo`` but keeps
+    its one put for later (:meth:`commit`, when the epoch was kept after all), so that a step that
+    nobody will take costs no copy into the memo and evicts none. Until then its P has no token."""
+
+    def __init__(self, memo: StepMemo) -> None:
+        self.memo = memo
+        self.args: tuple | None = None
+
+    def get(self, key: StepKey) -> CovStep | None:
+        return self.memo.get(key)
+
+    def put(self, key: StepKey, H: np.ndarray, K: np.ndarray, P: np.ndarray,
+            Sinv: np.ndarray | None, blocks: np.ndarray | None) -> CovStep:
+        self.args = (key, H, K, P, Sinv, blocks)
+        return CovStep(H, K, P, None, Sinv, blocks)
+
+    def commit(self, r_token: int | None) -> int | None:
+        """Put the kept step into the memo now (while R is still the key's ``r_token``): its token."""
+        if self.args is None or self.args[0][-1] != r_token:
+            return None
+        return self.memo.put(*self.args).token
+
+
 def _size(step: CovStep) -> int:
     """The bytes a step holds (H counted too: the engine's cache of it is dropped with a new R)."""
     return (step.H.nbytes + step.K.nbytes + step.P.nbytes + (step.Sinv.nbytes if step.Sinv is not None else 0)

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,12 +76,16 @@ def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarr
     """:func:`update`, with K solved from S (one LU solve, numpy's LAPACK; no scipy import); also
     returns S⁻¹ from the same solve when ``inverse`` (else None). Forming K = P Hᵀ · inv(S) would
     lose digits on the poorly conditioned common-mode directions (1e-12 against 1e-15 rad/s in the
-    batch test)."""
+    batch test); one sample's 3 × 3 S (R, the white noise, on its diagonal) is well conditioned:
+    its S⁻¹ by the adjugate (:func:`inverse3`), K = P Hᵀ S⁻¹."""
     PHt = P @ H.T
     S = H @ PHt + R
     S = 0.5 * (S + S.T)
     d = PHt.shape[0]
-    if inverse:
+    Sinv = inverse3(S) if inverse and S.shape[0] == 3 else None
+    if Sinv is not None:
+        K = PHt @ Sinv
+    elif inverse:
         m = S.shape[0]
         rhs = np.empty((m, d + m))
         rhs[:, :d] = PHt.T
@@ -95,6 +100,18 @@ def update_with_inverse(x: np.ndarray, P: np.ndarray, H: np.ndarray, R: np.ndarr
     x = x + K @ innov
     P = P - K @ PHt.T
     return x, 0.5 * (P + P.T), K, innov, S, Sinv
+
+
+def inverse3(S: np.ndarray) -> np.ndarray | None:
+    """The inverse of a symmetric 3 × 3 matrix by its adjugate (cofactors over the determinant), in
+    floats; None unless it is positive definite and finite (the caller then solves)."""
+    (a, b, c), (_, e, f), (_, _, i) = S.tolist()
+    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
+    det = a * A + b * B + c * C
+    D, E, F = a * i - c * c, b * c - a * f, a * e - b * b
+    if not (a > 0.0 and F > 0.0 and det > 0.0 and math.isfinite(det)):     # (leading minors)
+        return None
+    return np.array([[A, B, C], [B, D, E], [C, E, F]]) / det
 
 
 def inverse_blocks(S: np.ndarray, sz: int) -> np.ndarray:

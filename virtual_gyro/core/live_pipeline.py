@@ -184,6 +184,8 @@ class LivePipeline:
         self._ahead_on = self.settings.publish_ahead and engine.params.output_delay_s == 0
         self._gate = gate_threshold(engine)
         p = engine.params
+        #: the sensor whose samples define the outputs (reference mode), None in rate mode
+        self._ref = p.reference_sensor if p.output_mode == 'reference' else None
         rate = (engine.cal.sensors[p.reference_sensor].rate_hz if p.output_mode == 'reference'
                 else p.output_rate_hz)
         self._lend_s = LEND_SHARE / rate
@@ -357,13 +359,13 @@ class LivePipeline:
         at the start, also those received before the filter's first checkpoint)."""
         if self._replay is None:
             return None
-        eng = self.engine
         al = self.aligner
         pub = self.published_ns
-        ref = eng.params.reference_sensor if eng.params.output_mode == 'reference' else None
+        ref = self._ref
         newest = al.newest(ref)
         if newest is None or (pub is not None and newest <= pub):
             return None
+        eng = self.engine
         t0 = time.perf_counter_ns()
         released = self._checkpoint(newest)
         rep = self._replay
@@ -395,11 +397,12 @@ class LivePipeline:
         """A sample that defines no output: replay the epochs up to its stamp now, when no other
         sensor's sample is due at that stamp (:meth:`Aligner.sibling_expected`), so that the next
         output's step has only its own epoch left (the same epochs, computed earlier)."""
-        al, rep, eng = self.aligner, self._replay, self.engine
+        al, rep = self.aligner, self._replay
         body = al.newest(sensor)
         end = rep.end_ns
         if body is None or body <= end or al.sibling_expected(sensor, body):
             return
+        eng = self.engine
         b = _concat([*(j.batch for j in self._jobs), al.peek(end)], end, eng, until_ns=body)
         if len(b):
             rep.extend(b)

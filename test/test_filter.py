@@ -13,7 +13,7 @@ import scipy.linalg
 from filterpy.kalman import KalmanFilter
 
 from virtual_gyro.core.engine import FusionEngine
-from virtual_gyro.core.filter import affine_scan, update
+from virtual_gyro.core.filter import affine_scan, inverse3, update, update_with_inverse
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.model import build_model, calibration_from_simulation
 from virtual_gyro.core.simulator import SimulationConfig, simulate_array
@@ -267,3 +267,30 @@ def test_white_correlation_stacked_update():
         kf.update(y[k].reshape(9, 1), R=R, H=H)
         xs.append(kf.x[m.omega, 0].copy())
     assert np.abs(out.omega - np.array(xs)).max() < 1e-9
+
+
+def test_one_samples_update_by_the_adjugate_equals_the_lu_solve():
+    """A 3 x 3 S inverted by its adjugate (filter.inverse3) against LAPACK's LU solve: S⁻¹ to 1e-12
+    relative over matrices of condition up to ~1e4 (float64 rounding times the condition), and the
+    update's x⁺, P⁺ to 1e-12 relative; an indefinite or non-finite S goes to the solve instead."""
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(500):
+        A = rng.normal(size=(3, 3))
+        S = A @ A.T + 10 ** rng.uniform(-3, 1) * np.eye(3)
+        S = 0.5 * (S + S.T)
+        want = np.linalg.solve(S, np.eye(3))
+        worst = max(worst, float(np.max(np.abs(inverse3(S) - want)) / np.max(np.abs(want))))
+    assert worst < 1e-12, worst
+    assert inverse3(np.diag([1.0, -1.0, 1.0])) is None
+    assert inverse3(np.full((3, 3), np.nan)) is None
+    d = 20
+    B = rng.normal(size=(d, d))
+    P = B @ B.T * 1e-4 + 1e-6 * np.eye(d)
+    H = rng.normal(size=(3, d))
+    R = np.diag([4e-6, 5e-6, 6e-6])
+    x, y = rng.normal(size=d) * 1e-3, rng.normal(size=3) * 1e-3
+    x1, P1, *_ = update_with_inverse(x, P, H, R, y, inverse=True)
+    x2, P2, *_ = update_with_inverse(x, P, H, R, y, inverse=False)      # (the LU solve)
+    np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(P1, P2, rtol=1e-12, atol=1e-12 * np.abs(P2).max())

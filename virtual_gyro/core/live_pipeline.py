@@ -155,7 +155,8 @@ class LivePipeline:
         #: samples held at most while waiting for an output time: at least two commit intervals of
         #: the array's nominal rates (fewer would cut the committed pass's batches short: at 16 x
         #: 400 Hz, 64·N samples are 160 ms)
-        self.max_pending = max(256, 64 * n, math.ceil(2 * COMMIT_EVERY_S * sum(s.rate_hz for s in cal.sensors)))
+        rate = sum(s.rate_hz for s in cal.sensors)
+        self.max_pending = max(256, 64 * n, math.ceil(2 * COMMIT_EVERY_S * rate))
         #: the newest published output time (None: nothing since the start or the last reset)
         self.published_ns: int | None = None
         self.resets = 0

@@ -210,3 +210,24 @@ def test_encoders_refuse_nan() -> None:
     s.accel_cov[1, 4] = np.inf
     with pytest.raises(ValueError, match='accel_cov'):
         imu_cdr.encode_imu_batch(s)
+
+
+def test_publish_imu_hands_on_only_finite_publishable_estimates():
+    """fusion_node's Imu publishing (nodes/publish.py): an estimate with a NaN, an infinite
+    covariance or a stamp outside builtin_interfaces/Time is not published (the mask says which);
+    the others go out as CDR payloads of their values, ν − c."""
+    from virtual_gyro.core.estimates import EstimateBatch
+    from virtual_gyro.nodes.publish import publish_imu
+    K = 5
+    est = EstimateBatch(stamp_ns=np.array([1, 2, 3, 2**31 * 10**9, 5], np.int64),      # (ns; 2³¹ s: out of range)
+                        omega=np.full((K, 3), 0.1), omega_cov=np.tile(np.eye(3) * 1e-6, (K, 1, 1)),
+                        accel=np.tile([0.0, 0.0, 9.81], (K, 1)), accel_cov=np.tile(np.eye(3), (K, 1, 1)),
+                        biases=np.zeros((K, 1, 3)), bandwidth_hz=np.ones(K))
+    est.omega[1, 2] = np.nan
+    est.accel_cov[2, 0, 0] = np.inf
+    sent: list[bytes] = []
+    ok = publish_imu(sent.append, est, 'base_link', np.array([0.01, 0.0, 0.0]))
+    assert ok.tolist() == [True, False, False, False, True]
+    got = [imu_cdr.decode_imu_one(raw) for raw in sent]
+    assert [g[0] for g in got] == [1, 5] and all(g[1] == 'base_link' for g in got)
+    np.testing.assert_allclose([g[2] for g in got], [[0.09, 0.1, 0.1]] * 2, rtol=0, atol=1e-15)

@@ -29,15 +29,12 @@ def publish_imu(publish: Callable[[bytes], None], est: EstimateBatch, frame_id: 
     builtin_interfaces/Time is not publishable)."""
     c = common_mode
     omega = est.omega - c if c is not None else est.omega
-    ok = np.isfinite(omega).all(axis=1) & np.isfinite(est.accel).all(axis=1)
-    ok &= np.isfinite(est.omega_cov).all(axis=(1, 2)) & np.isfinite(est.accel_cov).all(axis=(1, 2))
+    ok = np.ones(len(est), dtype=bool)
     for k in range(len(est)):
-        if not ok[k]:
-            continue
         try:
             raw = encode_imu_one(int(est.stamp_ns[k]), frame_id, omega[k], est.accel[k],
                                  est.omega_cov[k], est.accel_cov[k])
-        except ValueError:           # a stamp outside builtin_interfaces/Time
+        except ValueError:           # a non-finite value, or a stamp outside builtin_interfaces/Time
             ok[k] = False
             continue
         publish(raw)

@@ -219,7 +219,7 @@ def test_publish_imu_hands_on_only_finite_publishable_estimates():
     from virtual_gyro.core.estimates import EstimateBatch
     from virtual_gyro.nodes.publish import publish_imu
     K = 5
-    est = EstimateBatch(stamp_ns=np.array([1, 2, 3, 2**31 * 10**9, 5], np.int64),      # (ns; 2³¹ s: out of range)
+    est = EstimateBatch(stamp_ns=np.array([1, 2, 3, 2**31 * 10**9, 5], np.int64),   # (ns; 2³¹ s: too late)
                         omega=np.full((K, 3), 0.1), omega_cov=np.tile(np.eye(3) * 1e-6, (K, 1, 1)),
                         accel=np.tile([0.0, 0.0, 9.81], (K, 1)), accel_cov=np.tile(np.eye(3), (K, 1, 1)),
                         biases=np.zeros((K, 1, 3)), bandwidth_hz=np.ones(K))

@@ -46,7 +46,7 @@ ACCEPTED, LATE, DUPLICATE, INVALID, JUMP = 'accepted', 'late', 'duplicate', 'inv
 _NEG = -(2 ** 63)
 
 
-@dataclass
+@dataclass(slots=True)
 class Batch:
     """Samples released in (body stamp, sensor) order, and the watermark that released them."""
 
@@ -60,7 +60,7 @@ class Batch:
         return int(self.sensor.shape[0])
 
 
-@dataclass
+@dataclass(slots=True)
 class SensorStats:
     """Counters and state of one input (what the node reports on /diagnostics)."""
 
@@ -180,7 +180,8 @@ class Aligner:
         if self.periods_ns is not None and last != _NEG:
             if body > last:
                 per = self.periods_ns[sensor]
-                st.lost += max(0, (body - last + per // 2) // per - 1)
+                if body - last >= 2 * per - per // 2:    # (a gap: the periods missing in it)
+                    st.lost += (body - last + per // 2) // per - 1
             elif st.lost:
                 st.lost -= 1             # counted lost when the later one came first
         if body <= self._released:

@@ -247,21 +247,24 @@ class FusionNode(Node):
         self._n_msgs += 1
         if not self._n_msgs & 63:
             self._check_overrun()
+        first = self.frames[i] is None
         try:
-            stamp, frame, gyro, accel = decode_imu_one(raw)
+            stamp, frame, gyro, accel = decode_imu_one(raw, first)
         except ValueError:
             st = self.pipe.aligner.stats[i]
             st.received += 1
             st.invalid += 1
             return
-        if self.frames[i] is None:
+        if first:
             self.frames[i] = frame or self.names[i]
         # arrival time on the node clock, as of the last timeout tick (saves a clock read per message)
-        est = self.pipe.push(i, stamp, gyro, accel, self._now_ns)
+        pipe = self.pipe
+        est = pipe.push(i, stamp, gyro, accel, self._now_ns)
         if est is not None:
             self._publish(est)
-        self._publish(self.pipe.settle())    # the committed pass, once the outputs are out
-        self.pipe.lend()                     # its thread's turn, for a share of the output period
+        if (est := pipe.settle()) is not None:      # the committed pass, once the outputs are out
+            self._publish(est)
+        pipe.lend()                          # its thread's turn, for a share of the output period
 
     def _check_overrun(self) -> None:
         """One tick of the input-overrun watch (nodes/executor.py), at most once per second of wall

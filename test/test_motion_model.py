@@ -146,3 +146,25 @@ def test_output_delay_is_the_smoother_of_the_data_so_far(moving):
     assert sm.stamp_ns[j] == out.stamp_ns[k]
     diff = np.max(np.abs(sm.omega[j] - out.omega[k]))
     assert diff < 1e-9, f'at τ = {out.stamp_ns[k]}: fixed lag and smoother differ by {diff:.2e} rad/s'
+
+
+def test_one_bin_decisions_equal_a_batchs():
+    """The publish-ahead replay decides the bandwidth bins one at a time (BandwidthSelector's
+    scalar one-bin path); the committed pass decides many per call (the windowed scores by block
+    products). On the same per-bin scores, with still and moving stretches that switch the level,
+    both take the same level after every bin and end with the same window to rounding (1e-12
+    relative: the block products sum the same terms in another order)."""
+    from virtual_gyro.core.bandwidth import BandwidthSelector
+    sel = BandwidthSelector(np.full((4, 3), 1e-6), np.tile(np.eye(3), (4, 1, 1)),
+                            np.array([100.0, 100.0, 200.0, 50.0]), 1, 1e-4, 1e2, 1e-2, 0.0, 0.01, 0.5)
+    rng = np.random.default_rng(5)
+    L = sel.levels
+    tilt = np.where(np.arange(600)[:, None] // 150 % 2, 0.3, -0.3) * np.arange(L)
+    scores = rng.normal(0, 1, (600, L)) + tilt
+    one, batch = sel.fork(), sel.fork()
+    levels_one = np.concatenate([one._decide(scores[k:k + 1]) for k in range(600)])
+    levels_batch = batch._decide(scores)
+    assert one.state.changes >= 3, 'the level switches'
+    assert np.array_equal(levels_one, levels_batch), int(np.flatnonzero(levels_one != levels_batch)[0])
+    np.testing.assert_allclose(one.state.score, batch.state.score, rtol=1e-12)
+    assert abs(one.state.filled - batch.state.filled) <= 1e-15

@@ -66,7 +66,7 @@ def test_decode_matches_rosbags(nchar: int, little: bool) -> None:
         assert (stamp, fr) == (s.stamp_ns[i], frame)
         np.testing.assert_array_equal(gyro, s.gyro[i])
         np.testing.assert_array_equal(accel, s.accel[i])
-        assert imu_cdr.decode_imu_one(raws[i], frame_id=False) == (stamp, '', gyro, accel)
+        assert imu_cdr.decode_imu_one(raws[i], read_frame=False) == (stamp, '', gyro, accel)
 
 
 def test_mixed_batch_keeps_order() -> None:

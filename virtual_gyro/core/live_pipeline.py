@@ -184,7 +184,7 @@ class LivePipeline:
             self._committer.close()
         self._committer = Committer(engine, self._threaded, self.work_ns.append)
         self.aligner.time_jump_ns = round(engine.params.reset_on_backwards_s * 1e9)
-        self._ahead_on = self.settings.publish_ahead and engine.params.output_delay_s == 0
+        self._cache_ahead()
         self._gate = gate_threshold(engine)
         p = engine.params
         #: the sensor whose samples define the outputs (reference mode), None in rate mode
@@ -257,7 +257,7 @@ class LivePipeline:
     def apply(self, settings: LiveSettings) -> None:
         """New limits at run time (the aligner's timeline and buffer stay)."""
         self.settings = settings
-        self._ahead_on = settings.publish_ahead and self.engine.params.output_delay_s == 0
+        self._cache_ahead()
         al = self.aligner
         al.max_latency_ns = round(settings.max_latency_s * 1e9)
         al.sensor_timeout_ns = round(settings.sensor_timeout_s * 1e9)
@@ -267,6 +267,10 @@ class LivePipeline:
         out = self.flush()
         self._use(engine)
         return out
+
+    def _cache_ahead(self) -> None:
+        """:attr:`publish_ahead` for the data path (after new settings or a new engine)."""
+        self._ahead_on = self.settings.publish_ahead and self.engine.params.output_delay_s == 0
 
     def close(self) -> None:
         """Finish the committed pass and stop its thread."""

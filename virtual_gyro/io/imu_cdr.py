@@ -460,10 +460,10 @@ _GYRO_ACCEL = {e: struct.Struct(e + f'{8 * 13}x3d{8 * 9}x3d') for e in '<>'}
 _IMU_VALUES = 8 * sum(c for _, c in IMU_FIELDS)
 
 
-def decode_imu_one(raw: bytes | memoryview, frame_id: bool = True
+def decode_imu_one(raw: bytes | memoryview, read_frame: bool = True
                    ) -> tuple[int, str, tuple[float, ...], tuple[float, ...]]:
     """Decode one sensor_msgs/Imu CDR payload: ``(stamp_ns, frame_id, gyro(3), accel(3))``
-    (frame_id '' unless ``frame_id``: the node reads it from a topic's first message only).
+    (frame_id '' unless ``read_frame``: the node reads it from a topic's first message only).
 
     For single messages (the live node's raw subscriptions: plain tuples, the cheapest to hand
     on). Raises ValueError if the payload is not plain CDR or does not match the Imu layout.
@@ -477,7 +477,7 @@ def decode_imu_one(raw: bytes | memoryview, frame_id: bool = True
     if not 0 <= size - start - _IMU_VALUES <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
     v = _GYRO_ACCEL[e].unpack_from(raw, start)
-    frame = bytes(raw[16:16 + max(strlen - 1, 0)]).decode('utf-8', errors='replace') if frame_id else ''
+    frame = bytes(raw[16:16 + max(strlen - 1, 0)]).decode('utf-8', errors='replace') if read_frame else ''
     return sec * 1_000_000_000 + nsec, frame, v[:3], v[3:]
 
 

@@ -92,10 +92,12 @@ def assert_near_fast_path(got: EstimateBatch, want: EstimateBatch) -> None:
     np.testing.assert_allclose(got.biases, want.biases, rtol=0, atol=1e-9)
 
 
-def in_order(ref: int):
-    """Arrival in body-stamp order, the reference sensor last among equal stamps."""
+def in_order(ref: int, ref_first: bool = False):
+    """Arrival in body-stamp order, the reference sensor last among equal stamps (``ref_first``: first,
+    the 16 x 400 Hz bench's order: its output is published before its siblings arrive)."""
     def arrival_of(s, body):
-        return (body - body.min()) * 64 + np.where(s == ref, 63, s)
+        tie = np.where(s == ref, 0, s + 1) if ref_first else np.where(s == ref, 63, s)
+        return (body - body.min()) * 64 + tie
     return arrival_of
 
 
@@ -205,14 +207,6 @@ def test_committed_pass_takes_the_replays_steps_before_the_fast_path(threaded):
     assert_same(got, plain, 'memoized against computed steps')
 
 
-def ref_first(ref: int):
-    """Arrival in body-stamp order, the reference sensor first among equal stamps (the 16 x 400 Hz
-    bench's order: its output is published before its siblings arrive)."""
-    def arrival_of(s, body):
-        return (body - body.min()) * 64 + np.where(s == ref, 0, s + 1)
-    return arrival_of
-
-
 @pytest.mark.parametrize('dropped', [False, True])
 def test_the_reference_samples_epoch_alone_is_not_memoized_until_it_is_kept(dropped):
     """Sensors sharing stamps, the reference's sample first: its epoch alone is published, then cut
@@ -231,14 +225,14 @@ def test_the_reference_samples_epoch_alone_is_not_memoized_until_it_is_kept(drop
         series = [series[0]] + [ImuSeries(topic=s.topic, frame_id=s.frame_id, stamp_ns=s.stamp_ns[keep],
                                           gyro=s.gyro[keep], accel=s.accel[keep]) for s in series[1:]]
     params = FusionParams()
-    pipe, got, _ = run(cal, params, series, ref_first(0))
+    pipe, got, _ = run(cal, params, series, in_order(0, ref_first=True))
     eng, memo = pipe.engine, pipe._committer.memo
     assert eng.fast_epochs == 0 and pipe.published_ahead >= 0.95 * len(got), (eng.fast_epochs, len(got))
     kept = len(memo.steps)
     if not dropped:        # (a lost stamp costs a few more: the next reference epoch is not provisional)
         assert kept <= 1.15 * eng.exact_epochs, (kept, eng.exact_epochs)
     assert memo.hits >= 0.85 * eng.exact_epochs, (memo.hits, memo.misses, eng.exact_epochs)
-    _, plain, _ = run(cal, params, series, ref_first(0), memo=False)
+    _, plain, _ = run(cal, params, series, in_order(0, ref_first=True), memo=False)
     assert_same(got, plain, 'memoized against computed steps')
 
 

@@ -179,16 +179,17 @@ class AheadReplay:
         ``provisional_ns`` (other sensors' samples are due there: a :meth:`cut` will take it back)
         puts its covariance step into the memo only when the next call finds it kept."""
         eng, ck = self.engine, self.ckpt
-        use = self._screen.usable(eng, pend.sensor, pend.gyro)
+        gyro = eng.gain_corrected(pend.sensor, pend.gyro)
+        use = self._screen.usable(pend.sensor, gyro)
         if use is not None:
-            pend = Batch(pend.sensor[use], pend.stamp_ns[use], pend.gyro[use], pend.accel[use],
-                         pend.watermark_ns)
+            pend = Batch(pend.sensor[use], pend.stamp_ns[use], gyro[use], pend.accel[use], pend.watermark_ns)
+            gyro = pend.gyro
         sensor = pend.sensor
         M = sensor.size
         if not M:
             return
         body = eng.body_stamp(sensor, pend.stamp_ns)
-        y = eng.gain_corrected(sensor, pend.gyro) - eng.gyro_bias[sensor]
+        y = gyro - eng.gyro_bias[sensor]
         rot = eng.model.rot[sensor]
         acc_body = np.einsum('kab,kb->ka', rot, pend.accel - eng.accel_bias[sensor])
         z = np.einsum('kab,kb->ka', rot, y)
@@ -390,14 +391,14 @@ class _Screen(NamedTuple):
         return _Screen(ckpt.excluded if on and ckpt.excluded.any() else None,
                        engine.params.gyro_range_rad_s if on else None, bool(ckpt.inflation.any()))
 
-    def usable(self, engine: FusionEngine, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray | None:
+    def usable(self, sensor: np.ndarray, gyro: np.ndarray) -> np.ndarray | None:
         """The samples that may enter (None: all): not of a sensor the detector excluded, not
-        saturated (with fault detection)."""
+        saturated (with fault detection; ``gyro`` with the relative gains undone)."""
         keep = None
         if self.excluded is not None:
             keep = ~self.excluded[sensor]
         if self.gyro_range:
-            ok = (np.abs(engine.gain_corrected(sensor, gyro)) < self.gyro_range).all(axis=1)
+            ok = (np.abs(gyro) < self.gyro_range).all(axis=1)
             keep = ok if keep is None else keep & ok
         return None if keep is None or keep.all() else keep
 

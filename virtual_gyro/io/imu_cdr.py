@@ -473,7 +473,7 @@ def decode_imu_one(raw: bytes | memoryview, read_frame: bool = True
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
     e = '>' if raw[1] == 0 else '<'
     sec, nsec, strlen = _ONE[e].unpack_from(raw, 4)
-    start = 4 + ((12 + strlen + 7) & ~7)         # (_body_start, inline: once per message)
+    start = _body_start(strlen)
     if not 0 <= size - start - _IMU_VALUES <= 3:  # up to 3 trailing padding bytes, as rosbags accepts
         raise ValueError('not a plain-CDR sensor_msgs/Imu payload')
     v = _GYRO_ACCEL[e].unpack_from(raw, start)

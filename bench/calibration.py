@@ -119,16 +119,20 @@ CURVE_TOL = 0.10
 RESOLVABLE_SE = CURVE_TOL / 3
 
 
-def curve_misfit(ac, fits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per channel, max |σ_values(τ)/σ_measured(τ) − 1| over τ ≤ T/10, and over the τ among them
-    where the measured σ has a relative sd ≤ RESOLVABLE_SE (1/√(2·EDF)); and the (C, T') ratios."""
+def curve_misfit(r) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per gyro channel of a calibrate() SensorResult, max |σ_values(τ)/σ_measured(τ) − 1| over
+    τ ≤ T/10 of the values written to the calibration, and over the τ among them where the
+    measured σ has a relative sd ≤ RESOLVABLE_SE (1/√(2·EDF)); and the (C, T') ratios."""
+    from virtual_gyro.core.calibration import TERMS
     from virtual_gyro.core.ieee952 import basis
 
+    ac, fits = r.gyro_ac, r.gyro_fits
     t_max = CURVE_FRACTION * max(ac.seg_n) * ac.dt
     sel = ac.tau <= t_max
     a = basis(ac.tau[sel])
-    ratio = np.array([np.sqrt((a @ (f.value ** 2) + f.tone_avar(ac.tau[sel])) / ac.avar[sel, c]) - 1
-                      for c, f in enumerate(fits)])
+    values = np.array([getattr(r.calibration.gyro, t) for t in TERMS]).T       # (3, 5)
+    ratio = np.array([np.sqrt((a @ (v ** 2) + f.tone_avar(ac.tau[sel])) / ac.avar[sel, c]) - 1
+                      for c, (f, v) in enumerate(zip(fits, values, strict=True))])
     se = np.array([1 / np.sqrt(2 * f.edf[sel]) for f in fits])
     fine = np.where(se <= RESOLVABLE_SE, np.abs(ratio), 0.0)
     return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio
@@ -170,7 +174,7 @@ def values_simulated(seed: int, work: Path) -> dict:
     for n in (16, 4):
         cr = calibrate(sim.sensors[:n])
         if n == 16:
-            mis = [curve_misfit(r.gyro_ac, r.gyro_fits) for r in cr.sensors]
+            mis = [curve_misfit(r) for r in cr.sensors]
             row['misfit'] = np.concatenate([m[0] for m in mis])
             row['misfit_fine'] = np.concatenate([m[1] for m in mis])
             ratio = np.concatenate([m[2] for m in mis])
@@ -187,7 +191,7 @@ def values_real(bag: Path) -> dict:
     from virtual_gyro.tools.calibrate import calibrate
 
     cr = calibrate(list(read_imu_bag(bag, None, fields=('stamp', 'gyro', 'accel')).values()))
-    mis = [curve_misfit(r.gyro_ac, r.gyro_fits) for r in cr.sensors]
+    mis = [curve_misfit(r) for r in cr.sensors]
     ac = cr.sensors[0].gyro_ac
     return {'bag': bag.name, 'misfit': np.concatenate([m[0] for m in mis]),
             'misfit_fine': np.concatenate([m[1] for m in mis]),

@@ -68,11 +68,12 @@ def test_full_run_yaml_plot_kalibr_table(exe, sim_bag, tmp_path):
     for s in cal.sensors:
         assert s.rate_hz == pytest.approx(100.0, rel=1e-6)
         iv = s.gyro.interval_95['noise_density']
-        assert np.all(iv[:, 0] < s.gyro.noise_density) and np.all(s.gyro.noise_density < iv[:, 1])
+        # (closed: the curve match may move a value to its interval's edge, core.curve_match)
+        assert np.all(iv[:, 0] <= s.gyro.noise_density) and np.all(s.gyro.noise_density <= iv[:, 1])
         # K is not resolved in 300 s: resolved false, the interval [0, bound], the best estimate inside
         assert np.all(s.gyro.upper_bound('random_walk')) and not s.gyro.resolved['random_walk'].any()
         iv = s.gyro.interval_95['random_walk']
-        assert np.all(iv[:, 0] == 0) and np.all(s.gyro.random_walk < iv[:, 1])
+        assert np.all(iv[:, 0] == 0) and np.all(s.gyro.random_walk <= iv[:, 1])
     assert cal.gyro_random_walk_correlation.shape == (3, 3, 3)
     assert cal.extra['timing']['/imu0/data']['action'] == 'none'
     assert 'static' in ' '.join(cal.notes) or 'not estimable' in ' '.join(cal.notes)

@@ -139,24 +139,42 @@ def simulate_cal_b_only(b: float):
 def test_array_level_fit_resolves_k():
     """16 identical Table-1 gyros, 1 h (at 10 Hz: K shows at τ ≥ 10 s, where the Allan statistics do
     not depend on the rate): no single gyro resolves K, the fit of their mean Allan variance does
-    (16× the EDF), and the sensors take its best estimate (interval and resolved flag their own).
+    (16× the EDF), and the sensors take its best estimate (interval and resolved flag their own),
+    except where a sensor's own measured curve does not follow the array's value: there the values
+    move within the sensor's intervals until it does (:mod:`virtual_gyro.core.curve_match`).
 
     Statistics: one 1-h fit's K² has a relative sd of ~60 % (K and R trade off); the array's, over
-    16 independent sensors, ~15 % on K² (~8 % on K): 30 % on K is > 3σ."""
+    16 independent sensors, ~15 % on K² (~8 % on K): 30 % on K is > 3σ. Measured on this seed: 7 of
+    48 channels keep the array's K; the rms of the written K is 0.83/1.01/0.88 of the truth."""
+    from virtual_gyro.core.curve_match import CURVE_TOL, DECIMATION_MARGIN, curve_miss, t_max_of
     from virtual_gyro.tools.calibrate import calibrate
 
     cfg = SimulationConfig.from_dict({'sensor_count': 16, 'duration_s': 3600.0,
                                       'defaults': {'rate_hz': 10.0}})
     sim = simulate_array(cfg, seed=21)
-    cal = calibrate(sim.sensors).calibration
+    run = calibrate(sim.sensors)
+    cal = run.calibration
     k_true = sim.params[0].config.gyro.random_walk
     rec = cal.extra['array_fit']['random_walk']
     assert all(len(s) == 16 for s in rec['sensors']), [len(s) for s in rec['sensors']]
     np.testing.assert_allclose(rec['value'], k_true, rtol=0.30)
-    for s in cal.sensors:
-        assert np.array_equal(s.gyro.random_walk, np.array(rec['value']))
+    kept = 0
+    for s, r in zip(cal.sensors, run.sensors, strict=True):
         assert not s.gyro.resolved['random_walk'].any()            # one sensor alone does not resolve it
         assert np.all(s.gyro.interval_95['random_walk'][:, 0] == 0)
+        for a, fit in enumerate(r.gyro_fits):
+            if s.gyro.random_walk[a] == rec['value'][a]:
+                kept += 1
+                continue
+            # moved: with the array's K (the other terms as the fit's) its curve misses the band
+            v = fit.value.copy()
+            v[3] = rec['value'][a]
+            assert curve_miss(fit, v, t_max_of(fit, r.gyro_ac.seg_n)) > CURVE_TOL - DECIMATION_MARGIN
+    assert kept >= 1, kept
+    # the moved values follow each sensor's own measured curve, which is unbiased: their rms over
+    # the 16 sensors estimates K as the array's fit does (the same ~8 % sd on K)
+    rms = np.sqrt(np.mean([s.gyro.random_walk ** 2 for s in cal.sensors], axis=0))
+    np.testing.assert_allclose(rms, k_true, rtol=0.30)
 
 
 def test_predict_from_a_1h_calibration_matches_fusion():

@@ -34,6 +34,7 @@ from virtual_gyro.core.calibration import (
     SensorCalibration,
     check_correlation,
 )
+from virtual_gyro.core.curve_match import CURVE_TOL, CurveMatch, match_curve, t_max_of
 from virtual_gyro.core.ieee952 import TERM_KEYS, parse_terms
 from virtual_gyro.core.series import ImuSeries
 from virtual_gyro.core.tones import Tone, channel_tones
@@ -85,6 +86,8 @@ class CalibrationRun:
     rho_white_sd: np.ndarray
     warnings: list[str] = field(default_factory=list)
     gains: GainStep | None = None      # the relative gains (a recording with motion), else None
+    #: per topic, 'gyro' and 'accel': each axis's match of its values to the measured curve
+    curve: dict[str, dict[str, list[CurveMatch]]] = field(default_factory=dict)
 
 
 class Topic(NamedTuple):
@@ -191,19 +194,22 @@ def assemble_run(results: list[SensorResult], cross: Cross | None, keys: tuple[s
     joint fit of the terms a sensor does not resolve alone, correlations (raw and projected), notes,
     source and extra sections."""
     array_fit = array_level(results, keys)
+    curve = match_curves(results)
     rho = axis_correlations(cross.ac if cross else None, cross.fits if cross else [], len(results))
     corr_rw, corr_wh = _projected(rho)
-    notes = _notes(rho, results, keys, motion=motion)
+    notes = _notes(rho, results, keys, motion=motion) + _curve_notes(results, curve)
     cal = Calibration(sensors=[r.calibration for r in results], gyro_random_walk_correlation=corr_rw,
                       gyro_white_correlation=corr_wh, source=_source(results, source),
                       notes=notes + warnings, extra=_extra(results, rho, keys))
     if array_fit:
         cal.extra['array_fit'] = array_fit
+    cal.extra['fit']['curve_miss'] = {topic: {kind: [float(m.miss) for m in ms] for kind, ms in per.items()}
+                                      for topic, per in curve.items()}
     if gains is not None:
         cal.extra['gain_fit'] = gains.extra()
     return CalibrationRun(calibration=cal, sensors=results, rho_rw=rho.random_walk,
                           rho_rw_sd=rho.random_walk_sd, rho_white=rho.white, rho_white_sd=rho.white_sd,
-                          warnings=warnings, gains=gains)
+                          warnings=warnings, gains=gains, curve=curve)
 
 
 # ---------------------------------------------------------------------------- the steps
@@ -462,6 +468,38 @@ def array_level(results: list[SensorResult], keys: tuple[str, ...]) -> dict:
     return out
 
 
+def match_curves(results: list[SensorResult]) -> dict[str, dict[str, list[CurveMatch]]]:
+    """Every channel's written values moved, within their 95 % intervals, until their curve
+    follows the measured Allan deviation (:func:`virtual_gyro.core.curve_match.match_curve`), after
+    the array-level fit; per topic, the gyro's and the accelerometer's matches."""
+    out: dict[str, dict[str, list[CurveMatch]]] = {}
+    for r in results:
+        t_max = t_max_of(r.gyro_fits[0], r.gyro_ac.seg_n)
+        per = out.setdefault(r.series.topic, {})
+        for kind, terms, fits in (('gyro', r.calibration.gyro, r.gyro_fits),
+                                  ('accel', r.calibration.accel, r.accel_fits)):
+            per[kind] = []
+            for a, fit in enumerate(fits):
+                m = match_curve(fit, np.array([getattr(terms, t)[a] for t in TERMS]), t_max)
+                for k, t in enumerate(TERMS):
+                    getattr(terms, t)[a] = m.value[k]
+                per[kind].append(m)
+    return out
+
+
+def _curve_notes(results: list[SensorResult], curve: dict[str, dict[str, list[CurveMatch]]]) -> list[str]:
+    """A note for each gyro whose measured Allan deviation no five-term curve follows to CURVE_TOL."""
+    notes = []
+    for r in results:
+        ms = curve[r.series.topic]['gyro']
+        bad = [f'{ax} {m.floor:.0%}' for ax, m in zip('xyz', ms, strict=True) if m.floor > CURVE_TOL]
+        if bad:
+            notes.append(f'{r.series.topic}: no IEEE Std 952 curve within the 95 % intervals follows the '
+                         f'measured gyro Allan deviation to {CURVE_TOL:.0%} at tau <= T/10 (least miss: '
+                         f'{", ".join(bad)}): the values follow it that closely')
+    return notes
+
+
 def _body_frame_covariance(results: list[SensorResult], per_sensor: list[SensorAllan], epoch: int,
                            keys: tuple[str, ...], warnings: list[str], echo: bool,
                            progress: Callable[[str], None] | None) -> Cross | None:
@@ -577,6 +615,8 @@ def _extra(results: list[SensorResult], rho: AxisCorrelations, keys: tuple[str, 
         'fit': {'terms': list(keys), 'tau_grid_points': int(len(results[0].gyro_ac.tau)),
                 'model_error': {r.series.topic: [float(f.model_error) for f in r.gyro_fits] for r in results},
                 'method': 'joint weighted least squares on the Allan variance (IEEE Std 952), '
-                          'weights from EDF; values are the best estimates, 95% intervals beside them; '
+                          'weights from EDF; values are the best estimates, moved within their 95% '
+                          'intervals where needed so that their curve follows the measured Allan '
+                          'deviation within 10% at tau <= T/10 (curve_miss: the largest relative miss); '
                           'resolved false (lower bound 0): only the upper bound is significant'},
     }

@@ -138,6 +138,12 @@ def curve_misfit(r) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio
 
 
+def curve_floors(cr) -> np.ndarray:
+    """Per gyro channel, the least miss any five-term curve inside the 95 % intervals achieves
+    (core.curve_match; 0 where one is within the target band)."""
+    return np.array([m.floor for r in cr.sensors for m in cr.curve[r.series.topic]['gyro']])
+
+
 def predicted_bs1(cal, path: Path) -> float:
     """``fuse_bag predict --calibration PATH``'s 1-s bias stability, mean over the axes (°/h)."""
     from virtual_gyro.core.calibration import save_calibration
@@ -175,6 +181,7 @@ def values_simulated(seed: int, work: Path) -> dict:
         cr = calibrate(sim.sensors[:n])
         if n == 16:
             mis = [curve_misfit(r) for r in cr.sensors]
+            row['floor'] = curve_floors(cr)
             row['misfit'] = np.concatenate([m[0] for m in mis])
             row['misfit_fine'] = np.concatenate([m[1] for m in mis])
             ratio = np.concatenate([m[2] for m in mis])
@@ -193,7 +200,7 @@ def values_real(bag: Path) -> dict:
     cr = calibrate(list(read_imu_bag(bag, None, fields=('stamp', 'gyro', 'accel')).values()))
     mis = [curve_misfit(r) for r in cr.sensors]
     ac = cr.sensors[0].gyro_ac
-    return {'bag': bag.name, 'misfit': np.concatenate([m[0] for m in mis]),
+    return {'bag': bag.name, 'misfit': np.concatenate([m[0] for m in mis]), 'floor': curve_floors(cr),
             'misfit_fine': np.concatenate([m[1] for m in mis]),
             't_max': CURVE_FRACTION * max(ac.seg_n) * ac.dt, 'stretches': len(ac.seg_n)}
 
@@ -208,13 +215,16 @@ def _cells(r: dict) -> list[str]:
     where the measured σ resolves 10 %, and the median curve's largest miss."""
     mis, fine = r['misfit'], r['misfit_fine']
     med = f'{100 * r["median_curve"]:.1f} %' if 'median_curve' in r else '-'
-    return [f'{np.sum(mis <= CURVE_TOL)}/{len(mis)} ({100 * mis.max():.0f} %)',
+    over = mis > CURVE_TOL
+    return [f'{np.sum(~over)}/{len(mis)} ({100 * mis.max():.0f} %)',
+            f'{np.sum(over & (r["floor"] > CURVE_TOL))}/{np.sum(over)}',
             f'{np.sum(fine <= CURVE_TOL)}/{len(fine)} ({100 * fine.max():.1f} %)', med]
 
 
 def values_table(rows: list[dict], real: list[dict], command: str) -> str:
     """docs/results/calibration_values.md: the rows of every seed and recording."""
     heads = ['data', 'channels within 10 % at every τ ≤ T/10 (max miss)',
+             'of those beyond: no five-term curve in the 95 % intervals is within 10 %',
              'within 10 % where σ̂ resolves it (max)', 'median curve, max miss',
              'truth in interval_95 N/B/K/R',
              '16 gyros: achieved → predicted °/h', '4 gyros: achieved → predicted °/h']
@@ -229,11 +239,19 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
     ratio = {n: np.array([r[f'bs{n}'][1] / r[f'bs{n}'][0] for r in rows]) for n in (16, 4)}
     note = (f'Simulated: the Table-1 array (16 gyros, 100 Hz, 1 h), calibrated by `calibrate()`; the 4-gyro '
             'column is a separate 1-h calibration of its first 4 gyros. Curve: the Allan deviation of the '
-            'written values (IEEE Std 952 model) against the measured one, per gyro axis, at every τ of the '
-            'grid up to T/10 (T: the longest uniform stretch). One channel\'s measured σ at T/10 has a '
-            'relative sd of 20-26 % over 1 h, so "where σ̂ resolves it" restricts to the τ whose measured σ '
+            'values written to the calibration (IEEE Std 952 model, the tones included) against the '
+            'measured one, per gyro axis, at every τ of the grid up to T/10 (T: the longest uniform '
+            'stretch). The values are the best estimates, moved within their 95 % intervals as little as '
+            'the fit\'s own weights allow until that curve is within 9 % (10 % less 1 % for the phase '
+            'decimation of the measured σ at m ≥ 32) at every τ ≤ T/10 (`virtual_gyro/core/curve_match.py`); '
+            'where no five-term curve inside the intervals is (third column: checked by linear '
+            'programming, channel by channel), they are the Chebyshev fit, the least miss there is. One '
+            'channel\'s measured σ at T/10 has a relative sd of 20-26 % over 1 h, and the sum of the five '
+            'power laws is log-convex in log τ, so a tail that bends down and up again is not followed. '
+            '"Where σ̂ resolves it" restricts to the τ whose measured σ '
             f'has a relative sd ≤ {100 * RESOLVABLE_SE:.1f} % (10 % = 3 sd), and "median curve" is the '
-            'median over the 48 identical channels. Predicted: `fuse_bag predict --calibration CAL`; '
+            'median over the 48 identical channels of the curve against the measured one. Predicted: '
+            '`fuse_bag predict --calibration CAL`; '
             'achieved: the 1-s bias stability of the fusion (default parameters) against the truth, mean '
             'over the axes. '
             f'predicted/achieved over the seeds: 16 gyros {ratio[16].mean():.3f} '
@@ -241,9 +259,8 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
             f'({ratio[4].min():.3f}..{ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
             'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.01-0.3 °/s at 0.3-30 Hz, '
             'different per sensor axis (aliased MEMS drive tones); the calibration finds them (IEEE Std 952 '
-            'Annex C, `gyro.tones`) and the curve holds their Allan variance. The misses over 10 % lie at '
-            'τ ≥ 1 s, where one channel\'s measured σ has a relative sd of 3.4-6.4 % over these few '
-            'stretches. No ADIS16405 recording is here.')
+            'Annex C, `gyro.tones`) and the curve holds their Allan variance. No ADIS16405 recording is '
+            'here.')
     load = os.getloadavg()[0]
     return ('### Calibration values against the measured Allan deviation, and `fuse_bag predict`\n\n'
             + '\n'.join(lines) + f'\n\n{note}\n\n<sub>`{command}`, on {platform.machine()}, '

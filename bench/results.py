@@ -822,24 +822,29 @@ DOC = [
      'common-mode weights a little. With 4 gyros the gain is {table5_gain} (√4 = 2).',
      ['static_table2', 'static_table4', 'static_table5']),
     ('Calibration values and `fuse_bag predict`',
-     'bench/calibration.py values (issue 17): the calibration\'s values are best estimates, so the Allan '
-     'deviation of the values follows the measured one; the terms the data do not resolve keep their '
-     'bound in `interval_95` (`resolved: false`) and the filter runs on that bound '
+     'bench/calibration.py values (issue 17): the Allan deviation of the calibration\'s values follows '
+     'the measured one. The values start as the best estimates of the weighted fit; where its curve misses '
+     'the measured σ by more than 9 % at some τ ≤ T/10 (10 % less 1 % for the phase decimation), they move '
+     'inside their 95 % intervals as little as the fit\'s weights allow until it does '
+     '(`virtual_gyro/core/curve_match.py`); where no five-term curve inside the intervals is within 10 % '
+     '(checked by linear programming), they are the Chebyshev fit. The terms the data do not resolve keep '
+     'their bound in `interval_95` (`resolved: false`) and the filter runs on that bound '
      '([docs/calibration_file.md](calibration_file.md#values-intervals-and-resolved)). `fuse_bag predict` '
      'from a 1-h calibration against the 1-s bias stability fusion then achieves, on several seeds. Before '
      '(main at 0861d64: each unresolved value written as its 95 % bound, the flicker of B at its Allan floor '
      'in the prediction), the curve of the values missed the measured one by a median 68 % (max 126 %) on '
-     'seed 0, '
-     'and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). On the real MIMU4444 '
-     'still stretches the calibration finds the gyros\' tones (IEEE Std 952 Annex C, `gyro.tones`, '
+     'seed 0, and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). With the best '
+     'estimates alone (main at 7e808d9) 27-31 of 48 simulated channels were within 10 % at every τ ≤ T/10 '
+     '(the written ones, after the array-level fit, 14 of 48 on seed 0), and 20 of 24 on each MIMU4444 '
+     'recording; now 43-47 of 48, 24 of 24 on exp1 and 22 of 24 on exp2, and every channel beyond 10 % is '
+     'one no five-term curve inside its intervals follows. On the real MIMU4444 still stretches the '
+     'calibration finds the gyros\' tones (IEEE Std 952 Annex C, `gyro.tones`, '
      '[docs/calibration_file.md](calibration_file.md#tones-gyrotones-optional)) and fits the five terms '
-     'with their Allan curve in the model: 20 of 24 channels within 10 % at every τ ≤ T/10 on each '
-     'recording (median miss 5.4 % on exp1, 5.6 % on exp2; worst 16 % and 31 %, at τ ≥ 1 s where the '
-     'measured σ has a relative sd of 3.4-6.4 %), all 24 within 10 % where the measured σ resolves it; '
-     'without the tones (main at d133cf8) 4 and 3 of 24, worst 142 % and 167 %. The tones\' Welch segment '
-     '(8 s) was chosen on exp1 and checked on exp2. The bar (every channel, every τ ≤ T/10) is not met on '
-     'the real recordings. On the simulations (no tones, none found) the fit\'s model error ε stays 0 on 44 '
-     'of 48 channels and below 2 % on the rest.',
+     'with their Allan curve in the model; without the tones (main at d133cf8) 4 and 3 of 24 were within '
+     '10 %, worst 142 % and 167 %. The bar (every channel, every τ ≤ T/10) is not met: on 1-5 of 48 '
+     'simulated channels and 2 of 24 real ones no five-term curve inside the 95 % intervals meets it. '
+     'Fusion with these calibrations is unchanged on the real recordings (bench/robust_calibration.py: '
+     'fused/plain 0.3329 and 0.3495, 1-s means 0.954 and 0.927).',
      ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '

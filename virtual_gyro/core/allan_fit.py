@@ -172,7 +172,9 @@ def fit_allan(ac: AllanCovariance, channel: int = 0, terms: Sequence[str] | str 
     (:func:`_kernel`). A term whose 95% interval on its squared coefficient reaches 0 is not
     resolved (``supported`` False): its interval is then [0, upper bound], and its value stays the
     best estimate, so that the model curve of the values is the fit (an upper bound as the value
-    would lift the curve above the data wherever that term matters).
+    would lift the curve above the data wherever that term matters). The calibration then moves
+    the values within their intervals until that curve follows the measured one
+    (:mod:`virtual_gyro.core.curve_match`).
 
     ``tones`` (:func:`virtual_gyro.core.tones.channel_tones`): sinusoidal terms whose Allan curve
     enters the model with the amplitudes the periodogram measured (its estimate of a tone's power

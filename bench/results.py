@@ -251,17 +251,23 @@ def section_static(ctx: Ctx) -> None:
         fmt(float(np.median(est[t] / truth[t]))) for t, *_ in units])
     rows.append(['95% interval covers the truth'] + [f'{100 * cover[t]:.0f}%' for t, *_ in units])
     heads = ['gyro (x axis)'] + [f'{k} ({sym})' for _t, k, _u, sym in units]
+    k_fit = cal.extra.get('array_fit', {}).get('random_walk')
+    k_x = k_fit['value'][0] if k_fit else None
+    k_array = fmt(float(from_si(k_x, 'deg_per_h_per_sqrt_h'))) if k_x else '-'
     for t, k, *_ in units:
         if sup[t].any():
             ctx.facts[f'table2_median_{k}'] = float(np.median((est[t] / truth[t])[sup[t]]))
     ctx.table('static_table2', f'Table 2: identified noise terms of 16 gyros, ours against the truth '
               f'({span(dur)} at 100 Hz)', md_table(heads, rows),
               'calibration_node\'s joint weighted IEEE Std 952 fit (`calibrate()`), on the simulated Table-1 '
-              'array; every value is the best estimate, and "(≤ ub)" marks a term the data do not resolve, '
-              'with the upper end of its 95 % interval (`resolved: false`; the filter runs on that bound); '
-              'K is the array-level fit\'s (the 16 gyros\' mean Allan variance), which resolves it. '
-              'The paper\'s own Table 2 is 29% low on B and 31% low on K (issue 3); with 1 h of data K and '
-              'R trade off, so their single values scatter more than N and B.', t_cal)
+              'array; every value is the written one: the best estimate, moved inside its 95 % interval '
+              'where needed so that each gyro\'s curve follows its own measured Allan deviation within 10 % '
+              'at τ ≤ T/10 (`virtual_gyro/core/curve_match.py`), and "(≤ ub)" marks a term the data do not '
+              'resolve, with the upper end of its 95 % interval (`resolved: false`; the filter runs on that '
+              'bound). One gyro\'s measured σ at T/10 wanders 20-26 % in 1 h and K and R trade off, so their '
+              'single values scatter more than N and B; the array-level fit of the 16 gyros\' mean Allan '
+              f'variance resolves K (`extra.array_fit`; {k_array} °/h/√h on the x axis here). '
+              'The paper\'s own Table 2 is 29% low on B and 31% low on K (issue 3).', t_cal)
 
     # Table 4: before/after, 16 gyros, fused with the identified calibration
     t0 = time.perf_counter()

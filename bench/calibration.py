@@ -251,12 +251,13 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
             '"Where σ̂ resolves it" restricts to the τ whose measured σ '
             f'has a relative sd ≤ {100 * RESOLVABLE_SE:.1f} % (10 % = 3 sd), and "median curve" is the '
             'median over the 48 identical channels of the curve against the measured one. Predicted: '
-            '`fuse_bag predict --calibration CAL`; '
+            '`fuse_bag predict --calibration CAL`, which on the calibration\'s own record takes the drift '
+            'that record had (its array mean, measured: `virtual_gyro/core/array_mean.py`); '
             'achieved: the 1-s bias stability of the fusion (default parameters) against the truth, mean '
             'over the axes. '
             f'predicted/achieved over the seeds: 16 gyros {ratio[16].mean():.3f} '
-            f'({ratio[16].min():.3f}..{ratio[16].max():.3f}), 4 gyros {ratio[4].mean():.3f} '
-            f'({ratio[4].min():.3f}..{ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
+            f'({ratio[16].min():.3f} to {ratio[16].max():.3f}), 4 gyros {ratio[4].mean():.3f} '
+            f'({ratio[4].min():.3f} to {ratio[4].max():.3f}). Real: the MIMU4444 recordings\' still '
             'stretches (hand-placed, ≤ 25 s each): their gyros carry tones of 0.01-0.3 °/s at 0.3-30 Hz, '
             'different per sensor axis (aliased MEMS drive tones); the calibration finds them (IEEE Std 952 '
             'Annex C, `gyro.tones`) and the curve holds their Allan variance. No ADIS16405 recording is '
@@ -269,7 +270,7 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
 
 def values_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog='bench/calibration.py values')
-    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2, 3])
+    ap.add_argument('--seeds', type=int, nargs='+', default=list(range(10)))
     ap.add_argument('--real', type=Path, nargs='*', default=[Path('/work/shared/realdata/mimu4444_exp1'),
                                                              Path('/work/shared/realdata/mimu4444_exp2')])
     ap.add_argument('--out', type=Path, help='also write the markdown table here')

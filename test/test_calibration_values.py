@@ -181,11 +181,13 @@ def test_predict_from_a_1h_calibration_matches_fusion():
     """Issue 17's bar: ``fuse_bag predict`` (default parameters) from a 1-h calibration of 4 Table-1
     gyros within 15 % of the 1-s bias stability the fusion then achieves on the same recording.
 
-    The achieved figure is one realization (the 4 ramps' signs and random walks: ~4 % sd); the
-    calibration's K/R split over 1 h adds ~5 % sd and a bias of about +5 % (NNLS keeps them ≥ 0).
-    Measured by bench/calibration.py values on the Table-1 arrays of seeds 0-3: +14.5, +3.7, +8.5,
-    +5.3 % (their first 4 gyros), -0.6, +9.8, +10.5, -0.6 % (16 gyros); the former prediction (bounds
-    as values, the flicker at its Allan floor) was +61 % (4) and +42 % (16) on seed 0."""
+    On its own record the prediction takes the drift the record had (the calibration measures the
+    array mean's: core.array_mean). The drift terms give only its expectation over records: the 4
+    ramps' signs and random walks move the achieved figure by ~10 % between records, and that
+    expectation missed it by up to +24 % on seeds 0-9 of bench/calibration.py values (+61 % before
+    the values were best estimates). With the record's drift: -3.0 to +1.9 % over the 20 arrays of
+    those seeds (4 and 16 gyros), sd ~1.3 %: the filter's fused output against the array mean's.
+    So 6 % (> 4 sd) is checked as well as the bar."""
     from virtual_gyro.core.offline import fuse_all
     from virtual_gyro.tools.calibrate import calibrate
 
@@ -198,5 +200,7 @@ def test_predict_from_a_1h_calibration_matches_fusion():
     pr = predict(cal, p.omega_density(), duration_s=3600.0, tau=[1.0], mode=p.model_mode,
                  fold_bias_instability=p.fold_bias_instability, use_white_correlation=p.use_white_correlation,
                  rate_model=p.rate_model, drive_density=p.drive_range()[0])
+    assert pr.drift_measured
     ratio = float(pr.bias_stability[1.0].mean() / achieved)
     assert abs(ratio - 1) <= 0.15, f'predicted/achieved = {ratio:.3f}'
+    assert abs(ratio - 1) <= 0.06, f'predicted/achieved = {ratio:.3f}'

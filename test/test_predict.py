@@ -97,6 +97,41 @@ def test_predict_cli(exe, tmp_path, four):
     assert r.returncode == 2 and r.stderr.strip() == 'fuse_bag: error: --sensors must be >= 2, got 1'
 
 
+def test_predict_cli_on_the_calibration_record(exe, tmp_path):
+    """A calibration of a static record measures its array mean: predict then defaults to that
+    record's length and takes its measured drift (and says so, with the drift terms' expectation
+    beside it); another record length, or another array size, is the expectation alone."""
+    from virtual_gyro.tools.calibrate import calibrate
+
+    sim = simulate_array(SimulationConfig.from_dict({'duration_s': 300.0, 'sensor_count': 4}), seed=6)
+    cal = calibrate(sim.sensors).calibration
+    path = tmp_path / 'cal.yaml'
+    save_calibration(cal, path)
+
+    def run(*extra):
+        r = subprocess.run([exe('fuse_bag'), 'predict', '--calibration', str(path), *extra],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    out = run()
+    assert 'bias stability (1 s windows, 300 s record):' in out
+    assert "the drift of the calibration's own record" in out
+    p = FusionParams()
+    kw = dict(mode=p.model_mode, fold_bias_instability=p.fold_bias_instability,
+              use_white_correlation=p.use_white_correlation, rate_model=p.rate_model,
+              drive_density=p.drive_range()[0], tau=[1.0])
+    rec = predict(cal, p.omega_density(), duration_s=300.0, **kw)
+    assert rec.drift_measured
+    line = [ln for ln in out.splitlines() if ln.startswith('bias stability (1 s')][0]
+    assert f'{rec.bias_stability[1.0][0] / DEG_H:.4g}' in line
+    for extra in (('--duration', '3600'), ('--sensors', '8')):
+        assert "own record" not in run(*extra)
+    model = predict(cal, p.omega_density(), duration_s=300.0, record_drift=False, **kw)
+    assert not model.drift_measured
+    np.testing.assert_allclose(model.bias_stability[1.0], rec.bias_stability_model[1.0], rtol=1e-12)
+
+
 def test_white_correlation_in_prediction(four):
     """N equal sensors with white correlation ρ: the fused white noise is σ²(1 + (N-1)ρ)/N."""
     _, cal, _, _ = four

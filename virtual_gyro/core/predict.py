@@ -20,6 +20,12 @@ record mean: K_c²·D/6 + R_c²·D²/12 + (B_c²/π)·ln(D/w). The last is the f
 one-sided PSD B²/(π f) (IEEE Std 952) has Var(ȳ_w) − Var(ȳ_D) = (B²/π)·ln(D/w) exactly (Frullani's
 integral of sinc²), several times its Allan floor (2 ln2/π)·B² for D/w = 3600.
 
+On the calibration's own record (the same sensors and record length, a static record whose
+array mean the calibration measured: :mod:`virtual_gyro.core.array_mean`) the drift about the record
+mean is the one that record had, not its expectation: over an hour the ramps' signs and the random
+walks' excursions move it by tens of percent between records, and fusion on the record achieves the
+realized value. ``bias_stability_model`` keeps the expectation.
+
 The filter runs on :func:`~virtual_gyro.core.calibration.conservative_calibration` (unresolved terms
 at their 95 % bound, as the engine does); the sensors' noise it filters is the calibration's best
 estimates. The prediction takes the filter's gain from the first and the noise from the second.
@@ -33,11 +39,12 @@ first moment T·Σ k g_k is the lag behind a ramp (ramp error = angular accelera
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
 
+from virtual_gyro.core import array_mean
 from virtual_gyro.core.calibration import (
     Calibration,
     SensorCalibration,
@@ -66,6 +73,10 @@ class Prediction:
     white_density: np.ndarray       # (3,) rad/s/√Hz: the fused N at long τ (DC gain)
     drift: dict[str, np.ndarray]    # common-mode B_c, K_c, R_c
     omega_stddev: np.ndarray        # (3,) rad/s: steady-state posterior σ of ν
+    #: the bias stability the drift terms give in expectation over records; ``bias_stability`` is
+    #: the same with the calibration record's measured common-mode drift where ``drift_measured``
+    bias_stability_model: dict[float, np.ndarray] = field(default_factory=dict)
+    drift_measured: bool = False
 
 
 def array_calibration(cal: Calibration, n: int | None) -> Calibration:
@@ -156,9 +167,10 @@ def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
             tau: np.ndarray | None = None, duration_s: float = 3600.0, use_white_correlation: bool = True,
-            pool: bool = True, **model_kw) -> Prediction:
+            pool: bool = True, record_drift: bool = True, **model_kw) -> Prediction:
     """Expected Allan deviation, bias stability, bandwidth and lag of the virtual gyro (``pool``:
-    the noise terms pooled as the filter pools them, FusionParams.pool_noise_estimates)."""
+    the noise terms pooled as the filter pools them, FusionParams.pool_noise_estimates;
+    ``record_drift``: the calibration record's measured drift where the prediction is for it)."""
     best = pool_noise_estimates(cal) if pool else cal
     arr = array_calibration(best, n_sensors)                       # the sensors' noise
     arr_f = array_calibration(conservative_calibration(best), n_sensors)   # the filter's model
@@ -192,14 +204,18 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     av_d = FLICKER * drift['bias_instability'] ** 2 + drift['random_walk'] ** 2 * t / 3 \
         + drift['rate_ramp'] ** 2 * t ** 2 / 2
     # bias stability: std of w-averages = Var(ȳ_m) (white) + drift about the record mean
-    bs = {}
+    am = array_mean.from_extra(cal.extra)
+    record = record_drift and am is not None and array_mean.same_record(am, arr.n, duration_s)
+    bs, bs_model = {}, {}
     for w in (0.01, 1.0):
         mw = max(1.0, round(w / T))
         D, _ = _sums(np.array([[mw]]), lam[None, :])
-        var_w = np.real(D @ a)[0] / mw ** 2
+        var_w = np.maximum(np.real(D @ a)[0] / mw ** 2, 0.0)
         var_d = (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
                  + drift['bias_instability'] ** 2 / math.pi * math.log(max(duration_s / (mw * T), 1.0)))
-        bs[w] = np.sqrt(np.maximum(var_w, 0) + var_d)
+        bs_model[w] = np.sqrt(var_w + var_d)
+        realized = am.drift_variance(w) if record else None
+        bs[w] = bs_model[w] if realized is None else np.sqrt(var_w + realized)
     # transfer from the true rate: G(z) = C (I - F z⁻¹)⁻¹ K H_ω
     Hw = H[:, om]
     KHw = Vinv @ K @ Hw                         # modal input (d, 3)
@@ -224,4 +240,5 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     return Prediction(n_sensors=arr.n, rate_hz=1.0 / T, omega_noise_density=omega_noise_density, tau=tau,
                       adev=np.sqrt(av_w + av_d), adev_white=np.sqrt(av_w), bias_stability=bs,
                       duration_s=duration_s, bandwidth_hz=bw, lag_s=lag, white_density=np.sqrt(Nc2),
-                      drift=drift, omega_stddev=np.sqrt(np.diag(Pp[om, om])))
+                      drift=drift, omega_stddev=np.sqrt(np.diag(Pp[om, om])), bias_stability_model=bs_model,
+                      drift_measured=record)

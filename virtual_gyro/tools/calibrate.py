@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from virtual_gyro.core import allan, mounting, stillness, timing
+from virtual_gyro.core import allan, array_mean, mounting, stillness, timing
 from virtual_gyro.core.allan_fit import (
     AllanFit,
     AxisCorrelations,
@@ -27,6 +27,7 @@ from virtual_gyro.core.allan_fit import (
     fit_allan,
     nearest_correlation,
 )
+from virtual_gyro.core.array_mean import ArrayMean
 from virtual_gyro.core.calibration import (
     TERMS,
     Calibration,
@@ -174,7 +175,8 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         if sub is not None:
             return sub
 
-    if shares_grid(usable, moving):
+    shared = shares_grid(usable, moving)
+    if shared:
         per_sensor, cross = _allan_shared(usable, keys, progress)
     else:
         per_sensor, cross = _allan_each(usable, keys, progress), None
@@ -183,8 +185,19 @@ def calibrate(series: Sequence[ImuSeries], *, terms: str | Sequence[str] | None 
         _set_gains(results, gains)
     if cross is None and n > 1:
         cross = _body_frame_covariance(results, per_sensor, epoch, keys, warnings, echo, progress)
-    return assemble_run(results, cross, keys, source, warnings, motion=moving and _mounts is None,
-                        gains=gains)
+    run = assemble_run(results, cross, keys, source, warnings, motion=moving and _mounts is None,
+                       gains=gains)
+    r0 = usable[0].timing
+    if shared and _mounts is None and len(r0.segments) == 1:   # one static record on one clock
+        segs = [timing.uniform_segments(r0, u.series.gyro)[0] for u in usable]
+        record_array_mean(run, array_mean.measure(segs, r0.dt_s, BS_WINDOWS_S, cross.ac))
+    return run
+
+
+def record_array_mean(run: CalibrationRun, am: ArrayMean) -> None:
+    """The static record's array mean (:mod:`virtual_gyro.core.array_mean`) into the document:
+    the drift ``fuse_bag predict`` takes for this array over this record."""
+    run.calibration.extra[array_mean.KEY] = am.as_dict()
 
 
 def assemble_run(results: list[SensorResult], cross: Cross | None, keys: tuple[str, ...],

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from virtual_gyro.core import allan, timing
+from virtual_gyro.core import allan, array_mean, timing
 from virtual_gyro.core.allan_stream import AllanAccumulator
 from virtual_gyro.core.ieee952 import parse_terms
 from virtual_gyro.core.series import ImuSeries
@@ -47,6 +47,7 @@ from virtual_gyro.tools.calibrate import (
     assemble_run,
     fit_channels,
     mountings,
+    record_array_mean,
     sensor_result,
     shares_grid,
     split_joint,
@@ -179,18 +180,28 @@ def _joint_rows(sums: list[_TopicSums]) -> np.ndarray | None:
 
 class _GyroSpectra:
     """The gyros' Welch accumulator (:mod:`virtual_gyro.core.tones`), made at the first rows
-    with the first piece's sample period; its period is set to the fitted one at the end."""
+    with the first piece's sample period; its period is set to the fitted one at the end. Beside
+    it, the window means of the gyros' equal-weight mean (:mod:`virtual_gyro.core.array_mean`),
+    with the first topic's windows."""
 
     def __init__(self, sums: list[_TopicSums]) -> None:
         self.sums = sums
         self.acc: WelchAccumulator | None = None
+        self.mean_windows: dict[float, WindowMeans] = {}
 
     def add(self, rows: np.ndarray, inner: Callable[[np.ndarray], None]) -> None:
         inner(rows)
+        n = len(self.sums)
         if self.acc is None:
             st = self.sums[0].stamps[:min(self.sums[0].n, 1 << 16)]
-            self.acc = WelchAccumulator(3 * len(self.sums), float(np.median(np.diff(st))) * 1e-9)
-        self.acc.add(rows[:, :3 * len(self.sums)])
+            self.acc = WelchAccumulator(3 * n, float(np.median(np.diff(st))) * 1e-9)
+        self.acc.add(rows[:, :3 * n])
+        mean = rows[:, :3 * n].reshape(len(rows), n, 3).mean(axis=1)
+        if not self.mean_windows:
+            off = mean.mean(axis=0)
+            self.mean_windows = {w: WindowMeans(wm.k, off) for w, wm in self.sums[0].windows.items()}
+        for wm in self.mean_windows.values():
+            wm.add(mean)
 
     def tones(self, dt: float) -> list:
         if self.acc is None:
@@ -303,5 +314,11 @@ def _results(sums: list[_TopicSums], full: list[Topic], reps: list[timing.Timing
         bs = {w: wm.std() for w, wm in t.windows.items()}
         results.append(sensor_result(u.series, u.timing, per_sensor[i], mounts[i], means, bs))
     cross = Cross(jac, jfits) if n > 1 else None
-    return assemble_run(results, cross, keys, source, warnings, motion=False)
+    run = assemble_run(results, cross, keys, source, warnings, motion=False)
+    if n > 1:
+        nd, q = array_mean.white_terms(jac, n)
+        bs = {w: wm.std() for w, wm in spectra.mean_windows.items()}
+        record_array_mean(run, array_mean.ArrayMean(n=n, duration_s=sums[0].n * reps[0].dt_s,
+                                                    bias_stability=bs, noise_density=nd, quantization=q))
+    return run
 

@@ -9,12 +9,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from virtual_gyro.core import array_mean
 from virtual_gyro.core.calibration import Calibration, load_calibration
 from virtual_gyro.core.fusion_params import FusionParams
 from virtual_gyro.core.predict import predict
 from virtual_gyro.core.units import from_si
 from virtual_gyro.errors import UserError
 from virtual_gyro.tools.fuse_bag import PROG, load_params
+
+#: the record length of the bias stability without one from the calibration (s)
+DEFAULT_DURATION_S = 3600.0
 
 
 def build_predict_parser() -> argparse.ArgumentParser:
@@ -28,8 +32,9 @@ def build_predict_parser() -> argparse.ArgumentParser:
     ap.add_argument('--omega-noise-density', type=float, metavar='Q',
                     help='ω process noise, rad/s^2/sqrt(Hz) (default: --params, else 0.1)')
     ap.add_argument('--params', metavar='FUSION.yaml', help='fusion parameters')
-    ap.add_argument('--duration', type=float, default=3600.0, metavar='S',
-                    help='record length for the bias stability (default 3600 s)')
+    ap.add_argument('--duration', type=float, metavar='S',
+                    help='record length for the bias stability (default: the calibration record\'s '
+                         'where it measured its array mean, else 3600 s)')
     ap.add_argument('--target-deg-per-h', type=float, metavar='X',
                     help='also find the smallest array (2..128 sensors like the calibration\'s) whose '
                          'predicted 1-s bias stability is <= X °/h on every axis')
@@ -48,6 +53,9 @@ def predict_main(argv: Sequence[str]) -> int:
         raise UserError(f'--omega-noise-density must be > 0, got {q:g}')
     if args.sensors is not None and args.sensors < 2:
         raise UserError(f'--sensors must be >= 2, got {args.sensors}')
+    am = array_mean.from_extra(cal.extra)
+    if args.duration is None:
+        args.duration = am.duration_s if am is not None else DEFAULT_DURATION_S
     if not args.duration > 0:
         raise UserError(f'--duration must be > 0, got {args.duration:g}')
     pr = predict(cal, q, args.sensors, duration_s=args.duration, mode=params.model_mode,
@@ -65,6 +73,10 @@ def predict_main(argv: Sequence[str]) -> int:
         b = dh(v)
         print(f'bias stability ({w:g} s windows, {pr.duration_s:g} s record): '
               f'{b[0]:.4g} / {b[1]:.4g} / {b[2]:.4g} °/h')
+    if pr.drift_measured:
+        b = dh(pr.bias_stability_model[1.0])
+        print(f'  (the drift of the calibration\'s own record, its array mean measured; expected over '
+              f'records from the drift terms: {b[0]:.4g} / {b[1]:.4g} / {b[2]:.4g} °/h at 1 s)')
     nd = np.asarray(from_si(pr.white_density, 'deg_per_sqrt_h'))
     kc = np.asarray(from_si(pr.drift['random_walk'], 'deg_per_h_per_sqrt_h'))
     print(f'fused N = {nd.mean():.4g} °/√h, common-mode K_c = {kc.mean():.4g} °/h/√h, '
@@ -84,8 +96,9 @@ def predict_main(argv: Sequence[str]) -> int:
 def _smallest_array(cal: Calibration, q: float, args: argparse.Namespace, params: FusionParams,
                     drive: float) -> None:
     """The smallest array (2..128) whose predicted 1-s bias stability is ≤ the target on every axis:
-    doubling, then bisection (the bias stability falls with N)."""
-    kw = dict(duration_s=args.duration, mode=params.model_mode,
+    doubling, then bisection (the bias stability falls with N). A plan for new records: the drift
+    terms' expectation throughout, not the calibration record's measured drift."""
+    kw = dict(duration_s=args.duration, record_drift=False, mode=params.model_mode,
               fold_bias_instability=params.fold_bias_instability,
               use_white_correlation=params.use_white_correlation, rate_model=params.rate_model,
               drive_density=drive, tau=[1.0])

@@ -138,6 +138,27 @@ def curve_misfit(r) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.abs(ratio).max(axis=1), fine.max(axis=1), ratio
 
 
+def octave_misfit(sim, cr) -> np.ndarray:
+    """Per gyro channel, the written values' curve against allantools' overlapping ADEV at the
+    octave τ ≤ T/10 (every overlapping difference): the bar measured by another tool."""
+    import allantools
+
+    from virtual_gyro.core.calibration import TERMS
+    from virtual_gyro.core.ieee952 import basis
+
+    out = []
+    for s, r in zip(sim.sensors, cr.sensors, strict=True):
+        dt = r.gyro_ac.dt
+        t_max = CURVE_FRACTION * len(s.gyro) * dt
+        for a, f in enumerate(r.gyro_fits):
+            taus, ad, _, _ = allantools.oadev(s.gyro[:, a], rate=1.0 / dt, data_type='freq', taus='octave')
+            keep = taus <= t_max * (1 + 1e-9)
+            v = np.array([getattr(r.calibration.gyro, t)[a] for t in TERMS])
+            model = np.sqrt(basis(taus[keep]) @ v**2 + f.tone_avar(taus[keep]))
+            out.append(float(np.abs(model / ad[keep] - 1).max()))
+    return np.array(out)
+
+
 def curve_floors(cr) -> np.ndarray:
     """Per gyro channel, the least miss any five-term curve inside the 95 % intervals achieves
     (core.curve_match; 0 where one is within the target band)."""
@@ -182,6 +203,7 @@ def values_simulated(seed: int, work: Path) -> dict:
         if n == 16:
             mis = [curve_misfit(r) for r in cr.sensors]
             row['floor'] = curve_floors(cr)
+            row['octave'] = octave_misfit(sim, cr)
             row['misfit'] = np.concatenate([m[0] for m in mis])
             row['misfit_fine'] = np.concatenate([m[1] for m in mis])
             ratio = np.concatenate([m[2] for m in mis])
@@ -216,7 +238,10 @@ def _cells(r: dict) -> list[str]:
     mis, fine = r['misfit'], r['misfit_fine']
     med = f'{100 * r["median_curve"]:.1f} %' if 'median_curve' in r else '-'
     over = mis > CURVE_TOL
-    return [f'{np.sum(~over)}/{len(mis)} ({100 * mis.max():.0f} %)',
+    octave = r.get('octave')
+    oct_cell = ('-' if octave is None
+                else f'{np.sum(octave <= CURVE_TOL)}/{len(octave)} ({100 * octave.max():.0f} %)')
+    return [f'{np.sum(~over)}/{len(mis)} ({100 * mis.max():.0f} %)', oct_cell,
             f'{np.sum(over & (r["floor"] > CURVE_TOL))}/{np.sum(over)}',
             f'{np.sum(fine <= CURVE_TOL)}/{len(fine)} ({100 * fine.max():.1f} %)', med]
 
@@ -224,6 +249,7 @@ def _cells(r: dict) -> list[str]:
 def values_table(rows: list[dict], real: list[dict], command: str) -> str:
     """docs/results/calibration_values.md: the rows of every seed and recording."""
     heads = ['data', 'channels within 10 % at every τ ≤ T/10 (max miss)',
+             'the same against allantools\' octave oadev',
              'of those beyond: no five-term curve in the 95 % intervals is within 10 %',
              'within 10 % where σ̂ resolves it (max)', 'median curve, max miss',
              'truth in interval_95 N/B/K/R',
@@ -241,10 +267,13 @@ def values_table(rows: list[dict], real: list[dict], command: str) -> str:
             'column is a separate 1-h calibration of its first 4 gyros. Curve: the Allan deviation of the '
             'values written to the calibration (IEEE Std 952 model, the tones included) against the '
             'measured one, per gyro axis, at every τ of the grid up to T/10 (T: the longest uniform '
-            'stretch). The values are the best estimates, moved within their 95 % intervals as little as '
+            'stretch), and the same against allantools\' overlapping ADEV of the sensor\'s samples at the '
+            'octave τ (another tool, every overlapping difference). The values are the best estimates, '
+            'moved within their 95 % intervals as little as '
             'the fit\'s own weights allow until that curve is within 9 % (10 % less 1 % for the phase '
-            'decimation of the measured σ at m ≥ 32) at every τ ≤ T/10 (`virtual_gyro/core/curve_match.py`); '
-            'where no five-term curve inside the intervals is (third column: checked by linear '
+            'decimation of the measured σ at m ≥ 32) at every τ of the grid up to T/10 '
+            '(`virtual_gyro/core/curve_match.py`; the grid holds every octave τ); '
+            'where no five-term curve inside the intervals is (fourth column: checked by linear '
             'programming, channel by channel), they are the Chebyshev fit, the least miss there is. One '
             'channel\'s measured σ at T/10 has a relative sd of 20-26 % over 1 h, and the sum of the five '
             'power laws is log-convex in log τ, so a tail that bends down and up again is not followed. '
@@ -287,6 +316,7 @@ def values_main(argv: list[str]) -> int:
                   f'where the measured sigma has sd <= {100 * RESOLVABLE_SE:.1f} %: '
                   f'{_pct(r["misfit_fine"])}; '
                   f'median over the 48 channels within {100 * r["median_curve"]:.1f} % at every tau')
+            print(f'seed {seed}: the same against allantools octave oadev: {_pct(r["octave"])}')
             print(f'seed {seed}: truth inside interval_95: {cov}')
             for n in (16, 4):
                 a, p = r[f'bs{n}']

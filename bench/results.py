@@ -847,15 +847,16 @@ DOC = [
      'seed 0, and the prediction was 11.2 and 22.4 °/h for 16 and 4 gyros (+42 %, +61 %). With the best '
      'estimates alone (main at 7e808d9) 27-31 of 48 simulated channels were within 10 % at every τ ≤ T/10 '
      '(the written ones, after the array-level fit, 14 of 48 on seed 0), and 20 of 24 on each MIMU4444 '
-     'recording; now 43-47 of 48, 24 of 24 on exp1 and 22 of 24 on exp2, and every channel beyond 10 % is '
+     'recording; now 42-47 of 48 over ten seeds (41-47 measured by allantools at its octave τ, which the '
+     'τ grid now holds), 24 of 24 on exp1 and 22 of 24 on exp2, and every channel beyond 10 % is '
      'one no five-term curve inside its intervals follows. On the real MIMU4444 still stretches the '
      'calibration finds the gyros\' tones (IEEE Std 952 Annex C, `gyro.tones`, '
      '[docs/calibration_file.md](calibration_file.md#tones-gyrotones-optional)) and fits the five terms '
      'with their Allan curve in the model; without the tones (main at d133cf8) 4 and 3 of 24 were within '
-     '10 %, worst 142 % and 167 %. The bar (every channel, every τ ≤ T/10) is not met: on 1-5 of 48 '
+     '10 %, worst 142 % and 167 %. The bar (every channel, every τ ≤ T/10) is not met: on 1-6 of 48 '
      'simulated channels and 2 of 24 real ones no five-term curve inside the 95 % intervals meets it. '
      'Fusion with these calibrations is unchanged on the real recordings (bench/robust_calibration.py: '
-     'fused/plain 0.3329 and 0.3495, 1-s means 0.954 and 0.927).',
+     'fused/plain 0.3338 and 0.3491, 1-s means 0.956 and 0.919; before, 0.3330 and 0.3497, 0.954 and 0.927).',
      ['calibration_values']),
     ('Methods on the same scenarios',
      'Every method gets the same calibration and the same samples (bench/methods.py). On the static array of '

@@ -110,18 +110,7 @@ def table1_run():
     from virtual_gyro.tools.calibrate import calibrate
 
     sim = simulator.simulate_array(simulator.SimulationConfig(), seed=0)
-    return calibrate(sim.sensors)
-
-
-def _written_ratio(r) -> np.ndarray:
-    """(3, T') σ of the written values over the measured σ, minus 1, at τ ≤ T/10."""
-    t_max = t_max_of(r.gyro_fits[0], r.gyro_ac.seg_n)
-    out = []
-    for a, f in enumerate(r.gyro_fits):
-        sel = f.tau <= t_max
-        v = np.array([getattr(r.calibration.gyro, t)[a] for t in TERMS])
-        out.append(np.sqrt((basis(f.tau[sel]) @ v**2 + f.tone_avar(f.tau[sel])) / f.avar[sel]) - 1)
-    return np.array(out)
+    return sim, calibrate(sim.sensors)
 
 
 def _check_curves(run, min_within: int) -> None:
@@ -130,7 +119,10 @@ def _check_curves(run, min_within: int) -> None:
     least ``min_within`` channels within 10 % at every τ ≤ T/10."""
     misses = []
     for r in run.sensors:
-        miss = np.abs(_written_ratio(r)).max(axis=1)
+        t_max = t_max_of(r.gyro_fits[0], r.gyro_ac.seg_n)
+        values = np.array([getattr(r.calibration.gyro, t) for t in TERMS]).T
+        # the miss over the band's τ, as the document records it
+        miss = np.array([curve_miss(f, v, t_max) for f, v in zip(r.gyro_fits, values, strict=True)])
         recorded = run.calibration.extra['fit']['curve_miss'][r.series.topic]['gyro']
         np.testing.assert_allclose(miss, recorded, rtol=1e-9, atol=1e-12)
         for term in TERMS:
@@ -154,7 +146,31 @@ def test_table1_calibration_curves_follow_the_measured_allan_deviation(table1_ru
     and 1, the floor by LP) the values follow it as closely as the box allows. So: ≥ 38 of 48
     channels within 10 % at every τ ≤ T/10 (p ≈ 0.9, binomial sd ≈ 2 channels: 43 - 2.5 sd), and
     every channel within 10 % wherever its measured σ resolves 10 % (relative sd ≤ 3.3 %)."""
-    _check_curves(table1_run, min_within=38)
+    sim, run = table1_run
+    _check_curves(run, min_within=38)
+
+
+def test_table1_curves_measured_by_allantools(table1_run):
+    """The same bar measured by another tool: allantools' overlapping ADEV of each gyro's samples
+    (every overlapping difference) at its octave τ ≤ T/10, against the written values' curve. The
+    calibration's τ grid holds every octave τ, so the two agree but for the phase decimation
+    (≤ 1 %): measured 43, 45 and 46 of 48 on seeds 0, 1 and 4 (33, 34 and 40 before the grid held
+    them: the octave τ 328 s lay between its 287 and 369 s); ≥ 38 as above."""
+    import allantools
+
+    sim, run = table1_run
+    within, worst = 0, (0.0, '')
+    for s, r in zip(sim.sensors, run.sensors, strict=True):
+        t_max = 0.1 * len(s.gyro) * DT
+        for a, f in enumerate(r.gyro_fits):
+            taus, ad, _, _ = allantools.oadev(s.gyro[:, a], rate=1 / DT, data_type='freq', taus='octave')
+            keep = taus <= t_max
+            v = np.array([getattr(r.calibration.gyro, t)[a] for t in TERMS])
+            model = np.sqrt(basis(taus[keep]) @ v**2 + f.tone_avar(taus[keep]))
+            miss = float(np.abs(model / ad[keep] - 1).max())
+            within += miss <= CURVE_TOL
+            worst = max(worst, (miss, f'{s.topic} axis {a}'))
+    assert within >= 38, f'{within}/48 within 10 % (worst {worst[0]:.3f} on {worst[1]})'
 
 
 def test_table1_median_curve_of_the_values_is_unbiased(table1_run):
@@ -165,7 +181,7 @@ def test_table1_median_curve_of_the_values_is_unbiased(table1_run):
     truth = np.array([g.quantization[0], g.noise_density[0], g.bias_instability[0], g.random_walk[0],
                       g.rate_ramp[0]])
     ratios = []
-    for r in table1_run.sensors:
+    for r in table1_run[1].sensors:
         f = r.gyro_fits[0]
         tau = f.tau[f.tau <= t_max_of(f, r.gyro_ac.seg_n)]
         true_curve = basis(tau) @ truth**2

@@ -46,15 +46,17 @@ def phase_stride(m: int) -> int:
 
 def cluster_sizes(n: int, per_decade: int = 10, max_fraction: float = 0.25) -> np.ndarray:
     """Cluster sizes m = 1 … max_fraction·n: every integer up to 10, then log-spaced with
-    ``per_decade`` points a decade. Large m are rounded to a multiple of their decimation stride
-    (≤ 1/32 relative change)."""
+    ``per_decade`` points a decade, and every power of two (the octave grid of most Allan tools:
+    the calibration's curve is held at the τ others measure it at). Large m are rounded to a
+    multiple of their decimation stride (≤ 1/32 relative change; a power of two stays itself)."""
     m_max = int(max_fraction * n)
     if m_max < 1:
         return np.zeros(0, dtype=np.int64)
     dense = np.arange(1, min(m_max, 10) + 1)
     if m_max > 10:
         k = int(math.ceil(per_decade * math.log10(m_max / 10.0))) + 1
-        dense = np.concatenate([dense, np.round(np.logspace(1.0, math.log10(m_max), k))])
+        octave = 2.0 ** np.arange(4, int(math.log2(m_max)) + 1)
+        dense = np.concatenate([dense, np.round(np.logspace(1.0, math.log10(m_max), k)), octave])
     out = set()
     for m in np.unique(dense.astype(np.int64)):
         s = _stride(int(m))

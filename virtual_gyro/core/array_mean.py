@@ -1,7 +1,8 @@
 """The recording's array mean: the drift the array's common mode had on the calibration record.
 
-On a static record the true rate is constant, so the equal-weight body-frame mean of the gyros
-shows the array's common-mode error itself. Its bias stability (the paper's: the std of
+On a static record the true rate is constant, so the equal-weight mean of the gyros (in their
+frames as calibrated: a static record gives no mounting, the rotations are identity) shows the
+array's common-mode error itself. Its bias stability (the paper's: the std of
 w-averages about the record mean) less its white part (Var ȳ_w = N²/w + 2Q²/w² for angle random
 walk N and quantization Q, IEEE Std 952) is the common-mode drift this record realized: the
 random walks' and ramps' weighted sum with the signs and chance correlations they happened to
@@ -29,7 +30,7 @@ SAME_RECORD = 0.01
 
 @dataclass(frozen=True)
 class ArrayMean:
-    """The equal-weight body-frame mean of ``n`` gyros over one uniform record of ``duration_s``:
+    """The equal-weight mean of ``n`` gyros over one uniform static record of ``duration_s``:
     its bias stability per window (s → (3,) rad/s) and its white terms N (rad/s/√Hz) and Q (rad)."""
 
     n: int
@@ -54,7 +55,7 @@ class ArrayMean:
                                for w, v in self.bias_stability.items()},
             'noise_density_deg_per_sqrt_h': from_si(self.noise_density, 'deg_per_sqrt_h').tolist(),
             'quantization_deg': from_si(self.quantization, 'deg').tolist(),
-            'note': 'the equal-weight body-frame mean of the gyros over this record: its measured bias '
+            'note': 'the equal-weight mean of the gyros over this static record: its measured bias '
                     'stability is the common-mode drift the record had (fuse_bag predict uses it for '
                     'this array and record length)',
         }

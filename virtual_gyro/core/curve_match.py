@@ -33,9 +33,9 @@ _NEGLIGIBLE = 1e-9
 
 
 class CurveMatch(NamedTuple):
-    """``value`` (5,) the written values; ``miss`` their curve's largest relative miss at
-    τ ≤ t_max; ``floor`` the least such miss of any five-term curve in the fit's 95 % box (0 when
-    the target band is reachable)."""
+    """``value`` (5,) the written values; ``miss`` their curve's largest relative miss over the
+    band's τ (:func:`curve_miss`); ``floor`` the least such miss of any five-term curve in the
+    fit's 95 % box (0 when the target band is reachable)."""
 
     value: np.ndarray
     miss: float
@@ -43,8 +43,8 @@ class CurveMatch(NamedTuple):
 
 
 class _Band(NamedTuple):
-    """The curve rows at τ ≤ t_max, scaled: ``rows @ x`` is σ²_model/σ̂² minus the tones' share
-    ``tone``; x = c/scale within [lo, hi]."""
+    """The curve rows at the band's τ (:func:`_span`), scaled: ``rows @ x`` is σ²_model/σ̂²
+    minus the tones' share ``tone``; x = c/scale within [lo, hi]."""
 
     rows: np.ndarray
     tone: np.ndarray
@@ -59,7 +59,8 @@ def t_max_of(fit: AllanFit, seg_n: tuple[int, ...]) -> float:
 
 
 def _span(fit: AllanFit, t_max: float) -> np.ndarray:
-    """The τ ≤ t_max whose measured σ² is positive and finite."""
+    """The τ ≤ t_max whose measured σ² is positive and finite (the grid holds every octave τ,
+    :func:`virtual_gyro.core.allan.cluster_sizes`)."""
     return (fit.tau <= t_max) & np.isfinite(fit.avar) & (fit.avar > 0)
 
 
@@ -72,8 +73,8 @@ def curve_miss(fit: AllanFit, value: np.ndarray, t_max: float) -> float:
 
 def match_curve(fit: AllanFit, value: np.ndarray, t_max: float, tol: float = CURVE_TOL) -> CurveMatch:
     """The values nearest to ``value`` (the fit's, or the array's where it took them) whose curve
-    follows the measured σ within ``tol − DECIMATION_MARGIN`` at every τ ≤ t_max, inside the fit's
-    95 % box; ``value`` itself when it already does."""
+    follows the measured σ within ``tol − DECIMATION_MARGIN`` at every τ ≤ t_max, inside the
+    fit's 95 % box; ``value`` itself when it already does."""
     target = tol - DECIMATION_MARGIN
     value = np.asarray(value, dtype=float)
     if not np.any(_span(fit, t_max)) or curve_miss(fit, value, t_max) <= target:

@@ -24,7 +24,10 @@ On the calibration's own record (the same sensors and record length, a static re
 array mean the calibration measured: :mod:`virtual_gyro.core.array_mean`) the drift about the record
 mean is the one that record had, not its expectation: over an hour the ramps' signs and the random
 walks' excursions move it by tens of percent between records, and fusion on the record achieves the
-realized value. ``bias_stability_model`` keeps the expectation.
+realized value. The record's drift is that of the equal-weight mean; the filter weights by W, so
+it is scaled by the ratio of the drift the two weightings give in expectation (1 for identical
+sensors; on an unequal 4-gyro array it took the miss from −21..−6 % to −14..+8 %, 3 seeds).
+``bias_stability_model`` keeps the expectation.
 
 The filter runs on :func:`~virtual_gyro.core.calibration.conservative_calibration` (unresolved terms
 at their 95 % bound, as the engine does); the sensors' noise it filters is the calibration's best
@@ -165,6 +168,13 @@ def _avar_white(m: np.ndarray, lam: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.real((D - X) @ a) / m ** 2
 
 
+def _drift_about_mean(drift: dict[str, np.ndarray], duration_s: float, window_s: float) -> np.ndarray:
+    """(3,) the drift's variance of w-averages about the record mean: K_c²·D/6 + R_c²·D²/12 +
+    (B_c²/π)·ln(D/w)."""
+    return (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
+            + drift['bias_instability'] ** 2 / math.pi * math.log(max(duration_s / window_s, 1.0)))
+
+
 def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int | None = None,
             tau: np.ndarray | None = None, duration_s: float = 3600.0, use_white_correlation: bool = True,
             pool: bool = True, record_drift: bool = True, **model_kw) -> Prediction:
@@ -206,15 +216,21 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     # bias stability: std of w-averages = Var(ȳ_m) (white) + drift about the record mean
     am = array_mean.from_extra(cal.extra)
     record = record_drift and am is not None and array_mean.same_record(am, arr.n, duration_s)
+    # the record's drift is the equal-weight mean's; the filter weights by W: scaled by the ratio
+    # of the two weightings' expected drift (1 for identical sensors)
+    equal = replace(model, W=np.tile(np.eye(3), arr.n) / arr.n)
+    drift_eq = common_mode_drift(arr, equal) if record else drift
     bs, bs_model = {}, {}
     for w in (0.01, 1.0):
         mw = max(1.0, round(w / T))
         D, _ = _sums(np.array([[mw]]), lam[None, :])
         var_w = np.maximum(np.real(D @ a)[0] / mw ** 2, 0.0)
-        var_d = (drift['random_walk'] ** 2 * duration_s / 6 + drift['rate_ramp'] ** 2 * duration_s ** 2 / 12
-                 + drift['bias_instability'] ** 2 / math.pi * math.log(max(duration_s / (mw * T), 1.0)))
+        var_d = _drift_about_mean(drift, duration_s, mw * T)
         bs_model[w] = np.sqrt(var_w + var_d)
         realized = am.drift_variance(w) if record else None
+        if realized is not None:
+            var_eq = _drift_about_mean(drift_eq, duration_s, mw * T)
+            realized = realized * np.where(var_eq > 0, var_d / np.where(var_eq > 0, var_eq, 1.0), 1.0)
         bs[w] = bs_model[w] if realized is None else np.sqrt(var_w + realized)
     # transfer from the true rate: G(z) = C (I - F z⁻¹)⁻¹ K H_ω
     Hw = H[:, om]

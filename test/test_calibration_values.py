@@ -185,7 +185,7 @@ def test_predict_from_a_1h_calibration_matches_fusion():
     array mean's: core.array_mean). The drift terms give only its expectation over records: the 4
     ramps' signs and random walks move the achieved figure by ~10 % between records, and that
     expectation missed it by up to +24 % on seeds 0-9 of bench/calibration.py values (+61 % before
-    the values were best estimates). With the record's drift: -3.1 to +2.0 % over the 20 arrays of
+    the values were best estimates). With the record's drift: -3.0 to +1.9 % over the 20 arrays of
     those seeds (4 and 16 gyros), sd ~1.3 %: the filter's fused output against the array mean's.
     So 6 % (> 4 sd) is checked as well as the bar."""
     from virtual_gyro.core.offline import fuse_all

@@ -218,8 +218,7 @@ def predict(cal: Calibration, omega_noise_density: float = 0.1, n_sensors: int |
     record = record_drift and am is not None and array_mean.same_record(am, arr.n, duration_s)
     # the record's drift is the equal-weight mean's; the filter weights by W: scaled by the ratio
     # of the two weightings' expected drift (1 for identical sensors)
-    equal = replace(model, W=np.tile(np.eye(3), arr.n) / arr.n)
-    drift_eq = common_mode_drift(arr, equal) if record else drift
+    drift_eq = common_mode_drift(arr, replace(model, W=np.tile(np.eye(3), arr.n) / arr.n)) if record else None
     bs, bs_model = {}, {}
     for w in (0.01, 1.0):
         mw = max(1.0, round(w / T))

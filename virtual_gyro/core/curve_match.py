@@ -77,8 +77,9 @@ def match_curve(fit: AllanFit, value: np.ndarray, t_max: float, tol: float = CUR
     fit's 95 % box; ``value`` itself when it already does."""
     target = tol - DECIMATION_MARGIN
     value = np.asarray(value, dtype=float)
-    if not np.any(_span(fit, t_max)) or curve_miss(fit, value, t_max) <= target:
-        return CurveMatch(value, curve_miss(fit, value, t_max), 0.0)
+    miss = curve_miss(fit, value, t_max)
+    if miss <= target or not np.any(_span(fit, t_max)):
+        return CurveMatch(value, miss, 0.0)
     band = _band(fit, t_max)
     floor = 0.0 if _feasible(band, target) is not None else _least_band(band, target)
     x = _nearest(fit, band, np.square(value) / band.scale, max(target, floor))
